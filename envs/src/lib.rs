@@ -1,0 +1,68 @@
+//! Environments for maskrl.
+//!
+//! Every environment implements [`Env`]: a single, seeded, task-switchable
+//! environment that writes observations into caller-owned buffers (so the
+//! hot loop allocates nothing). [`VecEnv`] steps N of them with gym3-style
+//! auto-reset, and [`registry`] builds them by name.
+//!
+//! The ports are exact: CT-graph ([`ctgraph`]) reproduces `soltoggio/CT-graph@dev`
+//! including its numpy MT19937 draws, Minigrid crossing ([`minigrid`]) reproduces
+//! `gym_minigrid==1.0.2` layouts for any seed through a numpy-compatible PCG64.
+//! [`vectors`] replays the golden files produced with the Python originals.
+
+pub mod ctgraph;
+pub mod curriculum;
+pub mod minigrid;
+pub mod registry;
+pub mod render;
+mod spec;
+mod vec_env;
+pub mod vectors;
+
+pub use spec::{Action, ActionSpec, EnvError, ObsSpec, Step};
+pub use vec_env::{VecEnv, VecStep};
+
+/// One environment instance.
+///
+/// The contract mirrors the original gym envs the paper used: `reset` starts an
+/// episode of the current task, `step` advances it, and after `done` the caller
+/// must `reset` (the [`VecEnv`] does this automatically). `set_task` takes effect
+/// at the next `reset`.
+pub trait Env: Send {
+    /// Shape and meaning of the observation written by `reset` / `step`.
+    fn obs_spec(&self) -> &ObsSpec;
+
+    /// The action space.
+    fn action_spec(&self) -> &ActionSpec;
+
+    /// Number of tasks this environment can be switched between.
+    fn num_tasks(&self) -> usize;
+
+    /// Human-readable name of task `task` (for logs and renders).
+    fn task_name(&self, task: usize) -> String {
+        format!("task{task}")
+    }
+
+    /// Selects the task used from the next `reset` on.
+    fn set_task(&mut self, task: usize) -> Result<(), EnvError>;
+
+    /// The task that the next (or current) episode uses.
+    fn task(&self) -> usize;
+
+    /// Reseeds the environment's random streams, exactly as the original's `seed(seed)`.
+    fn seed(&mut self, seed: u64);
+
+    /// Starts an episode and writes its first observation into `obs`
+    /// (`obs.len() == self.obs_spec().len()`).
+    fn reset(&mut self, obs: &mut [f32]);
+
+    /// Applies `action` and writes the next observation into `obs`.
+    fn step(&mut self, action: Action<'_>, obs: &mut [f32]) -> Step;
+
+    /// An ASCII picture of the current state, for `maskrl envs show`.
+    fn render_ascii(&self) -> String;
+
+    /// An RGB picture of the current state (`height`, `width`, row-major RGB bytes),
+    /// for `maskrl envs show --png`.
+    fn render_rgb(&self) -> render::Image;
+}

@@ -1,0 +1,138 @@
+use crate::{Action, Env};
+
+/// What [`VecEnv::step`] reports for one environment.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct VecStep {
+    pub reward: f32,
+    /// The step ended an episode; the observation now in the buffer is the
+    /// first one of the next episode (gym3's `first`).
+    pub done: bool,
+    /// The episode ended by time limit only.
+    pub truncated: bool,
+    /// On `done`: the undiscounted return of the finished episode.
+    pub episode_return: Option<f32>,
+    /// On `done`: the length of the finished episode.
+    pub episode_len: Option<u32>,
+}
+
+/// N environments stepped together, with automatic reset.
+///
+/// Observations live in one contiguous `[n][obs_len]` buffer, so a learner can
+/// hand them to a network without copying. Stepping is single-threaded: one
+/// `VecEnv` per core is the way to use more cores (actors do exactly that).
+pub struct VecEnv {
+    envs: Vec<Box<dyn Env>>,
+    obs_len: usize,
+    obs: Vec<f32>,
+    first: Vec<bool>,
+    running_return: Vec<f32>,
+    running_len: Vec<u32>,
+    last: Vec<VecStep>,
+}
+
+impl VecEnv {
+    /// Wraps `envs` (all of the same observation length) and resets them all.
+    /// Environment `i` is seeded with `seed + i`, as DeepRL's `Task` does.
+    pub fn new(mut envs: Vec<Box<dyn Env>>, seed: u64) -> Self {
+        assert!(!envs.is_empty(), "a VecEnv needs at least one environment");
+        let obs_len = envs[0].obs_spec().len();
+        assert!(
+            envs.iter().all(|e| e.obs_spec().len() == obs_len),
+            "all environments of a VecEnv must share the observation length"
+        );
+        let n = envs.len();
+        let mut obs = vec![0.0; n * obs_len];
+        for (i, (env, o)) in envs.iter_mut().zip(obs.chunks_exact_mut(obs_len)).enumerate() {
+            env.seed(seed + i as u64);
+            env.reset(o);
+        }
+        VecEnv {
+            envs,
+            obs_len,
+            obs,
+            first: vec![true; n],
+            running_return: vec![0.0; n],
+            running_len: vec![0; n],
+            last: vec![VecStep::default(); n],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    pub fn obs_len(&self) -> usize {
+        self.obs_len
+    }
+
+    /// The current observations, `[n][obs_len]` row-major.
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// Whether each current observation starts an episode.
+    pub fn first(&self) -> &[bool] {
+        &self.first
+    }
+
+    pub fn envs(&self) -> &[Box<dyn Env>] {
+        &self.envs
+    }
+
+    /// Switches every environment to `task` and starts new episodes.
+    pub fn set_task(&mut self, task: usize) -> Result<(), crate::EnvError> {
+        for (env, o) in self.envs.iter_mut().zip(self.obs.chunks_exact_mut(self.obs_len)) {
+            env.set_task(task)?;
+            env.reset(o);
+        }
+        self.first.fill(true);
+        self.running_return.fill(0.0);
+        self.running_len.fill(0);
+        Ok(())
+    }
+
+    /// Steps every environment with its discrete action.
+    pub fn step_discrete(&mut self, actions: &[usize]) -> &[VecStep] {
+        assert_eq!(actions.len(), self.envs.len(), "one action per environment");
+        for i in 0..self.envs.len() {
+            self.step_one(i, Action::Discrete(actions[i]));
+        }
+        &self.last
+    }
+
+    /// Steps every environment with its continuous action (`[n][dim]` row-major).
+    pub fn step_continuous(&mut self, actions: &[f32]) -> &[VecStep] {
+        let dim = actions.len() / self.envs.len();
+        assert_eq!(dim * self.envs.len(), actions.len(), "one action per environment");
+        for i in 0..self.envs.len() {
+            self.step_one(i, Action::Continuous(&actions[i * dim..(i + 1) * dim]));
+        }
+        &self.last
+    }
+
+    fn step_one(&mut self, i: usize, action: Action<'_>) {
+        let o = &mut self.obs[i * self.obs_len..(i + 1) * self.obs_len];
+        let env = &mut self.envs[i];
+        let s = env.step(action, o);
+        self.running_return[i] += s.reward;
+        self.running_len[i] += 1;
+        let mut out = VecStep {
+            reward: s.reward,
+            done: s.done,
+            truncated: s.truncated,
+            episode_return: None,
+            episode_len: None,
+        };
+        if s.done {
+            out.episode_return = Some(std::mem::take(&mut self.running_return[i]));
+            out.episode_len = Some(std::mem::take(&mut self.running_len[i]));
+            env.reset(o);
+        }
+        self.first[i] = s.done;
+        self.last[i] = out;
+    }
+}
