@@ -1,0 +1,1 @@
+//! Curricula: ordered task lists over environments (being written).

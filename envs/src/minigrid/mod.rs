@@ -1,0 +1,2 @@
+//! (being ported)
+pub mod vectors;
