@@ -59,6 +59,13 @@ pub trait Env: Send {
     /// Applies `action` and writes the next observation into `obs`.
     fn step(&mut self, action: Action<'_>, obs: &mut [f32]) -> Step;
 
+    /// The action an optimal policy takes now, where the environment knows one
+    /// (CT-graph: the high-reward path; Minigrid: a shortest path). Used for
+    /// scripted rollouts and as a sanity baseline in benchmarks.
+    fn expert_action(&self) -> Option<usize> {
+        None
+    }
+
     /// An ASCII picture of the current state, for `maskrl envs show`.
     fn render_ascii(&self) -> String;
 

@@ -1,1 +1,94 @@
-//! Environments by name (being written).
+//! Environments by name, for the CLI and for run configs.
+//!
+//! Names are the built-in curricula (`ct8`, `ct12`, `ct8md`, `mg10`), the raw
+//! CT-graphs of the paper (`ctgraph-d2` … `ctgraph-d5`, tasks = leaves), any
+//! Minigrid crossing by gym id with an optional seed
+//! (`MiniGrid-LavaCrossingS9N2-v0@861`), or a path to a curriculum TOML file.
+
+use std::path::Path;
+
+use crate::ctgraph::{CtGraph, CtGraphConfig};
+use crate::curriculum::{BUILTIN, Curriculum, CurriculumEnv};
+use crate::minigrid::{Crossing, CrossingTask};
+use crate::{Env, EnvError};
+
+/// Names `make` accepts besides gym ids and file paths, with a description.
+pub fn list() -> Vec<(String, String)> {
+    let mut out: Vec<(String, String)> = BUILTIN
+        .iter()
+        .map(|(name, _)| {
+            let c = Curriculum::builtin(name).expect("builtin curricula are valid");
+            (name.to_string(), c.description)
+        })
+        .collect();
+    for depth in 2..=5 {
+        out.push((
+            format!("ctgraph-d{depth}"),
+            format!(
+                "raw CT-graph, depth {depth}, branching 2, POMDP wait, image seed 1; tasks = its {} leaves",
+                1 << depth
+            ),
+        ));
+    }
+    out.push((
+        "MiniGrid-<Simple|Lava>CrossingS<size>N<n>-v0[@seed]".into(),
+        "one Minigrid crossing layout (seed defaults to 0), e.g. MiniGrid-SimpleCrossingS9N1-v0@860".into(),
+    ));
+    out.push(("<file>.toml".into(), "a curriculum file (see configs/curricula/)".into()));
+    out
+}
+
+/// Builds the environment called `name`.
+pub fn make(name: &str) -> Result<Box<dyn Env>, EnvError> {
+    if let Some(c) = Curriculum::builtin(name) {
+        return Ok(Box::new(CurriculumEnv::new(c)?));
+    }
+    if let Some(depth) = name.strip_prefix("ctgraph-d").and_then(|d| d.parse().ok()) {
+        return Ok(Box::new(CtGraph::new(CtGraphConfig::paper(depth)?)?));
+    }
+    if name.starts_with("MiniGrid-") {
+        let (id, seed) = match name.split_once('@') {
+            Some((id, seed)) => {
+                let seed = seed
+                    .parse()
+                    .map_err(|_| EnvError::invalid("seed", seed, "expected an unsigned integer after `@`"))?;
+                (id, seed)
+            }
+            None => (name, 0),
+        };
+        return Ok(Box::new(Crossing::new(vec![CrossingTask::from_gym_id(id, seed)?])?));
+    }
+    if name.ends_with(".toml") {
+        return Ok(Box::new(CurriculumEnv::new(Curriculum::load(Path::new(name))?)?));
+    }
+    Err(EnvError::UnknownEnv {
+        name: name.to_owned(),
+        known: list().into_iter().map(|(n, _)| n).collect::<Vec<_>>().join(", "),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_listed_concrete_name_builds() {
+        for (name, _) in list() {
+            if name.contains('<') {
+                continue;
+            }
+            let env = make(&name).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert!(env.num_tasks() > 0);
+        }
+        assert_eq!(make("MiniGrid-LavaCrossingS9N2-v0@861").unwrap().num_tasks(), 1);
+        assert_eq!(make("ctgraph-d4").unwrap().num_tasks(), 16);
+    }
+
+    #[test]
+    fn unknown_names_list_the_known_ones() {
+        let err = make("ct9").err().unwrap().to_string();
+        assert!(err.contains("ct9") && err.contains("ct8") && err.contains("mg10"), "{err}");
+        let err = make("MiniGrid-SimpleCrossingS9N1-v0@x").err().unwrap().to_string();
+        assert!(err.contains("seed") && err.contains('x'), "{err}");
+    }
+}

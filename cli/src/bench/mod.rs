@@ -1,0 +1,151 @@
+//! `maskrl bench ...`: performance figures, printed as a table or as JSON lines
+//! (`{"bench":..,"case":..,"value":..,"unit":..}`).
+
+mod envs;
+
+use clap::{Args, Subcommand};
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Environment steps/s: one env on one core, and vectorised on all cores.
+    Envs {
+        #[command(flatten)]
+        opts: BenchOpts,
+    },
+}
+
+#[derive(Args, Clone, Copy)]
+pub struct BenchOpts {
+    /// Print one JSON object per line instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Seconds to measure each case for.
+    #[arg(long, default_value_t = 1.0)]
+    pub seconds: f64,
+}
+
+/// One measured figure.
+pub struct Figure {
+    pub bench: &'static str,
+    pub case: String,
+    pub value: f64,
+    pub unit: &'static str,
+    /// What the figure should reach, where the project set a target.
+    pub target: Option<Target>,
+    /// The same figure for the original Python code on this machine kind (STACK.md).
+    pub anchor: Option<f64>,
+}
+
+/// A performance target: at least (throughputs) or at most (latencies) `value`.
+#[derive(Clone, Copy)]
+pub enum Target {
+    AtLeast(f64),
+    AtMost(f64),
+}
+
+impl Target {
+    fn met(self, value: f64) -> bool {
+        match self {
+            Target::AtLeast(t) => value >= t,
+            Target::AtMost(t) => value <= t,
+        }
+    }
+
+    fn describe(self) -> String {
+        match self {
+            Target::AtLeast(t) => format!(">= {}", human(t)),
+            Target::AtMost(t) => format!("<= {}", human(t)),
+        }
+    }
+}
+
+pub fn run(command: BenchCommand) -> anyhow::Result<()> {
+    let (opts, figures) = match command {
+        BenchCommand::Envs { opts } => (opts, envs::run(opts)?),
+    };
+    report(&figures, opts.json);
+    Ok(())
+}
+
+/// Prints figures side by side (table) or as JSON lines.
+fn report(figures: &[Figure], json: bool) {
+    if json {
+        for f in figures {
+            println!(
+                "{}",
+                serde_json::json!({"bench": f.bench, "case": f.case, "value": f.value, "unit": f.unit})
+            );
+        }
+        return;
+    }
+    println!("{}", header());
+    println!(
+        "{:<8} {:<44} {:>14} {:<8} {:>14} {:>16} {}",
+        "bench", "case", "value", "unit", "target", "python (x)", ""
+    );
+    for f in figures {
+        let (target, verdict) = match f.target {
+            Some(t) => (t.describe(), if t.met(f.value) { "ok" } else { "MISSED" }),
+            None => (String::new(), ""),
+        };
+        let anchor = f
+            .anchor
+            .map(|a| format!("{} ({:.0}x)", human(a), f.value / a))
+            .unwrap_or_default();
+        println!(
+            "{:<8} {:<44} {:>14} {:<8} {:>14} {:>16} {verdict}",
+            f.bench,
+            f.case,
+            human(f.value),
+            f.unit,
+            target,
+            anchor
+        );
+    }
+}
+
+/// The machine and build the figures come from.
+fn header() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| {
+            info.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let profile = if cfg!(debug_assertions) { "debug" } else { "release" };
+    format!("# maskrl bench profile={profile} cpu=\"{cpu}\" cores={cores}")
+}
+
+/// A number with thousands separators (integers) or 3 significant decimals.
+fn human(v: f64) -> String {
+    if v.abs() >= 1000.0 {
+        let s = format!("{:.0}", v);
+        let (sign, digits) = s.split_at(usize::from(s.starts_with('-')));
+        let mut out = String::new();
+        for (i, c) in digits.chars().enumerate() {
+            if i > 0 && (digits.len() - i) % 3 == 0 {
+                out.push(',');
+            }
+            out.push(c);
+        }
+        format!("{sign}{out}")
+    } else {
+        format!("{v:.3}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::human;
+
+    #[test]
+    fn human_numbers() {
+        assert_eq!(human(2_345_678.4), "2,345,678");
+        assert_eq!(human(-1000.0), "-1,000");
+        assert_eq!(human(12.34567), "12.346");
+    }
+}

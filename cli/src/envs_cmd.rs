@@ -1,0 +1,173 @@
+//! `maskrl envs ...`
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::{Subcommand, ValueEnum};
+use envs::{Action, ActionSpec, Env, registry};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+#[derive(Subcommand)]
+pub enum EnvsCommand {
+    /// List the environment names `show` and `rollout` accept.
+    List,
+    /// Print the state after reset (and optional expert steps) as ASCII, or as a PNG.
+    Show {
+        name: String,
+        /// Task index (curriculum position or leaf index).
+        #[arg(long, default_value_t = 0)]
+        task: usize,
+        /// Expert steps to take before showing.
+        #[arg(long, default_value_t = 0)]
+        steps: usize,
+        /// Also write the picture to this PNG file.
+        #[arg(long)]
+        png: Option<PathBuf>,
+    },
+    /// Run episodes and print their returns.
+    Rollout {
+        name: String,
+        /// Task index; all tasks when omitted.
+        #[arg(long)]
+        task: Option<usize>,
+        #[arg(long, default_value_t = 3)]
+        episodes: usize,
+        #[arg(long, value_enum, default_value_t = Policy::Expert)]
+        policy: Policy,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Replay golden test-vector files; exits non-zero on any mismatch.
+    Replay {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Print at most this many mismatches per file.
+        #[arg(long, default_value_t = 50)]
+        max_mismatches: usize,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum Policy {
+    /// Uniformly random actions.
+    Random,
+    /// The environment's own optimal action (CT-graph path, Minigrid shortest path).
+    Expert,
+}
+
+pub fn run(command: EnvsCommand) -> anyhow::Result<()> {
+    match command {
+        EnvsCommand::List => {
+            for (name, description) in registry::list() {
+                println!("{name:<52} {description}");
+            }
+            Ok(())
+        }
+        EnvsCommand::Show { name, task, steps, png } => show(&name, task, steps, png),
+        EnvsCommand::Rollout { name, task, episodes, policy, seed } => {
+            rollout(&name, task, episodes, policy, seed)
+        }
+        EnvsCommand::Replay { files, max_mismatches } => replay(&files, max_mismatches),
+    }
+}
+
+fn show(name: &str, task: usize, steps: usize, png: Option<PathBuf>) -> anyhow::Result<()> {
+    let mut env = registry::make(name)?;
+    env.set_task(task)?;
+    let mut obs = vec![0.0; env.obs_spec().len()];
+    env.reset(&mut obs);
+    for _ in 0..steps {
+        let Some(a) = env.expert_action() else {
+            bail!("`{name}` has no expert policy to take --steps with");
+        };
+        if env.step(Action::Discrete(a), &mut obs).done {
+            break;
+        }
+    }
+    println!("{}", env.render_ascii());
+    if let Some(path) = png {
+        let img = env.render_rgb();
+        let factor = (256 / img.width.max(img.height)).max(1);
+        img.upscale(factor).write_png(&path)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn rollout(
+    name: &str,
+    task: Option<usize>,
+    episodes: usize,
+    policy: Policy,
+    seed: u64,
+) -> anyhow::Result<()> {
+    let mut env = registry::make(name)?;
+    env.seed(seed);
+    let ActionSpec::Discrete(n_actions) = *env.action_spec() else {
+        bail!("`{name}` has a continuous action space; rollout supports discrete ones");
+    };
+    let tasks: Vec<usize> = match task {
+        Some(t) => vec![t],
+        None => (0..env.num_tasks()).collect(),
+    };
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
+    let mut obs = vec![0.0; env.obs_spec().len()];
+    println!("{:<6} {:<16} {:>8} {:>10} {:>8}", "task", "name", "episode", "return", "length");
+    for t in tasks {
+        env.set_task(t)?;
+        let mut total = 0.0;
+        for episode in 0..episodes {
+            env.reset(&mut obs);
+            let (mut ret, mut len) = (0.0f32, 0u32);
+            loop {
+                let a = match policy {
+                    Policy::Random => rng.random_range(0..n_actions),
+                    Policy::Expert => env
+                        .expert_action()
+                        .with_context(|| format!("`{name}` has no expert policy"))?,
+                };
+                let s = env.step(Action::Discrete(a), &mut obs);
+                ret += s.reward;
+                len += 1;
+                if s.done {
+                    break;
+                }
+            }
+            total += ret;
+            println!("{t:<6} {:<16} {episode:>8} {ret:>10.6} {len:>8}", env.task_name(t));
+        }
+        println!("{t:<6} {:<16} {:>8} {:>10.6}", env.task_name(t), "mean", total / episodes as f32);
+    }
+    Ok(())
+}
+
+fn replay(files: &[PathBuf], max_mismatches: usize) -> anyhow::Result<()> {
+    let mut failed = 0;
+    for path in files {
+        let report = envs::vectors::replay(path)?;
+        for m in report.mismatches.iter().take(max_mismatches) {
+            println!("{}: {m}", path.display());
+        }
+        if report.mismatches.len() > max_mismatches {
+            println!(
+                "{}: ... {} more mismatches",
+                path.display(),
+                report.mismatches.len() - max_mismatches
+            );
+        }
+        let verdict = if report.passed() { "PASS" } else { "FAIL" };
+        println!(
+            "{verdict} {} [{}]: {} checks, {} mismatches",
+            path.display(),
+            report.family,
+            report.checks,
+            report.mismatches.len()
+        );
+        failed += usize::from(!report.passed());
+    }
+    if failed > 0 {
+        bail!("{failed} of {} files failed", files.len());
+    }
+    Ok(())
+}

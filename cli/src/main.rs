@@ -1,0 +1,41 @@
+//! `maskrl`: lifelong RL with modulating masks.
+
+mod bench;
+mod envs_cmd;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "maskrl", version, about = "Lifelong reinforcement learning with modulating masks")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Inspect, roll out and verify environments.
+    Envs {
+        #[command(subcommand)]
+        command: envs_cmd::EnvsCommand,
+    },
+    /// Print performance figures (add --json for one JSON object per line).
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Envs { command } => envs_cmd::run(command),
+        Command::Bench { command } => bench::run(command),
+    }
+}
