@@ -1,0 +1,232 @@
+//! Run configuration (TOML). Every field is documented with its SPEC source;
+//! defaults are the paper's values for the CT-graph curricula (appendix Table 14).
+
+use serde::{Deserialize, Serialize};
+
+/// Which continual-learning method the learner runs (SPEC §1, §5).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The PPO baseline: a plain network with the task label as input, no
+    /// preservation mechanism (SPEC §5.1).
+    Ppo,
+    /// MASK RI: every task starts from random scores (SPEC §1.5).
+    MaskRi,
+    /// MASK LC: new tasks start from a learned linear combination of earlier masks (SPEC §1.6).
+    MaskLc,
+    /// MASK BLC: LC with β biased towards the new task's own scores (SPEC §1.6).
+    MaskBlc,
+}
+
+/// Binary masks (`S >= 0`) or continuous masks (`(S >= 0)·S`) (SPEC §1.3).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MaskKindConfig {
+    #[default]
+    Binary,
+    Continuous,
+}
+
+/// The optimiser (SPEC §3.4).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OptimizerKind {
+    #[default]
+    Rmsprop,
+    Adam,
+}
+
+/// A lifelong-learning run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// A built-in curriculum name (`ct8`, `ct12`, `ct8md`, `mg10`) or a curriculum TOML path.
+    pub curriculum: String,
+    /// The method; the CLI's `--method` overrides it.
+    pub method: Method,
+    /// Mask binarisation (mask methods only).
+    #[serde(default)]
+    pub mask_kind: MaskKindConfig,
+    /// Run seed; seeds the network, the workers' environments and minibatch shuffles
+    /// (86 for the listed CT/MG runs, SPEC §3.8).
+    #[serde(default = "defaults::seed")]
+    pub seed: u64,
+    /// Multiplies the steps per task (and so the run length) — for smoke runs.
+    #[serde(default = "defaults::one")]
+    pub scale: f64,
+    #[serde(default)]
+    pub ppo: PpoConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
+}
+
+/// PPO hyper-parameters (SPEC §3.8, appendix Table 14; CT/MG values as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Learning rate: 1.5e-4 (CT, MG), 5e-4 (CW).
+    pub lr: f32,
+    /// RMSprop (CT, MG) or Adam (CW).
+    pub optimizer: OptimizerKind,
+    /// RMSprop α (PyTorch default 0.99).
+    pub rmsprop_alpha: f32,
+    /// Optimiser ε, outside the square root (PyTorch default 1e-8).
+    pub eps: f32,
+    /// Discount γ.
+    pub gamma: f32,
+    /// GAE τ (`gae_tau`): 0.99 (CT, MG), 0.97 (CW).
+    pub gae_tau: f32,
+    /// Global gradient-norm clip.
+    pub grad_clip: f32,
+    /// Entropy weight c_ent: 0.1 (CT, MG), 0.005 (CW).
+    pub entropy_weight: f32,
+    /// PPO ratio clip ε: 0.1 (CT, MG), 0.2 (CW).
+    pub ratio_clip: f32,
+    /// Rollout length T per worker and iteration.
+    pub rollout_len: usize,
+    /// Number of workers N (environments stepped in lock-step).
+    pub n_workers: usize,
+    /// Optimisation epochs per iteration.
+    pub epochs: usize,
+    /// Number of minibatches per epoch (Table 14's "mini batch" is this count, SPEC §11 #1).
+    pub n_minibatches: usize,
+}
+
+/// Continual evaluation (SPEC §8.1).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Evaluate after every `interval_iterations`-th global iteration (10 CT, 20 MG).
+    pub interval_iterations: u64,
+    /// Episodes per task and eval point.
+    pub episodes: usize,
+}
+
+mod defaults {
+    pub fn seed() -> u64 {
+        86
+    }
+    pub fn one() -> f64 {
+        1.0
+    }
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            lr: 1.5e-4,
+            optimizer: OptimizerKind::Rmsprop,
+            rmsprop_alpha: 0.99,
+            eps: 1e-8,
+            gamma: 0.99,
+            gae_tau: 0.99,
+            grad_clip: 5.0,
+            entropy_weight: 0.1,
+            ratio_clip: 0.1,
+            rollout_len: 128,
+            n_workers: 4,
+            epochs: 8,
+            n_minibatches: 64,
+        }
+    }
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            interval_iterations: 10,
+            episodes: 10,
+        }
+    }
+}
+
+/// A config field with a value it may not take.
+#[derive(Debug, thiserror::Error)]
+#[error("invalid config field `{field}` = {value}: {reason}")]
+pub struct ConfigError {
+    pub field: &'static str,
+    pub value: String,
+    pub reason: &'static str,
+}
+
+impl RunConfig {
+    /// Parses TOML text and validates it.
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        let c: RunConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        c.validate().map_err(|e| e.to_string())?;
+        Ok(c)
+    }
+
+    /// Checks every field that has a rule.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let p = &self.ppo;
+        let bad = |field, value: &dyn std::fmt::Display, reason| ConfigError {
+            field,
+            value: value.to_string(),
+            reason,
+        };
+        if !(self.scale > 0.0 && self.scale.is_finite()) {
+            return Err(bad("scale", &self.scale, "must be a positive number"));
+        }
+        if !(p.lr > 0.0) {
+            return Err(bad("ppo.lr", &p.lr, "must be positive"));
+        }
+        if !(0.0..=1.0).contains(&p.gamma) {
+            return Err(bad("ppo.gamma", &p.gamma, "must lie in [0, 1]"));
+        }
+        if !(0.0..=1.0).contains(&p.gae_tau) {
+            return Err(bad("ppo.gae_tau", &p.gae_tau, "must lie in [0, 1]"));
+        }
+        if p.rollout_len == 0 || p.n_workers == 0 || p.epochs == 0 {
+            return Err(bad(
+                "ppo.rollout_len / n_workers / epochs",
+                &format!("{} / {} / {}", p.rollout_len, p.n_workers, p.epochs),
+                "must all be positive",
+            ));
+        }
+        let batch = p.rollout_len * p.n_workers;
+        if p.n_minibatches == 0 || p.n_minibatches > batch {
+            return Err(bad(
+                "ppo.n_minibatches",
+                &p.n_minibatches,
+                "must be between 1 and rollout_len × n_workers",
+            ));
+        }
+        if self.eval.interval_iterations == 0 || self.eval.episodes == 0 {
+            return Err(bad(
+                "eval.interval_iterations / episodes",
+                &format!("{} / {}", self.eval.interval_iterations, self.eval.episodes),
+                "must be positive",
+            ));
+        }
+        Ok(())
+    }
+
+    /// Samples per minibatch: N·T / n_minibatches (8 for CT/MG, SPEC §3.3).
+    pub fn minibatch_size(&self) -> usize {
+        self.ppo.rollout_len * self.ppo.n_workers / self.ppo.n_minibatches
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_table_14_for_ct() {
+        let c = RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'mask-lc'").unwrap();
+        assert_eq!(c.minibatch_size(), 8);
+        assert_eq!(c.ppo.epochs * c.ppo.n_minibatches, 512);
+        assert_eq!(c.seed, 86);
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let e = RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'mask-lc'\n[ppo]\ngamma = 1.5").unwrap_err();
+        assert!(e.contains("ppo.gamma") && e.contains("1.5"), "{e}");
+        let e = RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'mask-xx'").unwrap_err();
+        assert!(e.contains("mask-xx"), "{e}");
+        let e = RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'ppo'\nbogus = 1").unwrap_err();
+        assert!(e.contains("bogus"), "{e}");
+    }
+}
