@@ -16,10 +16,12 @@ pub mod minigrid;
 pub mod registry;
 pub mod render;
 mod spec;
+mod unroll;
 mod vec_env;
 pub mod vectors;
 
 pub use spec::{Action, ActionSpec, EnvError, ObsSpec, Step};
+pub use unroll::Unroll;
 pub use vec_env::{VecEnv, VecStep};
 
 /// One environment instance.

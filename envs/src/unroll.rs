@@ -1,0 +1,77 @@
+//! `Unroll`: T steps of N environments as plain arrays, the unit actors send
+//! to the learner.
+
+/// T steps of N environments, time-major.
+///
+/// Observations include the one after the last step (`[T + 1][N][obs_len]`), so
+/// the learner can bootstrap; `values` likewise hold V(s_T) in their last row.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Unroll {
+    /// Internal task index k the unroll was collected on.
+    pub task: usize,
+    /// The policy version that acted.
+    pub policy_version: u64,
+    /// T.
+    pub unroll_len: usize,
+    /// N.
+    pub n_envs: usize,
+    pub obs_len: usize,
+    /// `[T + 1][N][obs_len]`.
+    pub obs: Vec<f32>,
+    /// `[T][N]`.
+    pub actions: Vec<usize>,
+    /// log μ(a_t|s_t) of the acting policy, `[T][N]`.
+    pub log_probs: Vec<f32>,
+    /// V(s_t) of the acting policy, `[T + 1][N]`.
+    pub values: Vec<f32>,
+    /// `[T][N]`.
+    pub rewards: Vec<f32>,
+    /// The step ended an episode, `[T][N]`.
+    pub dones: Vec<bool>,
+    /// Returns of the episodes that finished during the unroll, in order.
+    pub episode_returns: Vec<f32>,
+}
+
+impl Unroll {
+    /// An empty unroll with room for `unroll_len` steps of `n_envs` envs.
+    pub fn with_capacity(task: usize, policy_version: u64, unroll_len: usize, n_envs: usize, obs_len: usize) -> Self {
+        let steps = unroll_len * n_envs;
+        Unroll {
+            task,
+            policy_version,
+            unroll_len,
+            n_envs,
+            obs_len,
+            obs: Vec::with_capacity((steps + n_envs) * obs_len),
+            actions: Vec::with_capacity(steps),
+            log_probs: Vec::with_capacity(steps),
+            values: Vec::with_capacity(steps + n_envs),
+            rewards: Vec::with_capacity(steps),
+            dones: Vec::with_capacity(steps),
+            episode_returns: Vec::new(),
+        }
+    }
+
+    /// Checks that every array has the length its shape says, naming the first that doesn't.
+    pub fn validate(&self) -> Result<(), String> {
+        let steps = self.unroll_len * self.n_envs;
+        let checks = [
+            ("obs", self.obs.len(), (steps + self.n_envs) * self.obs_len),
+            ("actions", self.actions.len(), steps),
+            ("log_probs", self.log_probs.len(), steps),
+            ("values", self.values.len(), steps + self.n_envs),
+            ("rewards", self.rewards.len(), steps),
+            ("dones", self.dones.len(), steps),
+        ];
+        for (field, actual, expected) in checks {
+            if actual != expected {
+                return Err(format!(
+                    "unroll field `{field}` has {actual} values, expected {expected} \
+                     (T = {}, N = {}, obs_len = {})",
+                    self.unroll_len, self.n_envs, self.obs_len
+                ));
+            }
+        }
+        Ok(())
+    }
+}

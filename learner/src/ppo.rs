@@ -1,0 +1,136 @@
+//! The PPO update of one iteration (SPEC §3.2–3.3; mask-lrl
+//! `PPOContinualLearnerAgent.iteration`): returns and GAE advantages over the
+//! rollout, then `epochs × n_minibatches` clipped-surrogate gradient steps.
+
+use ndarray::{Array1, Array2, ArrayView1, ArrayView2};
+use rand::Rng;
+use rand::seq::SliceRandom;
+
+use crate::config::PpoConfig;
+use crate::gae::{MASK_LRL_ADVANTAGE_STD_EPS, normalize_advantages, returns_and_advantages};
+use crate::losses::{OutputGrads, PpoCoefficients, PpoLoss, ppo_categorical};
+use envs::Unroll;
+
+/// What the PPO update needs from a network.
+pub trait TrainablePolicy {
+    /// Forward pass of `obs` `[B, D]` on `task`, keeping what [`Self::backward`] needs.
+    /// Returns logits `[B, A]` and values `[B]`.
+    fn forward_train(&mut self, task: usize, obs: ArrayView2<f32>) -> (Array2<f32>, Array1<f32>);
+    /// Accumulates the parameter gradients of the last `forward_train`, given
+    /// dL/dlogits and dL/dV.
+    fn backward(&mut self, grads: &OutputGrads);
+    /// Clips the global gradient norm to `max_grad_norm` (PyTorch semantics),
+    /// steps the optimiser and zeroes the gradients. Returns the norm before clipping.
+    fn step(&mut self, max_grad_norm: f32) -> f32;
+}
+
+/// Diagnostics of one PPO iteration's update, averaged over its gradient steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PpoUpdateStats {
+    pub loss: PpoLoss,
+    pub grad_norm: f32,
+    /// 1 − Var(R − V)/Var(R) over the rollout, before the update.
+    pub explained_variance: f32,
+    pub gradient_steps: usize,
+}
+
+/// Runs the PPO update for `unroll` (every env's T steps, collected with the
+/// current parameters).
+pub fn ppo_update<P: TrainablePolicy>(
+    policy: &mut P,
+    unroll: &Unroll,
+    cfg: &PpoConfig,
+    rng: &mut impl Rng,
+) -> Result<PpoUpdateStats, crate::Error> {
+    let (t_len, n_envs, obs_len) = (unroll.unroll_len, unroll.n_envs, unroll.obs_len);
+    let rewards = ArrayView2::from_shape((t_len, n_envs), &unroll.rewards).expect("validated unroll");
+    let masks = Array2::from_shape_fn((t_len, n_envs), |(t, n)| {
+        if unroll.dones[t * n_envs + n] { 0.0f32 } else { 1.0 }
+    });
+    let values = ArrayView2::from_shape((t_len + 1, n_envs), &unroll.values).expect("validated unroll");
+    let targets = returns_and_advantages(rewards, masks.view(), values, cfg.gamma, cfg.gae_tau)?;
+    let mut advantages = targets.advantages;
+    normalize_advantages(&mut advantages, MASK_LRL_ADVANTAGE_STD_EPS as f32)?;
+
+    // Flattened samples, index t·N + n (DeepRL's storage order).
+    let n_samples = t_len * n_envs;
+    let adv: Vec<f32> = advantages.iter().copied().collect();
+    let ret: Vec<f32> = targets.returns.iter().copied().collect();
+    let explained_variance = explained_variance(&ret, &unroll.values[..n_samples]);
+
+    let coef = PpoCoefficients {
+        ratio_clip: cfg.ratio_clip,
+        entropy_weight: cfg.entropy_weight,
+    };
+    let mb_size = (n_samples / cfg.n_minibatches).max(1);
+    let mut indices: Vec<usize> = (0..n_samples).collect();
+    let mut stats = PpoUpdateStats {
+        explained_variance,
+        ..Default::default()
+    };
+    let mut mb_obs = Array2::<f32>::zeros((mb_size, obs_len));
+    for _ in 0..cfg.epochs {
+        indices.shuffle(rng);
+        // DeepRL `random_sample`: full chunks, then the remainder as a last chunk.
+        for chunk in indices.chunks(mb_size) {
+            let b = chunk.len();
+            if mb_obs.nrows() != b {
+                mb_obs = Array2::zeros((b, obs_len));
+            }
+            for (row, &i) in chunk.iter().enumerate() {
+                mb_obs
+                    .row_mut(row)
+                    .as_slice_mut()
+                    .expect("standard layout")
+                    .copy_from_slice(&unroll.obs[i * obs_len..(i + 1) * obs_len]);
+            }
+            let gather = |src: &[f32]| Array1::from_iter(chunk.iter().map(|&i| src[i]));
+            let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
+            let (logits, v) = policy.forward_train(unroll.task, mb_obs.view());
+            let (loss, grads) = ppo_categorical(
+                logits.view(),
+                v.view(),
+                &actions,
+                gather(&unroll.log_probs).view(),
+                gather(&adv).view(),
+                gather(&ret).view(),
+                coef,
+            );
+            policy.backward(&grads);
+            stats.grad_norm += policy.step(cfg.grad_clip);
+            accumulate(&mut stats.loss, &loss);
+            stats.gradient_steps += 1;
+        }
+    }
+    let k = stats.gradient_steps.max(1) as f32;
+    stats.grad_norm /= k;
+    scale(&mut stats.loss, 1.0 / k);
+    Ok(stats)
+}
+
+fn accumulate(acc: &mut PpoLoss, l: &PpoLoss) {
+    acc.pg += l.pg;
+    acc.value += l.value;
+    acc.entropy += l.entropy;
+    acc.total += l.total;
+    acc.approx_kl += l.approx_kl;
+    acc.clipfrac += l.clipfrac;
+}
+
+fn scale(acc: &mut PpoLoss, s: f32) {
+    acc.pg *= s;
+    acc.value *= s;
+    acc.entropy *= s;
+    acc.total *= s;
+    acc.approx_kl *= s;
+    acc.clipfrac *= s;
+}
+
+/// 1 − Var(R − V)/Var(R); NaN-free (0 when Var(R) = 0).
+fn explained_variance(returns: &[f32], values: &[f32]) -> f32 {
+    let var = |x: ArrayView1<f32>| x.var(0.0);
+    let r = ArrayView1::from(returns);
+    let diff: Array1<f32> = returns.iter().zip(values).map(|(r, v)| r - v).collect();
+    let var_r = var(r);
+    if var_r == 0.0 { 0.0 } else { 1.0 - var(diff.view()) / var_r }
+}
