@@ -1,0 +1,37 @@
+//! The maskrl learner's pure algorithms: arrays in, arrays out, no IO.
+//!
+//! - [`vtrace`]: V-trace targets for IMPALA (SPEC §4.4): [`vtrace::from_logits`]
+//!   and [`vtrace::from_importance_weights`], exactly as torchbeast.
+//! - [`gae`]: PPO n-step returns and GAE advantages (SPEC §3.2):
+//!   [`gae::returns_and_advantages`] and [`gae::normalize_advantages`], exactly
+//!   as mask-lrl.
+//!
+//! All arrays are time-major (`[T, B]`, `x[t][b]`). The functions are generic
+//! over `f32` (the learner's tensors) and `f64` (the reference precision).
+//! Bad shapes, action indices or parameters give an [`Error`] naming the field.
+//!
+//! ```
+//! use learner::vtrace::{VtraceClip, from_importance_weights};
+//! use ndarray::array;
+//!
+//! // On-policy (log ρ = 0): v_s is the n-step return bootstrapped from V(x_T).
+//! let log_rhos = array![[0.0f32], [0.0]];
+//! let discounts = array![[0.5f32], [0.5]];
+//! let rewards = array![[1.0f32], [2.0]];
+//! let values = array![[0.0f32], [0.0]];
+//! let bootstrap_value = array![10.0f32];
+//! let out = from_importance_weights(
+//!     log_rhos.view(), discounts.view(), rewards.view(), values.view(),
+//!     bootstrap_value.view(), VtraceClip::torchbeast(),
+//! )?;
+//! // v_1 = 2 + 0.5·10 = 7, v_0 = 1 + 0.5·7 = 4.5
+//! assert_eq!(out.vs, array![[4.5], [7.0]]);
+//! # Ok::<(), learner::Error>(())
+//! ```
+
+pub mod gae;
+pub mod vtrace;
+
+mod error;
+
+pub use error::{Error, ErrorKind};
