@@ -80,10 +80,16 @@ pub fn welch_t_test(a: &[f64], b: &[f64]) -> Result<WelchTest, Error> {
     let (mean_a, mean_b) = (mean(a), mean(b));
     let (var_a, var_b) = (sample_variance(a, mean_a), sample_variance(b, mean_b));
     let mean_diff = mean_a - mean_b;
+    // Finite inputs can still overflow the sums (values near f64::MAX).
+    check_finite(
+        "moments [mean_a, mean_b, var_a, var_b, mean_diff]",
+        &[mean_a, mean_b, var_a, var_b, mean_diff],
+    )?;
 
-    // scipy `_unequal_var_ttest_denom`, in the same order of operations.
+    // scipy `_unequal_var_ttest_denom`.
     let vn_a = var_a / n_a;
     let vn_b = var_b / n_b;
+    let t = mean_diff / (vn_a + vn_b).sqrt();
     let outcome = if vn_a + vn_b == 0.0 {
         if mean_diff == 0.0 {
             WelchOutcome::IdenticalConstants
@@ -92,9 +98,13 @@ pub fn welch_t_test(a: &[f64], b: &[f64]) -> Result<WelchTest, Error> {
                 a_greater: mean_diff > 0.0,
             }
         }
+    } else if t.is_infinite() {
+        // d / √(…) overflowed: as separated as a sample can be, p = 0.
+        WelchOutcome::Separated {
+            a_greater: mean_diff > 0.0,
+        }
     } else {
-        let dof = (vn_a + vn_b).powi(2) / (vn_a.powi(2) / (n_a - 1.0) + vn_b.powi(2) / (n_b - 1.0));
-        let t = mean_diff / (vn_a + vn_b).sqrt();
+        let dof = welch_satterthwaite_dof(vn_a, vn_b, n_a, n_b);
         WelchOutcome::Finite {
             t,
             dof,
@@ -109,6 +119,18 @@ pub fn welch_t_test(a: &[f64], b: &[f64]) -> Result<WelchTest, Error> {
         var_b,
         outcome,
     })
+}
+
+/// ν = (v_a + v_b)² / (v_a²/(n_a − 1) + v_b²/(n_b − 1)), v = s²/n, not both 0.
+///
+/// ν does not change when v_a and v_b are scaled together, so it is computed
+/// from their ratios to the larger one: the squares can then neither underflow
+/// nor overflow (where scipy's 0/0 falls back to ν = 1). Within rounding this
+/// is scipy's value; it lies in [min(n) − 1, n_a + n_b − 2].
+fn welch_satterthwaite_dof(vn_a: f64, vn_b: f64, n_a: f64, n_b: f64) -> f64 {
+    let scale = vn_a.max(vn_b);
+    let (ra, rb) = (vn_a / scale, vn_b / scale);
+    (ra + rb).powi(2) / (ra.powi(2) / (n_a - 1.0) + rb.powi(2) / (n_b - 1.0))
 }
 
 /// 2·P(T_ν > |t|) for a finite t and ν > 0.
@@ -151,6 +173,19 @@ mod tests {
         }
     }
 
+    /// Variances near 1e-300: the unscaled ν formula squares them to 0 and
+    /// gets 0/0; the result must still be the scale-free 50/17.
+    #[test]
+    fn dof_survives_tiny_variances() {
+        let k = 1e-150;
+        let w = welch_t_test(&[k, 2.0 * k, 3.0 * k], &[2.0 * k, 4.0 * k, 6.0 * k]).unwrap();
+        let WelchOutcome::Finite { t, dof, .. } = w.outcome else {
+            panic!("{:?}", w.outcome)
+        };
+        assert!((dof - 50.0 / 17.0).abs() < 1e-13, "{dof}");
+        assert!((t + 2.0 / (5.0f64 / 3.0).sqrt()).abs() < 1e-13, "{t}");
+    }
+
     #[test]
     fn degenerate_cases_are_named() {
         let sep = welch_t_test(&[2.0, 2.0], &[1.0, 1.0, 1.0]).unwrap();
@@ -183,5 +218,10 @@ mod tests {
         );
         let err = welch_t_test(&[1.0, 2.0], &[1.0, f64::NAN]).unwrap_err();
         assert_eq!(err.to_string(), "b[1] = NaN is not finite");
+        let err = welch_t_test(&[f64::MAX, f64::MAX], &[1.0, 2.0]).unwrap_err();
+        assert!(
+            matches!(err.kind(), ErrorKind::NonFinite { index: 0, .. }),
+            "{err}"
+        );
     }
 }
