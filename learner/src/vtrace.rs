@@ -156,6 +156,13 @@ pub fn from_logits<F: NdFloat>(
         policy.behaviour_logits.shape(),
         "[T, B, A] from behaviour_logits",
     )?;
+    let (t_len, b_len, _) = policy.behaviour_logits.dim();
+    check_shape(
+        "discounts",
+        discounts.shape(),
+        &[t_len, b_len],
+        "[T, B] from behaviour_logits",
+    )?;
     let target_action_log_probs = action_log_probs(policy.target_logits, policy.actions)?;
     let behaviour_action_log_probs = action_log_probs(policy.behaviour_logits, policy.actions)?;
     let log_rhos = &target_action_log_probs - &behaviour_action_log_probs;
