@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use clap::{Subcommand, ValueEnum};
-use envs::{Action, ActionSpec, Env, registry};
+use envs::{Action, ActionSpec, registry};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 

@@ -38,6 +38,7 @@ pub struct Figure {
 
 /// A performance target: at least (throughputs) or at most (latencies) `value`.
 #[derive(Clone, Copy)]
+#[allow(dead_code, reason = "AtMost serves the latency benches of `bench nn`")]
 pub enum Target {
     AtLeast(f64),
     AtMost(f64),
