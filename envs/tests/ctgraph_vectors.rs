@@ -22,5 +22,8 @@ fn every_ctgraph_vector_file_replays_exactly() {
             failed.push(path.display().to_string());
         }
     }
-    assert!(failed.is_empty(), "vector files with mismatches: {failed:?}");
+    assert!(
+        failed.is_empty(),
+        "vector files with mismatches: {failed:?}"
+    );
 }

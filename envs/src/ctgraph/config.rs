@@ -203,7 +203,11 @@ impl CtGraphConfig {
     pub fn validate(&self) -> Result<Layout, EnvError> {
         let g = &self.graph_shape;
         if g.depth < 1 {
-            return Err(EnvError::invalid("graph_shape.depth", g.depth, "must be >= 1"));
+            return Err(EnvError::invalid(
+                "graph_shape.depth",
+                g.depth,
+                "must be >= 1",
+            ));
         }
         if g.branching_factor < 2 {
             return Err(EnvError::invalid(
@@ -227,7 +231,9 @@ impl CtGraphConfig {
             return Err(EnvError::invalid(
                 "graph_shape.depth",
                 g.depth,
-                format!("branching_factor^depth must not exceed 2^52 (branching_factor = {branch})"),
+                format!(
+                    "branching_factor^depth must not exceed 2^52 (branching_factor = {branch})"
+                ),
             ));
         };
         self.validate_reward()?;
@@ -284,7 +290,10 @@ impl CtGraphConfig {
             return Err(EnvError::invalid(
                 "observations.graph_ends",
                 format!("{:?}", o.graph_ends),
-                format!("needs more images than image_dataset.nr_of_images = {}", d.nr_of_images),
+                format!(
+                    "needs more images than image_dataset.nr_of_images = {}",
+                    d.nr_of_images
+                ),
             ));
         }
         let as_range = |[lo, hi]: [i64; 2]| [lo as usize, hi as usize];
@@ -363,7 +372,11 @@ fn seed_field(field: &str, seed: i64) -> Result<u32, EnvError> {
 
 /// `computeMDPsize`: `[2·Σ_{i≤D} B^i + 2, Σ_{i≤D} B^i, Σ_{i<D} B^i]`.
 fn mdp_size(depth: usize, branch: usize) -> [usize; 3] {
-    let geometric = |n: usize| (0..n).fold((0usize, 1usize), |(s, p), _| (s + p, p * branch)).0;
+    let geometric = |n: usize| {
+        (0..n)
+            .fold((0usize, 1usize), |(s, p), _| (s + p, p * branch))
+            .0
+    };
     let waits = geometric(depth + 1);
     [2 * waits + 2, waits, geometric(depth)]
 }
@@ -390,31 +403,73 @@ mod tests {
         let layout = CtGraphConfig::paper(3).unwrap().validate().unwrap();
         assert_eq!(layout.set_sizes, [1, 1, 7, 8, 1]);
         assert_eq!(layout.mdp_size, [32, 15, 7]);
-        assert_eq!(layout.obs_ranges, [[0, 0], [2, 2], [3, 9], [10, 17], [1, 1]]);
+        assert_eq!(
+            layout.obs_ranges,
+            [[0, 0], [2, 2], [3, 9], [10, 17], [1, 1]]
+        );
     }
 
     #[test]
     fn bad_values_name_field_and_value() {
         let base = CtGraphConfig::paper(3).unwrap();
-        let cases: Vec<(Box<dyn Fn(&mut CtGraphConfig)>, &str, &str)> = vec![
-            (Box::new(|c| c.graph_shape.depth = 0), "graph_shape.depth", "0"),
-            (Box::new(|c| c.graph_shape.branching_factor = 1), "graph_shape.branching_factor", "1"),
-            (Box::new(|c| c.graph_shape.wait_prob = 1.0), "graph_shape.wait_prob", "1"),
-            (Box::new(|c| c.reward.high_reward_value = 0.0), "reward.high_reward_value", "0"),
-            (Box::new(|c| c.reward.stochastic_sampling = true), "reward.stochastic_sampling", "true"),
-            (Box::new(|c| c.image_dataset.seed = -1), "image_dataset.seed", "-1"),
-            (Box::new(|c| c.image_dataset.nr_of_images = 17), "observations.graph_ends", "[10, 17]"),
-            (Box::new(|c| c.image_dataset.small_rotation_on_read = 0), "image_dataset.small_rotation_on_read", "0"),
-            (Box::new(|c| c.observations.wait_states = [1, 2]), "observations.wait_states", "[1, 2]"),
-            (Box::new(|c| c.observations.decision_states = [2, 9]), "observations.decision_states", "[2, 9]"),
-            (Box::new(|c| c.observations.decision_states = [3, 8]), "observations.decision_states", "[3, 8]"),
-            (Box::new(|c| c.graph_shape.depth = 60), "graph_shape.depth", "60"),
+        type Edit = fn(&mut CtGraphConfig);
+        let cases: Vec<(Edit, &str, &str)> = vec![
+            (|c| c.graph_shape.depth = 0, "graph_shape.depth", "0"),
+            (
+                |c| c.graph_shape.branching_factor = 1,
+                "graph_shape.branching_factor",
+                "1",
+            ),
+            (
+                |c| c.graph_shape.wait_prob = 1.0,
+                "graph_shape.wait_prob",
+                "1",
+            ),
+            (
+                |c| c.reward.high_reward_value = 0.0,
+                "reward.high_reward_value",
+                "0",
+            ),
+            (
+                |c| c.reward.stochastic_sampling = true,
+                "reward.stochastic_sampling",
+                "true",
+            ),
+            (|c| c.image_dataset.seed = -1, "image_dataset.seed", "-1"),
+            (
+                |c| c.image_dataset.nr_of_images = 17,
+                "observations.graph_ends",
+                "[10, 17]",
+            ),
+            (
+                |c| c.image_dataset.small_rotation_on_read = 0,
+                "image_dataset.small_rotation_on_read",
+                "0",
+            ),
+            (
+                |c| c.observations.wait_states = [1, 2],
+                "observations.wait_states",
+                "[1, 2]",
+            ),
+            (
+                |c| c.observations.decision_states = [2, 9],
+                "observations.decision_states",
+                "[2, 9]",
+            ),
+            (
+                |c| c.observations.decision_states = [3, 8],
+                "observations.decision_states",
+                "[3, 8]",
+            ),
+            (|c| c.graph_shape.depth = 60, "graph_shape.depth", "60"),
         ];
         for (edit, field, value) in cases {
             let mut c = base.clone();
             edit(&mut c);
             match c.validate() {
-                Err(EnvError::InvalidConfig { field: f, value: v, .. }) => {
+                Err(EnvError::InvalidConfig {
+                    field: f, value: v, ..
+                }) => {
                     assert_eq!((f.as_str(), v.as_str()), (field, value));
                 }
                 other => panic!("{field}: expected InvalidConfig, got {other:?}"),

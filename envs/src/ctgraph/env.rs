@@ -48,7 +48,9 @@ pub struct CtGraph {
     scale: [f32; 256],
     default_path: Vec<usize>,
     high_reward_path: Vec<usize>,
-    task: usize,
+    /// The task of the current episode.
+    episode_task: usize,
+    /// The task the next `reset` starts (`set_task`).
     pending_task: usize,
     state: StateType,
     /// k: decisions taken in this episode.
@@ -71,7 +73,11 @@ impl CtGraph {
         let layout = config.validate()?;
         let high_value = 254 - layout.noise;
         let (obs_len, dataset, image_rng) = if layout.one_d {
-            (layout.nr_of_images + 1, Vec::new(), Mt19937::new(layout.image_seed))
+            (
+                layout.nr_of_images + 1,
+                Vec::new(),
+                Mt19937::new(layout.image_seed),
+            )
         } else {
             let (generated, rng) =
                 images::generate_dataset(layout.image_seed, layout.nr_of_images, layout.noise);
@@ -85,7 +91,11 @@ impl CtGraph {
             .map(|_| env_rng.bounded(0, b - 1) as usize)
             .collect();
         let task = path_to_task(&default_path, layout.branch);
-        let shape = if layout.one_d { vec![obs_len, 1] } else { vec![SIDE, SIDE] };
+        let shape = if layout.one_d {
+            vec![obs_len, 1]
+        } else {
+            vec![SIDE, SIDE]
+        };
         let mut scale = [0f32; 256];
         for (v, s) in scale.iter_mut().enumerate() {
             *s = ((1.0f64 / 255.0) * v as f64) as f32;
@@ -105,7 +115,7 @@ impl CtGraph {
             scale,
             high_reward_path: default_path.clone(),
             default_path,
-            task,
+            episode_task: task,
             pending_task: task,
             state: StateType::Home,
             decisions: 0,
@@ -194,9 +204,9 @@ impl CtGraph {
     /// `reset()`: applies the selected task and starts an episode at home; the image
     /// is then in [`CtGraph::image`].
     pub fn reset_raw(&mut self) {
-        self.task = self.pending_task;
+        self.episode_task = self.pending_task;
         let (depth, branch) = (self.layout.depth, self.layout.branch);
-        let mut k = self.task;
+        let mut k = self.episode_task;
         for p in self.high_reward_path.iter_mut().rev().take(depth) {
             *p = k % branch;
             k /= branch;
@@ -222,7 +232,10 @@ impl CtGraph {
                     let reward = self.calculate_reward();
                     self.read_current();
                     self.add_reward_cue(reward / self.config.reward.high_reward_value);
-                    return RawStep { reward, done: false };
+                    return RawStep {
+                        reward,
+                        done: false,
+                    };
                 } else {
                     self.state = StateType::Decision;
                     (0.0, false)
@@ -315,7 +328,8 @@ impl CtGraph {
         let noise_rng = self.layout.noise as u64;
         let draws_noise = noise_rng > 0;
         if draws_noise {
-            self.image_rng.randint_fill(0, noise_rng as i64 + 1, &mut self.noise);
+            self.image_rng
+                .randint_fill(0, noise_rng as i64 + 1, &mut self.noise);
         }
         if self.layout.one_d {
             // One-hot column; no rotation in 1-D mode.
@@ -347,7 +361,13 @@ impl CtGraph {
         for ((x, &s), &n) in self.noisy_in.iter_mut().zip(src).zip(&self.noise) {
             *x = f64::from(s) + if draws_noise { n as f64 } else { 0.0 };
         }
-        images::rotate(&self.noisy_in, SIDE, SIDE, angle as f64, &mut self.noisy_out);
+        images::rotate(
+            &self.noisy_in,
+            SIDE,
+            SIDE,
+            angle as f64,
+            &mut self.noisy_out,
+        );
         for (c, &f) in self.current.iter_mut().zip(&self.noisy_out) {
             *c = f as u8;
         }
@@ -416,7 +436,10 @@ impl crate::Env for CtGraph {
     /// mask-lrl's task name, `ctgraph_d{D}_b{B}_imgseed_{seed}_task_{k}`.
     fn task_name(&self, task: usize) -> String {
         let l = &self.layout;
-        format!("ctgraph_d{}_b{}_imgseed_{}_task_{task}", l.depth, l.branch, l.image_seed)
+        format!(
+            "ctgraph_d{}_b{}_imgseed_{}_task_{task}",
+            l.depth, l.branch, l.image_seed
+        )
     }
 
     fn set_task(&mut self, task: usize) -> Result<(), EnvError> {

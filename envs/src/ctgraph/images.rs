@@ -46,7 +46,13 @@ pub fn generate_image(rng: &mut Mt19937, high_value: i64) -> GeneratedImage {
         *v = pre_rotation_values[usize::from(pattern4x4[(r / 3) * 4 + c / 3])];
     }
     let mut image_float_rotated = [0.0f64; PIXELS];
-    rotate(&upscaled, SIDE, SIDE, f64::from(angle_deg), &mut image_float_rotated);
+    rotate(
+        &upscaled,
+        SIDE,
+        SIDE,
+        f64::from(angle_deg),
+        &mut image_float_rotated,
+    );
     let mut image_u8 = [0u8; PIXELS];
     for (u, &f) in image_u8.iter_mut().zip(&image_float_rotated) {
         *u = f as u8;
@@ -62,7 +68,11 @@ pub fn generate_image(rng: &mut Mt19937, high_value: i64) -> GeneratedImage {
 
 /// Generates the `nr_of_images` 2-D images of `CTgraph_images` for image seed `seed`
 /// and returns them with the image stream, positioned where the env's reads start.
-pub fn generate_dataset(seed: u32, nr_of_images: usize, noise: i64) -> (Vec<GeneratedImage>, Mt19937) {
+pub fn generate_dataset(
+    seed: u32,
+    nr_of_images: usize,
+    noise: i64,
+) -> (Vec<GeneratedImage>, Mt19937) {
     let mut rng = Mt19937::new(seed);
     let images = (0..nr_of_images)
         .map(|_| generate_image(&mut rng, 254 - noise))
@@ -181,7 +191,10 @@ mod tests {
     fn spec_generation_parameters_of_first_images() {
         let (images, _) = generate_dataset(1, 3, 0);
         assert_eq!(images[0].angle_deg, 357);
-        assert_eq!(images[0].pattern4x4, [1, 0, 0, 1, 1, 0, 0, 1, 0, 1, 0, 2, 1, 2, 0, 2]);
+        assert_eq!(
+            images[0].pattern4x4,
+            [1, 0, 0, 1, 1, 0, 0, 1, 0, 1, 0, 2, 1, 2, 0, 2]
+        );
         assert_eq!(images[1].angle_deg, 7);
         assert_eq!(images[2].angle_deg, 49);
         assert_eq!(images[0].pre_rotation_values, [0.0, 127.0, 254.0]);
@@ -205,7 +218,9 @@ mod tests {
     fn rotation_keeps_values_in_input_range() {
         let mut rng = Mt19937::new(4);
         for angle in [1.0, 45.0, 90.0, 181.0, 358.0] {
-            let img: Vec<f64> = (0..PIXELS).map(|_| 3.0 + rng.bounded(0, 200) as f64).collect();
+            let img: Vec<f64> = (0..PIXELS)
+                .map(|_| 3.0 + rng.bounded(0, 200) as f64)
+                .collect();
             let mut out = vec![0.0; PIXELS];
             rotate(&img, SIDE, SIDE, angle, &mut out);
             // No zero in the input: corners that fall outside keep cval 0, the rest

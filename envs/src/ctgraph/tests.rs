@@ -37,7 +37,11 @@ fn optimal_script_earns_high_reward_for_every_task_of_d1_to_d5() {
             env.set_task(task).unwrap();
             let path = env.task_path(task);
             let (ret, len, done) = run(&mut env, &optimal_actions(&path));
-            assert_eq!((ret, len, done), (1.0, 2 * depth + 3, true), "d{depth} task {task}");
+            assert_eq!(
+                (ret, len, done),
+                (1.0, 2 * depth + 3, true),
+                "d{depth} task {task}"
+            );
             // Every other leaf pays nothing, with a 0 cue.
             for other in (0..env.num_tasks()).filter(|&o| o != task) {
                 let actions = optimal_actions(&env.task_path(other));
@@ -103,7 +107,10 @@ fn success_cue_is_254_and_scaling_is_the_image_normalizer() {
 #[test]
 fn set_task_rejects_unknown_tasks_and_waits_for_reset() {
     let mut env = CtGraph::new(CtGraphConfig::paper(2).unwrap()).unwrap();
-    assert!(matches!(env.set_task(4), Err(crate::EnvError::TaskOutOfRange { .. })));
+    assert!(matches!(
+        env.set_task(4),
+        Err(crate::EnvError::TaskOutOfRange { .. })
+    ));
     env.set_task(3).unwrap();
     assert_eq!(env.high_reward_path(), [0, 0]);
     env.reset_raw();
@@ -261,7 +268,7 @@ fn ctgraph_throughput() {
         let mut obs = vec![0.0; 144];
         env.reset(&mut obs);
         let script = optimal_actions(&env.task_path(n_tasks - 1));
-        let steps = 20_000_000usize;
+        let steps = script.len() * 2_000_000;
         let (mut ret, mut episodes) = (0.0f64, 0usize);
         let start = std::time::Instant::now();
         for t in 0..steps {
@@ -273,7 +280,7 @@ fn ctgraph_throughput() {
             }
         }
         let secs = start.elapsed().as_secs_f64();
-        assert_eq!(episodes, steps / script.len());
+        assert_eq!(episodes, 2_000_000);
         assert_eq!(ret, episodes as f64);
         eprintln!(
             "ctgraph d{depth}: {:.2} M steps/s ({steps} steps, {episodes} episodes, {secs:.2} s)",
