@@ -131,6 +131,7 @@ impl CtGraph {
         // `complete_reset()` reads once, then `init` returns a second read.
         env.reset_episode();
         env.read_current();
+        env.read_current();
         Ok(env)
     }
 
@@ -194,6 +195,11 @@ impl CtGraph {
     /// The stored 2-D dataset image `idx` (`None` in 1-D mode or out of range).
     pub fn dataset_image(&self, idx: usize) -> Option<&[u8]> {
         self.dataset.get(idx * PIXELS..(idx + 1) * PIXELS)
+    }
+
+    /// numpy's MT19937 `pos` of the image stream.
+    pub fn image_rng_pos(&self) -> usize {
+        self.image_rng.pos()
     }
 
     /// numpy's MT19937 `pos` of the env stream.

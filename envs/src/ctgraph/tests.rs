@@ -2,6 +2,7 @@
 
 use proptest::prelude::*;
 
+use super::images::PIXELS;
 use super::*;
 use crate::{Action, Env, VecEnv};
 
@@ -145,22 +146,36 @@ fn wait_prob_repeats_wait_states_from_the_env_stream() {
     let mut config = CtGraphConfig::paper(2).unwrap();
     config.graph_shape.wait_prob = 0.5;
     let mut env = CtGraph::new(config).unwrap();
+    // The env stream: image seed 1, re-seeded with general_seed 3, then D = 2 words
+    // for the default path; every wait step with action 0 then draws one rand().
+    let mut stream = Mt19937::new(3);
+    stream.next_u32();
+    stream.next_u32();
     env.reset_raw();
     env.step_raw(0);
-    let mut stays = 0;
-    for _ in 0..200 {
-        let before = env.env_rng_pos();
+    loop {
+        let stay = stream.random_sample() < 0.5;
         env.step_raw(0);
-        assert_eq!(env.env_rng_pos(), before + 2, "one rand() per wait step");
-        if env.state_type() == StateType::Wait {
-            stays += 1;
-        } else {
+        assert_eq!(env.env_rng_pos(), stream.pos(), "one rand() per wait step");
+        if !stay {
             break;
         }
+        assert_eq!(env.state_type(), StateType::Wait);
+        assert_eq!(env.image_index(), 2);
     }
-    // Reaching a decision happens (p = 0.5 per step); a stay is seen with this stream.
     assert_eq!(env.state_type(), StateType::Decision);
-    let _ = stays;
+    // A stay changes nothing else: the episode goes on as usual.
+    let mut draws = 0;
+    while env.state_type() != StateType::End {
+        let a = if env.state_type() == StateType::Decision {
+            1
+        } else {
+            0
+        };
+        env.step_raw(a);
+        draws += 1;
+        assert!(draws < 1000, "a wait state never advanced");
+    }
 }
 
 #[test]
@@ -177,6 +192,27 @@ fn one_d_mode_shows_one_hot_columns() {
     let image = env.image();
     assert_eq!(image[2], 254);
     assert_eq!(image.iter().map(|&v| u32::from(v)).sum::<u32>(), 254);
+}
+
+#[test]
+fn construction_reads_twice_and_reset_once_from_the_image_stream() {
+    let (noise, rotation) = (7, 32);
+    let config = noisy_config(3, noise, rotation, (1, 3));
+    let mut env = CtGraph::new(config).unwrap();
+    let (_, mut stream) = images::generate_dataset(1, 18, noise);
+    // One read: 144 noise draws randint(0, 8), then the angle randint(0, 32).
+    let read = |stream: &mut Mt19937| {
+        let mut px = [0i64; PIXELS];
+        assert!(stream.randint_fill(0, noise + 1, &mut px));
+        stream.randint(0, rotation).unwrap();
+    };
+    read(&mut stream);
+    read(&mut stream);
+    assert_eq!(env.image_rng_pos(), stream.pos());
+    let mut obs = vec![0.0; 144];
+    env.reset(&mut obs);
+    read(&mut stream);
+    assert_eq!(env.image_rng_pos(), stream.pos());
 }
 
 fn noisy_config(depth: usize, noise: i64, rotation: i64, seeds: (u32, u32)) -> CtGraphConfig {

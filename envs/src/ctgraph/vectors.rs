@@ -216,14 +216,21 @@ fn replay_episode(
 
     env.reset_raw();
     let reset_at = format!("{at}.reset");
-    let reset_idx = int(get(file, "reset_obs_image_idx", "")?, "")?;
+    // An episode may carry its own reset observation (needed once reads draw noise);
+    // otherwise the file-level one applies to every episode.
+    let reset_source = if episode.get("reset_obs").is_some() {
+        episode
+    } else {
+        file
+    };
+    let reset_idx = int(get(reset_source, "reset_obs_image_idx", &at)?, &at)?;
     report.check(
         || reset_at.clone(),
         "reset_obs_image_idx",
         reset_idx,
         env.image_index() as i64,
     );
-    let reset_obs = ints(get(file, "reset_obs", "")?, "reset_obs")?;
+    let reset_obs = ints(get(reset_source, "reset_obs", &at)?, &at)?;
     check_pixels(report, &reset_at, "reset_obs", &reset_obs, env.image());
 
     for (t, step) in array(get(episode, "steps", &at)?, &at)?.iter().enumerate() {
