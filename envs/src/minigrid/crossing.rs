@@ -83,9 +83,7 @@ impl CrossingTask {
         } else {
             return Err(bad("not a SimpleCrossing or LavaCrossing env"));
         };
-        let (size, n) = rest
-            .split_once('N')
-            .ok_or_else(|| bad("missing `N<n>`"))?;
+        let (size, n) = rest.split_once('N').ok_or_else(|| bad("missing `N<n>`"))?;
         let number = |text: &str, what: &str| {
             if text.is_empty() || !text.bytes().all(|b| b.is_ascii_digit()) {
                 return Err(bad(&format!("{what} `{text}` is not a decimal number")));
@@ -115,7 +113,7 @@ impl CrossingTask {
 
     /// Checks the size (odd, within `MIN_SIZE..=MAX_SIZE`).
     pub fn validate(&self) -> Result<(), EnvError> {
-        if self.size % 2 == 0 {
+        if self.size.is_multiple_of(2) {
             return Err(EnvError::invalid(
                 "size",
                 self.size,
@@ -174,11 +172,7 @@ fn generate(kind: CrossingKind, size: usize, num_crossings: usize, seed: u64) ->
     rng.shuffle(&mut rivers);
     rivers.truncate(num_crossings);
     let sorted_positions = |o: Orientation| {
-        let mut p: Vec<usize> = rivers
-            .iter()
-            .filter(|r| r.0 == o)
-            .map(|r| r.1)
-            .collect();
+        let mut p: Vec<usize> = rivers.iter().filter(|r| r.0 == o).map(|r| r.1).collect();
         p.sort_unstable();
         p
     };

@@ -42,24 +42,56 @@ impl Cell {
     }
 }
 
+/// Wall cells stored around the grid, so that a 7×7 view from any cell inside
+/// reads without bounds checks (the view reaches 6 cells ahead, 3 aside).
+pub(crate) const PAD: usize = 6;
+
 /// A `width × height` grid, indexed `(x, y)` with x the column and y the row
 /// (0 at the top), as Minigrid's `Grid`.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Grid {
     width: usize,
     height: usize,
-    /// Row-major: `cells[y * width + x]`.
+    /// Row-major over the padded grid: `(x, y)` is at
+    /// `(y + PAD) * stride + x + PAD`; the padding is `Wall`, which is what
+    /// Minigrid's `Grid.slice` puts outside the grid.
     cells: Vec<Cell>,
+    stride: usize,
 }
 
 impl Grid {
     /// An empty grid.
     pub fn new(width: usize, height: usize) -> Self {
+        let stride = width + 2 * PAD;
+        let mut cells = vec![Cell::Wall; stride * (height + 2 * PAD)];
+        for y in 0..height {
+            let row = (y + PAD) * stride + PAD;
+            cells[row..row + width].fill(Cell::Empty);
+        }
         Grid {
             width,
             height,
-            cells: vec![Cell::Empty; width * height],
+            cells,
+            stride,
         }
+    }
+
+    /// Index of `(x, y)` in the padded storage.
+    #[inline]
+    fn index(&self, x: usize, y: usize) -> usize {
+        (y + PAD) * self.stride + x + PAD
+    }
+
+    /// The padded storage and its row stride, for the view's direct reads.
+    #[inline]
+    pub(crate) fn padded(&self) -> (&[Cell], usize) {
+        (&self.cells, self.stride)
+    }
+
+    /// Index of `(x, y)` (inside the grid) in [`Grid::padded`].
+    #[inline]
+    pub(crate) fn padded_index(&self, x: usize, y: usize) -> usize {
+        self.index(x, y)
     }
 
     pub fn width(&self) -> usize {
@@ -72,7 +104,7 @@ impl Grid {
 
     /// The cell at `(x, y)`; `None` outside the grid.
     pub fn get(&self, x: usize, y: usize) -> Option<Cell> {
-        (x < self.width && y < self.height).then(|| self.cells[y * self.width + x])
+        (x < self.width && y < self.height).then(|| self.cells[self.index(x, y)])
     }
 
     /// The cell at `(x, y)`, with cells outside the grid seen as walls, as
@@ -80,7 +112,7 @@ impl Grid {
     #[inline]
     pub fn get_or_wall(&self, x: isize, y: isize) -> Cell {
         if x >= 0 && y >= 0 && (x as usize) < self.width && (y as usize) < self.height {
-            self.cells[y as usize * self.width + x as usize]
+            self.cells[self.index(x as usize, y as usize)]
         } else {
             Cell::Wall
         }
@@ -88,8 +120,12 @@ impl Grid {
 
     /// Sets `(x, y)`; the caller guarantees it is inside the grid.
     pub(crate) fn set(&mut self, x: usize, y: usize, cell: Cell) {
-        assert!(x < self.width && y < self.height, "({x}, {y}) outside the grid");
-        self.cells[y * self.width + x] = cell;
+        assert!(
+            x < self.width && y < self.height,
+            "({x}, {y}) outside the grid"
+        );
+        let i = self.index(x, y);
+        self.cells[i] = cell;
     }
 
     /// `wall_rect(0, 0, width, height)`: walls all around the border.
@@ -109,7 +145,7 @@ impl Grid {
         let mut out = Vec::new();
         for x in 0..self.width {
             for y in 0..self.height {
-                if self.cells[y * self.width + x] == kind {
+                if self.cells[self.index(x, y)] == kind {
                     out.push([x, y]);
                 }
             }
@@ -122,7 +158,7 @@ impl Grid {
         (0..self.width)
             .map(|x| {
                 (0..self.height)
-                    .map(|y| self.cells[y * self.width + x].encode())
+                    .map(|y| self.cells[self.index(x, y)].encode())
                     .collect()
             })
             .collect()

@@ -67,9 +67,9 @@ pub struct Crossing {
     obs_spec: ObsSpec,
     action_spec: ActionSpec,
     /// The task the next `reset` starts.
-    next_task: usize,
+    selected_task: usize,
     /// The task of the current episode.
-    task: usize,
+    episode_task: usize,
     agent_pos: [usize; 2],
     agent_dir: u8,
     step_count: u32,
@@ -111,8 +111,8 @@ impl Crossing {
                 high: 10.0,
             },
             action_spec: ActionSpec::Discrete(3),
-            next_task: 0,
-            task: 0,
+            selected_task: 0,
+            episode_task: 0,
             agent_pos: START_POS,
             agent_dir: START_DIR,
             step_count: 0,
@@ -146,7 +146,11 @@ impl Crossing {
 
     /// The encoded partial view of the current state, `view[i][j][k]`.
     pub fn view(&self) -> View {
-        view::observe(&self.layouts[self.task], self.agent_pos, self.agent_dir)
+        view::observe(
+            &self.layouts[self.episode_task],
+            self.agent_pos,
+            self.agent_dir,
+        )
     }
 
     /// A BFS-shortest action sequence from the start of `task` to its goal.
@@ -159,8 +163,8 @@ impl Crossing {
     /// effect in a crossing env but still count as a step, as in Minigrid; any
     /// other index is treated the same way (Minigrid would raise).
     pub fn step_action(&mut self, action: usize, obs: &mut [f32]) -> CrossingStep {
-        let grid = &self.layouts[self.task];
-        let max_steps = self.tasks[self.task].max_steps();
+        let grid = &self.layouts[self.episode_task];
+        let max_steps = self.tasks[self.episode_task].max_steps();
         self.step_count += 1;
         let mut out = CrossingStep::default();
         match action {
@@ -177,7 +181,8 @@ impl Crossing {
                 match ahead {
                     Cell::Goal => {
                         out.terminated = true;
-                        out.reward = 1.0 - 0.9 * (f64::from(self.step_count) / f64::from(max_steps));
+                        out.reward =
+                            1.0 - 0.9 * (f64::from(self.step_count) / f64::from(max_steps));
                     }
                     Cell::Lava => out.terminated = true,
                     Cell::Empty | Cell::Wall => {}
@@ -186,17 +191,14 @@ impl Crossing {
             _ => {}
         }
         out.time_out = self.step_count >= max_steps;
-        view::write_flat(
-            &view::observe(grid, self.agent_pos, self.agent_dir),
-            obs,
-        );
+        view::write_obs(grid, self.agent_pos, self.agent_dir, obs);
         out
     }
 
     /// The full grid as text: `#` wall, `~` lava, `G` goal, `.` empty and the
     /// agent as `>`, `v`, `<`, `^` (east, south, west, north); one line per row y.
     pub fn ascii_rows(&self) -> Vec<String> {
-        let grid = &self.layouts[self.task];
+        let grid = &self.layouts[self.episode_task];
         (0..grid.height())
             .map(|y| {
                 (0..grid.width())
@@ -268,23 +270,28 @@ impl Env for Crossing {
                 num_tasks: self.tasks.len(),
             });
         }
-        self.next_task = task;
+        self.selected_task = task;
         Ok(())
     }
 
     fn task(&self) -> usize {
-        self.next_task
+        self.selected_task
     }
 
     /// No effect: every reset reseeds with the task's own seed (`ReseedWrapper`).
     fn seed(&mut self, _seed: u64) {}
 
     fn reset(&mut self, obs: &mut [f32]) {
-        self.task = self.next_task;
+        self.episode_task = self.selected_task;
         self.agent_pos = START_POS;
         self.agent_dir = START_DIR;
         self.step_count = 0;
-        view::write_flat(&self.view(), obs);
+        view::write_obs(
+            &self.layouts[self.episode_task],
+            self.agent_pos,
+            self.agent_dir,
+            obs,
+        );
     }
 
     fn step(&mut self, action: Action<'_>, obs: &mut [f32]) -> Step {
@@ -305,9 +312,9 @@ impl Env for Crossing {
     fn render_ascii(&self) -> String {
         let mut text = format!(
             "{} step {}/{}\n",
-            self.tasks[self.task],
+            self.tasks[self.episode_task],
             self.step_count,
-            self.tasks[self.task].max_steps()
+            self.tasks[self.episode_task].max_steps()
         );
         for row in self.ascii_rows() {
             text.push_str(&row);
@@ -317,7 +324,7 @@ impl Env for Crossing {
     }
 
     fn render_rgb(&self) -> Image {
-        let grid = &self.layouts[self.task];
+        let grid = &self.layouts[self.episode_task];
         let mut img = Image::new(grid.width() * TILE_PIXELS, grid.height() * TILE_PIXELS);
         for y in 0..grid.height() {
             for x in 0..grid.width() {

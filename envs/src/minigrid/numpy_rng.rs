@@ -309,7 +309,11 @@ mod tests {
         let raw: Vec<u64> = (0..3).map(|_| g.bit_generator().next_u64()).collect();
         assert_eq!(
             raw,
-            [15576860554009508796, 17008459592535075513, 16510097668544308553]
+            [
+                15576860554009508796,
+                17008459592535075513,
+                16510097668544308553
+            ]
         );
     }
 
@@ -324,7 +328,11 @@ mod tests {
             (123456789012345, 0xa571_9807_3fc4_a556, 9776902893865078502),
         ];
         for (seed, state0, raw0) in cases {
-            assert_eq!(SeedSequence::new(seed).generate_state_u64(4)[0], state0, "seed {seed}");
+            assert_eq!(
+                SeedSequence::new(seed).generate_state_u64(4)[0],
+                state0,
+                "seed {seed}"
+            );
             let mut g = Generator::from_seed(seed);
             assert_eq!(g.bit_generator().next_u64(), raw0, "seed {seed}");
         }

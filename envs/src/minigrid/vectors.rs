@@ -59,8 +59,18 @@ fn replay_layout(report: &mut ReplayReport, layout: &Value, at: &str) -> Result<
     let grid = env.layout(0).expect("one task").clone();
 
     let here = || at.to_owned();
-    report.check(here, "width", u64_field(layout, "width", at)?, task.size as u64);
-    report.check(here, "height", u64_field(layout, "height", at)?, task.size as u64);
+    report.check(
+        here,
+        "width",
+        u64_field(layout, "width", at)?,
+        task.size as u64,
+    );
+    report.check(
+        here,
+        "height",
+        u64_field(layout, "height", at)?,
+        task.size as u64,
+    );
     report.check(
         here,
         "max_steps",
@@ -184,7 +194,12 @@ fn replay_layout(report: &mut ReplayReport, layout: &Value, at: &str) -> Result<
         optimal.len(),
         trajectory.len(),
     );
-    replay_trajectory(report, &mut env, trajectory, &format!("{at}.optimal_trajectory"))?;
+    replay_trajectory(
+        report,
+        &mut env,
+        trajectory,
+        &format!("{at}.optimal_trajectory"),
+    )?;
     replay_trajectory(
         report,
         &mut env,
@@ -279,11 +294,16 @@ fn check_obs(
             report.check(|| loc, "cell", e, view[i][j]);
         }
     }
+    // Only the first difference is shown: the per-cell checks above already
+    // locate every wrong cell, this one catches a wrong flattening order.
+    let first_difference = (0..expected_flat.len().max(flat.len()))
+        .find(|&n| expected_flat.get(n) != flat.get(n))
+        .map(|n| (n, expected_flat.get(n).copied(), flat.get(n).copied()));
     report.check(
         || at.to_owned(),
-        "flattened Env observation",
-        expected_flat.as_slice(),
-        flat,
+        "flattened Env observation: first (index, expected, got) that differs",
+        None,
+        first_difference,
     );
     Ok(())
 }

@@ -8,7 +8,7 @@
 //! temporary grids, so the hot loop allocates nothing.
 
 use super::crossing::DIR_VEC;
-use super::grid::{Cell, Grid};
+use super::grid::{Cell, Grid, PAD};
 
 /// `agent_view_size`.
 pub const VIEW: usize = 7;
@@ -18,27 +18,15 @@ const AGENT: (usize, usize) = (VIEW / 2, VIEW - 1);
 /// An encoded view, `obs[i][j][k]` (i = view column, j = view row, k = channel).
 pub type View = [[[u8; 3]; VIEW]; VIEW];
 
+// The padding must hold everything a view from an inside cell can reach.
+const _: () = assert!(PAD >= VIEW - 1 && PAD >= VIEW / 2);
+
 /// The encoding of a cell the agent cannot see (`unseen`).
 const UNSEEN: [u8; 3] = [0, 0, 0];
 
-/// `gen_obs()["image"]` for an agent at `pos` facing `dir`.
+/// `gen_obs()["image"]` for an agent at `pos` (inside the grid) facing `dir`.
 pub fn observe(grid: &Grid, pos: [usize; 2], dir: u8) -> View {
-    let forward = DIR_VEC[dir as usize % 4];
-    let right = DIR_VEC[(dir as usize + 1) % 4];
-    let (ax, ay) = (pos[0] as isize, pos[1] as isize);
-    let mut cells = [[Cell::Empty; VIEW]; VIEW];
-    for (i, column) in cells.iter_mut().enumerate() {
-        let side = i as isize - AGENT.0 as isize;
-        for (j, cell) in column.iter_mut().enumerate() {
-            let ahead = AGENT.1 as isize - j as isize;
-            let x = ax + forward[0] * ahead + right[0] * side;
-            let y = ay + forward[1] * ahead + right[1] * side;
-            *cell = grid.get_or_wall(x, y);
-        }
-    }
-    let visible = process_vis(&cells);
-    // The agent's own cell reads as empty (it carries nothing).
-    cells[AGENT.0][AGENT.1] = Cell::Empty;
+    let (cells, visible) = visible_cells(grid, pos, dir);
     let mut view = [[UNSEEN; VIEW]; VIEW];
     for i in 0..VIEW {
         for j in 0..VIEW {
@@ -48,6 +36,55 @@ pub fn observe(grid: &Grid, pos: [usize; 2], dir: u8) -> View {
         }
     }
     view
+}
+
+/// [`observe`] written straight into a flat observation, C order, index
+/// `(i·7 + j)·3 + k`, raw encoding values (what the network reads before
+/// normalisation).
+pub fn write_obs(grid: &Grid, pos: [usize; 2], dir: u8, obs: &mut [f32]) {
+    assert_eq!(
+        obs.len(),
+        VIEW * VIEW * 3,
+        "a crossing observation has 7·7·3 = 147 values"
+    );
+    let (cells, visible) = visible_cells(grid, pos, dir);
+    for (n, out) in obs.chunks_exact_mut(3).enumerate() {
+        let (i, j) = (n / VIEW, n % VIEW);
+        let code = if visible[i][j] {
+            cells[i][j].encode()
+        } else {
+            UNSEEN
+        };
+        out.copy_from_slice(&code.map(f32::from));
+    }
+}
+
+/// The view's cells `[i][j]` (the agent's own cell already emptied) and
+/// which of them are visible.
+#[inline]
+fn visible_cells(
+    grid: &Grid,
+    pos: [usize; 2],
+    dir: u8,
+) -> ([[Cell; VIEW]; VIEW], [[bool; VIEW]; VIEW]) {
+    let (padded, stride) = grid.padded();
+    let step = |v: [isize; 2]| v[0] + v[1] * stride as isize;
+    let forward = step(DIR_VEC[dir as usize % 4]);
+    let right = step(DIR_VEC[(dir as usize + 1) % 4]);
+    let agent = grid.padded_index(pos[0], pos[1]) as isize;
+    let mut cells = [[Cell::Empty; VIEW]; VIEW];
+    for (i, column) in cells.iter_mut().enumerate() {
+        let side = (i as isize - AGENT.0 as isize) * right;
+        for (j, cell) in column.iter_mut().enumerate() {
+            let ahead = (AGENT.1 - j) as isize * forward;
+            // In bounds: the padding covers the 6 cells ahead and 3 aside.
+            *cell = padded[(agent + ahead + side) as usize];
+        }
+    }
+    let visible = process_vis(&cells);
+    // The agent's own cell reads as empty (it carries nothing).
+    cells[AGENT.0][AGENT.1] = Cell::Empty;
+    (cells, visible)
 }
 
 /// `Grid.process_vis`: sight spreads from the agent row by row toward the far
@@ -78,20 +115,6 @@ fn process_vis(cells: &[[Cell; VIEW]; VIEW]) -> [[bool; VIEW]; VIEW] {
         }
     }
     mask
-}
-
-/// Writes `view` as the network sees it before normalisation: C order,
-/// index `(i·7 + j)·3 + k`, raw encoding values.
-#[inline]
-pub fn write_flat(view: &View, obs: &mut [f32]) {
-    assert_eq!(
-        obs.len(),
-        VIEW * VIEW * 3,
-        "a crossing observation has 7·7·3 = 147 values"
-    );
-    for (out, v) in obs.iter_mut().zip(view.iter().flatten().flatten()) {
-        *out = f32::from(*v);
-    }
 }
 
 #[cfg(test)]
