@@ -1,9 +1,63 @@
 //! Golden vectors: every `minigrid_*.json` file is replayed through the port.
 
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::time::Instant;
 
 use envs::minigrid::{Crossing, CrossingTask};
 use envs::{Action, Env};
+
+/// Counts allocations per thread, so the no-allocation test below is not
+/// disturbed by tests running in parallel.
+struct CountingAlloc;
+
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: defers to the system allocator; the counter is a const-initialised
+// thread-local, which needs no allocation itself.
+unsafe impl GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|n| n.set(n.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
+
+fn allocations() -> usize {
+    ALLOCATIONS.with(Cell::get)
+}
+
+#[test]
+fn step_and_reset_do_not_allocate() {
+    let tasks = vec![
+        CrossingTask::from_gym_id("MiniGrid-LavaCrossingS9N2-v0", 861).unwrap(),
+        CrossingTask::from_gym_id("MiniGrid-SimpleCrossingS11N5-v0", 3).unwrap(),
+    ];
+    let mut env = Crossing::new(tasks).unwrap();
+    let mut obs = vec![0.0f32; env.obs_spec().len()];
+    let before = allocations();
+    for episode in 0..20 {
+        env.set_task(episode % 2).unwrap();
+        env.reset(&mut obs);
+        for t in 0..500 {
+            if env
+                .step(Action::Discrete((t * 7 + episode) % 3), &mut obs)
+                .done
+            {
+                break;
+            }
+        }
+    }
+    assert_eq!(allocations() - before, 0, "reset/step allocated");
+}
 
 #[test]
 fn minigrid_vectors_replay_without_mismatch() {
