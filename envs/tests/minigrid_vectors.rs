@@ -84,6 +84,24 @@ fn minigrid_vectors_replay_without_mismatch() {
     assert!(failed.is_empty(), "mismatching vector files: {failed:?}");
 }
 
+/// A file made with `gym_minigrid` 1.0.2 itself (`tests/data/gen_minigrid_crosscheck.py`)
+/// for sizes, crossing counts and seeds beyond MG10, in the same format.
+#[test]
+fn gym_minigrid_crosscheck_replays_without_mismatch() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/minigrid_gym_minigrid102_crosscheck.json");
+    let report = envs::vectors::replay(&path).unwrap();
+    for m in &report.mismatches {
+        eprintln!("  {m}");
+    }
+    assert!(
+        report.passed(),
+        "{} of {} checks mismatch",
+        report.mismatches.len(),
+        report.checks
+    );
+}
+
 /// Steps per second on one core over the ten MG10 layouts, with a fixed
 /// pseudo-random policy. Run with
 /// `cargo test --release -p envs --test minigrid_vectors -- --ignored --nocapture`.
