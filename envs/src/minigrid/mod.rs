@@ -12,6 +12,10 @@
 //! with the raw encoding values (0..=10) that the original env returns. The
 //! ÷10 of mask-lrl's `RescaleNormalizer(1/10)` belongs to the agent (SPEC §3.6),
 //! not to the env.
+//!
+//! Episodes end on the goal (reward `1 − 0.9·steps/max_steps`), on lava
+//! (reward 0) or after `max_steps = 4·size²` steps; gym_minigrid 1.0.2 reports
+//! all three as `done`, and [`Step::truncated`] marks the time-out alone.
 
 pub mod crossing;
 pub mod grid;
@@ -165,7 +169,7 @@ impl Crossing {
     pub fn step_action(&mut self, action: usize, obs: &mut [f32]) -> CrossingStep {
         let grid = &self.layouts[self.episode_task];
         let max_steps = self.tasks[self.episode_task].max_steps();
-        self.step_count += 1;
+        self.step_count = self.step_count.saturating_add(1);
         let mut out = CrossingStep::default();
         match action {
             actions::LEFT => self.agent_dir = (self.agent_dir + 3) % 4,
