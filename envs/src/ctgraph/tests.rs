@@ -2,6 +2,7 @@
 
 use proptest::prelude::*;
 
+use super::images::PIXELS;
 use super::*;
 use crate::{Action, Env, VecEnv};
 
@@ -37,7 +38,11 @@ fn optimal_script_earns_high_reward_for_every_task_of_d1_to_d5() {
             env.set_task(task).unwrap();
             let path = env.task_path(task);
             let (ret, len, done) = run(&mut env, &optimal_actions(&path));
-            assert_eq!((ret, len, done), (1.0, 2 * depth + 3, true), "d{depth} task {task}");
+            assert_eq!(
+                (ret, len, done),
+                (1.0, 2 * depth + 3, true),
+                "d{depth} task {task}"
+            );
             // Every other leaf pays nothing, with a 0 cue.
             for other in (0..env.num_tasks()).filter(|&o| o != task) {
                 let actions = optimal_actions(&env.task_path(other));
@@ -103,7 +108,10 @@ fn success_cue_is_254_and_scaling_is_the_image_normalizer() {
 #[test]
 fn set_task_rejects_unknown_tasks_and_waits_for_reset() {
     let mut env = CtGraph::new(CtGraphConfig::paper(2).unwrap()).unwrap();
-    assert!(matches!(env.set_task(4), Err(crate::EnvError::TaskOutOfRange { .. })));
+    assert!(matches!(
+        env.set_task(4),
+        Err(crate::EnvError::TaskOutOfRange { .. })
+    ));
     env.set_task(3).unwrap();
     assert_eq!(env.high_reward_path(), [0, 0]);
     env.reset_raw();
@@ -138,22 +146,36 @@ fn wait_prob_repeats_wait_states_from_the_env_stream() {
     let mut config = CtGraphConfig::paper(2).unwrap();
     config.graph_shape.wait_prob = 0.5;
     let mut env = CtGraph::new(config).unwrap();
+    // The env stream: image seed 1, re-seeded with general_seed 3, then D = 2 words
+    // for the default path; every wait step with action 0 then draws one rand().
+    let mut stream = Mt19937::new(3);
+    stream.next_u32();
+    stream.next_u32();
     env.reset_raw();
     env.step_raw(0);
-    let mut stays = 0;
-    for _ in 0..200 {
-        let before = env.env_rng_pos();
+    loop {
+        let stay = stream.random_sample() < 0.5;
         env.step_raw(0);
-        assert_eq!(env.env_rng_pos(), before + 2, "one rand() per wait step");
-        if env.state_type() == StateType::Wait {
-            stays += 1;
-        } else {
+        assert_eq!(env.env_rng_pos(), stream.pos(), "one rand() per wait step");
+        if !stay {
             break;
         }
+        assert_eq!(env.state_type(), StateType::Wait);
+        assert_eq!(env.image_index(), 2);
     }
-    // Reaching a decision happens (p = 0.5 per step); a stay is seen with this stream.
     assert_eq!(env.state_type(), StateType::Decision);
-    let _ = stays;
+    // A stay changes nothing else: the episode goes on as usual.
+    let mut draws = 0;
+    while env.state_type() != StateType::End {
+        let a = if env.state_type() == StateType::Decision {
+            1
+        } else {
+            0
+        };
+        env.step_raw(a);
+        draws += 1;
+        assert!(draws < 1000, "a wait state never advanced");
+    }
 }
 
 #[test]
@@ -170,6 +192,27 @@ fn one_d_mode_shows_one_hot_columns() {
     let image = env.image();
     assert_eq!(image[2], 254);
     assert_eq!(image.iter().map(|&v| u32::from(v)).sum::<u32>(), 254);
+}
+
+#[test]
+fn construction_reads_twice_and_reset_once_from_the_image_stream() {
+    let (noise, rotation) = (7, 32);
+    let config = noisy_config(3, noise, rotation, (1, 3));
+    let mut env = CtGraph::new(config).unwrap();
+    let (_, mut stream) = images::generate_dataset(1, 18, noise);
+    // One read: 144 noise draws randint(0, 8), then the angle randint(0, 32).
+    let read = |stream: &mut Mt19937| {
+        let mut px = [0i64; PIXELS];
+        assert!(stream.randint_fill(0, noise + 1, &mut px));
+        stream.randint(0, rotation).unwrap();
+    };
+    read(&mut stream);
+    read(&mut stream);
+    assert_eq!(env.image_rng_pos(), stream.pos());
+    let mut obs = vec![0.0; 144];
+    env.reset(&mut obs);
+    read(&mut stream);
+    assert_eq!(env.image_rng_pos(), stream.pos());
 }
 
 fn noisy_config(depth: usize, noise: i64, rotation: i64, seeds: (u32, u32)) -> CtGraphConfig {
@@ -261,7 +304,7 @@ fn ctgraph_throughput() {
         let mut obs = vec![0.0; 144];
         env.reset(&mut obs);
         let script = optimal_actions(&env.task_path(n_tasks - 1));
-        let steps = 20_000_000usize;
+        let steps = script.len() * 2_000_000;
         let (mut ret, mut episodes) = (0.0f64, 0usize);
         let start = std::time::Instant::now();
         for t in 0..steps {
@@ -273,7 +316,7 @@ fn ctgraph_throughput() {
             }
         }
         let secs = start.elapsed().as_secs_f64();
-        assert_eq!(episodes, steps / script.len());
+        assert_eq!(episodes, 2_000_000);
         assert_eq!(ret, episodes as f64);
         eprintln!(
             "ctgraph d{depth}: {:.2} M steps/s ({steps} steps, {episodes} episodes, {secs:.2} s)",
