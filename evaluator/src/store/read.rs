@@ -1,0 +1,289 @@
+//! Reads: runs, eval points with their records, the eval matrix, train points, task boundaries.
+//!
+//! Each read of a table is a single SQL statement, hence one consistent snapshot even while a
+//! writer in another process commits (WAL readers see the last commit before they started).
+
+use std::path::Path;
+
+use rusqlite::types::Type;
+use rusqlite::{Connection, OptionalExtension, Row, params};
+
+use super::types::{
+    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, RunInfo, RunStatus, StoredRun, TaskBoundary,
+    TrainPoint,
+};
+use super::{Store, StoreError};
+
+impl Store {
+    /// Every run, in the order they were created.
+    pub fn runs(&self) -> Result<Vec<StoredRun>, StoreError> {
+        let sql = format!("SELECT {RUN_COLUMNS} FROM runs ORDER BY rowid");
+        let mut stmt = self
+            .conn
+            .prepare_cached(&sql)
+            .map_err(self.err("reading runs"))?;
+        let rows = stmt
+            .query_map([], stored_run)
+            .map_err(self.err("reading runs"))?;
+        rows.collect::<rusqlite::Result<_>>()
+            .map_err(self.err("reading runs"))
+    }
+
+    /// One run; [`StoreError::UnknownRun`] if the store has no such run.
+    pub fn run(&self, run_id: &str) -> Result<StoredRun, StoreError> {
+        find_run(&self.conn, run_id)
+            .map_err(self.err("reading a run"))?
+            .ok_or_else(|| unknown_run(&self.path, run_id))
+    }
+
+    /// Every eval point of the run with its records (sorted by task) and raw episode values,
+    /// ordered by `eval_index`.
+    pub fn eval_points(
+        &self,
+        run_id: &str,
+    ) -> Result<Vec<(EvalPoint, Vec<EvalRecord>)>, StoreError> {
+        ensure_run(&self.conn, &self.path, run_id)?;
+        query_eval_points(&self.conn, run_id, None).map_err(self.err("reading eval points"))
+    }
+
+    /// The run's eval means as a dense `[point][task]` matrix, for the metrics.
+    pub fn eval_matrix(&self, run_id: &str) -> Result<EvalMatrix, StoreError> {
+        ensure_run(&self.conn, &self.path, run_id)?;
+        let op = "reading the eval matrix";
+        let mut stmt = self
+            .conn
+            .prepare_cached(MATRIX_SELECT)
+            .map_err(self.err(op))?;
+        let rows = stmt
+            .query_map([run_id], |r| {
+                Ok((
+                    r.get::<_, u64>(0)?,
+                    r.get::<_, u64>(1)?,
+                    r.get::<_, u32>(2)?,
+                    r.get(3)?,
+                ))
+            })
+            .map_err(self.err(op))?;
+        let mut matrix = EvalMatrix {
+            eval_indices: Vec::new(),
+            global_steps: Vec::new(),
+            means: Vec::new(),
+        };
+        for row in rows {
+            let (eval_index, global_step, task_k, mean) = row.map_err(self.err(op))?;
+            if matrix.eval_indices.last() != Some(&eval_index) {
+                matrix.eval_indices.push(eval_index);
+                matrix.global_steps.push(global_step);
+                matrix.means.push(Vec::new());
+            }
+            let tasks = matrix
+                .means
+                .last_mut()
+                .expect("a row was pushed for this eval index");
+            if task_k as usize != tasks.len() {
+                return Err(self.inconsistent(format!(
+                    "run {run_id:?} eval point {eval_index}: task {task_k} where task {} belongs",
+                    tasks.len()
+                )));
+            }
+            tasks.push(mean);
+        }
+        let n_tasks = matrix.n_tasks();
+        if let Some(e) = matrix.means.iter().position(|row| row.len() != n_tasks) {
+            return Err(self.inconsistent(format!(
+                "run {run_id:?} eval point {} has {} tasks, the first point has {n_tasks}",
+                matrix.eval_indices[e],
+                matrix.means[e].len()
+            )));
+        }
+        Ok(matrix)
+    }
+
+    /// The run's training curve, ordered by `global_step`.
+    pub fn train_points(&self, run_id: &str) -> Result<Vec<TrainPoint>, StoreError> {
+        ensure_run(&self.conn, &self.path, run_id)?;
+        let op = "reading train points";
+        let mut stmt = self
+            .conn
+            .prepare_cached(TRAIN_SELECT)
+            .map_err(self.err(op))?;
+        let rows = stmt
+            .query_map([run_id], |r| {
+                let point = TrainPoint {
+                    run_id: run_id.to_string(),
+                    global_step: r.get(0)?,
+                    task_k: r.get(1)?,
+                    episode_return_mean: r.get(2)?,
+                    episodes: r.get(3)?,
+                    fps: r.get(4)?,
+                    losses: Default::default(),
+                };
+                Ok((point, r.get::<_, String>(5)?))
+            })
+            .map_err(self.err(op))?;
+        let mut points = Vec::new();
+        for row in rows {
+            let (mut point, losses_json) = row.map_err(self.err(op))?;
+            point.losses = serde_json::from_str(&losses_json).map_err(|e| {
+                self.inconsistent(format!(
+                    "run {run_id:?} train point at step {}: losses_json {losses_json:?}: {e}",
+                    point.global_step
+                ))
+            })?;
+            points.push(point);
+        }
+        Ok(points)
+    }
+
+    /// The run's task boundaries, ordered by `global_step`; at one step an `End` comes before
+    /// the next task's `Start`.
+    pub fn task_boundaries(&self, run_id: &str) -> Result<Vec<TaskBoundary>, StoreError> {
+        ensure_run(&self.conn, &self.path, run_id)?;
+        let op = "reading task boundaries";
+        let mut stmt = self
+            .conn
+            .prepare_cached(BOUNDARY_SELECT)
+            .map_err(self.err(op))?;
+        let rows = stmt
+            .query_map([run_id], |r| {
+                Ok(TaskBoundary {
+                    run_id: run_id.to_string(),
+                    task_k: r.get(0)?,
+                    cycle: r.get(1)?,
+                    kind: parse_column(r, 2, BoundaryKind::parse)?,
+                    global_step: r.get(3)?,
+                })
+            })
+            .map_err(self.err(op))?;
+        rows.collect::<rusqlite::Result<_>>().map_err(self.err(op))
+    }
+
+    fn inconsistent(&self, what: String) -> StoreError {
+        StoreError::Inconsistent {
+            path: self.path.clone(),
+            what,
+        }
+    }
+}
+
+const RUN_COLUMNS: &str = "run_id, benchmark, method, seed, config_toml, started_at, \
+                           maskrl_version, status, finished_at";
+const MATRIX_SELECT: &str = "SELECT p.eval_index, p.global_step, r.task_k, r.mean \
+     FROM eval_points p JOIN eval_records r USING (run_id, eval_index) \
+     WHERE p.run_id = ?1 ORDER BY p.eval_index, r.task_k";
+const TRAIN_SELECT: &str = "SELECT global_step, task_k, episode_return_mean, episodes, fps, \
+     losses_json FROM train_points WHERE run_id = ?1 ORDER BY global_step";
+const BOUNDARY_SELECT: &str = "SELECT task_k, cycle, kind, global_step FROM task_boundaries \
+     WHERE run_id = ?1 \
+     ORDER BY global_step, CASE kind WHEN 'end' THEN 0 ELSE 1 END, task_k, cycle";
+const EVAL_SELECT: &str = "SELECT p.eval_index, p.global_step, p.learner_step, p.train_task_k, \
+     p.cycle, p.policy_version, p.wall_time_s, r.task_k, r.mean, e.episode_return \
+     FROM eval_points p \
+     JOIN eval_records r USING (run_id, eval_index) \
+     JOIN eval_episodes e USING (run_id, eval_index, task_k) \
+     WHERE p.run_id = ?1 AND (?2 IS NULL OR p.eval_index = ?2) \
+     ORDER BY p.eval_index, r.task_k, e.episode_idx";
+
+/// The run's row, if any.
+pub(crate) fn find_run(conn: &Connection, run_id: &str) -> rusqlite::Result<Option<StoredRun>> {
+    let sql = format!("SELECT {RUN_COLUMNS} FROM runs WHERE run_id = ?1");
+    conn.prepare_cached(&sql)?
+        .query_row([run_id], stored_run)
+        .optional()
+}
+
+/// [`StoreError::UnknownRun`] unless the run exists.
+pub(crate) fn ensure_run(conn: &Connection, path: &Path, run_id: &str) -> Result<(), StoreError> {
+    let found: Option<i64> = conn
+        .prepare_cached("SELECT 1 FROM runs WHERE run_id = ?1")
+        .and_then(|mut stmt| stmt.query_row([run_id], |r| r.get(0)).optional())
+        .map_err(|e| StoreError::sqlite(path, "looking up a run", e))?;
+    match found {
+        Some(_) => Ok(()),
+        None => Err(unknown_run(path, run_id)),
+    }
+}
+
+pub(crate) fn unknown_run(path: &Path, run_id: &str) -> StoreError {
+    StoreError::UnknownRun {
+        path: path.to_path_buf(),
+        run_id: run_id.to_string(),
+    }
+}
+
+/// The eval points of a run (or only `eval_index == only`), grouped from one joined query.
+pub(crate) fn query_eval_points(
+    conn: &Connection,
+    run_id: &str,
+    only: Option<u64>,
+) -> rusqlite::Result<Vec<(EvalPoint, Vec<EvalRecord>)>> {
+    let only = only
+        .map(i64::try_from)
+        .transpose()
+        .map_err(|_| rusqlite::Error::ToSqlConversionFailure("eval_index above i64::MAX".into()))?;
+    let mut stmt = conn.prepare_cached(EVAL_SELECT)?;
+    let mut rows = stmt.query(params![run_id, only])?;
+    let mut points: Vec<(EvalPoint, Vec<EvalRecord>)> = Vec::new();
+    while let Some(r) = rows.next()? {
+        let eval_index: u64 = r.get(0)?;
+        if points.last().map(|(p, _)| p.eval_index) != Some(eval_index) {
+            let point = EvalPoint {
+                run_id: run_id.to_string(),
+                eval_index,
+                global_step: r.get(1)?,
+                learner_step: r.get(2)?,
+                train_task_k: r.get(3)?,
+                cycle: r.get(4)?,
+                policy_version: r.get(5)?,
+                wall_time_s: r.get(6)?,
+            };
+            points.push((point, Vec::new()));
+        }
+        let records = &mut points
+            .last_mut()
+            .expect("a point was pushed for this row")
+            .1;
+        let task_k: u32 = r.get(7)?;
+        if records.last().map(|rec| rec.task_k) != Some(task_k) {
+            records.push(EvalRecord {
+                eval_index,
+                task_k,
+                episode_returns: Vec::new(),
+                mean: r.get(8)?,
+            });
+        }
+        let record = records
+            .last_mut()
+            .expect("a record was pushed for this row");
+        record.episode_returns.push(r.get(9)?);
+    }
+    Ok(points)
+}
+
+fn stored_run(r: &Row<'_>) -> rusqlite::Result<StoredRun> {
+    Ok(StoredRun {
+        info: RunInfo {
+            run_id: r.get(0)?,
+            benchmark: r.get(1)?,
+            method: r.get(2)?,
+            seed: r.get(3)?,
+            config_toml: r.get(4)?,
+            started_at: r.get(5)?,
+            maskrl_version: r.get(6)?,
+        },
+        status: parse_column(r, 7, RunStatus::parse)?,
+        finished_at: r.get(8)?,
+    })
+}
+
+/// Reads a text column through `parse`, turning an unknown spelling into a conversion error.
+fn parse_column<T>(r: &Row<'_>, idx: usize, parse: fn(&str) -> Option<T>) -> rusqlite::Result<T> {
+    let text: String = r.get(idx)?;
+    parse(&text).ok_or_else(|| {
+        rusqlite::Error::FromSqlConversionFailure(
+            idx,
+            Type::Text,
+            format!("unknown value {text:?}").into(),
+        )
+    })
+}
