@@ -310,7 +310,8 @@ fn first_run_difference(stored: &RunInfo, new: &RunInfo) -> Option<&'static str>
 }
 
 /// The first field (named for the error message) in which a new eval point differs from the
-/// stored one. Floats compare bit for bit; `wall_time_s` is not compared.
+/// stored one. Floats compare with `==`, exact for the finite values the store holds; not bit
+/// for bit, because SQLite reads a stored -0.0 back as 0.0. `wall_time_s` is not compared.
 fn first_eval_difference(
     stored: &EvalPoint,
     stored_records: &[EvalRecord],
@@ -331,11 +332,10 @@ fn first_eval_difference(
     if let Some((field, _)) = point_fields.iter().find(|(_, same)| !same) {
         return Some(field.to_string());
     }
-    let bits = |values: &[f64]| values.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
     stored_records.iter().zip(new_records).find_map(|(s, n)| {
-        if bits(&s.episode_returns) != bits(&n.episode_returns) {
+        if s.episode_returns != n.episode_returns {
             Some(format!("records[task {}].episode_returns", s.task_k))
-        } else if s.mean.to_bits() != n.mean.to_bits() {
+        } else if s.mean != n.mean {
             Some(format!("records[task {}].mean", s.task_k))
         } else {
             None
