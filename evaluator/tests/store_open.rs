@@ -11,10 +11,13 @@ fn open_creates_a_wal_store_at_the_current_version() {
     let path = dir.path().join("new.sqlite");
     drop(Store::open(&path).unwrap());
     let conn = rusqlite::Connection::open(&path).unwrap();
-    let mode: String = conn.query_row("PRAGMA journal_mode", [], |r| r.get(0)).unwrap();
+    let mode: String = conn
+        .query_row("PRAGMA journal_mode", [], |r| r.get(0))
+        .unwrap();
     assert_eq!(mode, "wal");
-    let version: i64 =
-        conn.query_row("SELECT version FROM schema_version", [], |r| r.get(0)).unwrap();
+    let version: i64 = conn
+        .query_row("SELECT version FROM schema_version", [], |r| r.get(0))
+        .unwrap();
     assert_eq!(version, SCHEMA_VERSION);
 }
 
@@ -22,12 +25,16 @@ fn open_creates_a_wal_store_at_the_current_version() {
 fn reopening_keeps_the_data_and_the_version_row() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("s.sqlite");
-    Store::open(&path).unwrap().create_run(&run_info("a")).unwrap();
+    Store::open(&path)
+        .unwrap()
+        .create_run(&run_info("a"))
+        .unwrap();
     let store = Store::open(&path).unwrap();
     assert_eq!(store.run("a").unwrap().info, run_info("a"));
     let conn = rusqlite::Connection::open(&path).unwrap();
-    let n_rows: i64 =
-        conn.query_row("SELECT count(*) FROM schema_version", [], |r| r.get(0)).unwrap();
+    let n_rows: i64 = conn
+        .query_row("SELECT count(*) FROM schema_version", [], |r| r.get(0))
+        .unwrap();
     assert_eq!(n_rows, 1);
 }
 
@@ -35,14 +42,20 @@ fn reopening_keeps_the_data_and_the_version_row() {
 fn a_garbage_file_is_not_a_database_and_the_error_names_it() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("garbage.sqlite");
-    std::fs::write(&path, b"this is not an SQLite file, just some text padded out ".repeat(40))
-        .unwrap();
+    std::fs::write(
+        &path,
+        b"this is not an SQLite file, just some text padded out ".repeat(40),
+    )
+    .unwrap();
     for result in [Store::open(&path), Store::open_read_only(&path)] {
         let err = result.unwrap_err();
         assert!(matches!(err, StoreError::NotADatabase { .. }), "{err:?}");
         let message = err.to_string();
         assert!(message.contains("garbage.sqlite"), "{message}");
-        assert!(message.contains("not a readable SQLite database"), "{message}");
+        assert!(
+            message.contains("not a readable SQLite database"),
+            "{message}"
+        );
     }
     // Opening must not have damaged or replaced the file.
     assert!(std::fs::read(&path).unwrap().starts_with(b"this is not"));
@@ -53,7 +66,8 @@ fn another_programs_database_is_not_a_store() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("other.sqlite");
     let conn = rusqlite::Connection::open(&path).unwrap();
-    conn.execute_batch("CREATE TABLE things (x INTEGER)").unwrap();
+    conn.execute_batch("CREATE TABLE things (x INTEGER)")
+        .unwrap();
     drop(conn);
     for result in [Store::open(&path), Store::open_read_only(&path)] {
         let err = result.unwrap_err();
@@ -69,12 +83,15 @@ fn a_newer_schema_version_is_refused_by_both_opens() {
     drop(Store::open(&path).unwrap());
     let future = SCHEMA_VERSION + 1;
     let conn = rusqlite::Connection::open(&path).unwrap();
-    conn.execute("UPDATE schema_version SET version = ?1", [future]).unwrap();
+    conn.execute("UPDATE schema_version SET version = ?1", [future])
+        .unwrap();
     drop(conn);
     for result in [Store::open(&path), Store::open_read_only(&path)] {
         let err = result.unwrap_err();
         match &err {
-            StoreError::SchemaTooNew { found, supported, .. } => {
+            StoreError::SchemaTooNew {
+                found, supported, ..
+            } => {
                 assert_eq!((*found, *supported), (future, SCHEMA_VERSION));
             }
             other => panic!("expected SchemaTooNew, got {other:?}"),
@@ -90,8 +107,14 @@ fn an_empty_file_becomes_a_store_but_is_not_one_read_only() {
     std::fs::write(&path, b"").unwrap();
     let err = Store::open_read_only(&path).unwrap_err();
     assert!(matches!(err, StoreError::NotAStore { .. }), "{err:?}");
-    Store::open(&path).unwrap().create_run(&run_info("a")).unwrap();
-    assert_eq!(Store::open_read_only(&path).unwrap().runs().unwrap().len(), 1);
+    Store::open(&path)
+        .unwrap()
+        .create_run(&run_info("a"))
+        .unwrap();
+    assert_eq!(
+        Store::open_read_only(&path).unwrap().runs().unwrap().len(),
+        1
+    );
 }
 
 #[test]
@@ -116,9 +139,14 @@ fn open_in_a_missing_directory_is_an_open_error() {
 fn a_read_only_store_refuses_writes_and_keeps_reading() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("s.sqlite");
-    Store::open(&path).unwrap().create_run(&run_info("a")).unwrap();
+    Store::open(&path)
+        .unwrap()
+        .create_run(&run_info("a"))
+        .unwrap();
     let mut store = Store::open_read_only(&path).unwrap();
-    let err = store.insert_eval_point(&eval_point("a", 0, 2), &records(0, 2, 3)).unwrap_err();
+    let err = store
+        .insert_eval_point(&eval_point("a", 0, 2), &records(0, 2, 3))
+        .unwrap_err();
     assert!(matches!(err, StoreError::Sqlite { .. }), "{err:?}");
     assert!(err.to_string().contains("readonly"), "{err}");
     assert!(store.eval_points("a").unwrap().is_empty());
@@ -136,7 +164,10 @@ fn reads_of_an_unknown_run_name_it() {
         store.task_boundaries("nope").unwrap_err(),
     ];
     for err in errors {
-        assert!(matches!(&err, StoreError::UnknownRun { run_id, .. } if run_id == "nope"), "{err:?}");
+        assert!(
+            matches!(&err, StoreError::UnknownRun { run_id, .. } if run_id == "nope"),
+            "{err:?}"
+        );
         assert!(err.to_string().contains("\"nope\""), "{err}");
     }
 }

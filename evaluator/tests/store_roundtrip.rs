@@ -38,7 +38,9 @@ fn every_table_round_trips_through_a_reopen() {
         for e in 0..5 {
             let mut recs = records(e, N_TASKS, N_EPISODES);
             recs.reverse(); // the store sorts records by task
-            let inserted = store.insert_eval_point(&eval_point("a", e, N_TASKS), &recs).unwrap();
+            let inserted = store
+                .insert_eval_point(&eval_point("a", e, N_TASKS), &recs)
+                .unwrap();
             assert_eq!(inserted, Inserted::New);
         }
         assert_eq!(store.insert_train_points(&train).unwrap(), train.len());
@@ -49,13 +51,21 @@ fn every_table_round_trips_through_a_reopen() {
         store.finish_run("a", RunStatus::Completed).unwrap();
     }
 
-    for store in [Store::open_read_only(&path).unwrap(), Store::open(&path).unwrap()] {
+    for store in [
+        Store::open_read_only(&path).unwrap(),
+        Store::open(&path).unwrap(),
+    ] {
         let runs = store.runs().unwrap();
         let ids: Vec<&str> = runs.iter().map(|r| r.info.run_id.as_str()).collect();
         assert_eq!(ids, ["a", "b"]);
         assert_eq!(runs[0].info, run_info("a"));
         assert_eq!(runs[0].status, RunStatus::Completed);
-        assert!(runs[0].finished_at.as_deref().is_some_and(|t| t.ends_with('Z')));
+        assert!(
+            runs[0]
+                .finished_at
+                .as_deref()
+                .is_some_and(|t| t.ends_with('Z'))
+        );
         assert_eq!(store.run("b").unwrap().status, RunStatus::Running);
         assert_eq!(store.run("b").unwrap().finished_at, None);
 
@@ -74,8 +84,10 @@ fn every_table_round_trips_through_a_reopen() {
         assert_eq!(matrix.global_steps, [512, 1024, 1536, 2048, 2560]);
         assert_eq!(matrix.n_tasks(), N_TASKS as usize);
         for (e, row) in matrix.means.iter().enumerate() {
-            let expected: Vec<f64> =
-                records(e as u64, N_TASKS, N_EPISODES).iter().map(|r| r.mean).collect();
+            let expected: Vec<f64> = records(e as u64, N_TASKS, N_EPISODES)
+                .iter()
+                .map(|r| r.mean)
+                .collect();
             assert_eq!(*row, expected);
         }
 
@@ -120,15 +132,21 @@ fn csv_dump_has_every_table_with_all_rows() {
     let mut store = Store::open(dir.path().join("s.sqlite")).unwrap();
     store.create_run(&run_info("a")).unwrap();
     for e in 0..3 {
-        store.insert_eval_point(&eval_point("a", e, N_TASKS), &records(e, N_TASKS, 2)).unwrap();
+        store
+            .insert_eval_point(&eval_point("a", e, N_TASKS), &records(e, N_TASKS, 2))
+            .unwrap();
     }
-    store.insert_train_points(&[train_point("a", 100, 0), train_point("a", 200, 0)]).unwrap();
+    store
+        .insert_train_points(&[train_point("a", 100, 0), train_point("a", 200, 0)])
+        .unwrap();
     store.insert_task_boundary(&boundaries("a")[0]).unwrap();
 
     let out = dir.path().join("csv");
     let files = store.dump_csv(&out).unwrap();
-    let names: Vec<String> =
-        files.iter().map(|f| f.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> = files
+        .iter()
+        .map(|f| f.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
     assert_eq!(
         names,
         [
@@ -152,11 +170,17 @@ fn csv_dump_has_every_table_with_all_rows() {
 
     let episodes = read("eval_episodes.csv");
     let mut lines = episodes.lines();
-    assert_eq!(lines.next(), Some("run_id,eval_index,task_k,episode_idx,episode_return"));
+    assert_eq!(
+        lines.next(),
+        Some("run_id,eval_index,task_k,episode_idx,episode_return")
+    );
     let first: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(first[..4], ["a", "0", "0", "0"]);
     // Shortest round-trip form: parsing gives back the exact value.
-    assert_eq!(first[4].parse::<f64>().unwrap(), support::episode_value(0, 0, 0));
+    assert_eq!(
+        first[4].parse::<f64>().unwrap(),
+        support::episode_value(0, 0, 0)
+    );
 
     // The multi-line, comma- and quote-holding config is one RFC 4180 field.
     let quoted = format!("\"{}\"", run_info("a").config_toml.replace('"', "\"\""));

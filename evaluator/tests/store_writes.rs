@@ -3,9 +3,7 @@
 
 mod support;
 
-use evaluator::store::{
-    BoundaryKind, EvalRecord, Inserted, Store, StoreError, TaskBoundary,
-};
+use evaluator::store::{BoundaryKind, EvalRecord, Inserted, Store, StoreError, TaskBoundary};
 use support::{eval_point, records, run_info, train_point};
 
 fn store_with_run() -> (tempfile::TempDir, Store) {
@@ -26,38 +24,58 @@ fn invalid_field(err: StoreError) -> String {
 #[test]
 fn create_run_is_idempotent_and_refuses_different_metadata() {
     let (_dir, mut store) = store_with_run();
-    assert_eq!(store.create_run(&run_info("a")).unwrap(), Inserted::AlreadyPresent);
+    assert_eq!(
+        store.create_run(&run_info("a")).unwrap(),
+        Inserted::AlreadyPresent
+    );
     let mut changed = run_info("a");
     changed.config_toml.push_str("extra = 1\n");
     let err = store.create_run(&changed).unwrap_err();
     assert!(
-        matches!(err, StoreError::ConflictingRun { field: "config_toml", .. }),
+        matches!(
+            err,
+            StoreError::ConflictingRun {
+                field: "config_toml",
+                ..
+            }
+        ),
         "{err:?}"
     );
     assert_eq!(store.run("a").unwrap().info, run_info("a"));
     let mut empty = run_info("");
     empty.run_id.clear();
-    assert_eq!(invalid_field(store.create_run(&empty).unwrap_err()), "run_id");
+    assert_eq!(
+        invalid_field(store.create_run(&empty).unwrap_err()),
+        "run_id"
+    );
 }
 
 #[test]
 fn an_identical_eval_point_replay_is_a_no_op_even_with_another_wall_time() {
     let (_dir, mut store) = store_with_run();
     let point = eval_point("a", 0, 3);
-    assert_eq!(store.insert_eval_point(&point, &records(0, 3, 5)).unwrap(), Inserted::New);
+    assert_eq!(
+        store.insert_eval_point(&point, &records(0, 3, 5)).unwrap(),
+        Inserted::New
+    );
     let mut replay = point.clone();
     replay.wall_time_s += 100.0;
     let again = store.insert_eval_point(&replay, &records(0, 3, 5)).unwrap();
     assert_eq!(again, Inserted::AlreadyPresent);
     let points = store.eval_points("a").unwrap();
     assert_eq!(points.len(), 1);
-    assert_eq!(points[0].0.wall_time_s, point.wall_time_s, "the first write is kept");
+    assert_eq!(
+        points[0].0.wall_time_s, point.wall_time_s,
+        "the first write is kept"
+    );
 }
 
 #[test]
 fn a_different_eval_point_at_a_stored_index_is_a_conflict_naming_the_field() {
     let (_dir, mut store) = store_with_run();
-    store.insert_eval_point(&eval_point("a", 0, 3), &records(0, 3, 5)).unwrap();
+    store
+        .insert_eval_point(&eval_point("a", 0, 3), &records(0, 3, 5))
+        .unwrap();
 
     let mut version = eval_point("a", 0, 3);
     version.policy_version += 1;
@@ -65,11 +83,19 @@ fn a_different_eval_point_at_a_stored_index_is_a_conflict_naming_the_field() {
     values[2] = EvalRecord::new(0, 2, vec![9.0; 5]);
     let cases = [
         (version, records(0, 3, 5), "policy_version"),
-        (eval_point("a", 0, 3), values, "records[task 2].episode_returns"),
+        (
+            eval_point("a", 0, 3),
+            values,
+            "records[task 2].episode_returns",
+        ),
     ];
     for (point, recs, expected) in cases {
         match store.insert_eval_point(&point, &recs).unwrap_err() {
-            StoreError::ConflictingEvalPoint { field, eval_index: 0, .. } => {
+            StoreError::ConflictingEvalPoint {
+                field,
+                eval_index: 0,
+                ..
+            } => {
                 assert_eq!(field, expected)
             }
             other => panic!("expected ConflictingEvalPoint, got {other:?}"),
@@ -93,8 +119,14 @@ fn bad_eval_points_are_refused_naming_the_field_and_nothing_is_written() {
         (with(|r| drop(r.remove(1))), "records.task_k"),
         (with(|r| r[2].task_k = 0), "records.task_k"),
         (with(|r| r[1].eval_index = 9), "records[task 1].eval_index"),
-        (with(|r| r[0] = EvalRecord::new(0, 0, vec![])), "records[task 0].episode_returns"),
-        (with(|r| r[2].episode_returns[3] = f64::NAN), "records[task 2].episode_returns[3]"),
+        (
+            with(|r| r[0] = EvalRecord::new(0, 0, vec![])),
+            "records[task 0].episode_returns",
+        ),
+        (
+            with(|r| r[2].episode_returns[3] = f64::NAN),
+            "records[task 2].episode_returns[3]",
+        ),
         (
             with(|r| r[1].episode_returns[0] = f64::INFINITY),
             "records[task 1].episode_returns[0]",
@@ -117,7 +149,10 @@ fn bad_eval_points_are_refused_naming_the_field_and_nothing_is_written() {
     assert_eq!(invalid_field(err), "policy_version");
     let mut nan_time = point.clone();
     nan_time.wall_time_s = f64::NAN;
-    assert_eq!(invalid_field(store.insert_eval_point(&nan_time, &good).unwrap_err()), "wall_time_s");
+    assert_eq!(
+        invalid_field(store.insert_eval_point(&nan_time, &good).unwrap_err()),
+        "wall_time_s"
+    );
 
     assert!(store.eval_points("a").unwrap().is_empty());
 }
@@ -125,8 +160,12 @@ fn bad_eval_points_are_refused_naming_the_field_and_nothing_is_written() {
 #[test]
 fn every_eval_point_of_a_run_covers_the_same_tasks() {
     let (_dir, mut store) = store_with_run();
-    store.insert_eval_point(&eval_point("a", 0, 3), &records(0, 3, 2)).unwrap();
-    let err = store.insert_eval_point(&eval_point("a", 1, 3), &records(1, 4, 2)).unwrap_err();
+    store
+        .insert_eval_point(&eval_point("a", 0, 3), &records(0, 3, 2))
+        .unwrap();
+    let err = store
+        .insert_eval_point(&eval_point("a", 1, 3), &records(1, 4, 2))
+        .unwrap_err();
     let message = err.to_string();
     assert_eq!(invalid_field(err), "records");
     assert!(message.contains("has 3 tasks per point"), "{message}");
@@ -144,14 +183,23 @@ fn writes_for_an_unknown_run_are_refused() {
         global_step: 0,
     };
     let errors = [
-        store.insert_eval_point(&eval_point("ghost", 0, 2), &records(0, 2, 2)).unwrap_err(),
-        store.insert_train_points(&[train_point("ghost", 10, 0)]).unwrap_err(),
+        store
+            .insert_eval_point(&eval_point("ghost", 0, 2), &records(0, 2, 2))
+            .unwrap_err(),
+        store
+            .insert_train_points(&[train_point("ghost", 10, 0)])
+            .unwrap_err(),
         store.insert_task_boundary(&boundary).unwrap_err(),
         store.truncate_after("ghost", 0).unwrap_err(),
-        store.finish_run("ghost", evaluator::store::RunStatus::Completed).unwrap_err(),
+        store
+            .finish_run("ghost", evaluator::store::RunStatus::Completed)
+            .unwrap_err(),
     ];
     for err in errors {
-        assert!(matches!(&err, StoreError::UnknownRun { run_id, .. } if run_id == "ghost"), "{err:?}");
+        assert!(
+            matches!(&err, StoreError::UnknownRun { run_id, .. } if run_id == "ghost"),
+            "{err:?}"
+        );
     }
 }
 
@@ -165,14 +213,19 @@ fn a_train_batch_with_one_bad_point_writes_none_of_it() {
     assert_eq!(invalid_field(err), "losses[\"losses/entropy\"]");
     // An unknown run in the middle of a batch rolls the whole batch back, too.
     let batch = [train_point("a", 100, 0), train_point("ghost", 200, 0)];
-    assert!(matches!(store.insert_train_points(&batch), Err(StoreError::UnknownRun { .. })));
+    assert!(matches!(
+        store.insert_train_points(&batch),
+        Err(StoreError::UnknownRun { .. })
+    ));
     assert!(store.train_points("a").unwrap().is_empty());
 }
 
 #[test]
 fn a_train_point_replay_replaces_the_stored_one() {
     let (_dir, mut store) = store_with_run();
-    store.insert_train_points(&[train_point("a", 100, 0)]).unwrap();
+    store
+        .insert_train_points(&[train_point("a", 100, 0)])
+        .unwrap();
     let mut replay = train_point("a", 100, 0);
     replay.fps = 1.0;
     store.insert_train_points(&[replay.clone()]).unwrap();
@@ -190,17 +243,31 @@ fn a_task_boundary_replay_is_a_no_op_and_another_step_a_conflict() {
         global_step: 4096,
     };
     assert_eq!(store.insert_task_boundary(&start).unwrap(), Inserted::New);
-    assert_eq!(store.insert_task_boundary(&start).unwrap(), Inserted::AlreadyPresent);
-    let moved = TaskBoundary { global_step: 5000, ..start.clone() };
+    assert_eq!(
+        store.insert_task_boundary(&start).unwrap(),
+        Inserted::AlreadyPresent
+    );
+    let moved = TaskBoundary {
+        global_step: 5000,
+        ..start.clone()
+    };
     let err = store.insert_task_boundary(&moved).unwrap_err();
     assert!(
         matches!(
             err,
-            StoreError::ConflictingTaskBoundary { stored_step: 4096, new_step: 5000, .. }
+            StoreError::ConflictingTaskBoundary {
+                stored_step: 4096,
+                new_step: 5000,
+                ..
+            }
         ),
         "{err:?}"
     );
-    let end = TaskBoundary { kind: BoundaryKind::End, global_step: 5000, ..start.clone() };
+    let end = TaskBoundary {
+        kind: BoundaryKind::End,
+        global_step: 5000,
+        ..start.clone()
+    };
     assert_eq!(store.insert_task_boundary(&end).unwrap(), Inserted::New);
     assert_eq!(store.task_boundaries("a").unwrap(), [start, end]);
 }

@@ -131,8 +131,17 @@ fn check_record(path: &Path, eval_index: u64, record: &EvalRecord) -> Result<(),
             value,
         )?;
     }
+    let field = format!("records[task {k}].mean");
+    check_finite(path, &field, record.mean)?;
     let expected = mean_of(&record.episode_returns);
-    if !((record.mean - expected).abs() <= MEAN_REL_TOL * expected.abs().max(1.0)) {
+    if !expected.is_finite() {
+        return Err(invalid(
+            path,
+            field,
+            format!("the episodes' mean overflows to {expected}"),
+        ));
+    }
+    if (record.mean - expected).abs() > MEAN_REL_TOL * expected.abs().max(1.0) {
         return Err(invalid(
             path,
             format!("records[task {k}].mean"),

@@ -37,7 +37,7 @@ impl Store {
             let mut stmt = tx
                 .prepare(&format!("SELECT * FROM {table} ORDER BY {order_by}"))
                 .map_err(self.err(op))?;
-            let header: Vec<String> = stmt.column_names().into_iter().map(quote).collect();
+            let header: Vec<String> = stmt.column_names().map(quote).collect();
             writeln!(out, "{}", header.join(",")).map_err(io_err(&file))?;
             let n_columns = stmt.column_count();
             let mut rows = stmt.query([]).map_err(self.err(op))?;

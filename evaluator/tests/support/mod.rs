@@ -45,7 +45,9 @@ pub fn episode_value(eval_index: u64, task_k: u32, episode_idx: usize) -> f64 {
 pub fn records(eval_index: u64, n_tasks: u32, n_episodes: usize) -> Vec<EvalRecord> {
     (0..n_tasks)
         .map(|k| {
-            let values = (0..n_episodes).map(|i| episode_value(eval_index, k, i)).collect();
+            let values = (0..n_episodes)
+                .map(|i| episode_value(eval_index, k, i))
+                .collect();
             EvalRecord::new(eval_index, k, values)
         })
         .collect()
@@ -54,14 +56,17 @@ pub fn records(eval_index: u64, n_tasks: u32, n_episodes: usize) -> Vec<EvalReco
 /// A train point at `global_step` with two losses.
 pub fn train_point(run_id: &str, global_step: u64, task_k: u32) -> TrainPoint {
     let losses = BTreeMap::from([
-        ("losses/pg".to_string(), -0.012_345_678_901_234_5 * global_step as f64),
+        (
+            "losses/pg".to_string(),
+            -0.012_345_678_901_234_5 * global_step as f64,
+        ),
         ("losses/value".to_string(), 1.0 / 3.0),
     ]);
     TrainPoint {
         run_id: run_id.to_string(),
         global_step,
         task_k,
-        episode_return_mean: (global_step % 3 != 0).then_some(global_step as f64 / 7.0),
+        episode_return_mean: (!global_step.is_multiple_of(3)).then_some(global_step as f64 / 7.0),
         episodes: global_step / 100,
         fps: 12_345.678,
         losses,
