@@ -181,7 +181,7 @@ const EVAL_SELECT: &str = "SELECT p.eval_index, p.global_step, p.learner_step, p
      FROM eval_points p \
      JOIN eval_records r USING (run_id, eval_index) \
      JOIN eval_episodes e USING (run_id, eval_index, task_k) \
-     WHERE p.run_id = ?1 AND (?2 IS NULL OR p.eval_index = ?2) \
+     WHERE p.run_id = ?1 AND p.eval_index BETWEEN ?2 AND ?3 \
      ORDER BY p.eval_index, r.task_k, e.episode_idx";
 
 /// The run's row, if any.
@@ -217,12 +217,14 @@ pub(crate) fn query_eval_points(
     run_id: &str,
     only: Option<u64>,
 ) -> rusqlite::Result<Vec<(EvalPoint, Vec<EvalRecord>)>> {
-    let only = only
-        .map(i64::try_from)
-        .transpose()
-        .map_err(|_| rusqlite::Error::ToSqlConversionFailure("eval_index above i64::MAX".into()))?;
+    // A range rather than `?2 IS NULL OR ...`, so that SQLite can use the primary key for the
+    // single-point lookup every insert makes.
+    let (first, last) = match only {
+        Some(eval_index) => (eval_index, eval_index),
+        None => (0, i64::MAX as u64),
+    };
     let mut stmt = conn.prepare_cached(EVAL_SELECT)?;
-    let mut rows = stmt.query(params![run_id, only])?;
+    let mut rows = stmt.query(params![run_id, first, last])?;
     let mut points: Vec<(EvalPoint, Vec<EvalRecord>)> = Vec::new();
     while let Some(r) = rows.next()? {
         let eval_index: u64 = r.get(0)?;
