@@ -2,7 +2,7 @@
 //! store it writes to.
 //!
 //! # Brief overview
-//! - [`store::Store`]: one SQLite file per run directory holding runs ([`store::RunInfo`]),
+//! - [`store::Store`]: one SQLite file holding runs ([`store::RunInfo`]),
 //!   eval points ([`store::EvalPoint`]) with per-task raw episode values
 //!   ([`store::EvalRecord`]), the training curve ([`store::TrainPoint`]) and task boundaries
 //!   ([`store::TaskBoundary`]). Each write is one transaction, so a killed run leaves a

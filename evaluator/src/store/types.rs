@@ -48,7 +48,7 @@ impl RunStatus {
     }
 
     /// Parses the on-disk spelling.
-    pub fn parse(text: &str) -> Option<RunStatus> {
+    pub(crate) fn parse(text: &str) -> Option<RunStatus> {
         [RunStatus::Running, RunStatus::Completed, RunStatus::Failed]
             .into_iter()
             .find(|s| s.as_str() == text)
@@ -153,7 +153,7 @@ impl BoundaryKind {
     }
 
     /// Parses the on-disk spelling.
-    pub fn parse(text: &str) -> Option<BoundaryKind> {
+    pub(crate) fn parse(text: &str) -> Option<BoundaryKind> {
         [BoundaryKind::Start, BoundaryKind::End]
             .into_iter()
             .find(|k| k.as_str() == text)
