@@ -64,11 +64,23 @@ pub fn run(command: EnvsCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        EnvsCommand::Show { name, task, steps, png } => show(&name, task, steps, png),
-        EnvsCommand::Rollout { name, task, episodes, policy, seed } => {
-            rollout(&name, task, episodes, policy, seed)
-        }
-        EnvsCommand::Replay { files, max_mismatches } => replay(&files, max_mismatches),
+        EnvsCommand::Show {
+            name,
+            task,
+            steps,
+            png,
+        } => show(&name, task, steps, png),
+        EnvsCommand::Rollout {
+            name,
+            task,
+            episodes,
+            policy,
+            seed,
+        } => rollout(&name, task, episodes, policy, seed),
+        EnvsCommand::Replay {
+            files,
+            max_mismatches,
+        } => replay(&files, max_mismatches),
     }
 }
 
@@ -113,7 +125,10 @@ fn rollout(
     };
     let mut rng = Pcg64Mcg::seed_from_u64(seed);
     let mut obs = vec![0.0; env.obs_spec().len()];
-    println!("{:<6} {:<16} {:>8} {:>10} {:>8}", "task", "name", "episode", "return", "length");
+    println!(
+        "{:<6} {:<16} {:>8} {:>10} {:>8}",
+        "task", "name", "episode", "return", "length"
+    );
     for t in tasks {
         env.set_task(t)?;
         let mut total = 0.0;
@@ -135,9 +150,17 @@ fn rollout(
                 }
             }
             total += ret;
-            println!("{t:<6} {:<16} {episode:>8} {ret:>10.6} {len:>8}", env.task_name(t));
+            println!(
+                "{t:<6} {:<16} {episode:>8} {ret:>10.6} {len:>8}",
+                env.task_name(t)
+            );
         }
-        println!("{t:<6} {:<16} {:>8} {:>10.6}", env.task_name(t), "mean", total / episodes as f32);
+        println!(
+            "{t:<6} {:<16} {:>8} {:>10.6}",
+            env.task_name(t),
+            "mean",
+            total / episodes as f32
+        );
     }
     Ok(())
 }

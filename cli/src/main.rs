@@ -6,7 +6,11 @@ mod envs_cmd;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "maskrl", version, about = "Lifelong reinforcement learning with modulating masks")]
+#[command(
+    name = "maskrl",
+    version,
+    about = "Lifelong reinforcement learning with modulating masks"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -22,20 +22,29 @@ fn text(out: &Output) -> String {
 #[test]
 fn replay_passes_on_every_env_vector_file() {
     for family in envs::vectors::FAMILIES {
-        let Some(files) = testkit::family_files(family) else { return };
+        let Some(files) = testkit::family_files(family) else {
+            return;
+        };
         let args: Vec<&str> = ["envs", "replay"]
             .into_iter()
             .chain(files.iter().map(|p| p.to_str().unwrap()))
             .collect();
         let out = maskrl(&args);
         assert!(out.status.success(), "{}", text(&out));
-        assert_eq!(text(&out).matches("PASS").count(), files.len(), "{}", text(&out));
+        assert_eq!(
+            text(&out).matches("PASS").count(),
+            files.len(),
+            "{}",
+            text(&out)
+        );
     }
 }
 
 #[test]
 fn replay_reports_a_tampered_file_with_its_location() {
-    let Some(files) = testkit::family_files("ctgraph_ct8") else { return };
+    let Some(files) = testkit::family_files("ctgraph_ct8") else {
+        return;
+    };
     let original = std::fs::read_to_string(&files[0]).unwrap();
     let mut value: serde_json::Value = serde_json::from_str(&original).unwrap();
     // Flip the reward of the first step of the first episode.
@@ -51,7 +60,10 @@ fn replay_reports_a_tampered_file_with_its_location() {
     let out = maskrl(&["envs", "replay", path.to_str().unwrap()]);
     assert!(!out.status.success(), "{}", text(&out));
     let t = text(&out);
-    assert!(t.contains("FAIL") && t.contains("episodes[0]") && t.contains("reward"), "{t}");
+    assert!(
+        t.contains("FAIL") && t.contains("episodes[0]") && t.contains("reward"),
+        "{t}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -64,7 +76,10 @@ fn replay_rejects_a_file_of_another_family() {
     let out = maskrl(&["envs", "replay", path.to_str().unwrap()]);
     assert!(!out.status.success());
     let t = text(&out);
-    assert!(t.contains("unknown vector family") && t.contains("ctgraph_*.json"), "{t}");
+    assert!(
+        t.contains("unknown vector family") && t.contains("ctgraph_*.json"),
+        "{t}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -88,7 +103,15 @@ fn expert_rollouts_reach_the_optimal_return() {
 #[test]
 fn show_renders_ascii_and_png() {
     let png = std::env::temp_dir().join(format!("maskrl-show-{}.png", std::process::id()));
-    let out = maskrl(&["envs", "show", "mg10", "--task", "6", "--png", png.to_str().unwrap()]);
+    let out = maskrl(&[
+        "envs",
+        "show",
+        "mg10",
+        "--task",
+        "6",
+        "--png",
+        png.to_str().unwrap(),
+    ]);
     assert!(out.status.success(), "{}", text(&out));
     assert!(text(&out).contains('#'));
     let bytes = std::fs::read(&png).unwrap();
@@ -101,12 +124,21 @@ fn show_renders_ascii_and_png() {
 fn bad_input_is_a_clear_error_not_a_panic() {
     for (args, needle) in [
         (vec!["envs", "show", "ct9"], "unknown environment `ct9`"),
-        (vec!["envs", "show", "ct8", "--task", "8"], "task index 8 out of range"),
-        (vec!["envs", "rollout", "MiniGrid-SimpleCrossingS9N1-v0@abc"], "abc"),
+        (
+            vec!["envs", "show", "ct8", "--task", "8"],
+            "task index 8 out of range",
+        ),
+        (
+            vec!["envs", "rollout", "MiniGrid-SimpleCrossingS9N1-v0@abc"],
+            "abc",
+        ),
     ] {
         let out = maskrl(&args);
         assert!(!out.status.success(), "{args:?}");
         let t = text(&out);
-        assert!(t.contains(needle) && !t.contains("panicked"), "{args:?}: {t}");
+        assert!(
+            t.contains(needle) && !t.contains("panicked"),
+            "{args:?}: {t}"
+        );
     }
 }

@@ -106,7 +106,11 @@ impl Curriculum {
 
     fn validate(&self) -> Result<(), EnvError> {
         if self.tasks.is_empty() {
-            return Err(EnvError::invalid("tasks", "[]", "a curriculum needs at least one task"));
+            return Err(EnvError::invalid(
+                "tasks",
+                "[]",
+                "a curriculum needs at least one task",
+            ));
         }
         if self.steps_per_task == 0 {
             return Err(EnvError::invalid("steps_per_task", 0, "must be positive"));
@@ -136,13 +140,26 @@ impl Curriculum {
 }
 
 impl EnvSource {
+    /// The agent-side observation rescaling of SPEC §3.6 that the environment
+    /// itself does not apply: Minigrid's `RescaleNormalizer(1/10)` (the CT-graph
+    /// port already returns `ImageNormalizer`-scaled images). Applied before the
+    /// label is appended, as in mask-lrl.
+    pub fn obs_coef(&self) -> Option<f64> {
+        match self {
+            EnvSource::Ctgraph { .. } => None,
+            EnvSource::Minigrid { .. } => Some(1.0 / 10.0),
+        }
+    }
+
     /// Builds the environment this source describes.
     pub fn build(&self) -> Result<Box<dyn Env>, EnvError> {
         Ok(match self {
             EnvSource::Ctgraph { depth } => Box::new(CtGraph::new(CtGraphConfig::paper(*depth)?)?),
-            EnvSource::Minigrid { gym_id, seed } => Box::new(Crossing::new(vec![
-                CrossingTask::from_gym_id(gym_id, *seed)?,
-            ])?),
+            EnvSource::Minigrid { gym_id, seed } => {
+                Box::new(Crossing::new(vec![CrossingTask::from_gym_id(
+                    gym_id, *seed,
+                )?])?)
+            }
         })
     }
 }
@@ -153,6 +170,8 @@ pub struct CurriculumEnv {
     curriculum: Curriculum,
     /// Built environments, in the order of `curriculum.envs`' keys.
     members: Vec<Box<dyn Env>>,
+    /// Per member, the rescaling of its observations ([`EnvSource::obs_coef`]).
+    coefs: Vec<Option<f64>>,
     /// For each curriculum task: (member index, task inside the member).
     routes: Vec<(usize, usize)>,
     current: usize,
@@ -169,6 +188,7 @@ impl CurriculumEnv {
             .values()
             .map(EnvSource::build)
             .collect::<Result<Vec<_>, _>>()?;
+        let coefs: Vec<Option<f64>> = curriculum.envs.values().map(EnvSource::obs_coef).collect();
         let first = &members[0];
         let inner_len = first.obs_spec().len();
         let action_spec = first.action_spec().clone();
@@ -183,7 +203,10 @@ impl CurriculumEnv {
         }
         let mut routes = Vec::with_capacity(curriculum.tasks.len());
         for (k, t) in curriculum.tasks.iter().enumerate() {
-            let m = keys.iter().position(|key| **key == t.env).expect("validated");
+            let m = keys
+                .iter()
+                .position(|key| **key == t.env)
+                .expect("validated");
             if t.task >= members[m].num_tasks() {
                 return Err(EnvError::invalid(
                     &format!("tasks[{k}].task"),
@@ -193,15 +216,21 @@ impl CurriculumEnv {
             }
             routes.push((m, t.task));
         }
-        let inner = first.obs_spec();
+        let (mut low, mut high) = (0.0f32, 1.0f32);
+        for (m, coef) in members.iter().zip(&coefs) {
+            let c = coef.unwrap_or(1.0) as f32;
+            low = low.min(m.obs_spec().low * c);
+            high = high.max(m.obs_spec().high * c);
+        }
         let obs_spec = ObsSpec {
             shape: vec![inner_len + curriculum.label_dim],
-            low: inner.low.min(0.0),
-            high: inner.high.max(1.0),
+            low,
+            high,
         };
         let mut env = CurriculumEnv {
             curriculum,
             members,
+            coefs,
             routes,
             current: 0,
             inner_len,
@@ -220,7 +249,14 @@ impl CurriculumEnv {
         self.members[self.routes[self.current].0].as_ref()
     }
 
-    fn write_label(&self, obs: &mut [f32]) {
+    /// Rescales the member's observation and appends the one-hot label.
+    fn finish_obs(&self, obs: &mut [f32]) {
+        if let Some(coef) = self.coefs[self.routes[self.current].0] {
+            // f64 product then f32, as numpy's `coef * x` followed by torch's float32.
+            for x in &mut obs[..self.inner_len] {
+                *x = (coef * f64::from(*x)) as f32;
+            }
+        }
         let label = &mut obs[self.inner_len..];
         label.fill(0.0);
         label[self.curriculum.label_of(self.current)] = 1.0;
@@ -245,11 +281,14 @@ impl Env for CurriculumEnv {
     }
 
     fn set_task(&mut self, task: usize) -> Result<(), EnvError> {
-        let &(m, inner) = self.routes.get(task).ok_or_else(|| EnvError::TaskOutOfRange {
-            env: self.curriculum.name.clone(),
-            task,
-            num_tasks: self.routes.len(),
-        })?;
+        let &(m, inner) = self
+            .routes
+            .get(task)
+            .ok_or_else(|| EnvError::TaskOutOfRange {
+                env: self.curriculum.name.clone(),
+                task,
+                num_tasks: self.routes.len(),
+            })?;
         self.members[m].set_task(inner)?;
         self.current = task;
         Ok(())
@@ -268,13 +307,13 @@ impl Env for CurriculumEnv {
     fn reset(&mut self, obs: &mut [f32]) {
         let m = self.routes[self.current].0;
         self.members[m].reset(&mut obs[..self.inner_len]);
-        self.write_label(obs);
+        self.finish_obs(obs);
     }
 
     fn step(&mut self, action: Action<'_>, obs: &mut [f32]) -> Step {
         let m = self.routes[self.current].0;
         let s = self.members[m].step(action, &mut obs[..self.inner_len]);
-        self.write_label(obs);
+        self.finish_obs(obs);
         s
     }
 
@@ -305,7 +344,12 @@ mod tests {
     #[test]
     fn builtin_curricula_parse_and_match_spec_sizes() {
         // SPEC §7 (K, label dim) and §2.1 (input widths 152, 156, 204, 157).
-        let expected = [("ct8", 8, 8, 152), ("ct12", 12, 12, 156), ("ct8md", 8, 60, 204), ("mg10", 10, 10, 157)];
+        let expected = [
+            ("ct8", 8, 8, 152),
+            ("ct12", 12, 12, 156),
+            ("ct8md", 8, 60, 204),
+            ("mg10", 10, 10, 157),
+        ];
         for (name, k, label_dim, width) in expected {
             let c = Curriculum::builtin(name).unwrap();
             assert_eq!(c.tasks.len(), k, "{name}");
@@ -313,6 +357,20 @@ mod tests {
             let env = CurriculumEnv::new(c).unwrap();
             assert_eq!(env.obs_spec().len(), width, "{name}");
         }
+    }
+
+    #[test]
+    fn minigrid_observations_are_rescaled_by_a_tenth_before_the_label() {
+        let mut env = CurriculumEnv::new(Curriculum::builtin("mg10").unwrap()).unwrap();
+        let mut obs = vec![0.0; env.obs_spec().len()];
+        env.set_task(3).unwrap();
+        env.reset(&mut obs);
+        // The cell under the agent's view origin holds the wall encoding (2, 5, 0)
+        // somewhere; every value is a multiple of 0.1 within [0, 1].
+        assert!(obs[..147].iter().all(|&x| (0.0..=1.0).contains(&x)));
+        assert!(obs[..147].iter().any(|&x| x == (0.1f64 * 2.0) as f32));
+        assert_eq!(obs[147 + 3], 1.0);
+        assert_eq!(env.obs_spec().high, 1.0);
     }
 
     #[test]
@@ -343,7 +401,10 @@ mod tests {
         let mut c = base.clone();
         c.tasks[3].env = "nope".into();
         let err = c.validate().unwrap_err().to_string();
-        assert!(err.contains("tasks[3].env") && err.contains("nope"), "{err}");
+        assert!(
+            err.contains("tasks[3].env") && err.contains("nope"),
+            "{err}"
+        );
 
         let mut c = base.clone();
         c.tasks[2].label = Some(8);
@@ -355,7 +416,9 @@ mod tests {
         let err = CurriculumEnv::new(c).err().unwrap().to_string();
         assert!(err.contains("tasks[0].task"), "{err}");
 
-        let err = Curriculum::from_toml("name = 'x'\nbogus = 1", "inline").unwrap_err().to_string();
+        let err = Curriculum::from_toml("name = 'x'\nbogus = 1", "inline")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("bogus"), "{err}");
     }
 }

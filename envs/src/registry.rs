@@ -34,7 +34,10 @@ pub fn list() -> Vec<(String, String)> {
         "MiniGrid-<Simple|Lava>CrossingS<size>N<n>-v0[@seed]".into(),
         "one Minigrid crossing layout (seed defaults to 0), e.g. MiniGrid-SimpleCrossingS9N1-v0@860".into(),
     ));
-    out.push(("<file>.toml".into(), "a curriculum file (see configs/curricula/)".into()));
+    out.push((
+        "<file>.toml".into(),
+        "a curriculum file (see configs/curricula/)".into(),
+    ));
     out
 }
 
@@ -49,21 +52,29 @@ pub fn make(name: &str) -> Result<Box<dyn Env>, EnvError> {
     if name.starts_with("MiniGrid-") {
         let (id, seed) = match name.split_once('@') {
             Some((id, seed)) => {
-                let seed = seed
-                    .parse()
-                    .map_err(|_| EnvError::invalid("seed", seed, "expected an unsigned integer after `@`"))?;
+                let seed = seed.parse().map_err(|_| {
+                    EnvError::invalid("seed", seed, "expected an unsigned integer after `@`")
+                })?;
                 (id, seed)
             }
             None => (name, 0),
         };
-        return Ok(Box::new(Crossing::new(vec![CrossingTask::from_gym_id(id, seed)?])?));
+        return Ok(Box::new(Crossing::new(vec![CrossingTask::from_gym_id(
+            id, seed,
+        )?])?));
     }
     if name.ends_with(".toml") {
-        return Ok(Box::new(CurriculumEnv::new(Curriculum::load(Path::new(name))?)?));
+        return Ok(Box::new(CurriculumEnv::new(Curriculum::load(Path::new(
+            name,
+        ))?)?));
     }
     Err(EnvError::UnknownEnv {
         name: name.to_owned(),
-        known: list().into_iter().map(|(n, _)| n).collect::<Vec<_>>().join(", "),
+        known: list()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect::<Vec<_>>()
+            .join(", "),
     })
 }
 
@@ -80,15 +91,26 @@ mod tests {
             let env = make(&name).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(env.num_tasks() > 0);
         }
-        assert_eq!(make("MiniGrid-LavaCrossingS9N2-v0@861").unwrap().num_tasks(), 1);
+        assert_eq!(
+            make("MiniGrid-LavaCrossingS9N2-v0@861")
+                .unwrap()
+                .num_tasks(),
+            1
+        );
         assert_eq!(make("ctgraph-d4").unwrap().num_tasks(), 16);
     }
 
     #[test]
     fn unknown_names_list_the_known_ones() {
         let err = make("ct9").err().unwrap().to_string();
-        assert!(err.contains("ct9") && err.contains("ct8") && err.contains("mg10"), "{err}");
-        let err = make("MiniGrid-SimpleCrossingS9N1-v0@x").err().unwrap().to_string();
+        assert!(
+            err.contains("ct9") && err.contains("ct8") && err.contains("mg10"),
+            "{err}"
+        );
+        let err = make("MiniGrid-SimpleCrossingS9N1-v0@x")
+            .err()
+            .unwrap()
+            .to_string();
         assert!(err.contains("seed") && err.contains('x'), "{err}");
     }
 }

@@ -34,7 +34,13 @@ pub struct Unroll {
 
 impl Unroll {
     /// An empty unroll with room for `unroll_len` steps of `n_envs` envs.
-    pub fn with_capacity(task: usize, policy_version: u64, unroll_len: usize, n_envs: usize, obs_len: usize) -> Self {
+    pub fn with_capacity(
+        task: usize,
+        policy_version: u64,
+        unroll_len: usize,
+        n_envs: usize,
+        obs_len: usize,
+    ) -> Self {
         let steps = unroll_len * n_envs;
         Unroll {
             task,

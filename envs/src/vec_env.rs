@@ -1,6 +1,6 @@
 use crate::{Action, Env};
 
-/// What [`VecEnv::step`] reports for one environment.
+/// What [`VecEnv::step_discrete`] reports for one environment.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct VecStep {
     pub reward: f32,
@@ -42,7 +42,11 @@ impl VecEnv {
         );
         let n = envs.len();
         let mut obs = vec![0.0; n * obs_len];
-        for (i, (env, o)) in envs.iter_mut().zip(obs.chunks_exact_mut(obs_len)).enumerate() {
+        for (i, (env, o)) in envs
+            .iter_mut()
+            .zip(obs.chunks_exact_mut(obs_len))
+            .enumerate()
+        {
             env.seed(seed + i as u64);
             env.reset(o);
         }
@@ -85,7 +89,11 @@ impl VecEnv {
 
     /// Switches every environment to `task` and starts new episodes.
     pub fn set_task(&mut self, task: usize) -> Result<(), crate::EnvError> {
-        for (env, o) in self.envs.iter_mut().zip(self.obs.chunks_exact_mut(self.obs_len)) {
+        for (env, o) in self
+            .envs
+            .iter_mut()
+            .zip(self.obs.chunks_exact_mut(self.obs_len))
+        {
             env.set_task(task)?;
             env.reset(o);
         }
@@ -98,8 +106,8 @@ impl VecEnv {
     /// Steps every environment with its discrete action.
     pub fn step_discrete(&mut self, actions: &[usize]) -> &[VecStep] {
         assert_eq!(actions.len(), self.envs.len(), "one action per environment");
-        for i in 0..self.envs.len() {
-            self.step_one(i, Action::Discrete(actions[i]));
+        for (i, &a) in actions.iter().enumerate() {
+            self.step_one(i, Action::Discrete(a));
         }
         &self.last
     }
@@ -107,7 +115,11 @@ impl VecEnv {
     /// Steps every environment with its continuous action (`[n][dim]` row-major).
     pub fn step_continuous(&mut self, actions: &[f32]) -> &[VecStep] {
         let dim = actions.len() / self.envs.len();
-        assert_eq!(dim * self.envs.len(), actions.len(), "one action per environment");
+        assert_eq!(
+            dim * self.envs.len(),
+            actions.len(),
+            "one action per environment"
+        );
         for i in 0..self.envs.len() {
             self.step_one(i, Action::Continuous(&actions[i * dim..(i + 1) * dim]));
         }

@@ -222,7 +222,8 @@ mod tests {
 
     #[test]
     fn bad_fields_are_named() {
-        let e = RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'mask-lc'\n[ppo]\ngamma = 1.5").unwrap_err();
+        let e = RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'mask-lc'\n[ppo]\ngamma = 1.5")
+            .unwrap_err();
         assert!(e.contains("ppo.gamma") && e.contains("1.5"), "{e}");
         let e = RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'mask-xx'").unwrap_err();
         assert!(e.contains("mask-xx"), "{e}");

@@ -185,7 +185,11 @@ mod tests {
     use ndarray::array;
 
     /// Central finite differences in f64 of `f` around `x`.
-    fn fd(x: &Array2<f32>, v: &Array1<f32>, f: &dyn Fn(&Array2<f32>, &Array1<f32>) -> f32) -> (Array2<f64>, Array1<f64>) {
+    fn fd(
+        x: &Array2<f32>,
+        v: &Array1<f32>,
+        f: &dyn Fn(&Array2<f32>, &Array1<f32>) -> f32,
+    ) -> (Array2<f64>, Array1<f64>) {
         let h = 1e-3f32;
         let mut dl = Array2::<f64>::zeros(x.dim());
         for idx in ndarray::indices(x.dim()) {
@@ -212,18 +216,44 @@ mod tests {
 
     #[test]
     fn ppo_gradients_match_finite_differences() {
-        let logits = array![[0.3f32, -0.2, 0.1], [1.0, 0.5, -1.0], [0.0, 0.2, 0.4], [-0.5, 0.7, 0.1]];
+        let logits = array![
+            [0.3f32, -0.2, 0.1],
+            [1.0, 0.5, -1.0],
+            [0.0, 0.2, 0.4],
+            [-0.5, 0.7, 0.1]
+        ];
         let values = array![0.5f32, -0.3, 0.2, 0.0];
         let actions = [0usize, 2, 1, 1];
         // Old log-probs chosen so that some ratios are clipped (sample 1 and 3).
         let log_prob_old = array![-1.0f32, -2.5, -1.1, -0.4];
         let adv = array![1.0f32, -0.7, 0.3, 1.5];
         let ret = array![1.0f32, 0.0, 0.5, -0.2];
-        let coef = PpoCoefficients { ratio_clip: 0.1, entropy_weight: 0.1 };
-        let f = |l: &Array2<f32>, v: &Array1<f32>| {
-            ppo_categorical(l.view(), v.view(), &actions, log_prob_old.view(), adv.view(), ret.view(), coef).0.total
+        let coef = PpoCoefficients {
+            ratio_clip: 0.1,
+            entropy_weight: 0.1,
         };
-        let (loss, g) = ppo_categorical(logits.view(), values.view(), &actions, log_prob_old.view(), adv.view(), ret.view(), coef);
+        let f = |l: &Array2<f32>, v: &Array1<f32>| {
+            ppo_categorical(
+                l.view(),
+                v.view(),
+                &actions,
+                log_prob_old.view(),
+                adv.view(),
+                ret.view(),
+                coef,
+            )
+            .0
+            .total
+        };
+        let (loss, g) = ppo_categorical(
+            logits.view(),
+            values.view(),
+            &actions,
+            log_prob_old.view(),
+            adv.view(),
+            ret.view(),
+            coef,
+        );
         assert!(loss.clipfrac > 0.0, "the case must exercise clipping");
         let (dl, dv) = fd(&logits, &values, &f);
         close(&g.d_logits, &dl, 2e-3);
@@ -245,8 +275,16 @@ mod tests {
             .collect();
         let adv = array![1.0f32, -1.0];
         let (loss, _) = ppo_categorical(
-            logits.view(), array![0.0f32, 0.0].view(), &actions, old.view(), adv.view(), array![0.0f32, 0.0].view(),
-            PpoCoefficients { ratio_clip: 0.1, entropy_weight: 0.0 },
+            logits.view(),
+            array![0.0f32, 0.0].view(),
+            &actions,
+            old.view(),
+            adv.view(),
+            array![0.0f32, 0.0].view(),
+            PpoCoefficients {
+                ratio_clip: 0.1,
+                entropy_weight: 0.0,
+            },
         );
         assert!(loss.approx_kl.abs() < 1e-6 && loss.clipfrac == 0.0);
         // −mean(ρA) with ρ = 1.
@@ -255,16 +293,32 @@ mod tests {
 
     #[test]
     fn impala_gradients_match_finite_differences() {
-        let logits = array![[0.3f32, -0.2, 0.1, 0.9], [1.0, 0.5, -1.0, 0.0], [0.0, 0.2, 0.4, -0.3]];
+        let logits = array![
+            [0.3f32, -0.2, 0.1, 0.9],
+            [1.0, 0.5, -1.0, 0.0],
+            [0.0, 0.2, 0.4, -0.3]
+        ];
         let values = array![0.5f32, -0.3, 0.2];
         let actions = [3usize, 2, 0];
         let adv = array![0.4f32, -1.2, 0.8];
         let vs = array![1.0f32, 0.1, -0.5];
-        let coef = ImpalaCoefficients { baseline_cost: 0.5, entropy_cost: 0.01 };
-        let f = |l: &Array2<f32>, v: &Array1<f32>| {
-            impala_categorical(l.view(), v.view(), &actions, adv.view(), vs.view(), coef).0.total
+        let coef = ImpalaCoefficients {
+            baseline_cost: 0.5,
+            entropy_cost: 0.01,
         };
-        let (_, g) = impala_categorical(logits.view(), values.view(), &actions, adv.view(), vs.view(), coef);
+        let f = |l: &Array2<f32>, v: &Array1<f32>| {
+            impala_categorical(l.view(), v.view(), &actions, adv.view(), vs.view(), coef)
+                .0
+                .total
+        };
+        let (_, g) = impala_categorical(
+            logits.view(),
+            values.view(),
+            &actions,
+            adv.view(),
+            vs.view(),
+            coef,
+        );
         let (dl, dv) = fd(&logits, &values, &f);
         close(&g.d_logits, &dl, 2e-3);
         for (x, y) in g.d_values.iter().zip(&dv) {

@@ -26,11 +26,15 @@ fn edges() -> BTreeMap<String, (Vec<String>, Vec<String>)> {
         .collect();
     let mut out = BTreeMap::new();
     for member in &members {
-        let crate_manifest: toml::Table = std::fs::read_to_string(root.join(member).join("Cargo.toml"))
+        let crate_manifest: toml::Table =
+            std::fs::read_to_string(root.join(member).join("Cargo.toml"))
+                .unwrap()
+                .parse()
+                .unwrap();
+        let name = crate_manifest["package"]["name"]
+            .as_str()
             .unwrap()
-            .parse()
-            .unwrap();
-        let name = crate_manifest["package"]["name"].as_str().unwrap().to_owned();
+            .to_owned();
         assert_eq!(&name, member, "crate folders are named as their package");
         let internal = |table: &str| -> Vec<String> {
             crate_manifest
@@ -39,7 +43,10 @@ fn edges() -> BTreeMap<String, (Vec<String>, Vec<String>)> {
                 .map(|t| t.keys().filter(|k| members.contains(k)).cloned().collect())
                 .unwrap_or_default()
         };
-        out.insert(name, (internal("dependencies"), internal("dev-dependencies")));
+        out.insert(
+            name,
+            (internal("dependencies"), internal("dev-dependencies")),
+        );
     }
     out
 }
@@ -63,7 +70,10 @@ fn dependency_edges_follow_the_code_map() {
             );
         }
         for dep in dev_deps {
-            assert!(dep != "tests", "nothing may depend on `tests` ({krate} does)");
+            assert!(
+                dep != "tests",
+                "nothing may depend on `tests` ({krate} does)"
+            );
         }
     }
 }

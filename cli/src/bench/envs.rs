@@ -14,8 +14,16 @@ const CASES: &[(&str, Option<f64>, Option<f64>)] = &[
     ("ctgraph-d3", Some(2_000_000.0), Some(12_000.0)),
     ("ct8", Some(2_000_000.0), Some(12_000.0)),
     ("ctgraph-d5", None, None),
-    ("MiniGrid-SimpleCrossingS9N1-v0@860", Some(500_000.0), Some(10_600.0)),
-    ("MiniGrid-LavaCrossingS9N2-v0@861", Some(500_000.0), Some(10_600.0)),
+    (
+        "MiniGrid-SimpleCrossingS9N1-v0@860",
+        Some(500_000.0),
+        Some(10_600.0),
+    ),
+    (
+        "MiniGrid-LavaCrossingS9N2-v0@861",
+        Some(500_000.0),
+        Some(10_600.0),
+    ),
     ("mg10", Some(500_000.0), Some(10_600.0)),
 ];
 
@@ -48,7 +56,14 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
             let handles: Vec<_> = (0..cores)
                 .map(|c| {
                     s.spawn(move || {
-                        measure_vec(name, ENVS_PER_CORE, n_actions, tasks, opts.seconds, c as u64)
+                        measure_vec(
+                            name,
+                            ENVS_PER_CORE,
+                            n_actions,
+                            tasks,
+                            opts.seconds,
+                            c as u64,
+                        )
                     })
                 })
                 .collect();
@@ -85,7 +100,9 @@ fn measure_vec(
     let mut venv = VecEnv::new(envs, seed * 1000);
     let mut rng = Pcg64Mcg::seed_from_u64(seed);
     // Pre-draw actions so the figure measures the environment, not the RNG.
-    let actions: Vec<usize> = (0..4096 * n).map(|_| rng.random_range(0..n_actions)).collect();
+    let actions: Vec<usize> = (0..4096 * n)
+        .map(|_| rng.random_range(0..n_actions))
+        .collect();
     let chunk = 1024;
     let mut steps = 0u64;
     let mut task = 0;

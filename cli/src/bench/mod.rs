@@ -117,7 +117,11 @@ fn header() -> String {
         })
         .unwrap_or_else(|| "unknown".into());
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let profile = if cfg!(debug_assertions) { "debug" } else { "release" };
+    let profile = if cfg!(debug_assertions) {
+        "debug"
+    } else {
+        "release"
+    };
     format!("# maskrl bench profile={profile} cpu=\"{cpu}\" cores={cores}")
 }
 

@@ -464,6 +464,15 @@ impl crate::Env for CtGraph {
         self.pending_task
     }
 
+    /// The optimal script `[0, 0, p0+1, 0, p1+1, …, 0, p_{D−1}+1, 0, 0]`: advance
+    /// everywhere except at a decision, where the high-reward branch is taken.
+    fn expert_action(&self) -> Option<usize> {
+        Some(match self.state {
+            StateType::Decision => self.high_reward_path[self.decisions] + 1,
+            _ => 0,
+        })
+    }
+
     /// The original's `seed()` is gym's base `Env.seed`, which never touches the
     /// CT-graph streams (they depend only on `image_dataset.seed` and `general_seed`),
     /// so this does nothing: every worker of a run sees the same streams, as in mask-lrl.

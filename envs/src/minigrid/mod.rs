@@ -282,6 +282,16 @@ impl Env for Crossing {
         self.selected_task
     }
 
+    /// The first action of a shortest path (over position and direction) to the goal.
+    fn expert_action(&self) -> Option<usize> {
+        crossing::shortest_solution(
+            &self.layouts[self.episode_task],
+            self.agent_pos,
+            self.agent_dir,
+        )
+        .and_then(|path| path.first().map(|&a| usize::from(a)))
+    }
+
     /// No effect: every reset reseeds with the task's own seed (`ReseedWrapper`).
     fn seed(&mut self, _seed: u64) {}
 
