@@ -4,3 +4,6 @@
 //! weight* `W ⊙ m` that the [`maskbank`] provides, and its backward pass returns
 //! the gradient with respect to that effective weight, which the mask bank maps
 //! back to scores (straight-through) and β coefficients.
+
+pub mod backbone;
+pub mod maskbank;

@@ -1,0 +1,157 @@
+//! Effective weights `W ⊙ M` for a task, and the backward map from `∂L/∂(W ⊙ M)` to the
+//! gradients of scores and β (SPEC §1.3, §1.6).
+
+use std::borrow::Cow;
+
+use ndarray::ArrayD;
+
+use super::{MaskBank, MaskBankError, MaskGrads, beta_len, beta_row_offset, combine};
+use crate::backbone;
+
+impl MaskBank {
+    /// `W_ℓ ⊙ M_ℓ` of every layer for `task` (slot chosen by [`MaskBank::eval_slot`]),
+    /// computed once and cached until the bank next changes. The mask is a pure function of
+    /// the scores, β and `n_learned`, so recomputing it on every forward (as the original
+    /// does) gives the same values.
+    pub fn effective_weights(&mut self, task: usize) -> Result<&[ArrayD<f32>], MaskBankError> {
+        let slot = self.eval_slot(task);
+        if !self.cache.contains_key(&slot) {
+            let weights = self.compute_effective_weights(task)?;
+            self.cache.insert(slot, weights);
+        }
+        Ok(&self.cache[&slot])
+    }
+
+    /// As [`MaskBank::effective_weights`], without the cache (for a shared, read-only bank).
+    ///
+    /// An unseen task under [`super::UnseenTaskPolicy::OwnSlot`] may name a slot that is not
+    /// allocated yet: its scores are then the slot's initial random scores and its β row
+    /// zeros, exactly what a bank pre-allocated for K tasks would hold there.
+    pub fn compute_effective_weights(&self, task: usize) -> Result<Vec<ArrayD<f32>>, MaskBankError> {
+        let slot = self.eval_slot(task);
+        (0..self.layers.len())
+            .map(|layer| {
+                let combined = self.combined_scores_flat(layer, slot);
+                let weight = &self.layers[layer].weight;
+                let values = combine::effective_weight(
+                    self.config.kind,
+                    weight.as_slice().expect("backbone is kept in standard layout"),
+                    &combined,
+                );
+                Ok(ArrayD::from_shape_vec(weight.raw_dim(), values).expect("same size as the weight"))
+            })
+            .collect()
+    }
+
+    /// The masks `M_ℓ` (binary 0/1, or continuous values) of every layer for `task`.
+    pub fn masks(&self, task: usize) -> Vec<ArrayD<f32>> {
+        let slot = self.eval_slot(task);
+        (0..self.layers.len())
+            .map(|layer| {
+                let combined = self.combined_scores_flat(layer, slot);
+                let values = combined.iter().map(|&s| combine::mask_value(self.config.kind, s)).collect();
+                ArrayD::from_shape_vec(self.layers[layer].weight.raw_dim(), values)
+                    .expect("same size as the weight")
+            })
+            .collect()
+    }
+
+    /// The real-valued scores a slot's mask is binarised from: S~ when the slot is combined,
+    /// otherwise S_k itself.
+    pub fn combined_scores(&self, layer: usize, slot: usize) -> Result<ArrayD<f32>, MaskBankError> {
+        self.check_layer(layer)?;
+        let values = self.combined_scores_flat(layer, slot).into_owned();
+        Ok(ArrayD::from_shape_vec(self.layers[layer].weight.raw_dim(), values).expect("same size as the weight"))
+    }
+
+    /// Backward through the masks of `task`'s slot: given `∂L/∂W_eff` per layer, the
+    /// gradients of that slot's scores and, when it is combined, of β (row k only).
+    /// Old scores are detached; the backbone gets nothing.
+    pub fn backward(&self, task: usize, grads_wrt_effective: &[ArrayD<f32>]) -> Result<MaskGrads, MaskBankError> {
+        let slot = self.eval_slot(task);
+        self.check_slot(slot)?;
+        self.check_per_layer(grads_wrt_effective)?;
+        let combined = self.is_combined(slot);
+        let mut score_grads = Vec::with_capacity(self.layers.len());
+        let mut beta_grads = combined.then(Vec::new);
+        for (layer, grad_eff) in grads_wrt_effective.iter().enumerate() {
+            let bank = &self.layers[layer];
+            let weight = bank.weight.as_slice().expect("backbone is kept in standard layout");
+            let grad_eff = grad_eff.as_standard_layout();
+            let g = combine::straight_through(grad_eff.as_slice().expect("standard layout"), weight);
+            let grad_scores = if let Some(beta_grads) = beta_grads.as_mut() {
+                let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
+                let slots: Vec<&[f32]> = bank.scores[..=slot]
+                    .iter()
+                    .map(|s| s.as_slice().expect("scores are kept in standard layout"))
+                    .collect();
+                let grad_b = combine::coefficient_grads(&g, &slots);
+                let grad_beta_row = combine::softmax_backward(&b, &grad_b);
+                let mut grad_beta = vec![0.0; beta_len(self.n_slots)];
+                let offset = beta_row_offset(slot);
+                grad_beta[offset..=offset + slot].copy_from_slice(&grad_beta_row);
+                beta_grads.push(grad_beta);
+                let b_k = b[slot];
+                g.into_iter().map(|gi| b_k * gi).collect()
+            } else {
+                g
+            };
+            score_grads.push(ArrayD::from_shape_vec(bank.weight.raw_dim(), grad_scores).expect("same size"));
+        }
+        Ok(MaskGrads { slot, scores: score_grads, beta: beta_grads })
+    }
+
+    /// S~ (combined) or S_k of one layer, flat.
+    pub(crate) fn combined_scores_flat(&self, layer: usize, slot: usize) -> Cow<'_, [f32]> {
+        if !self.is_combined(slot) {
+            return match self.slot_scores(layer, slot) {
+                Cow::Borrowed(s) => Cow::Borrowed(s.as_slice().expect("scores are kept in standard layout")),
+                Cow::Owned(s) => Cow::Owned(s.into_raw_vec_and_offset().0),
+            };
+        }
+        let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
+        let slots: Vec<Cow<'_, ArrayD<f32>>> = (0..=slot).map(|j| self.slot_scores(layer, j)).collect();
+        let flat: Vec<&[f32]> = slots
+            .iter()
+            .map(|s| s.as_slice().expect("scores are kept in standard layout"))
+            .collect();
+        Cow::Owned(combine::combine(&b, &flat))
+    }
+
+    /// The scores of a slot, or its initial random scores if it is not allocated yet.
+    fn slot_scores(&self, layer: usize, slot: usize) -> Cow<'_, ArrayD<f32>> {
+        let bank = &self.layers[layer];
+        match bank.scores.get(slot) {
+            Some(s) => Cow::Borrowed(s),
+            None => Cow::Owned(
+                backbone::initial_scores(self.config.seed, layer, slot, bank.weight.shape())
+                    .expect("the shape was validated when the bank was built"),
+            ),
+        }
+    }
+
+    /// β_ℓ[k, 0..=k], zeros if row k is not allocated.
+    pub(crate) fn beta_row_or_zeros(&self, layer: usize, slot: usize) -> Vec<f32> {
+        let offset = beta_row_offset(slot);
+        self.layers[layer]
+            .beta
+            .get(offset..=offset + slot)
+            .map_or_else(|| vec![0.0; slot + 1], <[f32]>::to_vec)
+    }
+
+    fn check_per_layer(&self, tensors: &[ArrayD<f32>]) -> Result<(), MaskBankError> {
+        if tensors.len() != self.layers.len() {
+            return Err(MaskBankError::LayerCount { expected: self.layers.len(), found: tensors.len() });
+        }
+        for (layer, (t, bank)) in tensors.iter().zip(&self.layers).enumerate() {
+            if t.shape() != bank.weight.shape() {
+                return Err(MaskBankError::TensorShape {
+                    layer,
+                    expected: bank.weight.shape().to_vec(),
+                    found: t.shape().to_vec(),
+                });
+            }
+        }
+        Ok(())
+    }
+}
