@@ -74,7 +74,11 @@ pub fn score_bound(fan_in: usize) -> f64 {
 /// The signed Kaiming constant backbone weight of layer `layer_idx` with the given shape,
 /// drawn from the stream (seed, backbone, layer_idx). The same arguments always give the
 /// same tensor.
-pub fn backbone_weight(seed: u64, layer_idx: usize, shape: &[usize]) -> Result<ArrayD<f32>, ShapeError> {
+pub fn backbone_weight(
+    seed: u64,
+    layer_idx: usize,
+    shape: &[usize],
+) -> Result<ArrayD<f32>, ShapeError> {
     let fan = fan_in(shape)?;
     let c = signed_constant(fan);
     let bound = 1.0 / (fan as f64).sqrt();
@@ -165,8 +169,14 @@ mod tests {
             (528, 0.061546, 0.043519),
             (1024, 0.044194, 0.03125),
         ] {
-            assert!((signed_constant(fan) as f64 - c).abs() < 5e-7, "c for fan_in {fan}");
-            assert!((score_bound(fan) - bound).abs() < 5e-7, "bound for fan_in {fan}");
+            assert!(
+                (signed_constant(fan) as f64 - c).abs() < 5e-7,
+                "c for fan_in {fan}"
+            );
+            assert!(
+                (score_bound(fan) - bound).abs() < 5e-7,
+                "bound for fan_in {fan}"
+            );
         }
     }
 
@@ -176,7 +186,10 @@ mod tests {
         let c = signed_constant(152);
         assert!(w.iter().all(|&x| x == c || x == -c));
         let positive = w.iter().filter(|&&x| x > 0.0).count() as f64 / w.len() as f64;
-        assert!((positive - 0.5).abs() < 0.01, "positive fraction {positive}");
+        assert!(
+            (positive - 0.5).abs() < 0.01,
+            "positive fraction {positive}"
+        );
         assert_eq!(w, backbone_weight(7, 0, &[200, 152]).unwrap());
         assert_ne!(w, backbone_weight(8, 0, &[200, 152]).unwrap());
         assert_ne!(w, backbone_weight(7, 1, &[200, 152]).unwrap());

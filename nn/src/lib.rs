@@ -6,4 +6,6 @@
 //! back to scores (straight-through) and β coefficients.
 
 pub mod backbone;
+pub mod bitpack;
 pub mod maskbank;
+pub mod snapshot;

@@ -60,14 +60,22 @@ pub(crate) fn straight_through(grad_eff: &[f32], weight: &[f32]) -> Vec<f32> {
 pub(crate) fn coefficient_grads(g: &[f32], slots: &[&[f32]]) -> Vec<f32> {
     slots
         .iter()
-        .map(|s| g.iter().zip(s.iter()).map(|(&gi, &si)| gi as f64 * si as f64).sum::<f64>() as f32)
+        .map(|s| {
+            g.iter()
+                .zip(s.iter())
+                .map(|(&gi, &si)| gi as f64 * si as f64)
+                .sum::<f64>() as f32
+        })
         .collect()
 }
 
 /// The softmax Jacobian applied to `∂L/∂b`: `∂L/∂β_i = b_i (∂L/∂b_i − Σ_j b_j ∂L/∂b_j)`.
 pub(crate) fn softmax_backward(b: &[f32], grad_b: &[f32]) -> Vec<f32> {
     let dot: f32 = b.iter().zip(grad_b).map(|(&bj, &gj)| bj * gj).sum();
-    b.iter().zip(grad_b).map(|(&bi, &gi)| bi * (gi - dot)).collect()
+    b.iter()
+        .zip(grad_b)
+        .map(|(&bi, &gi)| bi * (gi - dot))
+        .collect()
 }
 
 #[cfg(test)]
@@ -78,7 +86,12 @@ mod tests {
     fn softmax_of_equal_logits_is_uniform_and_of_log_probs_is_the_probs() {
         assert_eq!(softmax(&[0.25; 4]), vec![0.25; 4]);
         assert_eq!(softmax(&[0.0; 3]), softmax(&[1.0 / 3.0; 3]));
-        let blc = softmax(&[(0.5f32 / 3.0).ln(), (0.5f32 / 3.0).ln(), (0.5f32 / 3.0).ln(), 0.5f32.ln()]);
+        let blc = softmax(&[
+            (0.5f32 / 3.0).ln(),
+            (0.5f32 / 3.0).ln(),
+            (0.5f32 / 3.0).ln(),
+            0.5f32.ln(),
+        ]);
         for (got, want) in blc.iter().zip([0.5 / 3.0, 0.5 / 3.0, 0.5 / 3.0, 0.5]) {
             assert!((got - want).abs() < 1e-7, "{got} vs {want}");
         }

@@ -27,7 +27,10 @@ impl MaskBank {
     /// An unseen task under [`super::UnseenTaskPolicy::OwnSlot`] may name a slot that is not
     /// allocated yet: its scores are then the slot's initial random scores and its β row
     /// zeros, exactly what a bank pre-allocated for K tasks would hold there.
-    pub fn compute_effective_weights(&self, task: usize) -> Result<Vec<ArrayD<f32>>, MaskBankError> {
+    pub fn compute_effective_weights(
+        &self,
+        task: usize,
+    ) -> Result<Vec<ArrayD<f32>>, MaskBankError> {
         let slot = self.eval_slot(task);
         (0..self.layers.len())
             .map(|layer| {
@@ -35,10 +38,13 @@ impl MaskBank {
                 let weight = &self.layers[layer].weight;
                 let values = combine::effective_weight(
                     self.config.kind,
-                    weight.as_slice().expect("backbone is kept in standard layout"),
+                    weight
+                        .as_slice()
+                        .expect("backbone is kept in standard layout"),
                     &combined,
                 );
-                Ok(ArrayD::from_shape_vec(weight.raw_dim(), values).expect("same size as the weight"))
+                Ok(ArrayD::from_shape_vec(weight.raw_dim(), values)
+                    .expect("same size as the weight"))
             })
             .collect()
     }
@@ -49,7 +55,10 @@ impl MaskBank {
         (0..self.layers.len())
             .map(|layer| {
                 let combined = self.combined_scores_flat(layer, slot);
-                let values = combined.iter().map(|&s| combine::mask_value(self.config.kind, s)).collect();
+                let values = combined
+                    .iter()
+                    .map(|&s| combine::mask_value(self.config.kind, s))
+                    .collect();
                 ArrayD::from_shape_vec(self.layers[layer].weight.raw_dim(), values)
                     .expect("same size as the weight")
             })
@@ -61,13 +70,20 @@ impl MaskBank {
     pub fn combined_scores(&self, layer: usize, slot: usize) -> Result<ArrayD<f32>, MaskBankError> {
         self.check_layer(layer)?;
         let values = self.combined_scores_flat(layer, slot).into_owned();
-        Ok(ArrayD::from_shape_vec(self.layers[layer].weight.raw_dim(), values).expect("same size as the weight"))
+        Ok(
+            ArrayD::from_shape_vec(self.layers[layer].weight.raw_dim(), values)
+                .expect("same size as the weight"),
+        )
     }
 
     /// Backward through the masks of `task`'s slot: given `∂L/∂W_eff` per layer, the
     /// gradients of that slot's scores and, when it is combined, of β (row k only).
     /// Old scores are detached; the backbone gets nothing.
-    pub fn backward(&self, task: usize, grads_wrt_effective: &[ArrayD<f32>]) -> Result<MaskGrads, MaskBankError> {
+    pub fn backward(
+        &self,
+        task: usize,
+        grads_wrt_effective: &[ArrayD<f32>],
+    ) -> Result<MaskGrads, MaskBankError> {
         let slot = self.eval_slot(task);
         self.check_slot(slot)?;
         self.check_per_layer(grads_wrt_effective)?;
@@ -76,9 +92,13 @@ impl MaskBank {
         let mut beta_grads = combined.then(Vec::new);
         for (layer, grad_eff) in grads_wrt_effective.iter().enumerate() {
             let bank = &self.layers[layer];
-            let weight = bank.weight.as_slice().expect("backbone is kept in standard layout");
+            let weight = bank
+                .weight
+                .as_slice()
+                .expect("backbone is kept in standard layout");
             let grad_eff = grad_eff.as_standard_layout();
-            let g = combine::straight_through(grad_eff.as_slice().expect("standard layout"), weight);
+            let g =
+                combine::straight_through(grad_eff.as_slice().expect("standard layout"), weight);
             let grad_scores = if let Some(beta_grads) = beta_grads.as_mut() {
                 let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
                 let slots: Vec<&[f32]> = bank.scores[..=slot]
@@ -96,21 +116,30 @@ impl MaskBank {
             } else {
                 g
             };
-            score_grads.push(ArrayD::from_shape_vec(bank.weight.raw_dim(), grad_scores).expect("same size"));
+            score_grads.push(
+                ArrayD::from_shape_vec(bank.weight.raw_dim(), grad_scores).expect("same size"),
+            );
         }
-        Ok(MaskGrads { slot, scores: score_grads, beta: beta_grads })
+        Ok(MaskGrads {
+            slot,
+            scores: score_grads,
+            beta: beta_grads,
+        })
     }
 
     /// S~ (combined) or S_k of one layer, flat.
     pub(crate) fn combined_scores_flat(&self, layer: usize, slot: usize) -> Cow<'_, [f32]> {
         if !self.is_combined(slot) {
             return match self.slot_scores(layer, slot) {
-                Cow::Borrowed(s) => Cow::Borrowed(s.as_slice().expect("scores are kept in standard layout")),
+                Cow::Borrowed(s) => {
+                    Cow::Borrowed(s.as_slice().expect("scores are kept in standard layout"))
+                }
                 Cow::Owned(s) => Cow::Owned(s.into_raw_vec_and_offset().0),
             };
         }
         let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
-        let slots: Vec<Cow<'_, ArrayD<f32>>> = (0..=slot).map(|j| self.slot_scores(layer, j)).collect();
+        let slots: Vec<Cow<'_, ArrayD<f32>>> =
+            (0..=slot).map(|j| self.slot_scores(layer, j)).collect();
         let flat: Vec<&[f32]> = slots
             .iter()
             .map(|s| s.as_slice().expect("scores are kept in standard layout"))
@@ -141,7 +170,10 @@ impl MaskBank {
 
     fn check_per_layer(&self, tensors: &[ArrayD<f32>]) -> Result<(), MaskBankError> {
         if tensors.len() != self.layers.len() {
-            return Err(MaskBankError::LayerCount { expected: self.layers.len(), found: tensors.len() });
+            return Err(MaskBankError::LayerCount {
+                expected: self.layers.len(),
+                found: tensors.len(),
+            });
         }
         for (layer, (t, bank)) in tensors.iter().zip(&self.layers).enumerate() {
             if t.shape() != bank.weight.shape() {

@@ -40,10 +40,12 @@ impl MaskGrads {
     /// The gradient of one parameter, or `None` if it is not on this pass's gradient path.
     pub fn get(&self, key: ParamKey) -> Option<&[f32]> {
         match key {
-            ParamKey::Scores { layer, slot } if slot == self.slot => self
-                .scores
-                .get(layer)
-                .map(|g| g.as_slice().expect("gradients are built in standard layout")),
+            ParamKey::Scores { layer, slot } if slot == self.slot => {
+                self.scores.get(layer).map(|g| {
+                    g.as_slice()
+                        .expect("gradients are built in standard layout")
+                })
+            }
             ParamKey::Scores { .. } => None,
             ParamKey::Beta { layer } => self.beta.as_ref()?.get(layer).map(Vec::as_slice),
         }
@@ -55,7 +57,8 @@ impl MaskGrads {
         let scores = self.scores.iter().enumerate().map(move |(layer, g)| {
             (
                 ParamKey::Scores { layer, slot },
-                g.as_slice().expect("gradients are built in standard layout"),
+                g.as_slice()
+                    .expect("gradients are built in standard layout"),
             )
         });
         let beta = self
@@ -73,7 +76,8 @@ impl MaskGrads {
         let scores = self.scores.iter_mut().enumerate().map(move |(layer, g)| {
             (
                 ParamKey::Scores { layer, slot },
-                g.as_slice_mut().expect("gradients are built in standard layout"),
+                g.as_slice_mut()
+                    .expect("gradients are built in standard layout"),
             )
         });
         let beta = self

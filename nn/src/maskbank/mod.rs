@@ -112,9 +112,15 @@ pub enum MaskBankError {
     LayerCount { expected: usize, found: usize },
     /// A per-layer tensor has the wrong shape.
     #[error("layer {layer}: tensor has shape {found:?}, expected the weight shape {expected:?}")]
-    TensorShape { layer: usize, expected: Vec<usize>, found: Vec<usize> },
+    TensorShape {
+        layer: usize,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
     /// `start_task` while another task is still training.
-    #[error("cannot start task {requested}: task {training} is still training (call task_train_end first)")]
+    #[error(
+        "cannot start task {requested}: task {training} is still training (call task_train_end first)"
+    )]
     AlreadyTraining { training: usize, requested: usize },
     /// `task_train_end` with no task training.
     #[error("task_train_end called while no task is training")]
@@ -150,4 +156,16 @@ pub struct MaskBank {
     current: Option<TrainingVisit>,
     /// Effective weights per slot, valid until the next mutation.
     cache: HashMap<usize, Vec<ArrayD<f32>>>,
+}
+
+/// Equality of the learning state; the effective-weight cache is not part of it.
+impl PartialEq for MaskBank {
+    fn eq(&self, other: &Self) -> bool {
+        self.config == other.config
+            && self.layers == other.layers
+            && self.n_slots == other.n_slots
+            && self.seen_tasks == other.seen_tasks
+            && self.trained_tasks == other.trained_tasks
+            && self.current == other.current
+    }
 }

@@ -42,9 +42,10 @@ impl MaskBank {
     /// One parameter's values, flat (standard layout).
     pub fn param(&self, key: ParamKey) -> Result<&[f32], MaskBankError> {
         match key {
-            ParamKey::Scores { layer, slot } => {
-                Ok(self.scores(layer, slot)?.as_slice().expect("scores are kept in standard layout"))
-            }
+            ParamKey::Scores { layer, slot } => Ok(self
+                .scores(layer, slot)?
+                .as_slice()
+                .expect("scores are kept in standard layout")),
             ParamKey::Beta { layer } => {
                 self.check_layer(layer)?;
                 Ok(&self.layers[layer].beta)
@@ -65,7 +66,8 @@ impl MaskBank {
             for (slot, s) in bank.scores.iter_mut().enumerate() {
                 scores.push((
                     ParamKey::Scores { layer, slot },
-                    s.as_slice_mut().expect("scores are kept in standard layout"),
+                    s.as_slice_mut()
+                        .expect("scores are kept in standard layout"),
                 ));
             }
             if has_beta {
@@ -90,7 +92,11 @@ impl MaskBank {
     /// β floats stored now (lower triangles of n_slots rows per layer; 0 for MASK RI). The
     /// original allocates `n_layers · K²` (SPEC §1.10 table).
     pub fn beta_floats(&self) -> usize {
-        if self.has_beta() { self.layers.iter().map(|l| l.beta.len()).sum() } else { 0 }
+        if self.has_beta() {
+            self.layers.iter().map(|l| l.beta.len()).sum()
+        } else {
+            0
+        }
     }
 
     /// Whether β is a parameter (LC/BLC).

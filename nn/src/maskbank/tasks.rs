@@ -20,7 +20,11 @@ impl MaskBank {
             .map(|(layer, shape)| {
                 let weight = backbone::backbone_weight(config.seed, layer, shape)
                     .map_err(|source| MaskBankError::Shape { layer, source })?;
-                Ok(LayerBank { weight, scores: Vec::new(), beta: Vec::new() })
+                Ok(LayerBank {
+                    weight,
+                    scores: Vec::new(),
+                    beta: Vec::new(),
+                })
             })
             .collect::<Result<Vec<_>, MaskBankError>>()?;
         Ok(Self {
@@ -59,12 +63,18 @@ impl MaskBank {
     /// the log in f32). On a revisit nothing is written (SPEC §1.8).
     pub fn start_task(&mut self, task: usize) -> Result<(), MaskBankError> {
         if let Some(visit) = self.current {
-            return Err(MaskBankError::AlreadyTraining { training: visit.task, requested: task });
+            return Err(MaskBankError::AlreadyTraining {
+                training: visit.task,
+                requested: task,
+            });
         }
         let first_visit = !self.trained_tasks.contains(&task);
         let combines = self.config.method != MaskMethod::Ri;
         if first_visit && combines && task < self.n_learned() {
-            return Err(MaskBankError::OutOfOrderNewTask { task, n_learned: self.n_learned() });
+            return Err(MaskBankError::OutOfOrderNewTask {
+                task,
+                n_learned: self.n_learned(),
+            });
         }
         self.ensure_task(task)?;
         if first_visit && combines && self.config.init_beta_on_new_task && task > 0 {
@@ -127,9 +137,15 @@ impl MaskBank {
     /// The combination weights `b = softmax(β_ℓ[k, 0..=k])` of layer `layer` for slot k, or
     /// `None` when the slot is not combined. An unallocated row reads as zeros (uniform), as
     /// the original's pre-allocated zero matrix does.
-    pub fn combination_weights(&self, layer: usize, slot: usize) -> Result<Option<Vec<f32>>, MaskBankError> {
+    pub fn combination_weights(
+        &self,
+        layer: usize,
+        slot: usize,
+    ) -> Result<Option<Vec<f32>>, MaskBankError> {
         self.check_layer(layer)?;
-        Ok(self.is_combined(slot).then(|| combine::softmax(&self.beta_row_or_zeros(layer, slot))))
+        Ok(self
+            .is_combined(slot)
+            .then(|| combine::softmax(&self.beta_row_or_zeros(layer, slot))))
     }
 
     pub fn config(&self) -> &MaskBankConfig {
@@ -143,7 +159,10 @@ impl MaskBank {
 
     /// Weight shape of each masked layer.
     pub fn layer_shapes(&self) -> Vec<Vec<usize>> {
-        self.layers.iter().map(|l| l.weight.shape().to_vec()).collect()
+        self.layers
+            .iter()
+            .map(|l| l.weight.shape().to_vec())
+            .collect()
     }
 
     /// Number of allocated task slots (0..n_slots).
@@ -185,23 +204,53 @@ impl MaskBank {
         }
         for (layer, bank) in layers.iter().enumerate() {
             if bank.scores.len() != n_slots {
-                return Err(format!("layer {layer} has {} score tensors, expected n_slots = {n_slots}", bank.scores.len()));
+                return Err(format!(
+                    "layer {layer} has {} score tensors, expected n_slots = {n_slots}",
+                    bank.scores.len()
+                ));
             }
-            if let Some(s) = bank.scores.iter().find(|s| s.shape() != bank.weight.shape()) {
-                return Err(format!("layer {layer}: scores of shape {:?} for a weight of shape {:?}", s.shape(), bank.weight.shape()));
+            if let Some(s) = bank
+                .scores
+                .iter()
+                .find(|s| s.shape() != bank.weight.shape())
+            {
+                return Err(format!(
+                    "layer {layer}: scores of shape {:?} for a weight of shape {:?}",
+                    s.shape(),
+                    bank.weight.shape()
+                ));
             }
             if bank.beta.len() != beta_len(n_slots) {
-                return Err(format!("layer {layer}: β has {} entries, expected {}", bank.beta.len(), beta_len(n_slots)));
+                return Err(format!(
+                    "layer {layer}: β has {} entries, expected {}",
+                    bank.beta.len(),
+                    beta_len(n_slots)
+                ));
             }
         }
-        let all_tasks = seen_tasks.iter().chain(&trained_tasks).chain(current.iter().map(|v| &v.task));
+        let all_tasks = seen_tasks
+            .iter()
+            .chain(&trained_tasks)
+            .chain(current.iter().map(|v| &v.task));
         if let Some(task) = all_tasks.copied().find(|&t| t >= n_slots) {
-            return Err(format!("task {task} is recorded but only slots 0..{n_slots} are stored"));
+            return Err(format!(
+                "task {task} is recorded but only slots 0..{n_slots} are stored"
+            ));
         }
         if !seen_tasks.windows(2).all(|w| w[0] < w[1]) {
-            return Err(format!("seen tasks {seen_tasks:?} are not sorted and distinct"));
+            return Err(format!(
+                "seen tasks {seen_tasks:?} are not sorted and distinct"
+            ));
         }
-        Ok(Self { config, layers, n_slots, seen_tasks, trained_tasks, current, cache: Default::default() })
+        Ok(Self {
+            config,
+            layers,
+            n_slots,
+            seen_tasks,
+            trained_tasks,
+            current,
+            cache: Default::default(),
+        })
     }
 
     pub(crate) fn layer_banks(&self) -> &[LayerBank] {
@@ -212,7 +261,10 @@ impl MaskBank {
         if layer < self.layers.len() {
             Ok(())
         } else {
-            Err(MaskBankError::UnknownLayer { layer, n_layers: self.layers.len() })
+            Err(MaskBankError::UnknownLayer {
+                layer,
+                n_layers: self.layers.len(),
+            })
         }
     }
 
@@ -220,7 +272,10 @@ impl MaskBank {
         if slot < self.n_slots {
             Ok(())
         } else {
-            Err(MaskBankError::SlotNotAllocated { slot, n_slots: self.n_slots })
+            Err(MaskBankError::SlotNotAllocated {
+                slot,
+                n_slots: self.n_slots,
+            })
         }
     }
 }
