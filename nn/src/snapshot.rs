@@ -413,18 +413,37 @@ impl TensorList {
         self.0.push((name, Dtype::U8, shape, bytes));
     }
 
+    /// The safetensors bytes: an 8-byte little-endian header length, the JSON header
+    /// (`__metadata__` with sorted keys, then the tensors in push order), padded with spaces
+    /// to a multiple of 8, then the tensor data. Written here rather than with
+    /// `safetensors::serialize`, whose `HashMap` metadata comes out in a random order, so
+    /// that the same bank always gives the same bytes.
     pub(crate) fn serialize(
         &self,
         metadata: HashMap<String, String>,
     ) -> Result<Vec<u8>, safetensors::SafeTensorError> {
-        let views = self
-            .0
-            .iter()
-            .map(|(name, dtype, shape, bytes)| {
-                Ok((name.clone(), TensorView::new(*dtype, shape.clone(), bytes)?))
-            })
-            .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
-        safetensors::serialize(views, Some(metadata))
+        let sorted: BTreeMap<String, String> = metadata.into_iter().collect();
+        let mut header = format!("{{\"__metadata__\":{}", serde_json::to_string(&sorted)?);
+        let mut offset = 0;
+        for (name, dtype, shape, bytes) in &self.0 {
+            // Checks that the byte length matches dtype and shape.
+            TensorView::new(*dtype, shape.clone(), bytes)?;
+            let entry = serde_json::json!({
+                "dtype": dtype, "shape": shape, "data_offsets": [offset, offset + bytes.len()],
+            });
+            header.push_str(&format!(",{}:{entry}", serde_json::to_string(name)?));
+            offset += bytes.len();
+        }
+        header.push('}');
+        let mut header = header.into_bytes();
+        header.resize(header.len().next_multiple_of(8), b' ');
+        let mut out = Vec::with_capacity(8 + header.len() + offset);
+        out.extend((header.len() as u64).to_le_bytes());
+        out.extend(header);
+        for (_, _, _, bytes) in &self.0 {
+            out.extend(bytes);
+        }
+        Ok(out)
     }
 }
 

@@ -9,7 +9,13 @@ use nn::maskbank::{MaskBank, MaskKind, MaskMethod, ParamKey};
 
 /// f64 reference of the STE surrogate `L = Σ_ℓ Σ G_eff ⊙ W ⊙ S~` for combined slot k, where
 /// `S~ = Σ_j softmax(β_k)_j S_j`. Its gradient is what the straight-through backward yields.
-fn surrogate_loss(weights: &[Vec<f64>], slots: &[Vec<Vec<f64>>], betas: &[Vec<f64>], g_eff: &[Vec<f64>], relu: bool) -> f64 {
+fn surrogate_loss(
+    weights: &[Vec<f64>],
+    slots: &[Vec<Vec<f64>>],
+    betas: &[Vec<f64>],
+    g_eff: &[Vec<f64>],
+    relu: bool,
+) -> f64 {
     let mut total = 0.0;
     for layer in 0..weights.len() {
         let row = &betas[layer];
@@ -17,7 +23,9 @@ fn surrogate_loss(weights: &[Vec<f64>], slots: &[Vec<Vec<f64>>], betas: &[Vec<f6
         let exps: Vec<f64> = row.iter().map(|x| (x - max).exp()).collect();
         let sum: f64 = exps.iter().sum();
         for i in 0..weights[layer].len() {
-            let s: f64 = (0..row.len()).map(|j| exps[j] / sum * slots[layer][j][i]).sum();
+            let s: f64 = (0..row.len())
+                .map(|j| exps[j] / sum * slots[layer][j][i])
+                .sum();
             let m = if relu { s.max(0.0) } else { s };
             total += g_eff[layer][i] * weights[layer][i] * m;
         }
@@ -38,7 +46,11 @@ fn combined_bank(kind: MaskKind, k: usize, seed: u64) -> MaskBank {
     }
     bank.start_task(k).unwrap();
     let noise: Vec<Vec<f32>> = (0..bank.n_layers())
-        .map(|_| (0..=k).map(|_| rand::Rng::random_range(&mut r, -1.0f32..1.0)).collect())
+        .map(|_| {
+            (0..=k)
+                .map(|_| rand::Rng::random_range(&mut r, -1.0f32..1.0))
+                .collect()
+        })
         .collect();
     let offset = k * (k + 1) / 2;
     for (key, p) in bank.params_mut() {
@@ -67,11 +79,25 @@ fn finite_difference_check(relu: bool, make_positive: bool) {
     assert_eq!(grads.slot, k);
 
     let n_layers = bank.n_layers();
-    let weights: Vec<Vec<f64>> = (0..n_layers).map(|l| to_f64(bank.backbone(l).unwrap())).collect();
-    let slots: Vec<Vec<Vec<f64>>> =
-        (0..n_layers).map(|l| (0..=k).map(|j| to_f64(bank.scores(l, j).unwrap())).collect()).collect();
-    let betas: Vec<Vec<f64>> =
-        (0..n_layers).map(|l| bank.beta_row(l, k).unwrap().iter().map(|&v| v as f64).collect()).collect();
+    let weights: Vec<Vec<f64>> = (0..n_layers)
+        .map(|l| to_f64(bank.backbone(l).unwrap()))
+        .collect();
+    let slots: Vec<Vec<Vec<f64>>> = (0..n_layers)
+        .map(|l| {
+            (0..=k)
+                .map(|j| to_f64(bank.scores(l, j).unwrap()))
+                .collect()
+        })
+        .collect();
+    let betas: Vec<Vec<f64>> = (0..n_layers)
+        .map(|l| {
+            bank.beta_row(l, k)
+                .unwrap()
+                .iter()
+                .map(|&v| v as f64)
+                .collect()
+        })
+        .collect();
     let g64: Vec<Vec<f64>> = g_eff.iter().map(to_f64).collect();
     let h = 1e-6;
     let tol = |analytic: f64| 2e-4 * (1.0 + analytic.abs());
@@ -87,7 +113,10 @@ fn finite_difference_check(relu: bool, make_positive: bool) {
                 - surrogate_loss(&weights, &minus, &betas, &g64, relu))
                 / (2.0 * h);
             let analytic = grad_s[i] as f64;
-            assert!((fd - analytic).abs() < tol(analytic), "dS layer {layer} [{i}]: fd {fd} vs {analytic}");
+            assert!(
+                (fd - analytic).abs() < tol(analytic),
+                "dS layer {layer} [{i}]: fd {fd} vs {analytic}"
+            );
         }
         let grad_beta = grads.get(ParamKey::Beta { layer }).unwrap();
         let offset = k * (k + 1) / 2;
@@ -105,7 +134,10 @@ fn finite_difference_check(relu: bool, make_positive: bool) {
                 - surrogate_loss(&weights, &slots, &minus, &g64, relu))
                 / (2.0 * h);
             let analytic = grad_beta[offset + j] as f64;
-            assert!((fd - analytic).abs() < tol(analytic), "dβ layer {layer} [{j}]: fd {fd} vs {analytic}");
+            assert!(
+                (fd - analytic).abs() < tol(analytic),
+                "dβ layer {layer} [{j}]: fd {fd} vs {analytic}"
+            );
         }
     }
 }
@@ -131,7 +163,11 @@ fn binary_straight_through_is_exactly_grad_times_weight() {
         assert!(grads.beta.is_none(), "{method:?}: slot 0 is never combined");
         for layer in 0..bank.n_layers() {
             let w = bank.backbone(layer).unwrap();
-            let expected: Vec<u32> = g_eff[layer].iter().zip(w).map(|(g, w)| (g * w).to_bits()).collect();
+            let expected: Vec<u32> = g_eff[layer]
+                .iter()
+                .zip(w)
+                .map(|(g, w)| (g * w).to_bits())
+                .collect();
             let got: Vec<u32> = grads.scores[layer].iter().map(|v| v.to_bits()).collect();
             assert_eq!(got, expected, "{method:?} layer {layer}");
         }
@@ -146,9 +182,16 @@ fn binary_combined_scores_grad_is_exactly_b_k_times_straight_through() {
     let g_eff = random_grads(&bank, &mut r);
     let grads = bank.backward(k, &g_eff).unwrap();
     for layer in 0..bank.n_layers() {
-        let b = bank.combination_weights(layer, k).unwrap().expect("slot k is combined");
+        let b = bank
+            .combination_weights(layer, k)
+            .unwrap()
+            .expect("slot k is combined");
         let w = bank.backbone(layer).unwrap();
-        let expected: Vec<u32> = g_eff[layer].iter().zip(w).map(|(g, w)| (b[k] * (g * w)).to_bits()).collect();
+        let expected: Vec<u32> = g_eff[layer]
+            .iter()
+            .zip(w)
+            .map(|(g, w)| (b[k] * (g * w)).to_bits())
+            .collect();
         let got: Vec<u32> = grads.scores[layer].iter().map(|v| v.to_bits()).collect();
         assert_eq!(got, expected, "layer {layer}");
     }
@@ -171,8 +214,18 @@ fn learned_slots_and_ri_get_no_beta_grad_and_old_scores_stay_detached() {
     }
     for layer in 0..bank.n_layers() {
         let w = bank.backbone(layer).unwrap();
-        let expected: Vec<u32> = g_eff[layer].iter().zip(w).map(|(g, w)| (g * w).to_bits()).collect();
-        assert_eq!(grads.scores[layer].iter().map(|v| v.to_bits()).collect::<Vec<_>>(), expected);
+        let expected: Vec<u32> = g_eff[layer]
+            .iter()
+            .zip(w)
+            .map(|(g, w)| (g * w).to_bits())
+            .collect();
+        assert_eq!(
+            grads.scores[layer]
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>(),
+            expected
+        );
     }
     bank.task_train_end().unwrap();
 
@@ -180,7 +233,10 @@ fn learned_slots_and_ri_get_no_beta_grad_and_old_scores_stay_detached() {
     bank.start_task(2).unwrap();
     let grads = bank.backward(2, &random_grads(&bank, &mut r)).unwrap();
     for key in bank.param_keys() {
-        let on_path = matches!(key, ParamKey::Scores { slot: 2, .. } | ParamKey::Beta { .. });
+        let on_path = matches!(
+            key,
+            ParamKey::Scores { slot: 2, .. } | ParamKey::Beta { .. }
+        );
         assert_eq!(grads.get(key).is_some(), on_path, "{key:?}");
     }
 }
@@ -192,9 +248,17 @@ fn backward_rejects_wrong_shapes_and_counts() {
     let mut r = rng(1);
     let mut g = random_grads(&bank, &mut r);
     g.pop();
-    assert!(bank.backward(0, &g).unwrap_err().to_string().contains("one tensor per masked layer"));
+    assert!(
+        bank.backward(0, &g)
+            .unwrap_err()
+            .to_string()
+            .contains("one tensor per masked layer")
+    );
     let mut g = random_grads(&bank, &mut r);
     g[1] = random_tensor(&mut r, &[4, 2, 3, 2]);
     let err = bank.backward(0, &g).unwrap_err().to_string();
-    assert!(err.contains("layer 1") && err.contains("[4, 2, 3, 2]"), "{err}");
+    assert!(
+        err.contains("layer 1") && err.contains("[4, 2, 3, 2]"),
+        "{err}"
+    );
 }

@@ -10,7 +10,11 @@ use nn::maskbank::{MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPol
 use proptest::prelude::*;
 
 fn method() -> impl Strategy<Value = MaskMethod> {
-    prop_oneof![Just(MaskMethod::Ri), Just(MaskMethod::Lc), Just(MaskMethod::Blc)]
+    prop_oneof![
+        Just(MaskMethod::Ri),
+        Just(MaskMethod::Lc),
+        Just(MaskMethod::Blc)
+    ]
 }
 
 fn kind() -> impl Strategy<Value = MaskKind> {
@@ -140,8 +144,16 @@ impl Naive {
             method: bank.config().method,
             kind: bank.config().kind,
             init_beta: bank.config().init_beta_on_new_task,
-            weight: (0..n_layers).map(|l| f64s(bank.backbone(l).unwrap())).collect(),
-            scores: (0..n_layers).map(|l| (0..n_tasks).map(|k| f64s(bank.scores(l, k).unwrap())).collect()).collect(),
+            weight: (0..n_layers)
+                .map(|l| f64s(bank.backbone(l).unwrap()))
+                .collect(),
+            scores: (0..n_layers)
+                .map(|l| {
+                    (0..n_tasks)
+                        .map(|k| f64s(bank.scores(l, k).unwrap()))
+                        .collect()
+                })
+                .collect(),
             beta: vec![vec![vec![0.0; n_tasks]; n_tasks]; n_layers],
             trained: Vec::new(),
             current: None,
@@ -164,7 +176,9 @@ impl Naive {
             return self.scores[layer][k].clone();
         }
         let b = self.softmax(layer, k);
-        (0..self.weight[layer].len()).map(|i| (0..=k).map(|j| b[j] * self.scores[layer][j][i]).sum()).collect()
+        (0..self.weight[layer].len())
+            .map(|i| (0..=k).map(|j| b[j] * self.scores[layer][j][i]).sum())
+            .collect()
     }
 
     fn start_task(&mut self, k: usize) {
@@ -186,10 +200,21 @@ impl Naive {
 
     fn sgd_step(&mut self, k: usize, g_eff: &[ndarray::ArrayD<f32>], lr: f64) {
         for layer in 0..self.weight.len() {
-            let g: Vec<f64> = g_eff[layer].iter().zip(&self.weight[layer]).map(|(&ge, w)| ge as f64 * w).collect();
+            let g: Vec<f64> = g_eff[layer]
+                .iter()
+                .zip(&self.weight[layer])
+                .map(|(&ge, w)| ge as f64 * w)
+                .collect();
             if self.combined(k) {
                 let b = self.softmax(layer, k);
-                let db: Vec<f64> = (0..=k).map(|j| g.iter().zip(&self.scores[layer][j]).map(|(a, s)| a * s).sum()).collect();
+                let db: Vec<f64> = (0..=k)
+                    .map(|j| {
+                        g.iter()
+                            .zip(&self.scores[layer][j])
+                            .map(|(a, s)| a * s)
+                            .sum()
+                    })
+                    .collect();
                 let dot: f64 = (0..=k).map(|j| b[j] * db[j]).sum();
                 for s in self.scores[layer][k].iter_mut().zip(&g) {
                     *s.0 -= lr * b[k] * s.1;
@@ -223,12 +248,30 @@ impl Naive {
         assert_eq!(bank.n_learned(), self.trained.len());
         for layer in 0..self.weight.len() {
             for k in 0..self.scores[layer].len() {
-                for (i, (&got, want)) in bank.scores(layer, k).unwrap().iter().zip(&self.scores[layer][k]).enumerate() {
-                    assert!((got as f64 - want).abs() < 1e-4 * (1.0 + want.abs()), "S[{layer}][{k}][{i}]: {got} vs {want}");
+                for (i, (&got, want)) in bank
+                    .scores(layer, k)
+                    .unwrap()
+                    .iter()
+                    .zip(&self.scores[layer][k])
+                    .enumerate()
+                {
+                    assert!(
+                        (got as f64 - want).abs() < 1e-4 * (1.0 + want.abs()),
+                        "S[{layer}][{k}][{i}]: {got} vs {want}"
+                    );
                 }
                 if self.method != MaskMethod::Ri {
-                    for (j, (&got, want)) in bank.beta_row(layer, k).unwrap().iter().zip(&self.beta[layer][k]).enumerate() {
-                        assert!((got as f64 - want).abs() < 1e-4 * (1.0 + want.abs()), "β[{layer}][{k},{j}]: {got} vs {want}");
+                    for (j, (&got, want)) in bank
+                        .beta_row(layer, k)
+                        .unwrap()
+                        .iter()
+                        .zip(&self.beta[layer][k])
+                        .enumerate()
+                    {
+                        assert!(
+                            (got as f64 - want).abs() < 1e-4 * (1.0 + want.abs()),
+                            "β[{layer}][{k},{j}]: {got} vs {want}"
+                        );
                     }
                 }
                 let eff = &bank.compute_effective_weights(k).unwrap()[layer];
@@ -240,7 +283,10 @@ impl Naive {
                     let want = self.weight[layer][i] * m;
                     let got = eff.as_slice().unwrap()[i] as f64;
                     if s.abs() > 1e-4 {
-                        assert!((got - want).abs() < 1e-4, "W_eff[{layer}] task {k} [{i}]: {got} vs {want}");
+                        assert!(
+                            (got - want).abs() < 1e-4,
+                            "W_eff[{layer}] task {k} [{i}]: {got} vs {want}"
+                        );
                     }
                 }
             }

@@ -32,12 +32,19 @@ pub fn rng(seed: u64) -> Pcg64 {
 /// A tensor of U(-1, 1) values.
 pub fn random_tensor(rng: &mut Pcg64, shape: &[usize]) -> ArrayD<f32> {
     let n = shape.iter().product();
-    ArrayD::from_shape_vec(IxDyn(shape), (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()).unwrap()
+    ArrayD::from_shape_vec(
+        IxDyn(shape),
+        (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+    )
+    .unwrap()
 }
 
 /// Random ∂L/∂W_eff for every layer of `bank`.
 pub fn random_grads(bank: &MaskBank, rng: &mut Pcg64) -> Vec<ArrayD<f32>> {
-    bank.layer_shapes().iter().map(|s| random_tensor(rng, s)).collect()
+    bank.layer_shapes()
+        .iter()
+        .map(|s| random_tensor(rng, s))
+        .collect()
 }
 
 /// Plain SGD on the parameters that have a gradient.
@@ -77,5 +84,7 @@ pub fn linear_forward(x: &ArrayD<f32>, w: &ArrayD<f32>) -> Vec<f64> {
 }
 
 pub fn bits(t: &[ArrayD<f32>]) -> Vec<Vec<u32>> {
-    t.iter().map(|a| a.iter().map(|v| v.to_bits()).collect()).collect()
+    t.iter()
+        .map(|a| a.iter().map(|v| v.to_bits()).collect())
+        .collect()
 }
