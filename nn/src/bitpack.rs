@@ -9,7 +9,7 @@
 //! the weight's row-major order); each layer takes ⌈numel/8⌉ bytes and unused bits are 0.
 //! File format (safetensors): `backbone_sign.{ℓ}` and `mask.{k}.{ℓ}`, both U8
 //! `[⌈numel/8⌉]`; `__metadata__`: `format` = `maskrl.bitmask`, `format_version` = `1`,
-//! `layer_shapes`, `task_ids` (the exported tasks), and `seed`, `method` for provenance.
+//! `layer_shapes`, `task_ids` (the exported tasks), and the bank's `seed` for provenance.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -161,9 +161,9 @@ fn binary_straight_through_is_exactly_grad_times_weight() {
         let g_eff = random_grads(&bank, &mut r);
         let grads = bank.backward(0, &g_eff).unwrap();
         assert!(grads.beta.is_none(), "{method:?}: slot 0 is never combined");
-        for layer in 0..bank.n_layers() {
+        for (layer, g_eff_l) in g_eff.iter().enumerate() {
             let w = bank.backbone(layer).unwrap();
-            let expected: Vec<u32> = g_eff[layer]
+            let expected: Vec<u32> = g_eff_l
                 .iter()
                 .zip(w)
                 .map(|(g, w)| (g * w).to_bits())
@@ -181,13 +181,13 @@ fn binary_combined_scores_grad_is_exactly_b_k_times_straight_through() {
     let mut r = rng(2);
     let g_eff = random_grads(&bank, &mut r);
     let grads = bank.backward(k, &g_eff).unwrap();
-    for layer in 0..bank.n_layers() {
+    for (layer, g_eff_l) in g_eff.iter().enumerate() {
         let b = bank
             .combination_weights(layer, k)
             .unwrap()
             .expect("slot k is combined");
         let w = bank.backbone(layer).unwrap();
-        let expected: Vec<u32> = g_eff[layer]
+        let expected: Vec<u32> = g_eff_l
             .iter()
             .zip(w)
             .map(|(g, w)| (b[k] * (g * w)).to_bits())
@@ -212,9 +212,9 @@ fn learned_slots_and_ri_get_no_beta_grad_and_old_scores_stay_detached() {
         let on_path = matches!(key, ParamKey::Scores { slot: 1, .. });
         assert_eq!(grads.get(key).is_some(), on_path, "{key:?}");
     }
-    for layer in 0..bank.n_layers() {
+    for (layer, g_eff_l) in g_eff.iter().enumerate() {
         let w = bank.backbone(layer).unwrap();
-        let expected: Vec<u32> = g_eff[layer]
+        let expected: Vec<u32> = g_eff_l
             .iter()
             .zip(w)
             .map(|(g, w)| (g * w).to_bits())

@@ -167,7 +167,9 @@ fn lifecycle_errors_name_the_problem() {
 /// SPEC §1.10: masked weights, float32 bytes and 1-bit bytes per task.
 #[test]
 fn memory_per_task_matches_spec_table() {
-    let cases: [(&str, Vec<Vec<usize>>, usize, usize, usize); 3] = [
+    // (curriculum, layer shapes, masked weights, float32 bytes, 1-bit bytes)
+    type Case = (&'static str, Vec<Vec<usize>>, usize, usize, usize);
+    let cases: [Case; 3] = [
         (
             "CT8",
             vec![

@@ -199,8 +199,8 @@ impl Naive {
     }
 
     fn sgd_step(&mut self, k: usize, g_eff: &[ndarray::ArrayD<f32>], lr: f64) {
-        for layer in 0..self.weight.len() {
-            let g: Vec<f64> = g_eff[layer]
+        for (layer, g_eff) in g_eff.iter().enumerate() {
+            let g: Vec<f64> = g_eff
                 .iter()
                 .zip(&self.weight[layer])
                 .map(|(&ge, w)| ge as f64 * w)
