@@ -4,3 +4,19 @@
 //! weight* `W ⊙ m` that the [`maskbank`] provides, and its backward pass returns
 //! the gradient with respect to that effective weight, which the mask bank maps
 //! back to scores (straight-through) and β coefficients.
+//!
+//! Numeric core:
+//! - [`matmul`]: `C ← αC + βAB` over ndarray views via the `gemm` crate, with [`Threads`].
+//! - [`layers`]: [`layers::Linear`], [`layers::Conv2d`] (im2col + GEMM), ReLU, Tanh, flatten.
+
+pub mod buffer;
+pub mod error;
+pub mod layers;
+pub mod matmul;
+
+#[cfg(test)]
+pub(crate) mod gradcheck;
+
+pub use buffer::Buffer;
+pub use error::{Error, ErrorKind, Result};
+pub use matmul::Threads;

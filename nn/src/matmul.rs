@@ -1,0 +1,277 @@
+//! Matrix products over ndarray views, computed by the `gemm` crate (AVX-512/AVX2 kernels
+//! picked at run time), with an explicit thread count.
+//!
+//! ```text
+//! C ← alpha·C + beta·A·B        A: [m, k], B: [k, n], C: [m, n]
+//! ```
+//! Any strides work, negative ones included, so transposes are just `a.t()`.
+
+use ndarray::{ArrayView2, ArrayViewMut2};
+
+use crate::error::{Error, Result};
+
+/// How many threads a kernel may use.
+///
+/// The learner's conv path uses several (STACK.md: two threads took the batch-640 conv step
+/// from 86 ms to 64 ms); the MLP paths and the actors use one, because a second thread made
+/// small products 2–4× slower.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Threads {
+    n: usize,
+}
+
+impl Threads {
+    /// One thread: no rayon, no synchronisation.
+    pub const fn single() -> Self {
+        Self { n: 1 }
+    }
+
+    /// `n` threads from rayon's global pool; `n = 0` is read as 1.
+    pub fn new(n: usize) -> Self {
+        Self { n: n.max(1) }
+    }
+
+    /// Every core the OS reports (the learner's default).
+    pub fn all_cores() -> Self {
+        Self::new(std::thread::available_parallelism().map_or(1, |n| n.get()))
+    }
+
+    /// The thread count.
+    pub fn count(self) -> usize {
+        self.n
+    }
+
+    /// Whether more than one thread may run.
+    pub fn is_parallel(self) -> bool {
+        self.n > 1
+    }
+
+    pub(crate) fn parallelism(self) -> gemm::Parallelism {
+        if self.n == 1 {
+            gemm::Parallelism::None
+        } else {
+            gemm::Parallelism::Rayon(self.n)
+        }
+    }
+}
+
+/// `c ← alpha·c + beta·a·b`.
+///
+/// With `alpha = 0` the old contents of `c` are not read (they may be uninitialised garbage or
+/// NaN), as in BLAS.
+pub fn gemm(
+    alpha: f32,
+    c: &mut ArrayViewMut2<'_, f32>,
+    beta: f32,
+    a: ArrayView2<'_, f32>,
+    b: ArrayView2<'_, f32>,
+    threads: Threads,
+) -> Result<()> {
+    let (m, k) = a.dim();
+    let (kb, n) = b.dim();
+    if kb != k {
+        return Err(Error::shape("gemm rhs", &[kb, n], &[k, n]));
+    }
+    if c.dim() != (m, n) {
+        return Err(Error::shape("gemm dst", c.shape(), &[m, n]));
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        // The product is empty: only the scaling of `c` remains.
+        if alpha == 0.0 {
+            c.fill(0.0);
+        } else {
+            c.mapv_inplace(|v| alpha * v);
+        }
+        return Ok(());
+    }
+    let [c_rs, c_cs] = strides2(c.strides());
+    let [a_rs, a_cs] = strides2(a.strides());
+    let [b_rs, b_cs] = strides2(b.strides());
+    // SAFETY: the three pointers come from live ndarray views whose shapes were checked above
+    // ([m,k], [k,n], [m,n]), so every `ptr + i·rs + j·cs` that gemm touches lies inside its
+    // view. `c` is borrowed mutably, so it cannot alias `a` or `b` (both shared borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            c_cs,
+            c_rs,
+            alpha != 0.0,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            alpha,
+            beta,
+            false,
+            false,
+            false,
+            threads.parallelism(),
+        );
+    }
+    Ok(())
+}
+
+fn strides2(s: &[isize]) -> [isize; 2] {
+    [s[0], s[1]]
+}
+
+/// Naive f64 reference of [`gemm`], for tests of every fast path.
+#[cfg(test)]
+pub(crate) fn gemm_reference(
+    alpha: f64,
+    c: &ndarray::Array2<f64>,
+    beta: f64,
+    a: &ndarray::Array2<f64>,
+    b: &ndarray::Array2<f64>,
+) -> ndarray::Array2<f64> {
+    let (m, k) = a.dim();
+    let n = b.ncols();
+    ndarray::Array2::from_shape_fn((m, n), |(i, j)| {
+        let dot: f64 = (0..k).map(|l| a[[i, l]] * b[[l, j]]).sum();
+        alpha * c[[i, j]] + beta * dot
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{Array2, ShapeBuilder, s};
+    use rand::{Rng, SeedableRng};
+    use rand_pcg::Pcg64;
+
+    fn random(rng: &mut Pcg64, shape: (usize, usize)) -> Array2<f32> {
+        Array2::from_shape_fn(shape, |_| rng.random_range(-1.0f32..1.0))
+    }
+
+    fn to64(a: &ArrayView2<'_, f32>) -> Array2<f64> {
+        a.mapv(f64::from)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn check(
+        alpha: f32,
+        beta: f32,
+        ta: bool,
+        tb: bool,
+        m: usize,
+        n: usize,
+        k: usize,
+        threads: Threads,
+    ) {
+        let mut rng = Pcg64::seed_from_u64((m * 1000 + n * 10 + k) as u64);
+        let a_store = random(&mut rng, if ta { (k, m) } else { (m, k) });
+        let b_store = random(&mut rng, if tb { (n, k) } else { (k, n) });
+        let a = if ta { a_store.t() } else { a_store.view() };
+        let b = if tb { b_store.t() } else { b_store.view() };
+        // Column-major destination exercises gemm's transposed path.
+        let mut c = Array2::<f32>::zeros((m, n).f());
+        c.assign(&random(&mut rng, (m, n)));
+        let expected = gemm_reference(
+            f64::from(alpha),
+            &to64(&c.view()),
+            f64::from(beta),
+            &to64(&a),
+            &to64(&b),
+        );
+        gemm(alpha, &mut c.view_mut(), beta, a, b, threads).unwrap();
+        for ((i, j), &got) in c.indexed_iter() {
+            let want = expected[[i, j]];
+            assert!(
+                (f64::from(got) - want).abs() <= 1e-4 * (1.0 + want.abs()) * (k as f64).sqrt(),
+                "c[{i},{j}] = {got}, expected {want} (m={m} n={n} k={k} ta={ta} tb={tb})"
+            );
+        }
+    }
+
+    #[test]
+    fn matches_reference_for_all_transposes() {
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (1, 200, 152),
+            (8, 200, 152),
+            (64, 3, 200),
+            (37, 29, 513),
+        ] {
+            for ta in [false, true] {
+                for tb in [false, true] {
+                    check(0.0, 1.0, ta, tb, m, n, k, Threads::single());
+                    check(1.0, -0.5, ta, tb, m, n, k, Threads::single());
+                    check(0.5, 2.0, ta, tb, m, n, k, Threads::new(2));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn alpha_zero_ignores_nan_in_destination() {
+        let a = Array2::<f32>::ones((2, 3));
+        let b = Array2::<f32>::ones((3, 4));
+        let mut c = Array2::<f32>::from_elem((2, 4), f32::NAN);
+        gemm(
+            0.0,
+            &mut c.view_mut(),
+            1.0,
+            a.view(),
+            b.view(),
+            Threads::single(),
+        )
+        .unwrap();
+        assert!(c.iter().all(|&v| v == 3.0));
+    }
+
+    #[test]
+    fn strided_and_reversed_views() {
+        let mut rng = Pcg64::seed_from_u64(7);
+        let a_store = random(&mut rng, (10, 12));
+        let b_store = random(&mut rng, (12, 9));
+        let a = a_store.slice(s![..;2, ..;-1]); // [5, 12], negative column stride
+        let b = b_store.slice(s![..;-1, 1..;2]); // [12, 4]
+        let mut c = Array2::<f32>::zeros((5, 4));
+        gemm(0.0, &mut c.view_mut(), 1.0, a, b, Threads::single()).unwrap();
+        let want = gemm_reference(0.0, &Array2::zeros((5, 4)), 1.0, &to64(&a), &to64(&b));
+        for ((i, j), &got) in c.indexed_iter() {
+            assert!((f64::from(got) - want[[i, j]]).abs() < 1e-5, "c[{i},{j}]");
+        }
+    }
+
+    #[test]
+    fn empty_inner_dimension_scales_destination() {
+        let a = Array2::<f32>::zeros((2, 0));
+        let b = Array2::<f32>::zeros((0, 3));
+        let mut c = Array2::<f32>::from_elem((2, 3), 2.0);
+        gemm(
+            0.5,
+            &mut c.view_mut(),
+            1.0,
+            a.view(),
+            b.view(),
+            Threads::single(),
+        )
+        .unwrap();
+        assert!(c.iter().all(|&v| v == 1.0));
+    }
+
+    #[test]
+    fn shape_mismatch_is_an_error() {
+        let a = Array2::<f32>::zeros((2, 3));
+        let b = Array2::<f32>::zeros((4, 3));
+        let mut c = Array2::<f32>::zeros((2, 3));
+        let err = gemm(
+            0.0,
+            &mut c.view_mut(),
+            1.0,
+            a.view(),
+            b.view(),
+            Threads::single(),
+        );
+        assert!(err.is_err());
+    }
+}
