@@ -9,8 +9,11 @@
 //! - [`matmul`]: `C ← αC + βAB` over ndarray views via the `gemm` crate, with [`Threads`].
 //! - [`layers`]: [`layers::Linear`], [`layers::Conv2d`] (im2col + GEMM), ReLU, Tanh, flatten.
 
+pub mod arch;
 pub mod buffer;
 pub mod error;
+pub mod heads;
+pub mod init;
 pub mod layers;
 pub mod matmul;
 

@@ -1,0 +1,130 @@
+//! The networks of SPEC §2, each in mask form (effective weights supplied per masked layer, no
+//! biases) or plain form (own weights and biases, optionally one set of heads per task).
+//!
+//! | network | benchmark | masked layers, in order |
+//! |---|---|---|
+//! | [`MlpActorCritic`] | CT-graph, MG10 (§2.1) | L1, L2, L3, actor head, critic head |
+//! | [`GaussianActorCritic`] | CW10 (§2.2) | actor L1, actor L2, critic L1, critic L2, mean head, log-std head, value head |
+//! | [`NatureCnn`] | ProcGen (§2.3) | conv1, conv2, conv3, fc, policy head, baseline head |
+//!
+//! Every network implements [`Network`] (shapes, parameters, gradients, head selection) and has
+//! its own `forward(effective, inputs…)` and `backward(effective, d_outputs…)`. `effective` is
+//! the list of `W ⊙ M` tensors in the order above (masked form; shapes from
+//! [`Network::masked_shapes`], standard layout) or empty (plain form). `backward` returns the
+//! gradients aligned with `effective` (masked form) or with [`Network::params`] (plain form).
+
+mod cw;
+mod dense;
+mod mlp;
+mod nature_cnn;
+mod store;
+
+pub use cw::{CwConfig, GaussianActorCritic, GaussianValue};
+pub use mlp::{MlpActorCritic, MlpConfig, PolicyValue};
+pub use nature_cnn::{NatureCnn, NatureCnnConfig};
+pub use store::Form;
+
+use std::ops::Range;
+
+use ndarray::{ArrayD, ArrayViewD};
+
+use crate::error::Result;
+use crate::matmul::Threads;
+
+/// What every network exposes besides its forward and backward passes.
+pub trait Network {
+    /// Mask or plain form.
+    fn form(&self) -> Form;
+    /// Shapes of the effective weights `forward` expects, in order (empty in plain form).
+    fn masked_shapes(&self) -> Vec<Vec<usize>>;
+    /// Names of the masked layers, aligned with [`Network::masked_shapes`].
+    fn masked_names(&self) -> Vec<String>;
+    /// Shapes of the owned parameters (empty in mask form).
+    fn param_shapes(&self) -> Vec<Vec<usize>>;
+    /// Names of the owned parameters, e.g. `l1.weight`, `actor.3.bias` (task 3's actor head).
+    fn param_names(&self) -> Vec<String>;
+    /// The owned parameters (plain form), in [`Network::param_names`] order.
+    fn params(&self) -> &[ArrayD<f32>];
+    /// The owned parameters, mutable (for the optimiser and checkpoint loading).
+    fn params_mut(&mut self) -> &mut [ArrayD<f32>];
+    /// The gradients of the last `backward`: aligned with the effective weights (mask form)
+    /// or the parameters (plain form).
+    fn grads(&self) -> &[ArrayD<f32>];
+    /// Mutable gradients (for clipping in place).
+    fn grads_mut(&mut self) -> &mut [ArrayD<f32>];
+    /// Both at once, for an optimiser step.
+    fn params_and_grads_mut(&mut self) -> (&mut [ArrayD<f32>], &[ArrayD<f32>]);
+    /// Selects the output heads of task `task_idx` (plain multi-head form; otherwise only 0).
+    fn select_head(&mut self, task_idx: usize) -> Result<()>;
+    /// The selected head.
+    fn head(&self) -> usize;
+    /// Indices into [`Network::params`] that the current head's backward fills: the body and
+    /// the selected heads. Other heads get zero gradients.
+    fn active_params(&self) -> Vec<usize>;
+    /// Indices into [`Network::params`] of task `task_idx`'s heads.
+    fn head_params(&self, task_idx: usize) -> Range<usize>;
+    /// Threads for the products.
+    fn set_threads(&mut self, threads: Threads);
+}
+
+/// Views of owned tensors, for passing a stored list of effective weights to `forward`.
+pub fn views(tensors: &[ArrayD<f32>]) -> Vec<ArrayViewD<'_, f32>> {
+    tensors.iter().map(ArrayD::view).collect()
+}
+
+/// Implements [`Network`] for a struct with fields `store: store::ParamStore` and
+/// `threads: Threads`.
+macro_rules! impl_network {
+    ($ty:ty) => {
+        impl $crate::arch::Network for $ty {
+            fn form(&self) -> $crate::arch::Form {
+                self.store.form()
+            }
+            fn masked_shapes(&self) -> Vec<Vec<usize>> {
+                self.store.masked_shapes()
+            }
+            fn masked_names(&self) -> Vec<String> {
+                self.store.masked_names()
+            }
+            fn param_shapes(&self) -> Vec<Vec<usize>> {
+                self.store.param_shapes()
+            }
+            fn param_names(&self) -> Vec<String> {
+                self.store.param_names()
+            }
+            fn params(&self) -> &[ndarray::ArrayD<f32>] {
+                self.store.params()
+            }
+            fn params_mut(&mut self) -> &mut [ndarray::ArrayD<f32>] {
+                self.store.params_mut()
+            }
+            fn grads(&self) -> &[ndarray::ArrayD<f32>] {
+                self.store.grads()
+            }
+            fn grads_mut(&mut self) -> &mut [ndarray::ArrayD<f32>] {
+                self.store.grads_mut()
+            }
+            fn params_and_grads_mut(
+                &mut self,
+            ) -> (&mut [ndarray::ArrayD<f32>], &[ndarray::ArrayD<f32>]) {
+                self.store.params_and_grads_mut()
+            }
+            fn select_head(&mut self, task_idx: usize) -> $crate::error::Result<()> {
+                self.store.select_head(task_idx)
+            }
+            fn head(&self) -> usize {
+                self.store.head()
+            }
+            fn active_params(&self) -> Vec<usize> {
+                self.store.active_params()
+            }
+            fn head_params(&self, task_idx: usize) -> std::ops::Range<usize> {
+                self.store.head_params(task_idx)
+            }
+            fn set_threads(&mut self, threads: $crate::matmul::Threads) {
+                self.threads = threads;
+            }
+        }
+    };
+}
+pub(crate) use impl_network;

@@ -1,0 +1,445 @@
+//! The ProcGen network (SPEC §2.3, appendix Table 18): the Nature CNN with the clipped previous
+//! reward and the one-hot previous action concatenated before the heads.
+//!
+//! ```text
+//! x: [B, 3, 64, 64] = frame / 255
+//! conv1 3→32 k8 s4 → 32×15×15, relu;  conv2 32→64 k4 s2 → 64×6×6, relu;
+//! conv3 64→64 k3 s1 → 64×4×4, relu;   flatten (c·16 + h·4 + w) → 1024
+//! h = relu(fc h) [B, 512];  z = [h, clamp(prev_reward, −1, 1), one_hot(prev_action, 15)] [B, 528]
+//! logits = policy(z) [B, 15];  value = baseline(z) [B]
+//! ```
+//! Mask order: conv1, conv2, conv3, fc, policy, baseline (conv weights `[O, C, k, k]`).
+//! Plain form (IMPALA baseline, SPEC §2.4): PyTorch default init, weights and biases
+//! U(±1/√fan_in), heads not scaled. Conv activations are stored channel-major (CNHW);
+//! see [`crate::layers::conv`].
+
+use ndarray::{ArrayD, ArrayView1, ArrayView2, ArrayView4, ArrayViewD, ArrayViewMut2, Axis, s};
+use rand::Rng;
+
+use super::dense::{Act, Dense};
+use super::impl_network;
+use super::mlp::PolicyValue;
+use super::store::{LayerSpec, ParamStore};
+use crate::buffer::Buffer;
+use crate::error::{Error, Result, check_shape};
+use crate::init::{default_bias, kaiming_uniform};
+use crate::layers::conv::{ConvInputGrad, cnhw_view, cnhw_view_mut};
+use crate::layers::{Conv2d, flatten_nchw, relu_backward, relu_inplace, unflatten_nchw};
+use crate::matmul::Threads;
+
+/// Sizes of a [`NatureCnn`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NatureCnnConfig {
+    /// Input channels (3, RGB).
+    pub in_channels: usize,
+    /// Input height and width (64).
+    pub image_size: usize,
+    /// Discrete actions (15); also the width of the previous-action one-hot.
+    pub n_actions: usize,
+    /// Width of the fc layer (512).
+    pub fc: usize,
+}
+
+impl NatureCnnConfig {
+    /// SPEC §2.3: 3×64×64, 15 actions, fc 512.
+    pub fn procgen() -> Self {
+        Self {
+            in_channels: 3,
+            image_size: 64,
+            n_actions: 15,
+            fc: 512,
+        }
+    }
+
+    /// Effective-weight shapes of the mask form, in order.
+    pub fn masked_shapes(&self) -> Vec<Vec<usize>> {
+        self.geometry()
+            .map(|g| g.layers(self).into_iter().map(|l| l.weight_shape).collect())
+            .unwrap_or_default()
+    }
+
+    fn geometry(&self) -> Result<Geometry> {
+        let convs = [
+            Conv2d::new(self.in_channels, 32, 8, 4, 0),
+            Conv2d::new(32, 64, 4, 2, 0),
+            Conv2d::new(64, 64, 3, 1, 0),
+        ];
+        let mut hw = [(0, 0); 4];
+        hw[0] = (self.image_size, self.image_size);
+        for (i, c) in convs.iter().enumerate() {
+            hw[i + 1] = c.output_hw(hw[i].0, hw[i].1)?;
+        }
+        if self.n_actions == 0 || self.fc == 0 {
+            return Err(Error::value(
+                "nature cnn sizes",
+                format!("{self:?}"),
+                "every width must be positive",
+            ));
+        }
+        Ok(Geometry { convs, hw })
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Geometry {
+    convs: [Conv2d; 3],
+    /// Spatial size of the input of conv1 and of each conv output.
+    hw: [(usize, usize); 4],
+}
+
+impl Geometry {
+    fn flat(&self) -> usize {
+        let (h, w) = self.hw[3];
+        self.convs[2].out_channels * h * w
+    }
+
+    fn layers(&self, cfg: &NatureCnnConfig) -> Vec<LayerSpec> {
+        let z = cfg.fc + 1 + cfg.n_actions;
+        vec![
+            LayerSpec::new("conv1", &self.convs[0].weight_shape()),
+            LayerSpec::new("conv2", &self.convs[1].weight_shape()),
+            LayerSpec::new("conv3", &self.convs[2].weight_shape()),
+            LayerSpec::new("fc", &[cfg.fc, self.flat()]),
+            LayerSpec::new("policy", &[cfg.n_actions, z]),
+            LayerSpec::new("baseline", &[1, z]),
+        ]
+    }
+}
+
+const FC: usize = 3;
+const POLICY: usize = 4;
+const BASELINE: usize = 5;
+
+/// The §2.3 network in mask or plain form.
+#[derive(Debug, Clone)]
+pub struct NatureCnn {
+    config: NatureCnnConfig,
+    geom: Geometry,
+    store: ParamStore,
+    threads: Threads,
+    batch: usize,
+    /// u8 frames converted to f32 / 255, `[B, C, H, W]`.
+    frames: Buffer,
+    /// Per conv layer: im2col matrix, output (CNHW) and output gradient.
+    cols: [Buffer; 3],
+    y: [Buffer; 3],
+    dy: [Buffer; 3],
+    d_cols: Buffer,
+    flat: Buffer,
+    d_flat: Buffer,
+    fc: Dense,
+    concat: Buffer,
+    d_concat: Buffer,
+    d_scratch: Buffer,
+    policy: Dense,
+    baseline: Dense,
+}
+
+impl NatureCnn {
+    /// Mask form.
+    pub fn masked(config: NatureCnnConfig) -> Result<Self> {
+        let geom = config.geometry()?;
+        let store = ParamStore::masked(geom.layers(&config), FC + 1);
+        Ok(Self::with_store(store, geom, config))
+    }
+
+    /// Plain form (`n_heads` head sets), PyTorch default init.
+    pub fn plain(config: NatureCnnConfig, n_heads: usize, rng: &mut impl Rng) -> Result<Self> {
+        let geom = config.geometry()?;
+        let store = ParamStore::plain(
+            geom.layers(&config),
+            FC + 1,
+            n_heads,
+            rng,
+            &mut |spec, _, rng| {
+                let fan_in = spec.fan_in();
+                (
+                    kaiming_uniform(&spec.weight_shape, fan_in, rng),
+                    default_bias(spec.weight_shape[0], fan_in, rng),
+                )
+            },
+        )?;
+        Ok(Self::with_store(store, geom, config))
+    }
+
+    fn with_store(store: ParamStore, geom: Geometry, config: NatureCnnConfig) -> Self {
+        let z = config.fc + 1 + config.n_actions;
+        Self {
+            fc: Dense::new(geom.flat(), config.fc, Act::Relu),
+            policy: Dense::new(z, config.n_actions, Act::Identity),
+            baseline: Dense::new(z, 1, Act::Identity),
+            config,
+            geom,
+            store,
+            threads: Threads::all_cores(),
+            batch: 0,
+            frames: Buffer::new(),
+            cols: Default::default(),
+            y: Default::default(),
+            dy: Default::default(),
+            d_cols: Buffer::new(),
+            flat: Buffer::new(),
+            d_flat: Buffer::new(),
+            concat: Buffer::new(),
+            d_concat: Buffer::new(),
+            d_scratch: Buffer::new(),
+        }
+    }
+
+    /// The sizes.
+    pub fn config(&self) -> &NatureCnnConfig {
+        &self.config
+    }
+
+    /// Logits and value from u8 frames (logical `[B, C, H, W]`, any strides, e.g. an HWC
+    /// buffer with permuted axes), divided by 255 here.
+    pub fn forward_u8(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        frames: ArrayView4<'_, u8>,
+        prev_reward: ArrayView1<'_, f32>,
+        prev_action: &[usize],
+    ) -> Result<PolicyValue<'_>> {
+        self.frames.reshape(frames.shape());
+        self.frames
+            .view4_mut()
+            .zip_mut_with(&frames, |o, &v| *o = f32::from(v) / 255.0);
+        self.run_forward(effective, None, prev_reward, prev_action)
+    }
+
+    /// Logits and value from f32 frames already divided by 255 (logical `[B, C, H, W]`).
+    pub fn forward(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        frames: ArrayView4<'_, f32>,
+        prev_reward: ArrayView1<'_, f32>,
+        prev_action: &[usize],
+    ) -> Result<PolicyValue<'_>> {
+        self.run_forward(effective, Some(frames), prev_reward, prev_action)
+    }
+
+    fn run_forward(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        frames: Option<ArrayView4<'_, f32>>,
+        prev_reward: ArrayView1<'_, f32>,
+        prev_action: &[usize],
+    ) -> Result<PolicyValue<'_>> {
+        self.store.check_effective(effective)?;
+        let x = match &frames {
+            Some(f) => f.view(),
+            None => self.frames.view4(),
+        };
+        let b = x.shape()[0];
+        let (c, side) = (self.config.in_channels, self.config.image_size);
+        check_shape("nature cnn frames", x.shape(), &[b, c, side, side])?;
+        check_shape("nature cnn prev_reward", prev_reward.shape(), &[b])?;
+        if prev_action.len() != b {
+            return Err(Error::count("nature cnn prev_action", prev_action.len(), b));
+        }
+        if let Some(&a) = prev_action.iter().find(|&&a| a >= self.config.n_actions) {
+            return Err(Error::value(
+                "prev_action",
+                a,
+                format!("must be < {}", self.config.n_actions),
+            ));
+        }
+        self.batch = b;
+        let t = self.threads;
+        for l in 0..3 {
+            let conv = self.geom.convs[l];
+            let (oh, ow) = self.geom.hw[l + 1];
+            let n = b * oh * ow;
+            self.cols[l].reshape(&[conv.patch_len(), n]);
+            self.y[l].reshape(&[conv.out_channels, n]);
+            self.dy[l].reshape(&[conv.out_channels, n]);
+            let (done, rest) = self.y.split_at_mut(l);
+            let input = match l {
+                0 => x.view(),
+                _ => {
+                    let (ih, iw) = self.geom.hw[l];
+                    cnhw_view(done[l - 1].view2(), b, ih, iw)?
+                }
+            };
+            let w = conv_weight(self.store.weight(effective, l))?;
+            conv.forward(
+                input,
+                w,
+                self.store.bias(l),
+                self.cols[l].view2_mut(),
+                rest[0].view2_mut(),
+                t,
+            )?;
+            relu_inplace(rest[0].view2_mut());
+        }
+        let (h3, w3) = self.geom.hw[3];
+        self.flat.reshape(&[b, self.geom.flat()]);
+        flatten_nchw(
+            cnhw_view(self.y[2].view2(), b, h3, w3)?,
+            self.flat.view2_mut(),
+        )?;
+        self.fc.forward(
+            self.flat.view2(),
+            self.store.weight(effective, FC),
+            self.store.bias(FC),
+            t,
+        )?;
+
+        let (fc, n_act) = (self.config.fc, self.config.n_actions);
+        self.concat.reshape(&[b, fc + 1 + n_act]);
+        let mut z = self.concat.view2_mut();
+        z.slice_mut(s![.., ..fc]).assign(&self.fc.y.view2());
+        z.slice_mut(s![.., fc + 1..]).fill(0.0);
+        for (row, (&r, &a)) in prev_reward.iter().zip(prev_action).enumerate() {
+            z[[row, fc]] = r.clamp(-1.0, 1.0);
+            z[[row, fc + 1 + a]] = 1.0;
+        }
+        let z = self.concat.view2();
+        self.policy.forward(
+            z,
+            self.store.weight(effective, POLICY),
+            self.store.bias(POLICY),
+            t,
+        )?;
+        self.baseline.forward(
+            z,
+            self.store.weight(effective, BASELINE),
+            self.store.bias(BASELINE),
+            t,
+        )?;
+        Ok(PolicyValue {
+            logits: self.policy.y.view2(),
+            value: self.baseline.y.view2().index_axis_move(Axis(1), 0),
+        })
+    }
+
+    /// Gradients given `d_logits` (`[B, A]`) and `d_value` (`[B]`). No gradient flows to the
+    /// frames, the reward or the action.
+    pub fn backward(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        d_logits: ArrayView2<'_, f32>,
+        d_value: ArrayView1<'_, f32>,
+    ) -> Result<&[ArrayD<f32>]> {
+        self.store.check_effective(effective)?;
+        let b = self.batch;
+        check_shape(
+            "nature cnn d_logits",
+            d_logits.shape(),
+            &[b, self.config.n_actions],
+        )?;
+        check_shape("nature cnn d_value", d_value.shape(), &[b])?;
+        self.store.zero_inactive_head_grads();
+        let t = self.threads;
+        let fc = self.config.fc;
+
+        self.policy.dy.view2_mut().assign(&d_logits);
+        self.baseline
+            .dy
+            .view2_mut()
+            .index_axis_mut(Axis(1), 0)
+            .assign(&d_value);
+        self.d_concat.reshape(self.concat.shape());
+        self.d_scratch.reshape(self.concat.shape());
+        let (w, dw, db) = self.store.backward_refs(effective, POLICY);
+        self.policy.backward(
+            self.concat.view2(),
+            w,
+            Some(self.d_concat.view2_mut()),
+            dw,
+            db,
+            t,
+        )?;
+        let (w, dw, db) = self.store.backward_refs(effective, BASELINE);
+        self.baseline.backward(
+            self.concat.view2(),
+            w,
+            Some(self.d_scratch.view2_mut()),
+            dw,
+            db,
+            t,
+        )?;
+        let d_h = self.d_concat.view2();
+        let d_h2 = self.d_scratch.view2();
+        let mut fc_dy = self.fc.dy.view2_mut();
+        ndarray::Zip::from(&mut fc_dy)
+            .and(&d_h.slice(s![.., ..fc]))
+            .and(&d_h2.slice(s![.., ..fc]))
+            .for_each(|o, &a, &c| *o = a + c);
+
+        self.d_flat.reshape(self.flat.shape());
+        let (w, dw, db) = self.store.backward_refs(effective, FC);
+        self.fc.backward(
+            self.flat.view2(),
+            w,
+            Some(self.d_flat.view2_mut()),
+            dw,
+            db,
+            t,
+        )?;
+        let (h3, w3) = self.geom.hw[3];
+        unflatten_nchw(
+            self.d_flat.view2(),
+            cnhw_view_mut(self.dy[2].view2_mut(), b, h3, w3)?,
+        )?;
+
+        for l in (0..3).rev() {
+            let conv = self.geom.convs[l];
+            relu_backward(self.y[l].view2(), self.dy[l].view2_mut())?;
+            let (ih, iw) = self.geom.hw[l];
+            let x_shape = [b, conv.in_channels, ih, iw];
+            let (lower, upper) = self.dy.split_at_mut(l);
+            let input_grad = match lower.last_mut() {
+                Some(prev_dy) => {
+                    self.d_cols.reshape(self.cols[l].shape());
+                    Some(ConvInputGrad {
+                        d_cols: self.d_cols.view2_mut(),
+                        dx: cnhw_view_mut(prev_dy.view2_mut(), b, ih, iw)?,
+                    })
+                }
+                None => None,
+            };
+            let (w, dw, db) = self.store.backward_refs(effective, l);
+            let w = conv_weight(w)?;
+            let dw = conv_grad(dw)?;
+            conv.backward(
+                x_shape,
+                self.cols[l].view2(),
+                w,
+                upper[0].view2(),
+                input_grad,
+                dw,
+                db,
+                t,
+            )?;
+        }
+        Ok(self.store.grads())
+    }
+}
+
+impl_network!(NatureCnn);
+
+/// `[O, C, k, k]` (standard layout) as `[O, C·k·k]`.
+fn conv_weight(w: ArrayViewD<'_, f32>) -> Result<ArrayView2<'_, f32>> {
+    let o = w.shape()[0];
+    let k = w.len() / o.max(1);
+    w.into_shape_with_order((o, k)).map_err(|_| {
+        Error::value(
+            "conv weight",
+            "non-contiguous view",
+            "must be in standard layout",
+        )
+    })
+}
+
+fn conv_grad(w: ndarray::ArrayViewMutD<'_, f32>) -> Result<ArrayViewMut2<'_, f32>> {
+    let o = w.shape()[0];
+    let k = w.len() / o.max(1);
+    w.into_shape_with_order((o, k)).map_err(|_| {
+        Error::value(
+            "conv gradient",
+            "non-contiguous view",
+            "must be in standard layout",
+        )
+    })
+}
