@@ -21,8 +21,10 @@ pub fn log_softmax(logits: ArrayView2<'_, f32>, mut out: ArrayViewMut2<'_, f32>)
         .and(logits.rows())
         .for_each(|mut o, z| {
             let max = z.fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            let lse = z.fold(0.0f32, |s, &v| s + (v - max).exp()).ln() + max;
-            Zip::from(&mut o).and(&z).for_each(|o, &v| *o = v - lse);
+            let log_sum = z.fold(0.0f32, |s, &v| s + (v - max).exp()).ln();
+            Zip::from(&mut o)
+                .and(&z)
+                .for_each(|o, &v| *o = (v - max) - log_sum);
         });
     Ok(())
 }
