@@ -24,6 +24,7 @@ pub mod init;
 pub mod layers;
 pub mod maskbank;
 pub mod matmul;
+pub mod policy;
 pub mod snapshot;
 
 #[cfg(test)]

@@ -1,0 +1,167 @@
+//! `MaskedPolicy`: the mask bank driving a mask-form network end to end.
+
+mod maskbank_common;
+
+use maskbank_common::*;
+use ndarray::{Array1, Array2, ArrayD};
+use nn::arch::{MlpActorCritic, MlpConfig};
+use nn::maskbank::{MaskBank, MaskKind, MaskMethod, ParamKey};
+use nn::policy::{MaskedPolicy, PolicyError};
+use rand::Rng;
+
+fn mlp() -> MlpActorCritic {
+    MlpActorCritic::masked(MlpConfig {
+        input_dim: 7,
+        hidden: vec![6, 5],
+        n_actions: 3,
+    })
+    .unwrap()
+}
+
+/// `L = Σ c ⊙ logits + Σ d ⊙ value` of the network for `task`, in f64 from f32 outputs.
+fn loss(
+    policy: &mut MaskedPolicy<MlpActorCritic>,
+    task: usize,
+    x: &Array2<f32>,
+    c: &Array2<f32>,
+    d: &Array1<f32>,
+) -> f64 {
+    let (effective, net) = policy.split(task).unwrap();
+    let out = net.forward(&effective, x.view()).unwrap();
+    let a: f64 = out
+        .logits
+        .iter()
+        .zip(c)
+        .map(|(&l, &ci)| l as f64 * ci as f64)
+        .sum();
+    let b: f64 = out
+        .value
+        .iter()
+        .zip(d)
+        .map(|(&v, &di)| v as f64 * di as f64)
+        .sum();
+    a + b
+}
+
+/// A continuous LC policy on a first visit of task 2, with positive scores so that the
+/// masks are smooth (M = S~) and finite differences of the real forward apply.
+fn smooth_policy() -> MaskedPolicy<MlpActorCritic> {
+    let mut policy =
+        MaskedPolicy::new(mlp(), config(MaskMethod::Lc, MaskKind::Continuous, 31)).unwrap();
+    let mut r = rng(31);
+    for task in 0..2 {
+        let bank = policy.bank_mut();
+        bank.start_task(task).unwrap();
+        bank.task_train_end().unwrap();
+    }
+    let bank = policy.bank_mut();
+    bank.start_task(2).unwrap();
+    for (key, p) in bank.params_mut() {
+        match key {
+            ParamKey::Scores { .. } => p.iter_mut().for_each(|v| *v = v.abs() * 5.0 + 0.2),
+            ParamKey::Beta { .. } => p
+                .iter_mut()
+                .for_each(|v| *v += r.random_range(-0.5f32..0.5)),
+        }
+    }
+    policy
+}
+
+#[test]
+fn policy_gradients_match_finite_differences_through_the_network() {
+    let mut policy = smooth_policy();
+    let mut r = rng(8);
+    let x = Array2::from_shape_fn((4, 7), |_| r.random_range(-1.0f32..1.0));
+    let c = Array2::from_shape_fn((4, 3), |_| r.random_range(-1.0f32..1.0));
+    let d = Array1::from_shape_fn(4, |_| r.random_range(-1.0f32..1.0));
+    let task = 2;
+    {
+        let (effective, net) = policy.split(task).unwrap();
+        net.forward(&effective, x.view()).unwrap();
+        net.backward(&effective, c.view(), d.view()).unwrap();
+    }
+    let grads = policy.mask_grads(task).unwrap();
+    let keys: Vec<(ParamKey, usize)> = vec![
+        (ParamKey::Scores { layer: 0, slot: 2 }, 3),
+        (ParamKey::Scores { layer: 1, slot: 2 }, 11),
+        (ParamKey::Scores { layer: 2, slot: 2 }, 4),
+        (ParamKey::Scores { layer: 3, slot: 2 }, 2),
+        (ParamKey::Beta { layer: 0 }, 3),
+        (ParamKey::Beta { layer: 1 }, 5),
+        (ParamKey::Beta { layer: 3 }, 4),
+    ];
+    let h = 1e-2f32;
+    for (key, index) in keys {
+        let analytic = grads.get(key).unwrap()[index] as f64;
+        let mut eval = |delta: f32| {
+            for (k, p) in policy.bank_mut().params_mut() {
+                if k == key {
+                    p[index] += delta;
+                }
+            }
+            loss(&mut policy, task, &x, &c, &d)
+        };
+        let plus = eval(h);
+        let minus = eval(-2.0 * h);
+        eval(h);
+        let fd = (plus - minus) / (2.0 * h as f64);
+        assert!(
+            (fd - analytic).abs() < 2e-3 + 2e-2 * analytic.abs(),
+            "{key:?}[{index}]: fd {fd} vs analytic {analytic}"
+        );
+    }
+}
+
+#[test]
+fn split_gives_the_banks_effective_weights_and_sgd_through_the_policy_changes_only_the_task() {
+    let mut policy =
+        MaskedPolicy::new(mlp(), config(MaskMethod::Blc, MaskKind::Binary, 2)).unwrap();
+    policy.bank_mut().start_task(0).unwrap();
+    let expected = policy.bank().compute_effective_weights(0).unwrap();
+    let (effective, _) = policy.split(0).unwrap();
+    let got: Vec<ArrayD<f32>> = effective.iter().map(|v| v.to_owned()).collect();
+    assert_eq!(bits(&got), bits(&expected));
+
+    let mut r = rng(4);
+    let x = Array2::from_shape_fn((5, 7), |_| r.random_range(-1.0f32..1.0));
+    let before: MaskBank = policy.bank().clone();
+    {
+        let (effective, net) = policy.split(0).unwrap();
+        net.forward(&effective, x.view()).unwrap();
+        net.backward(
+            &effective,
+            Array2::ones((5, 3)).view(),
+            Array1::ones(5).view(),
+        )
+        .unwrap();
+    }
+    let grads = policy.mask_grads(0).unwrap();
+    sgd_step(policy.bank_mut(), &grads, 0.1);
+    for key in policy.bank().param_keys() {
+        let changed = policy.bank().param(key).unwrap() != before.param(key).unwrap();
+        assert_eq!(
+            changed,
+            matches!(key, ParamKey::Scores { slot: 0, .. }),
+            "{key:?}"
+        );
+    }
+}
+
+#[test]
+fn plain_networks_and_mismatched_banks_are_rejected() {
+    let plain = MlpActorCritic::plain(
+        MlpConfig {
+            input_dim: 7,
+            hidden: vec![6, 5],
+            n_actions: 3,
+        },
+        1,
+        &mut rng(1),
+    )
+    .unwrap();
+    let err = MaskedPolicy::new(plain, config(MaskMethod::Lc, MaskKind::Binary, 1)).unwrap_err();
+    assert!(matches!(err, PolicyError::NotMasked { .. }), "{err}");
+    let bank = bank(MaskMethod::Lc, MaskKind::Binary, 1);
+    let err = MaskedPolicy::from_parts(bank, mlp()).unwrap_err();
+    assert!(matches!(err, PolicyError::ShapeMismatch { .. }), "{err}");
+}
