@@ -9,17 +9,43 @@
 //! …loss and its output gradients…
 //! net.backward(&effective, d_logits, d_value)?; // ∂L/∂(W ⊙ M), kept in net.grads()
 //! let grads = policy.mask_grads(k)?;            // → ∂L/∂S_k and ∂L/∂β_ℓ[k, ·]
-//! …clip `grads`, then step `policy.bank_mut().params_mut()` with `grads.get(key)`…
+//! …clip `grads`…
+//! let steps = policy.optimiser_inputs(&grads, ZeroGrad::Retain)?;
+//! …optimiser.step(steps: id, param, grad)…
 //! ```
 //!
 //! The network's forward signature differs per architecture (MLP, Gaussian, Nature CNN), so
 //! the policy lends out the network and the effective weights together instead of wrapping
 //! every forward.
 
-use ndarray::ArrayViewD;
+use std::collections::BTreeSet;
+
+use ndarray::{ArrayD, ArrayViewD, ArrayViewMutD, CowArray, IxDyn};
 
 use crate::arch::{Form, Network};
-use crate::maskbank::{MaskBank, MaskBankConfig, MaskBankError, MaskGrads};
+use crate::maskbank::{MaskBank, MaskBankConfig, MaskBankError, MaskGrads, ParamKey};
+
+/// Which parameters an optimiser step sees (SPEC §3.5, §4.6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ZeroGrad {
+    /// PyTorch 1.12 `zero_grad()`: a parameter that ever had a gradient keeps a zero one and
+    /// is still stepped (Adam keeps moving it; RMSprop's square average decays).
+    Retain,
+    /// `zero_grad(set_to_none=True)`: only this step's gradients are stepped.
+    SetToNone,
+}
+
+/// One parameter for an optimiser step.
+#[derive(Debug)]
+pub struct ParamStep<'a> {
+    pub key: ParamKey,
+    /// [`ParamKey::id`], stable as the bank grows.
+    pub id: usize,
+    /// The parameter, updated in place: a layer's weight shape for scores, `[len]` for β.
+    pub param: ArrayViewMutD<'a, f32>,
+    /// Its gradient, same shape (zeros for a [`ZeroGrad::Retain`] parameter without one).
+    pub grad: CowArray<'a, f32, IxDyn>,
+}
 
 /// Errors of [`MaskedPolicy`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -34,6 +60,15 @@ pub enum PolicyError {
         bank: Vec<Vec<usize>>,
         network: Vec<Vec<usize>>,
     },
+    /// Gradients computed before the bank grew no longer fit its parameters.
+    #[error(
+        "gradient of {key:?} has {found} entries but the parameter has {expected}; recompute it after the bank grows"
+    )]
+    StaleGrads {
+        key: ParamKey,
+        expected: usize,
+        found: usize,
+    },
     #[error(transparent)]
     Bank(#[from] MaskBankError),
     #[error(transparent)]
@@ -45,6 +80,8 @@ pub enum PolicyError {
 pub struct MaskedPolicy<N: Network> {
     bank: MaskBank,
     net: N,
+    /// Parameters that have had a gradient, for [`ZeroGrad::Retain`].
+    ever_had_grad: BTreeSet<ParamKey>,
 }
 
 impl<N: Network> MaskedPolicy<N> {
@@ -54,7 +91,11 @@ impl<N: Network> MaskedPolicy<N> {
             return Err(PolicyError::NotMasked { form: net.form() });
         }
         let bank = MaskBank::new(config, &net.masked_shapes())?;
-        Ok(Self { bank, net })
+        Ok(Self {
+            bank,
+            net,
+            ever_had_grad: BTreeSet::new(),
+        })
     }
 
     /// Pairs `net` with an existing bank (e.g. one loaded from a snapshot).
@@ -68,7 +109,11 @@ impl<N: Network> MaskedPolicy<N> {
                 network: net.masked_shapes(),
             });
         }
-        Ok(Self { bank, net })
+        Ok(Self {
+            bank,
+            net,
+            ever_had_grad: BTreeSet::new(),
+        })
     }
 
     /// The effective weights `W ⊙ M` of `task` (views, in layer order) and the network, for
@@ -85,6 +130,63 @@ impl<N: Network> MaskedPolicy<N> {
     /// the effective weights) to the gradients of `task`'s scores and β row.
     pub fn mask_grads(&self, task: usize) -> Result<MaskGrads, PolicyError> {
         Ok(self.bank.backward(task, self.net.grads())?)
+    }
+
+    /// The parameters an optimiser steps with `grads` (from [`MaskedPolicy::mask_grads`],
+    /// possibly clipped), in [`MaskBank::param_keys`] order. Invalidates the effective-weight
+    /// cache, since the caller is about to change the parameters.
+    pub fn optimiser_inputs<'a>(
+        &'a mut self,
+        grads: &'a MaskGrads,
+        zero_grad: ZeroGrad,
+    ) -> Result<Vec<ParamStep<'a>>, PolicyError> {
+        let n_layers = self.bank.n_layers();
+        let shapes = self.bank.layer_shapes();
+        let mut steps = Vec::new();
+        for (key, values) in self.bank.params_mut() {
+            let shape = match key {
+                ParamKey::Scores { layer, .. } => shapes[layer].clone(),
+                ParamKey::Beta { .. } => vec![values.len()],
+            };
+            let grad = match grads.get(key) {
+                Some(g) if g.len() != values.len() => {
+                    return Err(PolicyError::StaleGrads {
+                        key,
+                        expected: values.len(),
+                        found: g.len(),
+                    });
+                }
+                Some(g) => {
+                    self.ever_had_grad.insert(key);
+                    CowArray::from(
+                        ArrayViewD::from_shape(IxDyn(&shape), g).expect("length checked"),
+                    )
+                }
+                None if zero_grad == ZeroGrad::Retain && self.ever_had_grad.contains(&key) => {
+                    CowArray::from(ArrayD::zeros(IxDyn(&shape)))
+                }
+                None => continue,
+            };
+            let param = ArrayViewMutD::from_shape(IxDyn(&shape), values)
+                .expect("parameters have their layer's shape");
+            steps.push(ParamStep {
+                key,
+                id: key.id(n_layers),
+                param,
+                grad,
+            });
+        }
+        Ok(steps)
+    }
+
+    /// Parameters that have had a gradient so far (checkpoint this with the optimiser state).
+    pub fn ever_had_grad(&self) -> &BTreeSet<ParamKey> {
+        &self.ever_had_grad
+    }
+
+    /// Restores [`MaskedPolicy::ever_had_grad`] on resume.
+    pub fn set_ever_had_grad(&mut self, keys: BTreeSet<ParamKey>) {
+        self.ever_had_grad = keys;
     }
 
     pub fn bank(&self) -> &MaskBank {
@@ -104,6 +206,7 @@ impl<N: Network> MaskedPolicy<N> {
         &mut self.net
     }
 
+    /// The bank and the network (the zero-grad bookkeeping is dropped).
     pub fn into_parts(self) -> (MaskBank, N) {
         (self.bank, self.net)
     }

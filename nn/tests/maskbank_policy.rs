@@ -6,7 +6,7 @@ use maskbank_common::*;
 use ndarray::{Array1, Array2, ArrayD};
 use nn::arch::{MlpActorCritic, MlpConfig};
 use nn::maskbank::{MaskBank, MaskKind, MaskMethod, ParamKey};
-use nn::policy::{MaskedPolicy, PolicyError};
+use nn::policy::{MaskedPolicy, PolicyError, ZeroGrad};
 use rand::Rng;
 
 fn mlp() -> MlpActorCritic {
@@ -164,4 +164,58 @@ fn plain_networks_and_mismatched_banks_are_rejected() {
     let bank = bank(MaskMethod::Lc, MaskKind::Binary, 1);
     let err = MaskedPolicy::from_parts(bank, mlp()).unwrap_err();
     assert!(matches!(err, PolicyError::ShapeMismatch { .. }), "{err}");
+}
+
+#[test]
+fn optimiser_inputs_follow_pytorch_zero_grad_semantics() {
+    let mut policy = MaskedPolicy::new(mlp(), config(MaskMethod::Lc, MaskKind::Binary, 6)).unwrap();
+    let mut r = rng(6);
+    let x = Array2::from_shape_fn((2, 7), |_| r.random_range(-1.0f32..1.0));
+    let step = |policy: &mut MaskedPolicy<MlpActorCritic>, task: usize, mode: ZeroGrad| {
+        {
+            let (effective, net) = policy.split(task).unwrap();
+            net.forward(&effective, x.view()).unwrap();
+            net.backward(
+                &effective,
+                Array2::ones((2, 3)).view(),
+                Array1::ones(2).view(),
+            )
+            .unwrap();
+        }
+        let grads = policy.mask_grads(task).unwrap();
+        let steps = policy.optimiser_inputs(&grads, mode).unwrap();
+        let n_layers = 4;
+        for s in &steps {
+            assert_eq!(s.id, s.key.id(n_layers));
+            assert_eq!(s.param.shape(), s.grad.shape());
+            let has_grad = grads.get(s.key).is_some();
+            assert_eq!(has_grad, s.grad.iter().any(|&g| g != 0.0), "{:?}", s.key);
+        }
+        steps.iter().map(|s| s.key).collect::<Vec<_>>()
+    };
+    policy.bank_mut().start_task(0).unwrap();
+    let keys = step(&mut policy, 0, ZeroGrad::Retain);
+    assert_eq!(
+        keys.len(),
+        4,
+        "task 0: the four score tensors of slot 0, no β"
+    );
+    policy.bank_mut().task_train_end().unwrap();
+    policy.bank_mut().start_task(1).unwrap();
+    let retained = step(&mut policy, 1, ZeroGrad::Retain);
+    assert_eq!(
+        retained.len(),
+        4 + 4 + 4,
+        "slot 0 kept with zero grads, slot 1 and β with grads"
+    );
+    let only_new = step(&mut policy, 1, ZeroGrad::SetToNone);
+    assert_eq!(only_new.len(), 8);
+    assert!(
+        only_new
+            .iter()
+            .all(|k| !matches!(k, ParamKey::Scores { slot: 0, .. }))
+    );
+    // Ids stay put as the bank grows.
+    let ids: std::collections::BTreeSet<usize> = retained.iter().map(|k| k.id(4)).collect();
+    assert_eq!(ids.len(), retained.len());
 }

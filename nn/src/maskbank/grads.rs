@@ -20,6 +20,18 @@ pub enum ParamKey {
     Beta { layer: usize },
 }
 
+impl ParamKey {
+    /// A dense integer id that never changes as slots are added, for optimisers that key
+    /// their state by index: `Beta { layer }` → `layer`, `Scores { layer, slot }` →
+    /// `n_layers · (1 + slot) + layer`.
+    pub fn id(self, n_layers: usize) -> usize {
+        match self {
+            ParamKey::Beta { layer } => layer,
+            ParamKey::Scores { layer, slot } => n_layers * (1 + slot) + layer,
+        }
+    }
+}
+
 /// The gradients of one backward pass (SPEC §1.6), for the parameters on the gradient path of
 /// the slot that was used: the scores of that slot, and, when the slot was combined, the β
 /// matrix of each layer (zero outside row `slot`). Everything else has no gradient (`None`

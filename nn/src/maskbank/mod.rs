@@ -10,6 +10,33 @@
 //! when a task is first seen instead of being allocated for K tasks up front; every slot's
 //! initial scores come from their own seeded stream, and β rows past the first k+1 entries
 //! are never read, so the numbers are those of the original's pre-allocated K×K version.
+//!
+//! ```
+//! use nn::maskbank::{MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
+//!
+//! let config = MaskBankConfig {
+//!     method: MaskMethod::Lc,
+//!     kind: MaskKind::Binary,
+//!     seed: 86,
+//!     unseen_task_policy: UnseenTaskPolicy::MaskZero,
+//!     init_beta_on_new_task: true,
+//! };
+//! let mut bank = MaskBank::new(config, &[vec![200, 152], vec![3, 200]])?;
+//! for task in 0..2 {
+//!     bank.start_task(task)?;
+//!     // Per minibatch: forward with W ⊙ M, backward to ∂L/∂(W ⊙ M), then the mask grads.
+//!     let effective = bank.effective_weights(task)?.to_vec();
+//!     let grads = bank.backward(task, &effective)?; // (any ∂L/∂W_eff of these shapes)
+//!     for (key, p) in bank.params_mut() {
+//!         if let Some(g) = grads.get(key) {
+//!             p.iter_mut().zip(g).for_each(|(p, g)| *p -= 0.01 * g);
+//!         }
+//!     }
+//!     bank.task_train_end()?; // consolidates task 1: S_1 ← S~
+//! }
+//! assert_eq!(bank.n_learned(), 2);
+//! # Ok::<(), nn::maskbank::MaskBankError>(())
+//! ```
 
 mod combine;
 mod forward;
