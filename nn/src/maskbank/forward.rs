@@ -34,15 +34,29 @@ impl MaskBank {
         let slot = self.eval_slot(task);
         (0..self.layers.len())
             .map(|layer| {
-                let combined = self.combined_scores_flat(layer, slot);
                 let weight = &self.layers[layer].weight;
-                let values = combine::effective_weight(
-                    self.config.kind,
-                    weight
-                        .as_slice()
-                        .expect("backbone is kept in standard layout"),
-                    &combined,
-                );
+                let w = weight
+                    .as_slice()
+                    .expect("backbone is kept in standard layout");
+                let values = if self.is_combined(slot) {
+                    let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
+                    let slots: Vec<Cow<'_, ArrayD<f32>>> =
+                        (0..=slot).map(|j| self.slot_scores(layer, j)).collect();
+                    let flat: Vec<&[f32]> = slots
+                        .iter()
+                        .map(|s| s.as_slice().expect("scores are kept in standard layout"))
+                        .collect();
+                    combine::effective_weight_combined(self.config.kind, w, &b, &flat)
+                } else {
+                    let scores = self.slot_scores(layer, slot);
+                    combine::effective_weight(
+                        self.config.kind,
+                        w,
+                        scores
+                            .as_slice()
+                            .expect("scores are kept in standard layout"),
+                    )
+                };
                 Ok(ArrayD::from_shape_vec(weight.raw_dim(), values)
                     .expect("same size as the weight"))
             })
