@@ -16,6 +16,7 @@ pub mod heads;
 pub mod init;
 pub mod layers;
 pub mod matmul;
+pub mod optim;
 
 #[cfg(test)]
 pub(crate) mod gradcheck;

@@ -1,0 +1,65 @@
+//! Global gradient-norm clipping as `torch.nn.utils.clip_grad_norm_` (PyTorch 1.12).
+//!
+//! ```text
+//! g = ‖(‖∇_1‖₂, …, ‖∇_n‖₂)‖₂                (total L2 norm over all gradients)
+//! c = max_norm / (g + 1e-6);  if c < 1: every ∇_i ← c·∇_i
+//! ```
+//! The squares are accumulated in f64 (torch reduces in f32); the difference is far below
+//! any threshold that matters.
+
+use ndarray::{ArrayViewD, ArrayViewMutD};
+
+use crate::error::{Error, Result};
+
+/// The total L2 norm of all gradients.
+pub fn total_norm(grads: &[ArrayViewD<'_, f32>]) -> f32 {
+    grads.iter().map(sum_sq).sum::<f64>().sqrt() as f32
+}
+
+/// Scales all gradients so that their total norm is at most `max_norm`; returns the norm
+/// before clipping (what torch returns).
+pub fn clip_grad_norm(grads: &mut [ArrayViewMutD<'_, f32>], max_norm: f32) -> Result<f32> {
+    if max_norm.is_nan() || max_norm < 0.0 {
+        return Err(Error::value("max_norm", max_norm, "must be ≥ 0"));
+    }
+    let norm = grads.iter().map(|g| sum_sq(&g.view())).sum::<f64>().sqrt() as f32;
+    let coef = max_norm / (norm + 1e-6);
+    if coef < 1.0 {
+        for g in grads.iter_mut() {
+            g.mapv_inplace(|v| v * coef);
+        }
+    }
+    Ok(norm)
+}
+
+fn sum_sq(g: &ArrayViewD<'_, f32>) -> f64 {
+    g.fold(0.0f64, |s, &v| s + f64::from(v) * f64::from(v))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{ArrayD, arr1, arr2};
+
+    #[test]
+    fn clips_to_max_norm_and_returns_the_old_norm() {
+        let mut a = arr1(&[3.0f32, 0.0]).into_dyn();
+        let mut b = arr2(&[[0.0f32, 4.0]]).into_dyn();
+        let mut views = vec![a.view_mut(), b.view_mut()];
+        let norm = clip_grad_norm(&mut views, 1.0).unwrap();
+        assert_eq!(norm, 5.0);
+        let coef = 1.0 / (5.0 + 1e-6);
+        assert!((a[[0]] - 3.0 * coef).abs() < 1e-7);
+        assert!((b[[0, 1]] - 4.0 * coef).abs() < 1e-7);
+        assert!((total_norm(&[a.view(), b.view()]) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn leaves_small_gradients_alone() {
+        let mut a: ArrayD<f32> = arr1(&[0.3f32, 0.4]).into_dyn();
+        let norm = clip_grad_norm(&mut [a.view_mut()], 5.0).unwrap();
+        assert!((norm - 0.5).abs() < 1e-7);
+        assert_eq!(a.as_slice().unwrap(), &[0.3, 0.4]);
+        assert!(clip_grad_norm(&mut [a.view_mut()], f32::NAN).is_err());
+    }
+}

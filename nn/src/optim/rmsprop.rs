@@ -1,0 +1,222 @@
+//! RMSprop as `torch.optim.RMSprop` (not centred, no momentum, no weight decay).
+//!
+//! ```text
+//! v ← α·v + (1 − α)·g²
+//! θ ← θ − lr · g / (√v + ε)          (ε outside the square root)
+//! ```
+
+use ndarray::{ArrayD, Zip};
+
+use super::{ParamGrad, check_param, check_state};
+use crate::error::{Error, Result};
+
+/// RMSprop hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RmspropConfig {
+    /// Learning rate.
+    pub lr: f32,
+    /// Smoothing constant α.
+    pub alpha: f32,
+    /// ε, added after the square root.
+    pub eps: f32,
+}
+
+impl RmspropConfig {
+    /// CT-graph / Minigrid PPO (SPEC §3.4): lr 1.5e-4, α 0.99, ε 1e-8.
+    pub fn ppo() -> Self {
+        Self {
+            lr: 1.5e-4,
+            alpha: 0.99,
+            eps: 1e-8,
+        }
+    }
+
+    /// ProcGen IMPALA (SPEC §4.6): lr 4e-4, α 0.99, ε 0.01.
+    pub fn impala() -> Self {
+        Self {
+            lr: 4e-4,
+            alpha: 0.99,
+            eps: 0.01,
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.lr.is_nan() || self.lr < 0.0 {
+            return Err(Error::value("rmsprop lr", self.lr, "must be ≥ 0"));
+        }
+        if !(0.0..=1.0).contains(&self.alpha) {
+            return Err(Error::value(
+                "rmsprop alpha",
+                self.alpha,
+                "must be in [0, 1]",
+            ));
+        }
+        if self.eps.is_nan() || self.eps < 0.0 {
+            return Err(Error::value("rmsprop eps", self.eps, "must be ≥ 0"));
+        }
+        Ok(())
+    }
+}
+
+/// RMSprop with per-parameter square averages.
+#[derive(Debug, Clone)]
+pub struct Rmsprop {
+    config: RmspropConfig,
+    square_avg: Vec<Option<ArrayD<f32>>>,
+}
+
+impl Rmsprop {
+    /// A fresh optimiser (no state yet).
+    pub fn new(config: RmspropConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            square_avg: Vec::new(),
+        })
+    }
+
+    /// The hyper-parameters.
+    pub fn config(&self) -> RmspropConfig {
+        self.config
+    }
+
+    /// Sets the learning rate (the LR schedule, SPEC §4.6).
+    pub fn set_lr(&mut self, lr: f32) -> Result<()> {
+        let config = RmspropConfig { lr, ..self.config };
+        config.validate()?;
+        self.config = config;
+        Ok(())
+    }
+
+    /// Parameter `id`'s square average, if it has been stepped.
+    pub fn square_avg(&self, id: usize) -> Option<&ArrayD<f32>> {
+        self.square_avg.get(id).and_then(Option::as_ref)
+    }
+
+    /// All state, indexed by parameter id (for checkpoints).
+    pub fn state(&self) -> &[Option<ArrayD<f32>>] {
+        &self.square_avg
+    }
+
+    /// Replaces all state (checkpoint resume).
+    pub fn load_state(&mut self, square_avg: Vec<Option<ArrayD<f32>>>) {
+        self.square_avg = square_avg;
+    }
+
+    /// One step over the given parameters.
+    pub fn step<'a>(&mut self, params: impl IntoIterator<Item = ParamGrad<'a>>) -> Result<()> {
+        let RmspropConfig { lr, alpha, eps } = self.config;
+        for mut p in params {
+            check_param(&p)?;
+            if self.square_avg.len() <= p.id {
+                self.square_avg.resize(p.id + 1, None);
+            }
+            let v = self.square_avg[p.id].get_or_insert_with(|| ArrayD::zeros(p.param.raw_dim()));
+            check_state(p.id, v.shape(), p.param.shape())?;
+            Zip::from(&mut p.param)
+                .and(v)
+                .and(&p.grad)
+                .for_each(|theta, v, &g| {
+                    *v = alpha * *v + (1.0 - alpha) * (g * g);
+                    *theta -= lr * (g / (v.sqrt() + eps));
+                });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::arr1;
+
+    /// PyTorch's formulas in f64, for a few steps on one parameter.
+    fn reference(theta0: &[f64], grads: &[Vec<f64>], lr: f64, alpha: f64, eps: f64) -> Vec<f64> {
+        let mut theta = theta0.to_vec();
+        let mut v = vec![0.0; theta.len()];
+        for g in grads {
+            for i in 0..theta.len() {
+                v[i] = alpha * v[i] + (1.0 - alpha) * g[i] * g[i];
+                theta[i] -= lr * g[i] / (v[i].sqrt() + eps);
+            }
+        }
+        theta
+    }
+
+    #[test]
+    fn matches_pytorch_formula_over_steps() {
+        for config in [RmspropConfig::ppo(), RmspropConfig::impala()] {
+            let mut opt = Rmsprop::new(config).unwrap();
+            let theta0 = [0.5, -1.0, 2.0, 0.0];
+            let grads = vec![
+                vec![0.1, -0.2, 3.0, 0.0],
+                vec![-0.3, 0.2, 1.0, 0.0],
+                vec![0.0, 0.0, -2.0, 1e-3],
+            ];
+            let mut theta = arr1(&theta0.map(|v| v as f32)).into_dyn();
+            for g in &grads {
+                let g32 = arr1(&g.iter().map(|&v| v as f32).collect::<Vec<_>>()).into_dyn();
+                opt.step([ParamGrad::new(0, theta.view_mut(), g32.view())])
+                    .unwrap();
+            }
+            let want = reference(
+                &theta0,
+                &grads,
+                config.lr.into(),
+                config.alpha.into(),
+                config.eps.into(),
+            );
+            for (got, want) in theta.iter().zip(&want) {
+                assert!(
+                    (f64::from(*got) - want).abs() < 1e-6,
+                    "{got} vs {want} ({config:?})"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn zero_gradient_decays_state_without_moving() {
+        let mut opt = Rmsprop::new(RmspropConfig::ppo()).unwrap();
+        let mut theta = arr1(&[1.0f32]).into_dyn();
+        opt.step([ParamGrad::new(
+            3,
+            theta.view_mut(),
+            arr1(&[2.0f32]).into_dyn().view(),
+        )])
+        .unwrap();
+        let after_first = theta[[0]];
+        let v1 = opt.square_avg(3).unwrap()[[0]];
+        opt.step([ParamGrad::new(
+            3,
+            theta.view_mut(),
+            arr1(&[0.0f32]).into_dyn().view(),
+        )])
+        .unwrap();
+        assert_eq!(theta[[0]], after_first);
+        assert!((opt.square_avg(3).unwrap()[[0]] - 0.99 * v1).abs() < 1e-9);
+        assert!(
+            opt.square_avg(0).is_none(),
+            "never-stepped parameters have no state"
+        );
+    }
+
+    #[test]
+    fn shape_mismatch_and_bad_config_are_errors() {
+        let mut opt = Rmsprop::new(RmspropConfig::ppo()).unwrap();
+        let mut theta = arr1(&[1.0f32, 2.0]).into_dyn();
+        let g = arr1(&[1.0f32]).into_dyn();
+        assert!(
+            opt.step([ParamGrad::new(0, theta.view_mut(), g.view())])
+                .is_err()
+        );
+        assert!(
+            Rmsprop::new(RmspropConfig {
+                alpha: 1.5,
+                ..RmspropConfig::ppo()
+            })
+            .is_err()
+        );
+        assert!(opt.set_lr(-1.0).is_err());
+    }
+}
