@@ -13,6 +13,9 @@
 //! - [`backbone`]: the frozen signed Kaiming constant weights and the seeded streams.
 //! - [`maskbank`]: [`maskbank::MaskBank`], scores per task, β (LC/BLC), consolidation.
 //! - [`snapshot`]: save/load a bank as safetensors; [`bitpack`]: 1-bit mask export.
+//!
+//! Training: [`optim`] (RMSprop, Adam with PyTorch semantics, global grad-norm clipping) and
+//! [`policy`] (a mask bank and a mask-form architecture as one trainable policy).
 
 pub mod arch;
 pub mod backbone;
@@ -24,6 +27,7 @@ pub mod init;
 pub mod layers;
 pub mod maskbank;
 pub mod matmul;
+pub mod optim;
 pub mod policy;
 pub mod snapshot;
 
