@@ -4,3 +4,36 @@
 //! weight* `W ⊙ m` that the [`maskbank`] provides, and its backward pass returns
 //! the gradient with respect to that effective weight, which the mask bank maps
 //! back to scores (straight-through) and β coefficients.
+//!
+//! Numeric core:
+//! - [`matmul`]: `C ← αC + βAB` over ndarray views via the `gemm` crate, with [`Threads`].
+//! - [`layers`]: [`layers::Linear`], [`layers::Conv2d`] (im2col + GEMM), ReLU, Tanh, flatten.
+//!
+//! Masks:
+//! - [`backbone`]: the frozen signed Kaiming constant weights and the seeded streams.
+//! - [`maskbank`]: [`maskbank::MaskBank`], scores per task, β (LC/BLC), consolidation.
+//! - [`snapshot`]: save/load a bank as safetensors; [`bitpack`]: 1-bit mask export.
+//!
+//! Training: [`optim`] (RMSprop, Adam with PyTorch semantics, global grad-norm clipping) and
+//! [`policy`] (a mask bank and a mask-form architecture as one trainable policy).
+
+pub mod arch;
+pub mod backbone;
+pub mod bitpack;
+pub mod buffer;
+pub mod error;
+pub mod heads;
+pub mod init;
+pub mod layers;
+pub mod maskbank;
+pub mod matmul;
+pub mod optim;
+pub mod policy;
+pub mod snapshot;
+
+#[cfg(test)]
+pub(crate) mod gradcheck;
+
+pub use buffer::Buffer;
+pub use error::{Error, ErrorKind, Result};
+pub use matmul::Threads;
