@@ -13,6 +13,7 @@
 pub mod ctgraph;
 pub mod curriculum;
 pub mod minigrid;
+pub mod procgen;
 pub mod registry;
 pub mod render;
 mod spec;
