@@ -22,11 +22,18 @@ fn library() -> Option<Arc<ProcgenLib>> {
 
 #[test]
 fn every_procgen_vector_file_replays_exactly() {
-    let Some(files) = testkit::family_files("procgen_") else { return };
+    let Some(files) = testkit::family_files("procgen_") else {
+        return;
+    };
     let Some(_) = library() else { return };
     for path in files {
         let report = envs::vectors::replay(&path).unwrap_or_else(|e| panic!("{e}"));
-        let shown: Vec<String> = report.mismatches.iter().take(20).map(ToString::to_string).collect();
+        let shown: Vec<String> = report
+            .mismatches
+            .iter()
+            .take(20)
+            .map(ToString::to_string)
+            .collect();
         assert!(
             report.passed(),
             "{}: {} of {} checks differ:\n{}",
@@ -41,16 +48,29 @@ fn every_procgen_vector_file_replays_exactly() {
 
 #[test]
 fn a_tampered_stream_is_reported_with_its_location() {
-    let Some(files) = testkit::family_files("procgen_") else { return };
+    let Some(files) = testkit::family_files("procgen_") else {
+        return;
+    };
     let Some(lib) = library() else { return };
     let mut value = envs::vectors::load(&files[0]).unwrap();
-    let step = value.pointer_mut("/games/1/steps/17").expect("games[1].steps[17] exists");
+    let step = value
+        .pointer_mut("/games/1/steps/17")
+        .expect("games[1].steps[17] exists");
     step["obs_sha256"] = "0000000000000000".into();
     step["first"] = (1 - step["first"].as_i64().unwrap()).into();
     let report = procgen::vectors::replay_with(&lib, &value).unwrap();
-    let found: Vec<(&str, &str)> =
-        report.mismatches.iter().map(|m| (m.location.as_str(), m.field.as_str())).collect();
-    assert_eq!(found, [("games[1].steps[17]", "first"), ("games[1].steps[17]", "obs_sha256")]);
+    let found: Vec<(&str, &str)> = report
+        .mismatches
+        .iter()
+        .map(|m| (m.location.as_str(), m.field.as_str()))
+        .collect();
+    assert_eq!(
+        found,
+        [
+            ("games[1].steps[17]", "first"),
+            ("games[1].steps[17]", "obs_sha256")
+        ]
+    );
 }
 
 #[test]
@@ -58,13 +78,20 @@ fn a_missing_library_error_says_how_to_get_it() {
     // Runs in a child process so the variable does not leak into the other tests.
     if std::env::var_os("PROCGEN_CHILD").is_some() {
         let err = procgen::library_path().unwrap_err().to_string();
-        assert!(err.contains("scripts/fetch-procgen.sh") && err.contains("MASKRL_PROCGEN_LIB"), "{err}");
+        assert!(
+            err.contains("scripts/fetch-procgen.sh") && err.contains("MASKRL_PROCGEN_LIB"),
+            "{err}"
+        );
         let err = procgen::vectors::replay(&serde_json::json!({})).unwrap_err();
         assert!(err.contains("scripts/fetch-procgen.sh"), "{err}");
         return;
     }
     let status = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "a_missing_library_error_says_how_to_get_it", "--nocapture"])
+        .args([
+            "--exact",
+            "a_missing_library_error_says_how_to_get_it",
+            "--nocapture",
+        ])
         .env("PROCGEN_CHILD", "1")
         .env("MASKRL_PROCGEN_LIB", "/nonexistent/libenv.so")
         .status()
@@ -83,7 +110,10 @@ fn stepping_speed() {
     let mut single = Vec::new();
     for &game in procgen::CURRICULUM_GAMES {
         for num_envs in [1usize, 16] {
-            let options = ProcgenOptions { rand_seed: Some(1), ..ProcgenOptions::train(game) };
+            let options = ProcgenOptions {
+                rand_seed: Some(1),
+                ..ProcgenOptions::train(game)
+            };
             let mut vec = ProcgenVec::new(&lib, &options, num_envs).unwrap();
             let steps = 40_000 / num_envs;
             let mut actions = vec![0i32; num_envs];
@@ -108,5 +138,8 @@ fn stepping_speed() {
     single.sort_by(f64::total_cmp);
     let median = single[single.len() / 2];
     eprintln!("median single-env rate: {median:.0} steps/s");
-    assert!(median >= 30_000.0, "median single-env rate {median:.0} steps/s is under 30k");
+    assert!(
+        median >= 30_000.0,
+        "median single-env rate {median:.0} steps/s is under 30k"
+    );
 }

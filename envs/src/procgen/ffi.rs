@@ -136,7 +136,9 @@ pub struct Library {
 
 impl std::fmt::Debug for Library {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Library").field("path", &self.path).finish_non_exhaustive()
+        f.debug_struct("Library")
+            .field("path", &self.path)
+            .finish_non_exhaustive()
     }
 }
 
@@ -158,9 +160,9 @@ impl Library {
             c_name.push(0);
             // SAFETY: every `T` used below is the C signature of `name` in gym3's libenv.h v1. The
             // copied function pointer stays valid because the library is never unloaded.
-            unsafe { lib.get::<T>(&c_name) }
-                .map(|s| *s)
-                .map_err(|e| library_error(path, format!("has no `{name}` (not a gym3 libenv?): {e}")))
+            unsafe { lib.get::<T>(&c_name) }.map(|s| *s).map_err(|e| {
+                library_error(path, format!("has no `{name}` (not a gym3 libenv?): {e}"))
+            })
         }
 
         let version: VersionFn = symbol(&lib, path, "libenv_version")?;
@@ -238,7 +240,8 @@ struct RawBuf<T> {
 impl<T: Copy + Default> RawBuf<T> {
     fn new(len: usize) -> Self {
         let boxed: Box<[T]> = vec![T::default(); len].into_boxed_slice();
-        let ptr = NonNull::new(Box::into_raw(boxed).cast::<T>()).expect("Box::into_raw is non-null");
+        let ptr =
+            NonNull::new(Box::into_raw(boxed).cast::<T>()).expect("Box::into_raw is non-null");
         RawBuf { ptr, len }
     }
 
@@ -268,7 +271,10 @@ impl<T> Drop for RawBuf<T> {
         // SAFETY: `ptr`/`len` came from `Box::into_raw` of a `Box<[T]>` of that length in `new`,
         // and this is the only place it is freed.
         drop(unsafe {
-            Box::from_raw(std::ptr::slice_from_raw_parts_mut(self.ptr.as_ptr(), self.len))
+            Box::from_raw(std::ptr::slice_from_raw_parts_mut(
+                self.ptr.as_ptr(),
+                self.len,
+            ))
         });
     }
 }
@@ -382,7 +388,12 @@ impl Env {
             action: query_space(&handle, SPACE_ACTION)?,
             info: query_space(&handle, SPACE_INFO)?,
         };
-        check_layout(&handle.lib.path, "observation", &spaces.observation, OBSERVATION_LAYOUT)?;
+        check_layout(
+            &handle.lib.path,
+            "observation",
+            &spaces.observation,
+            OBSERVATION_LAYOUT,
+        )?;
         check_layout(&handle.lib.path, "action", &spaces.action, ACTION_LAYOUT)?;
         check_layout(&handle.lib.path, "info", &spaces.info, INFO_LAYOUT)?;
         let num_actions = match (spaces.action[0].low, spaces.action[0].high) {
@@ -441,7 +452,11 @@ impl Env {
                 format!("need one per env ({})", self.num_envs),
             ));
         }
-        if let Some((i, a)) = actions.iter().enumerate().find(|(_, a)| !(0..self.num_actions).contains(*a)) {
+        if let Some((i, a)) = actions
+            .iter()
+            .enumerate()
+            .find(|(_, a)| !(0..self.num_actions).contains(*a))
+        {
             return Err(EnvError::invalid(
                 &format!("actions[{i}]"),
                 a,
@@ -474,10 +489,6 @@ impl Env {
         &self.spaces
     }
 
-    pub fn library(&self) -> &Arc<Library> {
-        &self.handle.lib
-    }
-
     /// `[num_envs][64][64][3]` RGB bytes, HWC row-major.
     pub fn obs(&self) -> &[u8] {
         self.obs.as_slice()
@@ -507,18 +518,28 @@ impl Env {
 
 fn query_space(handle: &Handle, space: c_int) -> Result<Vec<TensorType>, EnvError> {
     // SAFETY: a NULL output asks only for the number of keys.
-    let count = unsafe { (handle.lib.get_tensortypes)(handle.ptr.as_ptr(), space, std::ptr::null_mut()) };
+    let count =
+        unsafe { (handle.lib.get_tensortypes)(handle.ptr.as_ptr(), space, std::ptr::null_mut()) };
     let count = usize::try_from(count)
         .map_err(|_| library_error(&handle.lib.path, format!("space {space} has {count} keys")))?;
     let mut raw = vec![RawTensorType::zeroed(); count];
     // SAFETY: `raw` has room for the `count` tensortypes libenv just reported for this space.
     unsafe { (handle.lib.get_tensortypes)(handle.ptr.as_ptr(), space, raw.as_mut_ptr()) };
-    raw.iter().map(|t| tensor_type(&handle.lib.path, t)).collect()
+    raw.iter()
+        .map(|t| tensor_type(&handle.lib.path, t))
+        .collect()
 }
 
 fn tensor_type(path: &Path, raw: &RawTensorType) -> Result<TensorType, EnvError> {
-    let name_len = raw.name.iter().position(|&c| c == 0).unwrap_or(MAX_NAME_LEN);
-    let name: String = raw.name[..name_len].iter().map(|&c| c as u8 as char).collect();
+    let name_len = raw
+        .name
+        .iter()
+        .position(|&c| c == 0)
+        .unwrap_or(MAX_NAME_LEN);
+    let name: String = raw.name[..name_len]
+        .iter()
+        .map(|&c| c as u8 as char)
+        .collect();
     let bad = |what: String| library_error(path, format!("tensortype `{name}`: {what}"));
     let dtype = match raw.dtype {
         DTYPE_UINT8 => Dtype::Uint8,
@@ -567,10 +588,9 @@ fn check_layout(
     want: &[(&str, Dtype, &[usize])],
 ) -> Result<(), EnvError> {
     let matches = got.len() == want.len()
-        && got
-            .iter()
-            .zip(want)
-            .all(|(g, (name, dtype, shape))| g.name == *name && g.dtype == *dtype && g.shape == *shape);
+        && got.iter().zip(want).all(|(g, (name, dtype, shape))| {
+            g.name == *name && g.dtype == *dtype && g.shape == *shape
+        });
     if matches {
         Ok(())
     } else {

@@ -73,7 +73,10 @@ pub fn library_path() -> Result<PathBuf, EnvError> {
             "procgen library",
             format!(
                 "not found ({LIB_ENV_VAR} unset, nothing at {})",
-                cached.map_or_else(|| "$HOME/.cache/maskrl/... ($HOME unset)".into(), |p| p.display().to_string())
+                cached.map_or_else(
+                    || "$HOME/.cache/maskrl/... ($HOME unset)".into(),
+                    |p| p.display().to_string()
+                )
             ),
             HOW_TO_GET_IT,
         )),
@@ -89,7 +92,11 @@ impl ProcgenLib {
     /// The wheel's assets directory beside this library (`<...>/data/prebuilt/libenv.so` →
     /// `<...>/data/assets`).
     pub fn assets_dir(&self) -> Result<PathBuf, EnvError> {
-        let assets = self.path().parent().and_then(Path::parent).map(|d| d.join("assets"));
+        let assets = self
+            .path()
+            .parent()
+            .and_then(Path::parent)
+            .map(|d| d.join("assets"));
         match assets {
             Some(dir) if dir.is_dir() => Ok(dir),
             _ => Err(EnvError::invalid(
@@ -150,7 +157,11 @@ pub struct ProcgenVec {
 impl ProcgenVec {
     /// Makes `num_envs` games with `options` in one libenv instance and observes their first
     /// frames. An unset `rand_seed` is drawn from the OS ([`ProcgenVec::rand_seed`] tells which).
-    pub fn new(lib: &Arc<ProcgenLib>, options: &ProcgenOptions, num_envs: usize) -> Result<Self, EnvError> {
+    pub fn new(
+        lib: &Arc<ProcgenLib>,
+        options: &ProcgenOptions,
+        num_envs: usize,
+    ) -> Result<Self, EnvError> {
         options.validate()?;
         let rand_seed = match options.rand_seed {
             Some(seed) => seed,
@@ -262,7 +273,11 @@ impl Procgen {
     /// A multi-task procgen env; every task is validated now.
     pub fn new(lib: Arc<ProcgenLib>, tasks: Vec<ProcgenOptions>) -> Result<Self, EnvError> {
         if tasks.is_empty() {
-            return Err(EnvError::invalid("tasks", "[]", "a procgen env needs at least one task"));
+            return Err(EnvError::invalid(
+                "tasks",
+                "[]",
+                "a procgen env needs at least one task",
+            ));
         }
         for t in &tasks {
             t.validate()?;
@@ -326,7 +341,11 @@ impl Procgen {
     }
 
     fn write_obs(vec: &ProcgenVec, obs: &mut [f32]) {
-        assert_eq!(obs.len(), OBS_BYTES, "procgen observations are 64*64*3 floats");
+        assert_eq!(
+            obs.len(),
+            OBS_BYTES,
+            "procgen observations are 64*64*3 floats"
+        );
         for (o, &b) in obs.iter_mut().zip(vec.frame(0)) {
             *o = f32::from(b);
         }
@@ -348,7 +367,10 @@ impl Env for Procgen {
 
     fn task_name(&self, task: usize) -> String {
         let t = &self.tasks[task];
-        format!("{} ({} levels from {}, {})", t.env_name, t.num_levels, t.start_level, t.distribution_mode)
+        format!(
+            "{} ({} levels from {}, {})",
+            t.env_name, t.num_levels, t.start_level, t.distribution_mode
+        )
     }
 
     fn set_task(&mut self, task: usize) -> Result<(), EnvError> {
@@ -391,9 +413,13 @@ impl Env for Procgen {
         let Action::Discrete(a) = action else {
             panic!("procgen takes discrete actions, got {action:?}");
         };
-        assert!(a < NUM_ACTIONS, "procgen action {a} out of range 0..{NUM_ACTIONS}");
+        assert!(
+            a < NUM_ACTIONS,
+            "procgen action {a} out of range 0..{NUM_ACTIONS}"
+        );
         let vec = self.instance();
-        vec.act(&[a as i32]).expect("a single in-range action is always accepted");
+        vec.act(&[a as i32])
+            .expect("a single in-range action is always accepted");
         Self::write_obs(vec, obs);
         let o = vec.observe();
         Step {

@@ -37,7 +37,14 @@ pub const GAMES: &[&str] = &[
 ];
 
 /// The six games of the paper's ProcGen curriculum, in curriculum order (SPEC.md §7).
-pub const CURRICULUM_GAMES: &[&str] = &["climber", "dodgeball", "ninja", "starpilot", "bigfish", "fruitbot"];
+pub const CURRICULUM_GAMES: &[&str] = &[
+    "climber",
+    "dodgeball",
+    "ninja",
+    "starpilot",
+    "bigfish",
+    "fruitbot",
+];
 
 /// The level distribution (`distribution_mode`). Serialised by name; the integer codes libenv
 /// uses (0, 1, 2, 10) are accepted on input as well, as the vector files write them.
@@ -225,7 +232,11 @@ impl ProcgenOptions {
             return Err(EnvError::invalid(
                 "distribution_mode",
                 self.distribution_mode,
-                format!("`{}` has no such mode; games with it: {}", self.env_name, games.join(", ")),
+                format!(
+                    "`{}` has no such mode; games with it: {}",
+                    self.env_name,
+                    games.join(", ")
+                ),
             ));
         }
         let level_end = u64::from(self.start_level) + u64::from(self.num_levels);
@@ -244,7 +255,11 @@ impl ProcgenOptions {
             ));
         }
         if self.num_threads > 256 {
-            return Err(EnvError::invalid("num_threads", self.num_threads, "must be at most 256"));
+            return Err(EnvError::invalid(
+                "num_threads",
+                self.num_threads,
+                "must be at most 256",
+            ));
         }
         if self.render_human {
             return Err(EnvError::invalid(
@@ -265,7 +280,11 @@ impl ProcgenOptions {
     ///
     /// `rand_seed` must be resolved (`Some`); `assets` is the resource root to use when
     /// `resource_root` is unset.
-    pub(crate) fn to_libenv(&self, rand_seed: i32, assets: &Path) -> Vec<(&'static str, OptionValue)> {
+    pub(crate) fn to_libenv(
+        &self,
+        rand_seed: i32,
+        assets: &Path,
+    ) -> Vec<(&'static str, OptionValue)> {
         use OptionValue::{Bool, Int, Str};
         let int = |v: u32| Int(i32::try_from(v).expect("validated to fit in an i32"));
         let root = self.resource_root.as_deref().unwrap_or(assets);
@@ -320,7 +339,10 @@ mod tests {
     fn defaults_are_the_paper_train_task() {
         let o = parse("env_name = \"ninja\"").unwrap();
         assert_eq!(o, ProcgenOptions::train("ninja"));
-        assert_eq!((o.num_levels, o.start_level, o.distribution_mode), (200, 0, DistributionMode::Easy));
+        assert_eq!(
+            (o.num_levels, o.start_level, o.distribution_mode),
+            (200, 0, DistributionMode::Easy)
+        );
         assert!(o.center_agent && o.use_backgrounds && !o.use_sequential_levels);
         assert_eq!(ProcgenOptions::test("ninja").num_levels, 0);
         o.validate().unwrap();
@@ -328,15 +350,22 @@ mod tests {
 
     #[test]
     fn distribution_mode_reads_names_and_codes() {
-        assert_eq!(parse("env_name = \"maze\"\ndistribution_mode = \"memory\"").unwrap().distribution_mode, DistributionMode::Memory);
+        assert_eq!(
+            parse("env_name = \"maze\"\ndistribution_mode = \"memory\"")
+                .unwrap()
+                .distribution_mode,
+            DistributionMode::Memory
+        );
         let from_json: ProcgenOptions =
             serde_json::from_str(r#"{"env_name": "maze", "distribution_mode": 1}"#).unwrap();
         assert_eq!(from_json.distribution_mode, DistributionMode::Hard);
         let err = parse("env_name = \"maze\"\ndistribution_mode = \"medium\"").unwrap_err();
         assert!(err.contains("medium") && err.contains("easy (0)"), "{err}");
-        let err = serde_json::from_str::<ProcgenOptions>(r#"{"env_name": "maze", "distribution_mode": 3}"#)
-            .unwrap_err()
-            .to_string();
+        let err = serde_json::from_str::<ProcgenOptions>(
+            r#"{"env_name": "maze", "distribution_mode": 3}"#,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(err.contains('3'), "{err}");
     }
 
@@ -353,26 +382,56 @@ mod tests {
             assert!(err.contains(field) && err.contains(value), "{err}");
         };
         check(ProcgenOptions::train("pong"), "env_name", "pong");
-        check(ProcgenOptions::train("climber,ninja"), "env_name", "climber,ninja");
         check(
-            ProcgenOptions { distribution_mode: DistributionMode::Extreme, ..ProcgenOptions::train("climber") },
+            ProcgenOptions::train("climber,ninja"),
+            "env_name",
+            "climber,ninja",
+        );
+        check(
+            ProcgenOptions {
+                distribution_mode: DistributionMode::Extreme,
+                ..ProcgenOptions::train("climber")
+            },
             "distribution_mode",
             "extreme",
         );
         check(
-            ProcgenOptions { start_level: u32::MAX, ..ProcgenOptions::train("climber") },
+            ProcgenOptions {
+                start_level: u32::MAX,
+                ..ProcgenOptions::train("climber")
+            },
             "start_level",
             "4294967495",
         );
-        check(ProcgenOptions { num_actions: 16, ..ProcgenOptions::train("climber") }, "num_actions", "16");
-        check(ProcgenOptions { render_human: true, ..ProcgenOptions::train("climber") }, "render_human", "true");
-        let ok = ProcgenOptions { distribution_mode: DistributionMode::Extreme, ..ProcgenOptions::train("dodgeball") };
+        check(
+            ProcgenOptions {
+                num_actions: 16,
+                ..ProcgenOptions::train("climber")
+            },
+            "num_actions",
+            "16",
+        );
+        check(
+            ProcgenOptions {
+                render_human: true,
+                ..ProcgenOptions::train("climber")
+            },
+            "render_human",
+            "true",
+        );
+        let ok = ProcgenOptions {
+            distribution_mode: DistributionMode::Extreme,
+            ..ProcgenOptions::train("dodgeball")
+        };
         ok.validate().unwrap();
     }
 
     #[test]
     fn libenv_encoding_follows_the_spec() {
-        let o = ProcgenOptions { rand_seed: Some(7), ..ProcgenOptions::train("fruitbot") };
+        let o = ProcgenOptions {
+            rand_seed: Some(7),
+            ..ProcgenOptions::train("fruitbot")
+        };
         let list = o.to_libenv(7, Path::new("/x/assets"));
         let names: Vec<&str> = list.iter().map(|(n, _)| *n).collect();
         assert_eq!(names.len(), 17);
@@ -384,7 +443,10 @@ mod tests {
         assert_eq!(get("rand_seed"), OptionValue::Int(7));
         assert_eq!(get("center_agent"), OptionValue::Bool(true));
         assert_eq!(get("resource_root"), OptionValue::Str("/x/assets/".into()));
-        let explicit = ProcgenOptions { resource_root: Some("/y/".into()), ..o };
+        let explicit = ProcgenOptions {
+            resource_root: Some("/y/".into()),
+            ..o
+        };
         let list = explicit.to_libenv(7, Path::new("/x/assets"));
         assert_eq!(list[16].1, OptionValue::Str("/y/".into()));
     }

@@ -21,8 +21,11 @@ fn seeded(game: &str, seed: i32) -> ProcgenOptions {
     }
 }
 
-/// Frames, rewards, firsts and level seeds of every game over `steps` steps of a fixed action rule.
-fn stream(vec: &mut ProcgenVec, steps: usize) -> Vec<(Vec<u8>, Vec<f32>, Vec<u8>, Vec<i32>)> {
+/// Frames, rewards, firsts and level seeds of every game after one step.
+type Snapshot = (Vec<u8>, Vec<f32>, Vec<u8>, Vec<i32>);
+
+/// Snapshots over `steps` steps of a fixed action rule.
+fn stream(vec: &mut ProcgenVec, steps: usize) -> Vec<Snapshot> {
     let n = vec.num_envs();
     (0..steps)
         .map(|t| {
@@ -44,7 +47,10 @@ fn a_fresh_vector_starts_every_game() {
     assert_eq!(o.first, [1, 1, 1, 1]);
     assert_eq!(vec.spaces().observation[0].shape, [64, 64, 3]);
     assert_eq!(vec.num_actions(), 15);
-    assert!(o.rgb.iter().any(|&b| b != 0), "the first frames are rendered");
+    assert!(
+        o.rgb.iter().any(|&b| b != 0),
+        "the first frames are rendered"
+    );
 }
 
 #[test]
@@ -62,11 +68,21 @@ fn equal_seeds_give_equal_streams_and_game_0_matches_a_single_env() {
         let actions = [((5 * t + 1) % 15) as i32];
         single.act(&actions).unwrap();
         assert_eq!(&frames[..OBS_BYTES], single.frame(0), "step {t}");
-        assert_eq!((rewards[0], firsts[0], seeds[0]), (single.observe().reward[0], single.observe().first[0], single.level_info(0).level_seed));
+        assert_eq!(
+            (rewards[0], firsts[0], seeds[0]),
+            (
+                single.observe().reward[0],
+                single.observe().first[0],
+                single.level_info(0).level_seed
+            )
+        );
         frames_differ |= frames[..OBS_BYTES] != frames[OBS_BYTES..2 * OBS_BYTES];
     }
     assert!(frames_differ, "games 0 and 1 play different levels");
-    let c = stream(&mut ProcgenVec::new(&lib, &seeded("bigfish", 100), 3).unwrap(), 1);
+    let c = stream(
+        &mut ProcgenVec::new(&lib, &seeded("bigfish", 100), 3).unwrap(),
+        1,
+    );
     assert_ne!(a[0].3, c[0].3, "another rand_seed draws other levels");
 }
 
@@ -75,9 +91,10 @@ fn episode_stats_add_up_to_the_reward_stream() {
     let Some(lib) = library() else { return };
     for game in ["bigfish", "dodgeball", "fruitbot"] {
         let mut vec = ProcgenVec::new(&lib, &seeded(game, 5), 4).unwrap();
-        let (mut reward_sum, mut finished_sum, mut finished_len, mut episodes) = ([0f64; 4], [0f64; 4], [0u32; 4], 0);
+        let (mut reward_sum, mut finished_sum, mut finished_len, mut episodes) =
+            ([0f64; 4], [0f64; 4], [0u32; 4], 0);
         for t in 0..1500 {
-            let actions: Vec<i32> = (0..4).map(|i| ((7 * t + i) % 15) as i32).collect();
+            let actions: Vec<i32> = (0..4).map(|i| (7 * t + i) % 15).collect();
             vec.act(&actions).unwrap();
             let firsts = vec.observe().first.to_vec();
             for i in 0..4 {
@@ -96,9 +113,17 @@ fn episode_stats_add_up_to_the_reward_stream() {
         assert!(episodes > 0, "{game}: no episode ended in 1500 steps");
         for i in 0..4 {
             let running = vec.running_episodes()[i];
-            assert_eq!(finished_len[i] + running.episode_len, 1500, "{game} env {i}");
+            assert_eq!(
+                finished_len[i] + running.episode_len,
+                1500,
+                "{game} env {i}"
+            );
             let total = finished_sum[i] + f64::from(running.episode_return);
-            assert!((total - reward_sum[i]).abs() < 1e-3, "{game} env {i}: {total} vs {}", reward_sum[i]);
+            assert!(
+                (total - reward_sum[i]).abs() < 1e-3,
+                "{game} env {i}: {total} vs {}",
+                reward_sum[i]
+            );
         }
     }
 }
@@ -108,9 +133,15 @@ fn bad_actions_are_rejected_with_their_index() {
     let Some(lib) = library() else { return };
     let mut vec = ProcgenVec::new(&lib, &seeded("ninja", 1), 2).unwrap();
     let err = vec.act(&[0]).unwrap_err().to_string();
-    assert!(err.contains("actions") && err.contains("one per env (2)"), "{err}");
+    assert!(
+        err.contains("actions") && err.contains("one per env (2)"),
+        "{err}"
+    );
     let err = vec.act(&[3, 15]).unwrap_err().to_string();
-    assert!(err.contains("actions[1]") && err.contains("15") && err.contains("0..15"), "{err}");
+    assert!(
+        err.contains("actions[1]") && err.contains("15") && err.contains("0..15"),
+        "{err}"
+    );
     let err = vec.act(&[-1, 0]).unwrap_err().to_string();
     assert!(err.contains("actions[0]") && err.contains("-1"), "{err}");
     vec.act(&[3, 14]).unwrap();
@@ -119,9 +150,15 @@ fn bad_actions_are_rejected_with_their_index() {
 #[test]
 fn bad_options_fail_before_reaching_libenv() {
     let Some(lib) = library() else { return };
-    let err = ProcgenVec::new(&lib, &seeded("pong", 1), 1).err().unwrap().to_string();
+    let err = ProcgenVec::new(&lib, &seeded("pong", 1), 1)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("env_name") && err.contains("pong"), "{err}");
-    let err = ProcgenVec::new(&lib, &seeded("ninja", 1), 0).err().unwrap().to_string();
+    let err = ProcgenVec::new(&lib, &seeded("ninja", 1), 0)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("num_envs"), "{err}");
 }
 
@@ -146,7 +183,12 @@ fn the_env_trait_follows_gym3_to_gym() {
         reference.act(&[a as i32]).unwrap();
         assert_eq!(step.reward, reference.observe().reward[0]);
         assert_eq!(step.done, reference.observe().first[0] == 1);
-        assert!(obs.iter().zip(reference.frame(0)).all(|(&o, &b)| o == f32::from(b)), "step {t}");
+        assert!(
+            obs.iter()
+                .zip(reference.frame(0))
+                .all(|(&o, &b)| o == f32::from(b)),
+            "step {t}"
+        );
         if step.done {
             dones += 1;
             // The frame is already the next episode's first; reset hands it out unchanged.
@@ -167,7 +209,10 @@ fn the_env_trait_follows_gym3_to_gym() {
         let mut obs = vec![0.0; OBS_BYTES];
         env.seed(seed);
         env.reset(&mut obs);
-        (0..50).map(|t| env.step(Action::Discrete(t % 15), &mut obs).reward).sum::<f32>().to_bits()
+        (0..50)
+            .map(|t| env.step(Action::Discrete(t % 15), &mut obs).reward)
+            .sum::<f32>()
+            .to_bits()
             ^ obs.iter().map(|&o| o as u32).sum::<u32>()
     };
     assert_eq!(run(&mut env, 11), run(&mut env, 11));
