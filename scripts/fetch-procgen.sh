@@ -16,6 +16,8 @@ set -euo pipefail
 
 VERSION=0.10.7
 WHEEL_SHA256=4b594d14e42f0f2166e59a9e294477b906eb99c90c3343b570b7124cbc865f53
+# sha256 of procgen/data/prebuilt/libenv.so inside that wheel.
+LIBENV_SHA256=f44786431a902e9ae1a32cd44f4aa650f4bdad893240a322e49e6098d6a7a2ea
 # The wheel has 1344 zip entries under procgen/data/assets/ (SPEC.md §6.3): 1289 files, 55 folders.
 NUM_ASSETS=1289
 # Debian packages providing the non-libc NEEDED entries (libglib-2.0, libgthread-2.0, libz).
@@ -90,6 +92,8 @@ with zipfile.ZipFile(wheel) as z:
     z.extractall(dest, members)
 EOF
 [[ -f "$TMP/unpacked/procgen/data/prebuilt/libenv.so" ]] || die "the wheel has no procgen/data/prebuilt/libenv.so"
+GOT="$(sha256sum "$TMP/unpacked/procgen/data/prebuilt/libenv.so" | cut -d' ' -f1)"
+[[ "$GOT" == "$LIBENV_SHA256" ]] || die "libenv.so sha256 is $GOT, expected $LIBENV_SHA256"
 count="$(find "$TMP/unpacked/procgen/data/assets" -type f | wc -l)"
 [[ "$count" -eq "$NUM_ASSETS" ]] || die "the wheel has $count asset files, expected $NUM_ASSETS (plus folders: 1344 zip entries)"
 
