@@ -255,8 +255,11 @@ impl ProcgenVec {
 ///
 /// It follows gym3's `ToGymEnv`, as CORA's wrapper chain does: `reset` only observes, `step` is
 /// act then observe, and `done` is libenv's `first`, so after `done` the observation is already
-/// the next episode's first frame and the following `reset` just hands it out again. A new task
-/// or seed takes effect at the next `reset`, by making a fresh libenv instance.
+/// the next episode's first frame and the following `reset` just hands it out again.
+///
+/// A new task or seed starts a fresh libenv instance (and so a fresh episode): `set_task` makes
+/// it at once, so that it can report errors; `seed` at the next `reset`. The registry name
+/// `procgen:<game>` is [`Procgen::from_name`].
 pub struct Procgen {
     lib: Arc<ProcgenLib>,
     tasks: Vec<ProcgenOptions>,

@@ -226,3 +226,18 @@ fn procgen_vec_is_send() {
     assert_send::<ProcgenVec>();
     assert_send::<Procgen>();
 }
+
+#[test]
+fn registry_names_build_the_train_task() {
+    let Some(_) = library() else { return };
+    let env = Procgen::from_name("climber").unwrap();
+    assert_eq!(env.num_tasks(), 1);
+    assert!(
+        env.task_name(0)
+            .starts_with("climber (200 levels from 0, easy"),
+        "{}",
+        env.task_name(0)
+    );
+    let err = Procgen::from_name("pong").err().unwrap().to_string();
+    assert!(err.contains("env_name") && err.contains("pong"), "{err}");
+}
