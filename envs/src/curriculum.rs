@@ -368,7 +368,7 @@ mod tests {
         // The cell under the agent's view origin holds the wall encoding (2, 5, 0)
         // somewhere; every value is a multiple of 0.1 within [0, 1].
         assert!(obs[..147].iter().all(|&x| (0.0..=1.0).contains(&x)));
-        assert!(obs[..147].iter().any(|&x| x == (0.1f64 * 2.0) as f32));
+        assert!(obs[..147].contains(&((0.1f64 * 2.0) as f32)));
         assert_eq!(obs[147 + 3], 1.0);
         assert_eq!(env.obs_spec().high, 1.0);
     }

@@ -3,13 +3,16 @@
 //! Names are the built-in curricula (`ct8`, `ct12`, `ct8md`, `mg10`), the raw
 //! CT-graphs of the paper (`ctgraph-d2` … `ctgraph-d5`, tasks = leaves), any
 //! Minigrid crossing by gym id with an optional seed
-//! (`MiniGrid-LavaCrossingS9N2-v0@861`), or a path to a curriculum TOML file.
+//! (`MiniGrid-LavaCrossingS9N2-v0@861`), a ProcGen game's paper train task
+//! (`procgen:starpilot`, needs `libenv.so`, see `scripts/fetch-procgen.sh`), or a path to a
+//! curriculum TOML file.
 
 use std::path::Path;
 
 use crate::ctgraph::{CtGraph, CtGraphConfig};
 use crate::curriculum::{BUILTIN, Curriculum, CurriculumEnv};
 use crate::minigrid::{Crossing, CrossingTask};
+use crate::procgen::Procgen;
 use crate::{Env, EnvError};
 
 /// Names `make` accepts besides gym ids and file paths, with a description.
@@ -33,6 +36,10 @@ pub fn list() -> Vec<(String, String)> {
     out.push((
         "MiniGrid-<Simple|Lava>CrossingS<size>N<n>-v0[@seed]".into(),
         "one Minigrid crossing layout (seed defaults to 0), e.g. MiniGrid-SimpleCrossingS9N1-v0@860".into(),
+    ));
+    out.push((
+        "procgen:<game>".into(),
+        "a ProcGen game's train task (easy, 200 levels from 0), e.g. procgen:starpilot; needs libenv.so (scripts/fetch-procgen.sh)".into(),
     ));
     out.push((
         "<file>.toml".into(),
@@ -62,6 +69,9 @@ pub fn make(name: &str) -> Result<Box<dyn Env>, EnvError> {
         return Ok(Box::new(Crossing::new(vec![CrossingTask::from_gym_id(
             id, seed,
         )?])?));
+    }
+    if let Some(game) = name.strip_prefix("procgen:") {
+        return Ok(Box::new(Procgen::from_name(game)?));
     }
     if name.ends_with(".toml") {
         return Ok(Box::new(CurriculumEnv::new(Curriculum::load(Path::new(

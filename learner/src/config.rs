@@ -168,7 +168,7 @@ impl RunConfig {
         if !(self.scale > 0.0 && self.scale.is_finite()) {
             return Err(bad("scale", &self.scale, "must be a positive number"));
         }
-        if !(p.lr > 0.0) {
+        if p.lr.is_nan() || p.lr <= 0.0 {
             return Err(bad("ppo.lr", &p.lr, "must be positive"));
         }
         if !(0.0..=1.0).contains(&p.gamma) {

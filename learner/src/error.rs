@@ -43,12 +43,21 @@ pub enum ErrorKind {
         /// The rule it breaks.
         rule: &'static str,
     },
+    /// The network or mask bank rejected an operation (shapes, task order).
+    #[error("network: {0}")]
+    Network(String),
 }
 
 impl Error {
     /// Which rule the input broke.
     pub fn kind(&self) -> &ErrorKind {
         &self.kind
+    }
+}
+
+impl From<nn::Error> for Error {
+    fn from(e: nn::Error) -> Self {
+        ErrorKind::Network(e.to_string()).into()
     }
 }
 

@@ -6,6 +6,10 @@
 //!   [`gae::returns_and_advantages`] and [`gae::normalize_advantages`], exactly
 //!   as mask-lrl.
 //!
+//! - [`ppo`]: one PPO iteration's update over an unroll (SPEC §3.2–3.3).
+//! - [`trainer`]: the trained networks behind [`trainer::TrainablePolicy`] (mask-form MLP
+//!   with its mask bank, plain MLP baseline) and the run's optimiser.
+//!
 //! All arrays are time-major (`[T, B]`, `x[t][b]`). The functions are generic
 //! over `f32` (the learner's tensors) and `f64` (the reference precision).
 //! Bad shapes, action indices or parameters give an [`Error`] naming the field.
@@ -32,6 +36,8 @@
 pub mod config;
 pub mod gae;
 pub mod losses;
+pub mod ppo;
+pub mod trainer;
 pub mod vtrace;
 
 mod error;

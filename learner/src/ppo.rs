@@ -8,21 +8,9 @@ use rand::seq::SliceRandom;
 
 use crate::config::PpoConfig;
 use crate::gae::{MASK_LRL_ADVANTAGE_STD_EPS, normalize_advantages, returns_and_advantages};
-use crate::losses::{OutputGrads, PpoCoefficients, PpoLoss, ppo_categorical};
+use crate::losses::{PpoCoefficients, PpoLoss, ppo_categorical};
+use crate::trainer::TrainablePolicy;
 use envs::Unroll;
-
-/// What the PPO update needs from a network.
-pub trait TrainablePolicy {
-    /// Forward pass of `obs` `[B, D]` on `task`, keeping what [`Self::backward`] needs.
-    /// Returns logits `[B, A]` and values `[B]`.
-    fn forward_train(&mut self, task: usize, obs: ArrayView2<f32>) -> (Array2<f32>, Array1<f32>);
-    /// Accumulates the parameter gradients of the last `forward_train`, given
-    /// dL/dlogits and dL/dV.
-    fn backward(&mut self, grads: &OutputGrads);
-    /// Clips the global gradient norm to `max_grad_norm` (PyTorch semantics),
-    /// steps the optimiser and zeroes the gradients. Returns the norm before clipping.
-    fn step(&mut self, max_grad_norm: f32) -> f32;
-}
 
 /// Diagnostics of one PPO iteration's update, averaged over its gradient steps.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -36,18 +24,24 @@ pub struct PpoUpdateStats {
 
 /// Runs the PPO update for `unroll` (every env's T steps, collected with the
 /// current parameters).
-pub fn ppo_update<P: TrainablePolicy>(
+pub fn ppo_update<P: TrainablePolicy + ?Sized>(
     policy: &mut P,
     unroll: &Unroll,
     cfg: &PpoConfig,
     rng: &mut impl Rng,
 ) -> Result<PpoUpdateStats, crate::Error> {
     let (t_len, n_envs, obs_len) = (unroll.unroll_len, unroll.n_envs, unroll.obs_len);
-    let rewards = ArrayView2::from_shape((t_len, n_envs), &unroll.rewards).expect("validated unroll");
+    let rewards =
+        ArrayView2::from_shape((t_len, n_envs), &unroll.rewards).expect("validated unroll");
     let masks = Array2::from_shape_fn((t_len, n_envs), |(t, n)| {
-        if unroll.dones[t * n_envs + n] { 0.0f32 } else { 1.0 }
+        if unroll.dones[t * n_envs + n] {
+            0.0f32
+        } else {
+            1.0
+        }
     });
-    let values = ArrayView2::from_shape((t_len + 1, n_envs), &unroll.values).expect("validated unroll");
+    let values =
+        ArrayView2::from_shape((t_len + 1, n_envs), &unroll.values).expect("validated unroll");
     let targets = returns_and_advantages(rewards, masks.view(), values, cfg.gamma, cfg.gae_tau)?;
     let mut advantages = targets.advantages;
     normalize_advantages(&mut advantages, MASK_LRL_ADVANTAGE_STD_EPS as f32)?;
@@ -86,7 +80,7 @@ pub fn ppo_update<P: TrainablePolicy>(
             }
             let gather = |src: &[f32]| Array1::from_iter(chunk.iter().map(|&i| src[i]));
             let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
-            let (logits, v) = policy.forward_train(unroll.task, mb_obs.view());
+            let (logits, v) = policy.forward_train(unroll.task, mb_obs.view())?;
             let (loss, grads) = ppo_categorical(
                 logits.view(),
                 v.view(),
@@ -96,8 +90,8 @@ pub fn ppo_update<P: TrainablePolicy>(
                 gather(&ret).view(),
                 coef,
             );
-            policy.backward(&grads);
-            stats.grad_norm += policy.step(cfg.grad_clip);
+            policy.backward(&grads)?;
+            stats.grad_norm += policy.step(cfg.grad_clip)?;
             accumulate(&mut stats.loss, &loss);
             stats.gradient_steps += 1;
         }
@@ -132,5 +126,9 @@ fn explained_variance(returns: &[f32], values: &[f32]) -> f32 {
     let r = ArrayView1::from(returns);
     let diff: Array1<f32> = returns.iter().zip(values).map(|(r, v)| r - v).collect();
     let var_r = var(r);
-    if var_r == 0.0 { 0.0 } else { 1.0 - var(diff.view()) / var_r }
+    if var_r == 0.0 {
+        0.0
+    } else {
+        1.0 - var(diff.view()) / var_r
+    }
 }

@@ -16,6 +16,8 @@
 //!
 //! Training: [`optim`] (RMSprop, Adam with PyTorch semantics, global grad-norm clipping) and
 //! [`policy`] (a mask bank and a mask-form architecture as one trainable policy).
+//!
+//! Acting: [`infer`] ([`Policy`], and [`MlpSnapshot`], a pinned copy for actors and the evaluator).
 
 pub mod arch;
 pub mod backbone;
@@ -23,6 +25,7 @@ pub mod bitpack;
 pub mod buffer;
 pub mod error;
 pub mod heads;
+pub mod infer;
 pub mod init;
 pub mod layers;
 pub mod maskbank;
@@ -36,4 +39,5 @@ pub(crate) mod gradcheck;
 
 pub use buffer::Buffer;
 pub use error::{Error, ErrorKind, Result};
+pub use infer::{MlpSnapshot, Policy};
 pub use matmul::Threads;

@@ -27,13 +27,43 @@ const CASES: &[(&str, Option<f64>, Option<f64>)] = &[
     ("mg10", Some(500_000.0), Some(10_600.0)),
 ];
 
+/// The paper's six ProcGen games (SPEC.md §6.3), measured when `libenv.so` is found.
+const PROCGEN_GAMES: &[&str] = &[
+    "climber",
+    "dodgeball",
+    "ninja",
+    "starpilot",
+    "bigfish",
+    "fruitbot",
+];
+
+/// ProcGen's per-core target from the ProcGen issue.
+const PROCGEN_TARGET: f64 = 30_000.0;
+
+fn cases() -> Vec<(String, Option<f64>, Option<f64>)> {
+    let mut cases: Vec<_> = CASES
+        .iter()
+        .map(|&(name, target, anchor)| (name.to_owned(), target, anchor))
+        .collect();
+    match envs::procgen::library_path() {
+        Ok(_) => cases.extend(
+            PROCGEN_GAMES
+                .iter()
+                .map(|g| (format!("procgen:{g}"), Some(PROCGEN_TARGET), None)),
+        ),
+        Err(e) => tracing::warn!("ProcGen cases skipped: {e}"),
+    }
+    cases
+}
+
 /// Environments per core in the vectorised case (the paper's PPO uses 4 workers).
 const ENVS_PER_CORE: usize = 16;
 
 pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let mut figures = Vec::new();
-    for &(name, target, anchor) in CASES {
+    for (name, target, anchor) in cases() {
+        let name = name.as_str();
         // Build once up front so a bad name fails before any measuring.
         let probe = registry::make(name)?;
         let ActionSpec::Discrete(n_actions) = *probe.action_spec() else {
@@ -108,8 +138,10 @@ fn measure_vec(
     let mut task = 0;
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < seconds {
-        venv.set_task(task % tasks)?;
-        task += 1;
+        if tasks > 1 {
+            venv.set_task(task % tasks)?;
+            task += 1;
+        }
         for i in 0..chunk {
             let at = (i % 4096) * n;
             venv.step_discrete(&actions[at..at + n]);

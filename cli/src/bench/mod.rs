@@ -81,8 +81,8 @@ fn report(figures: &[Figure], json: bool) {
     }
     println!("{}", header());
     println!(
-        "{:<8} {:<44} {:>14} {:<8} {:>14} {:>16} {}",
-        "bench", "case", "value", "unit", "target", "python (x)", ""
+        "{:<8} {:<44} {:>14} {:<8} {:>14} {:>16}",
+        "bench", "case", "value", "unit", "target", "python (x)"
     );
     for f in figures {
         let (target, verdict) = match f.target {

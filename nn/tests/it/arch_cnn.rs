@@ -3,7 +3,10 @@ use nn::arch::{NatureCnn, NatureCnnConfig, Network, views};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
-use crate::reference::{assert_close, check_grad, column, conv, dense, flatten, ident, random, random_weights, relu, to_f32, to_f64};
+use crate::reference::{
+    LayerPicker, assert_close, check_grad, column, conv, dense, flatten, ident, random,
+    random_weights, relu, to_f32, to_f64,
+};
 
 /// Reference forward; `layers` in mask order conv1, conv2, conv3, fc, policy, baseline.
 fn cnn_ref(
@@ -20,29 +23,75 @@ fn cnn_ref(
     let fc = dense(&flatten(&h), &layers[3].0, layers[3].1.as_ref(), relu);
     let b = x.dim().0;
     let r = Array2::from_shape_fn((b, 1), |(i, _)| reward[i].clamp(-1.0, 1.0));
-    let a = Array2::from_shape_fn((b, n_actions), |(i, j)| if action[i] == j { 1.0 } else { 0.0 });
+    let a = Array2::from_shape_fn(
+        (b, n_actions),
+        |(i, j)| if action[i] == j { 1.0 } else { 0.0 },
+    );
     let z = concatenate(Axis(1), &[fc.view(), r.view(), a.view()]).unwrap();
-    (dense(&z, &layers[4].0, layers[4].1.as_ref(), ident), column(&dense(&z, &layers[5].0, layers[5].1.as_ref(), ident)))
+    (
+        dense(&z, &layers[4].0, layers[4].1.as_ref(), ident),
+        column(&dense(&z, &layers[5].0, layers[5].1.as_ref(), ident)),
+    )
 }
 
 /// 44×44 input: conv outputs 10×10, 4×4, 2×2, so the flatten order matters.
 fn small_config() -> NatureCnnConfig {
-    NatureCnnConfig { in_channels: 3, image_size: 44, n_actions: 5, fc: 16 }
+    NatureCnnConfig {
+        in_channels: 3,
+        image_size: 44,
+        n_actions: 5,
+        fc: 16,
+    }
 }
 
-fn check(net: &mut NatureCnn, eff: &[ArrayD<f32>], params: &[ArrayD<f64>], layers: &dyn Fn(&[ArrayD<f64>]) -> Vec<(ArrayD<f64>, Option<ArrayD<f64>>)>, ids: &[usize]) {
+fn check(
+    net: &mut NatureCnn,
+    eff: &[ArrayD<f32>],
+    params: &[ArrayD<f64>],
+    layers: &LayerPicker,
+    ids: &[usize],
+) {
     let cfg = net.config().clone();
     let b = 3;
-    let x = random(&[b, 3, cfg.image_size, cfg.image_size], 0.5, 81).mapv(|v| v + 0.5).into_dimensionality::<Ix4>().unwrap();
+    let x = random(&[b, 3, cfg.image_size, cfg.image_size], 0.5, 81)
+        .mapv(|v| v + 0.5)
+        .into_dimensionality::<Ix4>()
+        .unwrap();
     let reward = Array1::from(vec![-3.0, 0.25, 1.5]);
     let action = [0usize, 4, 2];
-    let g = random(&[b, cfg.n_actions], 1.0, 82).into_dimensionality::<Ix2>().unwrap();
+    let g = random(&[b, cfg.n_actions], 1.0, 82)
+        .into_dimensionality::<Ix2>()
+        .unwrap();
     let gv = random(&[b], 1.0, 83).into_dimensionality::<Ix1>().unwrap();
     let (logits, value) = cnn_ref(&x, &reward, &action, cfg.n_actions, &layers(params));
-    let out = net.forward(&views(eff), x.mapv(|v| v as f32).view(), reward.mapv(|v| v as f32).view(), &action).unwrap();
-    assert_close("logits", &out.logits.mapv(f64::from).into_dyn(), &logits.into_dyn(), 1e-4);
-    assert_close("value", &out.value.mapv(f64::from).into_dyn(), &value.into_dyn(), 1e-4);
-    let grads = net.backward(&views(eff), g.mapv(|v| v as f32).view(), gv.mapv(|v| v as f32).view()).unwrap().to_vec();
+    let out = net
+        .forward(
+            &views(eff),
+            x.mapv(|v| v as f32).view(),
+            reward.mapv(|v| v as f32).view(),
+            &action,
+        )
+        .unwrap();
+    assert_close(
+        "logits",
+        &out.logits.mapv(f64::from).into_dyn(),
+        &logits.into_dyn(),
+        1e-4,
+    );
+    assert_close(
+        "value",
+        &out.value.mapv(f64::from).into_dyn(),
+        &value.into_dyn(),
+        1e-4,
+    );
+    let grads = net
+        .backward(
+            &views(eff),
+            g.mapv(|v| v as f32).view(),
+            gv.mapv(|v| v as f32).view(),
+        )
+        .unwrap()
+        .to_vec();
     let loss = |ps: &[ArrayD<f64>]| {
         let (l, v) = cnn_ref(&x, &reward, &action, cfg.n_actions, &layers(ps));
         (&l * &g).sum() + (&v * &gv).sum()
@@ -57,9 +106,20 @@ fn procgen_masked_shapes() {
     let net = NatureCnn::masked(NatureCnnConfig::procgen()).unwrap();
     assert_eq!(
         net.masked_shapes(),
-        vec![vec![32, 3, 8, 8], vec![64, 32, 4, 4], vec![64, 64, 3, 3], vec![512, 1024], vec![15, 528], vec![1, 528]]
+        vec![
+            vec![32, 3, 8, 8],
+            vec![64, 32, 4, 4],
+            vec![64, 64, 3, 3],
+            vec![512, 1024],
+            vec![15, 528],
+            vec![1, 528]
+        ]
     );
-    let total: usize = net.masked_shapes().iter().map(|s| s.iter().product::<usize>()).sum();
+    let total: usize = net
+        .masked_shapes()
+        .iter()
+        .map(|s| s.iter().product::<usize>())
+        .sum();
     assert_eq!(total, 608_512, "SPEC §1.10 masked weights for ProcGen");
 }
 
@@ -69,7 +129,13 @@ fn masked_cnn_gradients() {
     let weights = random_weights(&net.masked_shapes(), 90);
     let eff: Vec<ArrayD<f32>> = weights.iter().map(to_f32).collect();
     let layers = |ws: &[ArrayD<f64>]| ws.iter().map(|w| (w.clone(), None)).collect();
-    check(&mut net, &eff, &weights, &layers, &(0..6).collect::<Vec<_>>());
+    check(
+        &mut net,
+        &eff,
+        &weights,
+        &layers,
+        &(0..6).collect::<Vec<_>>(),
+    );
 }
 
 #[test]
@@ -77,18 +143,41 @@ fn plain_cnn_gradients_and_u8_input() {
     let mut net = NatureCnn::plain(small_config(), 1, &mut Pcg64::seed_from_u64(2)).unwrap();
     // PyTorch default init: |w| ≤ 1/√fan_in.
     let bound = 1.0 / 192f32.sqrt();
-    assert!(net.params()[0].iter().all(|v| v.abs() <= bound) && net.params()[1].iter().all(|v| v.abs() <= bound));
+    assert!(
+        net.params()[0].iter().all(|v| v.abs() <= bound)
+            && net.params()[1].iter().all(|v| v.abs() <= bound)
+    );
     let params: Vec<ArrayD<f64>> = net.params().iter().map(to_f64).collect();
-    let layers = |ps: &[ArrayD<f64>]| (0..6).map(|l| (ps[2 * l].clone(), Some(ps[2 * l + 1].clone()))).collect();
-    check(&mut net, &[], &params, &layers, &(0..12).collect::<Vec<_>>());
+    let layers = |ps: &[ArrayD<f64>]| {
+        (0..6)
+            .map(|l| (ps[2 * l].clone(), Some(ps[2 * l + 1].clone())))
+            .collect()
+    };
+    check(
+        &mut net,
+        &[],
+        &params,
+        &layers,
+        &(0..12).collect::<Vec<_>>(),
+    );
 
     // u8 frames stored HWC, passed as a permuted NCHW view, are divided by 255.
-    let frames_hwc = Array4::from_shape_fn((2, 44, 44, 3), |(b, h, w, c)| ((b * 7 + h * 3 + w * 5 + c * 11) % 256) as u8);
+    let frames_hwc = Array4::from_shape_fn((2, 44, 44, 3), |(b, h, w, c)| {
+        ((b * 7 + h * 3 + w * 5 + c * 11) % 256) as u8
+    });
     let as_nchw = frames_hwc.view().permuted_axes([0, 3, 1, 2]);
     let reward = Array1::from(vec![0.0f32, 1.0]);
-    let logits_u8 = net.forward_u8(&[], as_nchw, reward.view(), &[1, 2]).unwrap().logits.to_owned();
+    let logits_u8 = net
+        .forward_u8(&[], as_nchw, reward.view(), &[1, 2])
+        .unwrap()
+        .logits
+        .to_owned();
     let f = as_nchw.mapv(|v| f32::from(v) / 255.0);
-    let logits_f = net.forward(&[], f.view(), reward.view(), &[1, 2]).unwrap().logits.to_owned();
+    let logits_f = net
+        .forward(&[], f.view(), reward.view(), &[1, 2])
+        .unwrap()
+        .logits
+        .to_owned();
     assert_eq!(logits_u8, logits_f);
 }
 
@@ -99,5 +188,13 @@ fn bad_previous_action_is_an_error() {
     let r = Array1::<f32>::zeros(1);
     assert!(net.forward(&[], x.view(), r.view(), &[5]).is_err());
     assert!(net.forward(&[], x.view(), r.view(), &[]).is_err());
-    assert!(net.forward(&[], Array4::<f32>::zeros((1, 3, 40, 44)).view(), r.view(), &[0]).is_err());
+    assert!(
+        net.forward(
+            &[],
+            Array4::<f32>::zeros((1, 3, 40, 44)).view(),
+            r.view(),
+            &[0]
+        )
+        .is_err()
+    );
 }

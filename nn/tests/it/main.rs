@@ -1,6 +1,9 @@
 //! Integration tests of the `nn` networks through the public API, against naive f64
 //! references and central finite differences.
 
+// The f64 references index several parallel lists by layer, which reads clearer than zips.
+#![allow(clippy::needless_range_loop)]
+
 /// Seeded arrays, finite differences and the f64 reference networks.
 mod reference;
 

@@ -2,6 +2,9 @@ use ndarray::{Array1, Array2, Array4, ArrayD, Axis, Ix2, Ix4};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
+/// Picks each layer's (weight, bias) out of a flat parameter list, for the f64 references.
+pub type LayerPicker = dyn Fn(&[ArrayD<f64>]) -> Vec<(ArrayD<f64>, Option<ArrayD<f64>>)>;
+
 pub fn random(shape: &[usize], scale: f64, seed: u64) -> ArrayD<f64> {
     let mut rng = Pcg64::seed_from_u64(seed);
     ArrayD::from_shape_fn(shape, |_| scale * rng.random_range(-1.0..1.0))
@@ -39,9 +42,15 @@ pub fn check_grad(
     const H: f64 = 1e-6;
     let len = params[t].len();
     let mut rng = Pcg64::seed_from_u64(t as u64 + 99);
-    let idx: Vec<usize> = if n_probe >= len { (0..len).collect() } else { (0..n_probe).map(|_| rng.random_range(0..len)).collect() };
+    let idx: Vec<usize> = if n_probe >= len {
+        (0..len).collect()
+    } else {
+        (0..n_probe).map(|_| rng.random_range(0..len)).collect()
+    };
     let mut probe = params.to_vec();
-    let scale = analytic.iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
+    let scale = analytic
+        .iter()
+        .fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
     for i in idx {
         let orig = params[t].as_slice().unwrap()[i];
         probe[t].as_slice_mut().unwrap()[i] = orig + H;
@@ -53,19 +62,30 @@ pub fn check_grad(
         let got = f64::from(analytic.as_slice().unwrap()[i]);
         // f32 forward/backward against an f64 reference: relative to the tensor's scale.
         let tol = 2e-4 * (1.0 + scale);
-        assert!((got - num).abs() <= tol, "{name}[tensor {t}, flat {i}]: analytic {got}, numeric {num}");
+        assert!(
+            (got - num).abs() <= tol,
+            "{name}[tensor {t}, flat {i}]: analytic {got}, numeric {num}"
+        );
     }
 }
 
 pub fn assert_close(name: &str, got: &ArrayD<f64>, want: &ArrayD<f64>, tol: f64) {
     assert_eq!(got.shape(), want.shape(), "{name} shape");
     for (i, (g, w)) in got.iter().zip(want.iter()).enumerate() {
-        assert!((g - w).abs() <= tol * (1.0 + w.abs()), "{name}[flat {i}]: got {g}, expected {w}");
+        assert!(
+            (g - w).abs() <= tol * (1.0 + w.abs()),
+            "{name}[flat {i}]: got {g}, expected {w}"
+        );
     }
 }
 
 /// `act(x·Wᵀ + b)`.
-pub fn dense(x: &Array2<f64>, w: &ArrayD<f64>, b: Option<&ArrayD<f64>>, act: fn(f64) -> f64) -> Array2<f64> {
+pub fn dense(
+    x: &Array2<f64>,
+    w: &ArrayD<f64>,
+    b: Option<&ArrayD<f64>>,
+    act: fn(f64) -> f64,
+) -> Array2<f64> {
     let w = w.view().into_dimensionality::<Ix2>().unwrap();
     let mut y = x.dot(&w.t());
     if let Some(b) = b {
@@ -83,7 +103,12 @@ pub fn ident(v: f64) -> f64 {
 }
 
 /// Direct convolution (no padding).
-pub fn conv(x: &Array4<f64>, w: &ArrayD<f64>, b: Option<&ArrayD<f64>>, stride: usize) -> Array4<f64> {
+pub fn conv(
+    x: &Array4<f64>,
+    w: &ArrayD<f64>,
+    b: Option<&ArrayD<f64>>,
+    stride: usize,
+) -> Array4<f64> {
     let w = w.view().into_dimensionality::<Ix4>().unwrap();
     let (n, c, h, wd) = x.dim();
     let (o, _, k, _) = w.dim();
@@ -104,7 +129,10 @@ pub fn conv(x: &Array4<f64>, w: &ArrayD<f64>, b: Option<&ArrayD<f64>>, stride: u
 /// Flattens NCHW rows to `[B, C·H·W]`.
 pub fn flatten(x: &Array4<f64>) -> Array2<f64> {
     let b = x.len_of(Axis(0));
-    x.as_standard_layout().into_owned().into_shape_with_order((b, x.len() / b)).unwrap()
+    x.as_standard_layout()
+        .into_owned()
+        .into_shape_with_order((b, x.len() / b))
+        .unwrap()
 }
 
 pub fn column(a: &Array2<f64>) -> Array1<f64> {

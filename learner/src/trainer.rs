@@ -1,0 +1,324 @@
+//! The networks a learner trains, behind [`TrainablePolicy`]: the mask-form MLP with its
+//! mask bank (MASK RI / LC / BLC) and the plain MLP of the PPO baseline (SPEC §2.1, §5.1).
+//!
+//! One optimiser lives for the whole run (SPEC §3.4), as in mask-lrl.
+
+use std::sync::Arc;
+
+use ndarray::{Array1, Array2, ArrayView2, ArrayViewMutD};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+
+use nn::arch::{MlpActorCritic, MlpConfig, Network};
+use nn::maskbank::{MaskBankConfig, MaskGrads, MaskKind, MaskMethod, UnseenTaskPolicy};
+use nn::optim::{Adam, AdamConfig, ParamGrad, Rmsprop, RmspropConfig, all_params, clip_grad_norm};
+use nn::policy::{MaskedPolicy, ZeroGrad};
+use nn::{MlpSnapshot, Policy, Threads};
+
+use crate::config::{MaskKindConfig, Method, OptimizerKind, PpoConfig};
+use crate::losses::OutputGrads;
+use crate::{Error, ErrorKind};
+
+/// What the PPO update and the run loop need from a network.
+pub trait TrainablePolicy {
+    /// Forward pass of `obs` `[B, D]` on `task`, keeping what [`Self::backward`] needs.
+    /// Returns logits `[B, A]` and values `[B]`.
+    fn forward_train(
+        &mut self,
+        task: usize,
+        obs: ArrayView2<'_, f32>,
+    ) -> Result<(Array2<f32>, Array1<f32>), Error>;
+    /// The parameter gradients of the last `forward_train`, given dL/dlogits and dL/dV.
+    fn backward(&mut self, grads: &OutputGrads) -> Result<(), Error>;
+    /// Clips the global gradient norm to `max_grad_norm` (PyTorch semantics), steps the
+    /// optimiser and drops the gradients. Returns the norm before clipping.
+    fn step(&mut self, max_grad_norm: f32) -> Result<f32, Error>;
+    /// Task-start event: the curriculum switches training to `task`.
+    fn start_task(&mut self, task: usize) -> Result<(), Error>;
+    /// Task-end event (mask consolidation, SPEC §1.7).
+    fn end_task(&mut self) -> Result<(), Error>;
+    /// An immutable copy for acting and evaluating tasks `0..n_tasks`.
+    fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error>;
+}
+
+/// The optimiser of a run.
+#[derive(Debug)]
+pub enum Optimiser {
+    Rmsprop(Rmsprop),
+    Adam(Adam),
+}
+
+impl Optimiser {
+    /// The optimiser `cfg` names, with its learning rate and ε.
+    pub fn new(cfg: &PpoConfig) -> Result<Self, Error> {
+        Ok(match cfg.optimizer {
+            OptimizerKind::Rmsprop => Optimiser::Rmsprop(Rmsprop::new(RmspropConfig {
+                lr: cfg.lr,
+                alpha: cfg.rmsprop_alpha,
+                eps: cfg.eps,
+            })?),
+            OptimizerKind::Adam => Optimiser::Adam(Adam::new(AdamConfig {
+                lr: cfg.lr,
+                eps: cfg.eps,
+                ..AdamConfig::cw10()
+            })?),
+        })
+    }
+
+    /// Which parameters a step sees. PyTorch 1.12 keeps a zero gradient on every parameter
+    /// that ever had one, so old tasks' scores are still stepped. Under RMSprop a zero
+    /// gradient leaves the parameter unchanged (only its square average decays, and the PPO
+    /// curricula never revisit a task), so stepping only this step's gradients gives the same
+    /// parameters at a fraction of the cost. Adam's moments keep moving such a parameter, so
+    /// there the faithful behaviour is kept.
+    fn zero_grad(&self) -> ZeroGrad {
+        match self {
+            Optimiser::Rmsprop(_) => ZeroGrad::SetToNone,
+            Optimiser::Adam(_) => ZeroGrad::Retain,
+        }
+    }
+
+    fn step<'a>(&mut self, params: impl IntoIterator<Item = ParamGrad<'a>>) -> Result<(), Error> {
+        match self {
+            Optimiser::Rmsprop(o) => o.step(params)?,
+            Optimiser::Adam(o) => o.step(params)?,
+        }
+        Ok(())
+    }
+}
+
+/// Builds the network and optimiser for `method` on observations of width `obs_dim`.
+pub fn for_method(
+    method: Method,
+    mask_kind: MaskKindConfig,
+    obs_dim: usize,
+    n_actions: usize,
+    seed: u64,
+    ppo: &PpoConfig,
+) -> Result<Box<dyn TrainablePolicy + Send>, Error> {
+    let config = MlpConfig {
+        n_actions,
+        ..MlpConfig::ctgraph_minigrid(obs_dim)
+    };
+    let optimiser = Optimiser::new(ppo)?;
+    let mask_method = match method {
+        Method::Ppo => return Ok(Box::new(PlainMlp::new(config, seed, optimiser)?)),
+        Method::MaskRi => MaskMethod::Ri,
+        Method::MaskLc => MaskMethod::Lc,
+        Method::MaskBlc => MaskMethod::Blc,
+    };
+    let bank = MaskBankConfig {
+        method: mask_method,
+        kind: match mask_kind {
+            MaskKindConfig::Binary => MaskKind::Binary,
+            MaskKindConfig::Continuous => MaskKind::Continuous,
+        },
+        seed,
+        unseen_task_policy: UnseenTaskPolicy::MaskZero,
+        init_beta_on_new_task: true,
+    };
+    Ok(Box::new(MaskedMlp::new(config, bank, optimiser)?))
+}
+
+/// The mask-form MLP and its mask bank; only the current task's scores and β row train.
+#[derive(Debug)]
+pub struct MaskedMlp {
+    policy: MaskedPolicy<MlpActorCritic>,
+    optimiser: Optimiser,
+    grads: Option<MaskGrads>,
+    task: Option<usize>,
+}
+
+impl MaskedMlp {
+    pub fn new(
+        config: MlpConfig,
+        bank: MaskBankConfig,
+        optimiser: Optimiser,
+    ) -> Result<Self, Error> {
+        let mut net = MlpActorCritic::masked(config)?;
+        net.set_threads(Threads::single());
+        Ok(Self {
+            policy: MaskedPolicy::new(net, bank).map_err(policy_error)?,
+            optimiser,
+            grads: None,
+            task: None,
+        })
+    }
+
+    /// The policy, for snapshots to disk and inspection.
+    pub fn policy(&self) -> &MaskedPolicy<MlpActorCritic> {
+        &self.policy
+    }
+
+    fn current_task(&self, task: usize) -> Result<usize, Error> {
+        match self.task {
+            Some(t) if t == task => Ok(t),
+            other => Err(ErrorKind::Parameter {
+                field: "task",
+                value: task as f64,
+                rule: if other.is_some() {
+                    "is not the task being trained"
+                } else {
+                    "no task is being trained (start_task first)"
+                },
+            }
+            .into()),
+        }
+    }
+}
+
+impl TrainablePolicy for MaskedMlp {
+    fn forward_train(
+        &mut self,
+        task: usize,
+        obs: ArrayView2<'_, f32>,
+    ) -> Result<(Array2<f32>, Array1<f32>), Error> {
+        let task = self.current_task(task)?;
+        let (effective, net) = self.policy.split(task).map_err(policy_error)?;
+        let out = net.forward(&effective, obs)?;
+        Ok((out.logits.to_owned(), out.value.to_owned()))
+    }
+
+    fn backward(&mut self, grads: &OutputGrads) -> Result<(), Error> {
+        let task = self.task.ok_or(ErrorKind::Parameter {
+            field: "task",
+            value: f64::NAN,
+            rule: "no task is being trained (start_task first)",
+        })?;
+        let (effective, net) = self.policy.split(task).map_err(policy_error)?;
+        net.backward(&effective, grads.d_logits.view(), grads.d_values.view())?;
+        self.grads = Some(self.policy.mask_grads(task).map_err(policy_error)?);
+        Ok(())
+    }
+
+    fn step(&mut self, max_grad_norm: f32) -> Result<f32, Error> {
+        let Some(mut grads) = self.grads.take() else {
+            return Err(ErrorKind::Parameter {
+                field: "step",
+                value: f64::NAN,
+                rule: "called without a backward pass since the last step",
+            }
+            .into());
+        };
+        let norm = {
+            let mut views: Vec<ArrayViewMutD<'_, f32>> = grads
+                .iter_mut()
+                .map(|(_, g)| ndarray::ArrayViewMut1::from(g).into_dyn())
+                .collect();
+            clip_grad_norm(&mut views, max_grad_norm)?
+        };
+        let zero_grad = self.optimiser.zero_grad();
+        let mut steps = self
+            .policy
+            .optimiser_inputs(&grads, zero_grad)
+            .map_err(policy_error)?;
+        self.optimiser.step(
+            steps
+                .iter_mut()
+                .map(|s| ParamGrad::new(s.id, s.param.view_mut(), s.grad.view())),
+        )?;
+        Ok(norm)
+    }
+
+    fn start_task(&mut self, task: usize) -> Result<(), Error> {
+        self.policy
+            .bank_mut()
+            .start_task(task)
+            .map_err(|e| policy_error(e.into()))?;
+        self.task = Some(task);
+        Ok(())
+    }
+
+    fn end_task(&mut self) -> Result<(), Error> {
+        self.policy
+            .bank_mut()
+            .task_train_end()
+            .map_err(|e| policy_error(e.into()))?;
+        self.task = None;
+        Ok(())
+    }
+
+    fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
+        let snap = MlpSnapshot::masked(self.policy.bank(), self.policy.net(), n_tasks)
+            .map_err(|e| policy_error(e.into()))?;
+        Ok(Arc::new(snap))
+    }
+}
+
+/// The PPO baseline: the plain MLP (orthogonal init, biases) with the task label as input.
+#[derive(Debug)]
+pub struct PlainMlp {
+    net: MlpActorCritic,
+    optimiser: Optimiser,
+    has_grads: bool,
+}
+
+impl PlainMlp {
+    pub fn new(config: MlpConfig, seed: u64, optimiser: Optimiser) -> Result<Self, Error> {
+        let mut rng = Pcg64::seed_from_u64(seed);
+        let mut net = MlpActorCritic::plain(config, 1, &mut rng)?;
+        net.set_threads(Threads::single());
+        Ok(Self {
+            net,
+            optimiser,
+            has_grads: false,
+        })
+    }
+}
+
+impl TrainablePolicy for PlainMlp {
+    fn forward_train(
+        &mut self,
+        _task: usize,
+        obs: ArrayView2<'_, f32>,
+    ) -> Result<(Array2<f32>, Array1<f32>), Error> {
+        let out = self.net.forward(&[], obs)?;
+        Ok((out.logits.to_owned(), out.value.to_owned()))
+    }
+
+    fn backward(&mut self, grads: &OutputGrads) -> Result<(), Error> {
+        self.net
+            .backward(&[], grads.d_logits.view(), grads.d_values.view())?;
+        self.has_grads = true;
+        Ok(())
+    }
+
+    fn step(&mut self, max_grad_norm: f32) -> Result<f32, Error> {
+        if !std::mem::take(&mut self.has_grads) {
+            return Err(ErrorKind::Parameter {
+                field: "step",
+                value: f64::NAN,
+                rule: "called without a backward pass since the last step",
+            }
+            .into());
+        }
+        let norm = {
+            let mut views: Vec<ArrayViewMutD<'_, f32>> = self
+                .net
+                .grads_mut()
+                .iter_mut()
+                .map(|g| g.view_mut())
+                .collect();
+            clip_grad_norm(&mut views, max_grad_norm)?
+        };
+        let (params, grads) = self.net.params_and_grads_mut();
+        self.optimiser.step(all_params(params, grads))?;
+        Ok(norm)
+    }
+
+    fn start_task(&mut self, _task: usize) -> Result<(), Error> {
+        Ok(())
+    }
+
+    fn end_task(&mut self) -> Result<(), Error> {
+        Ok(())
+    }
+
+    fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
+        Ok(Arc::new(MlpSnapshot::plain(&self.net, n_tasks)))
+    }
+}
+
+fn policy_error(e: nn::policy::PolicyError) -> Error {
+    ErrorKind::Network(e.to_string()).into()
+}
