@@ -3,9 +3,8 @@
 //! from (snapshot, environments, seed) at any time.
 //!
 //! [`collect_unroll`] is the lock-step PPO rollout (SPEC §3.1): T steps of N
-//! environments with sampled actions.
+//! environments with actions sampled from the snapshot's categorical policy.
 
 mod rollout;
-pub mod sample;
 
 pub use rollout::collect_unroll;

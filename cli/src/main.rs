@@ -2,6 +2,7 @@
 
 mod bench;
 mod envs_cmd;
+mod run;
 
 use clap::{Parser, Subcommand};
 
@@ -23,6 +24,8 @@ enum Command {
         #[command(subcommand)]
         command: envs_cmd::EnvsCommand,
     },
+    /// Train one lifelong-learning run (embedded: actor, learner and evaluator in one process).
+    Run(run::RunArgs),
     /// Print performance figures (add --json for one JSON object per line).
     Bench {
         #[command(subcommand)]
@@ -40,6 +43,7 @@ fn main() -> anyhow::Result<()> {
         .init();
     match Cli::parse().command {
         Command::Envs { command } => envs_cmd::run(command),
+        Command::Run(args) => run::run(args),
         Command::Bench { command } => bench::run(command),
     }
 }

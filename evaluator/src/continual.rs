@@ -10,8 +10,17 @@ use std::thread::JoinHandle;
 
 use ndarray::ArrayView2;
 
-use envs::{Action, Env};
+use envs::{Action, Env, EnvError};
 use nn::Policy;
+
+/// Why an eval point could not be computed.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("evaluation environment: {0}")]
+    Env(#[from] EnvError),
+    #[error("evaluated policy: {0}")]
+    Policy(#[from] nn::Error),
+}
 
 /// Greedy (argmax, first maximum) episodes of `task`; returns each episode's return.
 ///
@@ -22,7 +31,7 @@ pub fn evaluate_task(
     task: usize,
     episodes: usize,
     max_steps: usize,
-) -> Result<Vec<f64>, envs::EnvError> {
+) -> Result<Vec<f64>, EvalError> {
     env.set_task(task)?;
     let obs_len = env.obs_spec().len();
     let mut obs = vec![0.0f32; obs_len];
@@ -32,7 +41,7 @@ pub fn evaluate_task(
         let mut ret = 0.0f64;
         for _ in 0..max_steps {
             let view = ArrayView2::from_shape((1, obs_len), &obs).expect("one observation");
-            let (logits, _) = policy.infer(task, view);
+            let (logits, _) = policy.infer(task, view)?;
             let action = argmax(logits.row(0).as_slice().expect("contiguous logits"));
             let s = env.step(Action::Discrete(action), &mut obs);
             ret += f64::from(s.reward);
@@ -83,7 +92,7 @@ pub struct EvalOutcome {
 /// than growing memory without bound.
 pub struct EvaluatorThread {
     requests: Option<SyncSender<EvalRequest>>,
-    handle: Option<JoinHandle<Result<(), envs::EnvError>>>,
+    handle: Option<JoinHandle<Result<(), EvalError>>>,
 }
 
 impl EvaluatorThread {
@@ -103,7 +112,13 @@ impl EvaluatorThread {
                     let n_tasks = env.num_tasks();
                     let mut returns = Vec::with_capacity(n_tasks);
                     for task in 0..n_tasks {
-                        returns.push(evaluate_task(req.snapshot.as_ref(), env.as_mut(), task, episodes, max_steps)?);
+                        returns.push(evaluate_task(
+                            req.snapshot.as_ref(),
+                            env.as_mut(),
+                            task,
+                            episodes,
+                            max_steps,
+                        )?);
                     }
                     let outcome = EvalOutcome {
                         eval_index: req.eval_index,
@@ -136,7 +151,7 @@ impl EvaluatorThread {
     }
 
     /// Finishes the queued points and joins the thread.
-    pub fn shutdown(mut self) -> Result<(), envs::EnvError> {
+    pub fn shutdown(mut self) -> Result<(), EvalError> {
         self.requests.take();
         self.handle
             .take()

@@ -1,7 +1,9 @@
-//! The maskrl evaluator: continual evaluation on pinned snapshots (to come) and the results
-//! store it writes to.
+//! The maskrl evaluator: continual evaluation on pinned snapshots and the results store it
+//! writes to.
 //!
 //! # Brief overview
+//! - [`continual`]: every curriculum task, greedy episodes, on an immutable
+//!   [`nn::Policy`] snapshot; [`continual::EvaluatorThread`] runs eval points beside training.
 //! - [`store::Store`]: one SQLite file holding runs ([`store::RunInfo`]),
 //!   eval points ([`store::EvalPoint`]) with per-task raw episode values
 //!   ([`store::EvalRecord`]), the training curve ([`store::TrainPoint`]) and task boundaries
@@ -44,4 +46,5 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod continual;
 pub mod store;

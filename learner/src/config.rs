@@ -51,9 +51,18 @@ pub struct RunConfig {
     /// (86 for the listed CT/MG runs, SPEC §3.8).
     #[serde(default = "defaults::seed")]
     pub seed: u64,
+    /// Training steps per task, summed over the workers (SPEC §3.8: 102,400 for the CT-graph
+    /// curricula, 256,000 for MG10). A task trains for ⌈scale · steps_per_task / (T·N)⌉
+    /// iterations.
+    #[serde(default = "defaults::steps_per_task")]
+    pub steps_per_task: u64,
     /// Multiplies the steps per task (and so the run length) — for smoke runs.
     #[serde(default = "defaults::one")]
     pub scale: f64,
+    /// Directory the run's folder (`<curriculum>-<method>-s<seed>`) is created in; the CLI's
+    /// `--out` overrides it.
+    #[serde(default = "defaults::out_dir")]
+    pub out_dir: String,
     #[serde(default)]
     pub ppo: PpoConfig,
     #[serde(default)]
@@ -108,6 +117,12 @@ mod defaults {
     }
     pub fn one() -> f64 {
         1.0
+    }
+    pub fn steps_per_task() -> u64 {
+        102_400
+    }
+    pub fn out_dir() -> String {
+        "runs".into()
     }
 }
 
@@ -165,6 +180,13 @@ impl RunConfig {
             value: value.to_string(),
             reason,
         };
+        if self.steps_per_task == 0 {
+            return Err(bad(
+                "steps_per_task",
+                &self.steps_per_task,
+                "must be positive",
+            ));
+        }
         if !(self.scale > 0.0 && self.scale.is_finite()) {
             return Err(bad("scale", &self.scale, "must be a positive number"));
         }
@@ -202,6 +224,12 @@ impl RunConfig {
         Ok(())
     }
 
+    /// Iterations per task: ⌈scale · steps_per_task / (T·N)⌉, at least one (200 for CT8).
+    pub fn iterations_per_task(&self) -> u64 {
+        let per_iteration = (self.ppo.rollout_len * self.ppo.n_workers) as f64;
+        ((self.scale * self.steps_per_task as f64 / per_iteration).ceil() as u64).max(1)
+    }
+
     /// Samples per minibatch: N·T / n_minibatches (8 for CT/MG, SPEC §3.3).
     pub fn minibatch_size(&self) -> usize {
         self.ppo.rollout_len * self.ppo.n_workers / self.ppo.n_minibatches
@@ -218,6 +246,7 @@ mod tests {
         assert_eq!(c.minibatch_size(), 8);
         assert_eq!(c.ppo.epochs * c.ppo.n_minibatches, 512);
         assert_eq!(c.seed, 86);
+        assert_eq!(c.iterations_per_task(), 200);
     }
 
     #[test]

@@ -10,7 +10,7 @@
 
 use ndarray::{ArrayD, Zip};
 
-use super::{ParamGrad, check_param, check_state};
+use super::{ParamGrad, check_param, check_state, grow_state};
 use crate::error::{Error, Result};
 
 /// Adam hyper-parameters.
@@ -122,6 +122,8 @@ impl Adam {
                 exp_avg: ArrayD::zeros(p.param.raw_dim()),
                 exp_avg_sq: ArrayD::zeros(p.param.raw_dim()),
             });
+            grow_state(&mut s.exp_avg, p.param.shape());
+            grow_state(&mut s.exp_avg_sq, p.param.shape());
             check_state(p.id, s.exp_avg.shape(), p.param.shape())?;
             check_state(p.id, s.exp_avg_sq.shape(), p.param.shape())?;
             s.step += 1;

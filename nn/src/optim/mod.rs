@@ -56,6 +56,21 @@ fn check_param(p: &ParamGrad<'_>) -> crate::error::Result<()> {
     )
 }
 
+/// Zero-extends a 1-D state tensor to a 1-D parameter that grew by appending entries: the mask
+/// bank's flat β grows by k+1 entries when slot k is added, and a pre-allocated tensor (the
+/// original's K×K β) holds zero state for entries that never had a gradient. Any other shape
+/// change is left for [`check_state`] to reject.
+fn grow_state(state: &mut ndarray::ArrayD<f32>, param_shape: &[usize]) {
+    if let (&[old], &[new]) = (state.shape(), param_shape) {
+        if old < new {
+            let mut grown = vec![0.0f32; new];
+            grown[..old].copy_from_slice(state.as_slice().expect("state is kept contiguous"));
+            *state = ndarray::ArrayD::from_shape_vec(ndarray::IxDyn(&[new]), grown)
+                .expect("length is the new shape");
+        }
+    }
+}
+
 fn check_state(
     id: usize,
     state_shape: &[usize],
@@ -66,4 +81,64 @@ fn check_state(
         state_shape,
         param_shape,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use ndarray::{ArrayD, IxDyn, arr1};
+
+    use super::*;
+
+    /// A flat parameter that grows from 3 to 6 entries between steps must end exactly where a
+    /// parameter pre-allocated at 6 entries (zero gradient on the 3 new ones before) ends.
+    fn grown_equals_preallocated(mut step: impl FnMut(usize, &mut ArrayD<f32>, &ArrayD<f32>)) {
+        let g_small = arr1(&[0.3f32, -0.1, 0.2]).into_dyn();
+        let g_big = arr1(&[0.1f32, 0.4, -0.2, 0.5, -0.3, 0.05]).into_dyn();
+        let g_small_padded = arr1(&[0.3f32, -0.1, 0.2, 0.0, 0.0, 0.0]).into_dyn();
+
+        let mut grown = arr1(&[1.0f32, 2.0, 3.0]).into_dyn();
+        step(0, &mut grown, &g_small);
+        let mut extended = grown.iter().copied().collect::<Vec<_>>();
+        extended.extend([4.0, 5.0, 6.0]);
+        let mut grown = ArrayD::from_shape_vec(IxDyn(&[6]), extended).unwrap();
+        step(0, &mut grown, &g_big);
+
+        let mut pre = arr1(&[1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]).into_dyn();
+        step(1, &mut pre, &g_small_padded);
+        step(1, &mut pre, &g_big);
+        assert_eq!(grown, pre);
+    }
+
+    #[test]
+    fn rmsprop_state_grows_with_a_flat_parameter() {
+        let mut opt = Rmsprop::new(RmspropConfig::ppo()).unwrap();
+        grown_equals_preallocated(|id, p, g| {
+            opt.step([ParamGrad::new(id, p.view_mut(), g.view())])
+                .unwrap()
+        });
+    }
+
+    #[test]
+    fn adam_state_grows_with_a_flat_parameter() {
+        let mut opt = Adam::new(AdamConfig::cw10()).unwrap();
+        grown_equals_preallocated(|id, p, g| {
+            opt.step([ParamGrad::new(id, p.view_mut(), g.view())])
+                .unwrap()
+        });
+    }
+
+    #[test]
+    fn other_shape_changes_are_rejected() {
+        let mut opt = Rmsprop::new(RmspropConfig::ppo()).unwrap();
+        let mut p = arr1(&[1.0f32, 2.0, 3.0]).into_dyn();
+        let g = arr1(&[0.1f32, 0.1, 0.1]).into_dyn();
+        opt.step([ParamGrad::new(0, p.view_mut(), g.view())])
+            .unwrap();
+        let mut shrunk = arr1(&[1.0f32, 2.0]).into_dyn();
+        let g2 = arr1(&[0.1f32, 0.1]).into_dyn();
+        assert!(
+            opt.step([ParamGrad::new(0, shrunk.view_mut(), g2.view())])
+                .is_err()
+        );
+    }
 }

@@ -7,7 +7,7 @@
 
 use ndarray::{ArrayD, Zip};
 
-use super::{ParamGrad, check_param, check_state};
+use super::{ParamGrad, check_param, check_state, grow_state};
 use crate::error::{Error, Result};
 
 /// RMSprop hyper-parameters.
@@ -112,6 +112,7 @@ impl Rmsprop {
                 self.square_avg.resize(p.id + 1, None);
             }
             let v = self.square_avg[p.id].get_or_insert_with(|| ArrayD::zeros(p.param.raw_dim()));
+            grow_state(v, p.param.shape());
             check_state(p.id, v.shape(), p.param.shape())?;
             Zip::from(&mut p.param)
                 .and(v)

@@ -1,0 +1,462 @@
+//! `maskrl run`: one lifelong-learning run in one process (the embedded default).
+//!
+//! Data flow, per iteration of the PPO curricula (SPEC §3, §8.1):
+//!
+//! ```text
+//! learner ──snapshot──▶ actor (collect_unroll on N envs) ──Unroll──▶ learner (ppo_update)
+//!    │ every eval_interval iterations: pinned snapshot
+//!    ▼
+//! evaluator thread (all tasks, argmax) ──EvalOutcome──▶ results store (SQLite)
+//! ```
+//!
+//! The evaluator runs beside training on its own thread; training never waits for it unless
+//! it falls [`EVAL_QUEUE`] points behind.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use ndarray::Array2;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use serde::Deserialize;
+use serde::de::IntoDeserializer;
+
+use envs::{VecEnv, registry};
+use evaluator::continual::{EvalOutcome, EvalRequest, EvaluatorThread};
+use evaluator::store::{
+    BoundaryKind, EvalPoint, EvalRecord, RunInfo, RunStatus, Store, TaskBoundary, TrainPoint,
+};
+use learner::config::{Method, RunConfig};
+use learner::ppo::ppo_update;
+use learner::trainer::for_method;
+
+/// Eval points that may queue before training waits for the evaluator.
+const EVAL_QUEUE: usize = 4;
+
+/// Upper bound on one evaluation episode; CT-graph and Minigrid episodes end on their own
+/// (Minigrid after at most 4·S² steps), so this only guards against a broken environment.
+const EVAL_MAX_STEPS: usize = 10_000;
+
+/// The configs shipped in `configs/`, runnable by name.
+const BUILTIN: &[(&str, &str)] = &[
+    ("ct8", include_str!("../../configs/ct8.toml")),
+    ("ct12", include_str!("../../configs/ct12.toml")),
+    ("ct8md", include_str!("../../configs/ct8md.toml")),
+    ("mg10", include_str!("../../configs/mg10.toml")),
+];
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// Run config: a TOML file, or a shipped one by name (ct8, ct12, ct8md, mg10).
+    config: String,
+    /// Method, overriding the config's: ppo, mask-ri, mask-lc, mask-blc.
+    #[arg(long)]
+    method: Option<String>,
+    /// Run seed, overriding the config's.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Multiplies the steps per task (e.g. 0.05 for a smoke run).
+    #[arg(long)]
+    scale: Option<f64>,
+    /// Directory the run folder is created in, overriding the config's `out_dir`.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Train only task K, from scratch: the single-task reference run that forward transfer
+    /// is measured against (SPEC §8.4). All tasks are still evaluated.
+    #[arg(long, value_name = "K")]
+    single_task: Option<usize>,
+    /// Replace an existing run folder of the same name.
+    #[arg(long)]
+    force: bool,
+}
+
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    let cfg = resolve_config(&args)?;
+    let probe = registry::make(&cfg.curriculum)
+        .with_context(|| format!("config field `curriculum` = {:?}", cfg.curriculum))?;
+    let n_tasks = probe.num_tasks();
+    let envs::ActionSpec::Discrete(n_actions) = *probe.action_spec() else {
+        bail!(
+            "curriculum `{}` has continuous actions; `maskrl run` trains discrete-action PPO curricula",
+            cfg.curriculum
+        );
+    };
+    drop(probe);
+    let tasks: Vec<usize> = match args.single_task {
+        Some(k) if k >= n_tasks => bail!(
+            "--single-task {k}: curriculum `{}` has tasks 0..{n_tasks}",
+            cfg.curriculum
+        ),
+        Some(k) => vec![k],
+        None => (0..n_tasks).collect(),
+    };
+
+    let run_id = run_name(&cfg, args.single_task);
+    let dir = Path::new(&cfg.out_dir).join(&run_id);
+    prepare_dir(&dir, args.force)?;
+    let config_toml = toml::to_string(&cfg).context("serialising the resolved config")?;
+    std::fs::write(dir.join("config.toml"), &config_toml)
+        .with_context(|| format!("writing {}", dir.join("config.toml").display()))?;
+    let mut store = Store::open(dir.join("results.sqlite"))?;
+    store.create_run(&RunInfo {
+        run_id: run_id.clone(),
+        benchmark: cfg.curriculum.to_uppercase(),
+        method: method_name(cfg.method).into(),
+        seed: cfg.seed,
+        config_toml,
+        started_at: rfc3339_now(),
+        maskrl_version: env!("CARGO_PKG_VERSION").into(),
+    })?;
+    tracing::info!(run = %run_id, dir = %dir.display(), tasks = tasks.len(), "run started");
+
+    let outcome = train(&cfg, &run_id, &tasks, n_tasks, n_actions, &mut store);
+    let status = if outcome.is_ok() {
+        RunStatus::Completed
+    } else {
+        RunStatus::Failed
+    };
+    store.finish_run(&run_id, status)?;
+    outcome?;
+    summarise(&store, &run_id, &dir)
+}
+
+/// The config file (or shipped config) with the command-line overrides applied and validated.
+fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
+    let text = match BUILTIN.iter().find(|(name, _)| *name == args.config) {
+        Some((_, text)) => (*text).to_owned(),
+        None => std::fs::read_to_string(&args.config).with_context(|| {
+            let names: Vec<_> = BUILTIN.iter().map(|(n, _)| *n).collect();
+            format!(
+                "reading run config `{}` (not a file, nor one of {})",
+                args.config,
+                names.join(", ")
+            )
+        })?,
+    };
+    let mut cfg = RunConfig::from_toml(&text)
+        .map_err(|e| anyhow::anyhow!("run config `{}`: {e}", args.config))?;
+    if let Some(m) = &args.method {
+        let de: serde::de::value::StrDeserializer<'_, serde::de::value::Error> =
+            m.as_str().into_deserializer();
+        cfg.method = Method::deserialize(de).map_err(|_| {
+            anyhow::anyhow!("--method {m}: expected one of ppo, mask-ri, mask-lc, mask-blc")
+        })?;
+    }
+    if let Some(seed) = args.seed {
+        cfg.seed = seed;
+    }
+    if let Some(scale) = args.scale {
+        cfg.scale = scale;
+    }
+    if let Some(out) = &args.out {
+        cfg.out_dir = out.display().to_string();
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// The curriculum's lifelong loop: each task in order, PPO iterations, eval points on pinned
+/// snapshots, everything written to `store`.
+fn train(
+    cfg: &RunConfig,
+    run_id: &str,
+    tasks: &[usize],
+    n_tasks: usize,
+    n_actions: usize,
+    store: &mut Store,
+) -> anyhow::Result<()> {
+    let ppo = &cfg.ppo;
+    let envs: Vec<Box<dyn envs::Env>> = (0..ppo.n_workers)
+        .map(|_| registry::make(&cfg.curriculum))
+        .collect::<Result<_, _>>()?;
+    let mut venv = VecEnv::new(envs, cfg.seed);
+    let mut trainer = for_method(
+        cfg.method,
+        cfg.mask_kind,
+        venv.obs_len(),
+        n_actions,
+        cfg.seed,
+        ppo,
+    )?;
+    let (outcomes_tx, outcomes) = sync_channel(EVAL_QUEUE * 2);
+    let evaluator = EvaluatorThread::spawn(
+        registry::make(&cfg.curriculum)?,
+        cfg.eval.episodes,
+        EVAL_MAX_STEPS,
+        EVAL_QUEUE,
+        outcomes_tx,
+    );
+    // Separate streams for acting and minibatch shuffling, both from the run seed.
+    let mut act_rng = Pcg64::seed_from_u64(cfg.seed);
+    let mut shuffle_rng = Pcg64::seed_from_u64(cfg.seed.wrapping_add(0x9e37_79b9_7f4a_7c15));
+
+    let iterations = cfg.iterations_per_task();
+    let steps_per_iteration = (ppo.rollout_len * ppo.n_workers) as u64;
+    let bar = ProgressBar::new(iterations * tasks.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} iterations ({per_sec}, eta {eta}) {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let mut global_iteration = 0u64;
+    let mut global_step = 0u64;
+    let mut eval_index = 0u64;
+    for &task in tasks {
+        trainer.start_task(task)?;
+        venv.set_task(task)?;
+        boundary(store, run_id, task, BoundaryKind::Start, global_step)?;
+        for _ in 0..iterations {
+            let t0 = Instant::now();
+            let acting = trainer.snapshot(n_tasks)?;
+            let unroll = actor::collect_unroll(
+                acting.as_ref(),
+                &mut venv,
+                task,
+                global_iteration,
+                ppo.rollout_len,
+                &mut act_rng,
+            )?;
+            let stats = ppo_update(trainer.as_mut(), &unroll, ppo, &mut shuffle_rng)?;
+            global_iteration += 1;
+            global_step += steps_per_iteration;
+            let fps = steps_per_iteration as f64 / t0.elapsed().as_secs_f64();
+            store.insert_train_points(&[train_point(
+                run_id,
+                task,
+                global_step,
+                &unroll,
+                &stats,
+                fps,
+            )])?;
+            if global_iteration % cfg.eval.interval_iterations == 0 {
+                evaluator.submit(EvalRequest {
+                    eval_index,
+                    global_step,
+                    iteration: global_iteration,
+                    train_task: task,
+                    policy_version: global_iteration,
+                    snapshot: trainer.snapshot(n_tasks)?,
+                });
+                eval_index += 1;
+                // The bar is hidden when stderr is not a terminal; logs carry the progress then.
+                tracing::info!(
+                    task,
+                    iteration = global_iteration,
+                    global_step,
+                    steps_per_s = format!(
+                        "{:.0}",
+                        global_step as f64 / started.elapsed().as_secs_f64()
+                    ),
+                    train_return = stats_return(&unroll),
+                    "eval point queued"
+                );
+            }
+            write_outcomes(store, run_id, &outcomes, started, false)?;
+            bar.inc(1);
+            bar.set_message(format!("task {task}, loss {:.3}", stats.loss.total));
+        }
+        trainer.end_task()?;
+        boundary(store, run_id, task, BoundaryKind::End, global_step)?;
+        tracing::info!(task, global_step, "task finished");
+    }
+    bar.finish();
+    evaluator.shutdown()?;
+    write_outcomes(store, run_id, &outcomes, started, true)?;
+    Ok(())
+}
+
+/// Mean return of the episodes that ended in `unroll`, formatted, or `-`.
+fn stats_return(unroll: &envs::Unroll) -> String {
+    let r = &unroll.episode_returns;
+    if r.is_empty() {
+        "-".into()
+    } else {
+        format!("{:.3}", r.iter().sum::<f32>() / r.len() as f32)
+    }
+}
+
+fn boundary(
+    store: &mut Store,
+    run_id: &str,
+    task: usize,
+    kind: BoundaryKind,
+    global_step: u64,
+) -> anyhow::Result<()> {
+    store.insert_task_boundary(&TaskBoundary {
+        run_id: run_id.into(),
+        task_k: task as u32,
+        cycle: 0,
+        kind,
+        global_step,
+    })?;
+    Ok(())
+}
+
+fn train_point(
+    run_id: &str,
+    task: usize,
+    global_step: u64,
+    unroll: &envs::Unroll,
+    stats: &learner::ppo::PpoUpdateStats,
+    fps: f64,
+) -> TrainPoint {
+    let episodes = unroll.episode_returns.len();
+    let episode_return_mean = (episodes > 0).then(|| {
+        unroll
+            .episode_returns
+            .iter()
+            .map(|&r| f64::from(r))
+            .sum::<f64>()
+            / episodes as f64
+    });
+    let l = &stats.loss;
+    let losses = BTreeMap::from([
+        ("policy".to_owned(), f64::from(l.pg)),
+        ("value".to_owned(), f64::from(l.value)),
+        ("entropy".to_owned(), f64::from(l.entropy)),
+        ("total".to_owned(), f64::from(l.total)),
+        ("approx_kl".to_owned(), f64::from(l.approx_kl)),
+        ("clipfrac".to_owned(), f64::from(l.clipfrac)),
+        ("grad_norm".to_owned(), f64::from(stats.grad_norm)),
+        (
+            "explained_variance".to_owned(),
+            f64::from(stats.explained_variance),
+        ),
+    ]);
+    TrainPoint {
+        run_id: run_id.into(),
+        global_step,
+        task_k: task as u32,
+        episode_return_mean,
+        episodes: episodes as u64,
+        fps,
+        losses,
+    }
+}
+
+/// Stores the eval outcomes that are ready (all of them, once the evaluator has shut down).
+fn write_outcomes(
+    store: &mut Store,
+    run_id: &str,
+    outcomes: &Receiver<EvalOutcome>,
+    started: Instant,
+    drain: bool,
+) -> anyhow::Result<()> {
+    let next = || {
+        if drain {
+            outcomes.recv().ok()
+        } else {
+            outcomes.try_recv().ok()
+        }
+    };
+    while let Some(o) = next() {
+        let point = EvalPoint {
+            run_id: run_id.into(),
+            eval_index: o.eval_index,
+            global_step: o.global_step,
+            learner_step: o.iteration,
+            train_task_k: o.train_task as u32,
+            cycle: 0,
+            policy_version: o.policy_version,
+            wall_time_s: started.elapsed().as_secs_f64(),
+        };
+        let records: Vec<EvalRecord> = o
+            .returns
+            .into_iter()
+            .enumerate()
+            .map(|(k, returns)| EvalRecord::new(o.eval_index, k as u32, returns))
+            .collect();
+        store.insert_eval_point(&point, &records)?;
+    }
+    Ok(())
+}
+
+/// Prints the run's TPOT and final per-task performance.
+fn summarise(store: &Store, run_id: &str, dir: &Path) -> anyhow::Result<()> {
+    let matrix = store.eval_matrix(run_id)?;
+    if matrix.means.is_empty() {
+        println!("{run_id}: no eval points (the run is shorter than one eval interval)");
+        return Ok(());
+    }
+    let n_tasks = matrix.means[0].len();
+    let eval = Array2::from_shape_fn((matrix.means.len(), n_tasks), |(e, k)| matrix.means[e][k]);
+    let tpot = stats::total_eval_performance(eval.view(), stats::TepRule::Sum)?;
+    let last = eval.row(eval.nrows() - 1);
+    println!("run        {run_id}");
+    println!("results    {}", dir.join("results.sqlite").display());
+    println!("eval points {}", eval.nrows());
+    println!("TPOT (sum over eval points of the per-task means) {tpot:.2}");
+    let finals: Vec<String> = last.iter().map(|v| format!("{v:.3}")).collect();
+    println!("final per-task means [{}]", finals.join(", "));
+    Ok(())
+}
+
+fn run_name(cfg: &RunConfig, single_task: Option<usize>) -> String {
+    let mut name = format!(
+        "{}-{}-s{}",
+        cfg.curriculum
+            .trim_end_matches(".toml")
+            .rsplit('/')
+            .next()
+            .unwrap_or("run"),
+        method_name(cfg.method).replace('_', "-"),
+        cfg.seed
+    );
+    if let Some(k) = single_task {
+        name.push_str(&format!("-single{k}"));
+    }
+    name
+}
+
+fn method_name(method: Method) -> &'static str {
+    match method {
+        Method::Ppo => "ppo",
+        Method::MaskRi => "mask_ri",
+        Method::MaskLc => "mask_lc",
+        Method::MaskBlc => "mask_blc",
+    }
+}
+
+fn prepare_dir(dir: &Path, force: bool) -> anyhow::Result<()> {
+    if dir.exists() {
+        if !force {
+            bail!(
+                "run folder {} exists; pass --force to replace it, or choose --out / --seed",
+                dir.display()
+            );
+        }
+        std::fs::remove_dir_all(dir).with_context(|| format!("removing {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))
+}
+
+/// Now as RFC 3339 UTC (seconds), without a date-time dependency.
+fn rfc3339_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    // Howard Hinnant's civil-from-days.
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}

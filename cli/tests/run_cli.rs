@@ -1,0 +1,133 @@
+//! `maskrl run`, as a user runs it: a short CT8 run end to end into its results store, and the
+//! errors bad input gets.
+
+use std::process::{Command, Output};
+
+use evaluator::store::{BoundaryKind, RunStatus, Store};
+
+fn maskrl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run maskrl")
+}
+
+fn text(out: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+#[test]
+fn a_short_ct8_run_writes_every_task_and_eval_point() {
+    let out_dir = tempfile::tempdir().unwrap();
+    let out = out_dir.path().to_str().unwrap();
+    // scale 0.02 → ⌈0.02 · 102400 / 512⌉ = 4 iterations per task, 32 in all, eval every 10.
+    let run = maskrl(&["run", "ct8", "--scale", "0.02", "--seed", "3", "--out", out]);
+    assert!(run.status.success(), "{}", text(&run));
+    assert!(text(&run).contains("TPOT"), "{}", text(&run));
+
+    let dir = out_dir.path().join("ct8-mask-lc-s3");
+    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    let stored = store.run("ct8-mask-lc-s3").unwrap();
+    assert_eq!(stored.status, RunStatus::Completed);
+    assert_eq!(stored.info.method, "mask_lc");
+    assert!(stored.info.config_toml.contains("scale = 0.02"));
+
+    let matrix = store.eval_matrix("ct8-mask-lc-s3").unwrap();
+    assert_eq!(matrix.eval_indices, vec![0, 1, 2]);
+    assert_eq!(matrix.global_steps, vec![5120, 10240, 15360]);
+    for row in &matrix.means {
+        assert_eq!(row.len(), 8, "every task is evaluated at every point");
+        assert!(row.iter().all(|m| (0.0..=1.0).contains(m)), "{row:?}");
+    }
+    let boundaries = store.task_boundaries("ct8-mask-lc-s3").unwrap();
+    assert_eq!(boundaries.len(), 16);
+    for (k, pair) in boundaries.chunks(2).enumerate() {
+        assert_eq!(
+            (pair[0].task_k, pair[0].kind),
+            (k as u32, BoundaryKind::Start)
+        );
+        assert_eq!(
+            (pair[1].task_k, pair[1].kind),
+            (k as u32, BoundaryKind::End)
+        );
+        assert_eq!(pair[1].global_step - pair[0].global_step, 4 * 512);
+    }
+    assert_eq!(store.train_points("ct8-mask-lc-s3").unwrap().len(), 32);
+
+    // The same run again refuses to overwrite it.
+    let again = maskrl(&["run", "ct8", "--scale", "0.02", "--seed", "3", "--out", out]);
+    assert!(!again.status.success());
+    assert!(text(&again).contains("--force"), "{}", text(&again));
+}
+
+#[test]
+fn the_baseline_and_a_single_task_reference_run() {
+    let out_dir = tempfile::tempdir().unwrap();
+    let out = out_dir.path().to_str().unwrap();
+    let run = maskrl(&[
+        "run",
+        "ct8",
+        "--method",
+        "ppo",
+        "--scale",
+        "0.1",
+        "--single-task",
+        "2",
+        "--out",
+        out,
+    ]);
+    assert!(run.status.success(), "{}", text(&run));
+    let db = out_dir.path().join("ct8-ppo-s86-single2/results.sqlite");
+    let store = Store::open_read_only(db).unwrap();
+    let boundaries = store.task_boundaries("ct8-ppo-s86-single2").unwrap();
+    assert_eq!(boundaries.len(), 2);
+    assert!(boundaries.iter().all(|b| b.task_k == 2));
+    // 20 iterations, eval every 10: two points, each over all 8 tasks.
+    let matrix = store.eval_matrix("ct8-ppo-s86-single2").unwrap();
+    assert_eq!(matrix.means.len(), 2);
+    assert_eq!(matrix.means[0].len(), 8);
+}
+
+#[test]
+fn bad_input_names_the_field_and_the_value() {
+    let out_dir = tempfile::tempdir().unwrap();
+    let out = out_dir.path().to_str().unwrap();
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &["run", "ct8", "--method", "mask-xx", "--out", out],
+            "mask-xx",
+        ),
+        (&["run", "ct8", "--scale=-1", "--out", out], "scale"),
+        (
+            &["run", "ct8", "--single-task", "8", "--out", out],
+            "--single-task 8",
+        ),
+        (
+            &["run", "no-such-config.toml", "--out", out],
+            "no-such-config.toml",
+        ),
+    ];
+    for (args, needle) in cases {
+        let run = maskrl(args);
+        assert!(!run.status.success(), "{args:?} succeeded");
+        assert!(text(&run).contains(needle), "{args:?}: {}", text(&run));
+    }
+    let bad = out_dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        "curriculum = 'ct8'\nmethod = 'mask-lc'\n[ppo]\ngamma = 2.0\n",
+    )
+    .unwrap();
+    let run = maskrl(&["run", bad.to_str().unwrap(), "--out", out]);
+    assert!(!run.status.success());
+    assert!(
+        text(&run).contains("ppo.gamma") && text(&run).contains('2'),
+        "{}",
+        text(&run)
+    );
+}

@@ -1,0 +1,168 @@
+//! The trained networks end to end: PPO updates move the policy the right way, snapshots stay
+//! pinned while training goes on, and the task lifecycle is enforced.
+
+use learner::config::{MaskKindConfig, Method, PpoConfig};
+use learner::ppo::ppo_update;
+use learner::trainer::{TrainablePolicy, for_method};
+use ndarray::Array2;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+
+use envs::Unroll;
+
+const OBS: usize = 12;
+
+/// A contextual bandit rollout: action 1 pays 1, every other action 0; every step ends an
+/// episode. Observations are fixed random rows; values are what the policy predicted.
+fn bandit_unroll(
+    policy: &mut dyn TrainablePolicy,
+    task: usize,
+    steps: usize,
+    rng: &mut Pcg64,
+) -> Unroll {
+    use rand::Rng;
+    let n_envs = 4;
+    let mut u = Unroll::with_capacity(task, 0, steps, n_envs, OBS);
+    let snapshot = policy.snapshot(task + 1).unwrap();
+    for _ in 0..=steps {
+        let obs = Array2::from_shape_fn((n_envs, OBS), |(n, i)| ((n * 7 + i) % 5) as f32 / 5.0);
+        let (logits, values) = snapshot.infer(task, obs.view()).unwrap();
+        u.obs.extend(obs.iter());
+        u.values.extend(values.iter());
+        if u.values.len() > steps * n_envs {
+            break;
+        }
+        for row in logits.rows() {
+            let max = row.fold(f32::NEG_INFINITY, |m, &l| m.max(l));
+            let z: f32 = row.iter().map(|&l| (l - max).exp()).sum();
+            let x: f32 = rng.random::<f32>() * z;
+            let mut acc = 0.0;
+            let mut a = row.len() - 1;
+            for (j, &l) in row.iter().enumerate() {
+                acc += (l - max).exp();
+                if x < acc {
+                    a = j;
+                    break;
+                }
+            }
+            u.actions.push(a);
+            u.log_probs.push(row[a] - max - z.ln());
+            u.rewards.push(if a == 1 { 1.0 } else { 0.0 });
+            u.dones.push(true);
+        }
+    }
+    u.validate().unwrap();
+    u
+}
+
+fn prob_of_action_1(policy: &dyn TrainablePolicy, task: usize) -> f32 {
+    let snap = policy.snapshot(task + 1).unwrap();
+    let obs = Array2::from_shape_fn((4, OBS), |(n, i)| ((n * 7 + i) % 5) as f32 / 5.0);
+    let (logits, _) = snap.infer(task, obs.view()).unwrap();
+    let mut total = 0.0;
+    for row in logits.rows() {
+        let max = row.fold(f32::NEG_INFINITY, |m, &l| m.max(l));
+        let z: f32 = row.iter().map(|&l| (l - max).exp()).sum();
+        total += (row[1] - max).exp() / z;
+    }
+    total / 4.0
+}
+
+fn small_ppo() -> PpoConfig {
+    PpoConfig {
+        lr: 1e-3,
+        rollout_len: 16,
+        epochs: 2,
+        n_minibatches: 8,
+        ..PpoConfig::default()
+    }
+}
+
+#[test]
+fn ppo_raises_the_rewarded_action_for_every_method() {
+    for method in [Method::Ppo, Method::MaskRi, Method::MaskLc, Method::MaskBlc] {
+        let cfg = small_ppo();
+        let mut policy = for_method(method, MaskKindConfig::Binary, OBS, 3, 5, &cfg).unwrap();
+        let mut rng = Pcg64::seed_from_u64(3);
+        // Task 1 so that LC/BLC train through the β combination of slots 0 and 1.
+        policy.start_task(0).unwrap();
+        policy.end_task().unwrap();
+        policy.start_task(1).unwrap();
+        let before = prob_of_action_1(policy.as_ref(), 1);
+        for _ in 0..15 {
+            let u = bandit_unroll(policy.as_mut(), 1, cfg.rollout_len, &mut rng);
+            let stats = ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
+            assert_eq!(stats.gradient_steps, cfg.epochs * cfg.n_minibatches);
+            assert!(stats.grad_norm.is_finite());
+        }
+        let after = prob_of_action_1(policy.as_ref(), 1);
+        assert!(
+            after > before + 0.2,
+            "{method:?}: P(rewarded action) {before} → {after}"
+        );
+    }
+}
+
+#[test]
+fn snapshots_stay_pinned_while_training_goes_on() {
+    let cfg = small_ppo();
+    let mut policy = for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 9, &cfg).unwrap();
+    let mut rng = Pcg64::seed_from_u64(4);
+    policy.start_task(0).unwrap();
+    let pinned = policy.snapshot(3).unwrap();
+    let obs = Array2::from_shape_fn((2, OBS), |(n, i)| (n + i) as f32 / 10.0);
+    let before: Vec<_> = (0..3)
+        .map(|k| pinned.infer(k, obs.view()).unwrap())
+        .collect();
+    for _ in 0..5 {
+        let u = bandit_unroll(policy.as_mut(), 0, cfg.rollout_len, &mut rng);
+        ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
+    }
+    let after: Vec<_> = (0..3)
+        .map(|k| pinned.infer(k, obs.view()).unwrap())
+        .collect();
+    assert_eq!(before, after, "a snapshot changed under training");
+    let fresh = policy.snapshot(3).unwrap().infer(0, obs.view()).unwrap();
+    assert_ne!(fresh, before[0], "training did not change the live policy");
+}
+
+#[test]
+fn earlier_tasks_are_untouched_by_later_training() {
+    let cfg = small_ppo();
+    for method in [Method::MaskRi, Method::MaskLc, Method::MaskBlc] {
+        let mut policy = for_method(method, MaskKindConfig::Continuous, OBS, 3, 2, &cfg).unwrap();
+        let mut rng = Pcg64::seed_from_u64(5);
+        let obs = Array2::from_shape_fn((3, OBS), |(n, i)| (n * i) as f32 / 20.0);
+        policy.start_task(0).unwrap();
+        let u = bandit_unroll(policy.as_mut(), 0, cfg.rollout_len, &mut rng);
+        ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
+        policy.end_task().unwrap();
+        let task0 = policy.snapshot(2).unwrap().infer(0, obs.view()).unwrap();
+        policy.start_task(1).unwrap();
+        for _ in 0..3 {
+            let u = bandit_unroll(policy.as_mut(), 1, cfg.rollout_len, &mut rng);
+            ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
+        }
+        let later = policy.snapshot(2).unwrap().infer(0, obs.view()).unwrap();
+        assert_eq!(
+            task0, later,
+            "{method:?}: task 0 changed while task 1 trained"
+        );
+    }
+}
+
+#[test]
+fn training_a_task_that_was_not_started_is_an_error() {
+    let cfg = small_ppo();
+    let mut policy = for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 1, &cfg).unwrap();
+    let obs = Array2::<f32>::zeros((2, OBS));
+    let e = policy.forward_train(0, obs.view()).unwrap_err();
+    assert!(e.to_string().contains("start_task"), "{e}");
+    policy.start_task(0).unwrap();
+    let e = policy.forward_train(1, obs.view()).unwrap_err();
+    assert!(e.to_string().contains("task"), "{e}");
+    let e = policy.step(5.0).unwrap_err();
+    assert!(e.to_string().contains("backward"), "{e}");
+    let wrong = Array2::<f32>::zeros((2, OBS + 1));
+    assert!(policy.forward_train(0, wrong.view()).is_err());
+}
