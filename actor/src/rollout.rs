@@ -31,10 +31,13 @@ pub fn collect_unroll(
         unroll.values.extend(values.iter());
         unroll.actions.extend_from_slice(&actions);
         unroll.log_probs.extend(log_probs.iter());
-        for s in venv.step_discrete(&actions) {
+        for (n, s) in venv.step_discrete(&actions).iter().enumerate() {
             unroll.rewards.push(s.reward);
             unroll.dones.push(s.done);
-            unroll.episode_returns.extend(s.episode_return);
+            if let Some(ret) = s.episode_return {
+                unroll.episode_returns.push(ret);
+                unroll.episode_envs.push(n);
+            }
         }
     }
     let obs =

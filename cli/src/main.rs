@@ -2,6 +2,7 @@
 
 mod bench;
 mod envs_cmd;
+mod metrics;
 mod run;
 
 use clap::{Parser, Subcommand};
@@ -26,6 +27,9 @@ enum Command {
     },
     /// Train one lifelong-learning run (embedded: actor, learner and evaluator in one process).
     Run(run::RunArgs),
+    /// The paper's metrics of runs: TPOT, final per-task eval, time to 75% of optimal,
+    /// forward transfer against `--single-task` reference runs.
+    Metrics(metrics::MetricsArgs),
     /// Print performance figures (add --json for one JSON object per line).
     Bench {
         #[command(subcommand)]
@@ -44,6 +48,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Envs { command } => envs_cmd::run(command),
         Command::Run(args) => run::run(args),
+        Command::Metrics(args) => metrics::run(args),
         Command::Bench { command } => bench::run(command),
     }
 }

@@ -254,7 +254,7 @@ fn train(
                         "{:.0}",
                         global_step as f64 / started.elapsed().as_secs_f64()
                     ),
-                    train_return = stats_return(&unroll),
+                    train_return = format!("{:.3}", unroll.iteration_return()),
                     "eval point queued"
                 );
             }
@@ -270,16 +270,6 @@ fn train(
     evaluator.shutdown()?;
     write_outcomes(store, run_id, &outcomes, started, true)?;
     Ok(())
-}
-
-/// Mean return of the episodes that ended in `unroll`, formatted, or `-`.
-fn stats_return(unroll: &envs::Unroll) -> String {
-    let r = &unroll.episode_returns;
-    if r.is_empty() {
-        "-".into()
-    } else {
-        format!("{:.3}", r.iter().sum::<f32>() / r.len() as f32)
-    }
 }
 
 fn boundary(
@@ -308,14 +298,8 @@ fn train_point(
     fps: f64,
 ) -> TrainPoint {
     let episodes = unroll.episode_returns.len();
-    let episode_return_mean = (episodes > 0).then(|| {
-        unroll
-            .episode_returns
-            .iter()
-            .map(|&r| f64::from(r))
-            .sum::<f64>()
-            / episodes as f64
-    });
+    // The §8.5 training curve: 0 for workers whose episodes did not end in this iteration.
+    let episode_return_mean = Some(unroll.iteration_return());
     let l = &stats.loss;
     let losses = BTreeMap::from([
         ("policy".to_owned(), f64::from(l.pg)),

@@ -30,6 +30,8 @@ pub struct Unroll {
     pub dones: Vec<bool>,
     /// Returns of the episodes that finished during the unroll, in order.
     pub episode_returns: Vec<f32>,
+    /// The env (worker) index of each entry of `episode_returns`.
+    pub episode_envs: Vec<usize>,
 }
 
 impl Unroll {
@@ -55,7 +57,25 @@ impl Unroll {
             rewards: Vec::with_capacity(steps),
             dones: Vec::with_capacity(steps),
             episode_returns: Vec::new(),
+            episode_envs: Vec::new(),
         }
+    }
+
+    /// The training-curve value of this unroll (SPEC §8.5, mask-lrl `iteration_reward/avg`):
+    /// per worker the mean return of its episodes that finished here, 0 for a worker whose
+    /// episodes did not finish, then the mean over workers.
+    pub fn iteration_return(&self) -> f64 {
+        let mut sums = vec![0.0f64; self.n_envs];
+        let mut counts = vec![0usize; self.n_envs];
+        for (&env, &ret) in self.episode_envs.iter().zip(&self.episode_returns) {
+            sums[env] += f64::from(ret);
+            counts[env] += 1;
+        }
+        let per_worker = sums
+            .iter()
+            .zip(&counts)
+            .map(|(&s, &c)| if c == 0 { 0.0 } else { s / c as f64 });
+        per_worker.sum::<f64>() / self.n_envs.max(1) as f64
     }
 
     /// Checks that every array has the length its shape says, naming the first that doesn't.
@@ -68,6 +88,11 @@ impl Unroll {
             ("values", self.values.len(), steps + self.n_envs),
             ("rewards", self.rewards.len(), steps),
             ("dones", self.dones.len(), steps),
+            (
+                "episode_envs",
+                self.episode_envs.len(),
+                self.episode_returns.len(),
+            ),
         ];
         for (field, actual, expected) in checks {
             if actual != expected {
@@ -79,5 +104,21 @@ impl Unroll {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn iteration_return_averages_per_worker_then_over_workers() {
+        let mut u = Unroll::with_capacity(0, 0, 1, 3, 1);
+        // Worker 0: episodes 1.0 and 0.0 (mean 0.5); worker 1: none (0); worker 2: 0.9.
+        u.episode_returns = vec![1.0, 0.9, 0.0];
+        u.episode_envs = vec![0, 2, 0];
+        assert!((u.iteration_return() - (0.5 + 0.0 + 0.9) / 3.0).abs() < 1e-9);
+        u.episode_envs.pop();
+        assert!(u.validate().unwrap_err().contains("episode_envs"));
     }
 }
