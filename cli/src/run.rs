@@ -235,7 +235,7 @@ fn train(
                 &stats,
                 fps,
             )])?;
-            if global_iteration % cfg.eval.interval_iterations == 0 {
+            if global_iteration.is_multiple_of(cfg.eval.interval_iterations) {
                 evaluator.submit(EvalRequest {
                     eval_index,
                     global_step,

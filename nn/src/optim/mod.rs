@@ -61,13 +61,13 @@ fn check_param(p: &ParamGrad<'_>) -> crate::error::Result<()> {
 /// original's K×K β) holds zero state for entries that never had a gradient. Any other shape
 /// change is left for [`check_state`] to reject.
 fn grow_state(state: &mut ndarray::ArrayD<f32>, param_shape: &[usize]) {
-    if let (&[old], &[new]) = (state.shape(), param_shape) {
-        if old < new {
-            let mut grown = vec![0.0f32; new];
-            grown[..old].copy_from_slice(state.as_slice().expect("state is kept contiguous"));
-            *state = ndarray::ArrayD::from_shape_vec(ndarray::IxDyn(&[new]), grown)
-                .expect("length is the new shape");
-        }
+    if let (&[old], &[new]) = (state.shape(), param_shape)
+        && old < new
+    {
+        let mut grown = vec![0.0f32; new];
+        grown[..old].copy_from_slice(state.as_slice().expect("state is kept contiguous"));
+        *state = ndarray::ArrayD::from_shape_vec(ndarray::IxDyn(&[new]), grown)
+            .expect("length is the new shape");
     }
 }
 
