@@ -34,6 +34,8 @@ pub mod optim;
 pub mod policy;
 pub mod snapshot;
 
+mod simd;
+
 #[cfg(test)]
 pub(crate) mod gradcheck;
 

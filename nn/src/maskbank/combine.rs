@@ -10,6 +10,7 @@
 //! ```
 
 use super::MaskKind;
+use crate::simd::{dot, with_avx2};
 
 /// `torch.softmax` over one row, in f32: subtract the maximum, exponentiate, normalise.
 pub(crate) fn softmax(logits: &[f32]) -> Vec<f32> {
@@ -23,23 +24,27 @@ pub(crate) fn softmax(logits: &[f32]) -> Vec<f32> {
 /// `stack(...).sum(dim=0)`). `slots[j]` are the score tensors of slots 0..=k, flattened.
 pub(crate) fn combine(b: &[f32], slots: &[&[f32]]) -> Vec<f32> {
     debug_assert_eq!(b.len(), slots.len());
-    let mut out: Vec<f32> = slots[0].iter().map(|&s| b[0] * s).collect();
-    for (&bj, sj) in b.iter().zip(slots).skip(1) {
-        for (o, &s) in out.iter_mut().zip(sj.iter()) {
-            *o += bj * s;
+    with_avx2!({
+        let mut out: Vec<f32> = slots[0].iter().map(|&s| b[0] * s).collect();
+        for (&bj, sj) in b.iter().zip(slots).skip(1) {
+            for (o, &s) in out.iter_mut().zip(sj.iter()) {
+                *o += bj * s;
+            }
         }
-    }
-    out
+        out
+    })
 }
 
 /// `W_eff = W ⊙ mask(S~)`, with the mask computed exactly as the original
 /// (`(s >= 0).float()` or `(s >= 0).float() * s`).
 pub(crate) fn effective_weight(kind: MaskKind, weight: &[f32], scores: &[f32]) -> Vec<f32> {
-    weight
-        .iter()
-        .zip(scores)
-        .map(|(&w, &s)| w * mask_value(kind, s))
-        .collect()
+    with_avx2!(
+        weight
+            .iter()
+            .zip(scores)
+            .map(|(&w, &s)| w * mask_value(kind, s))
+            .collect()
+    )
 }
 
 /// `W ⊙ mask(Σ_j b_j · S_j)` in one blocked pass, so S~ never leaves the cache. Each entry
@@ -53,31 +58,34 @@ pub(crate) fn effective_weight_combined(
 ) -> Vec<f32> {
     const BLOCK: usize = 1024;
     debug_assert_eq!(b.len(), slots.len());
-    let mut out = vec![0.0f32; weight.len()];
-    let mut block = [0.0f32; BLOCK];
-    for start in (0..weight.len()).step_by(BLOCK) {
-        let end = (start + BLOCK).min(weight.len());
-        let acc = &mut block[..end - start];
-        for (a, &s) in acc.iter_mut().zip(&slots[0][start..end]) {
-            *a = b[0] * s;
-        }
-        for (&bj, sj) in b.iter().zip(slots).skip(1) {
-            for (a, &s) in acc.iter_mut().zip(&sj[start..end]) {
-                *a += bj * s;
+    with_avx2!({
+        let mut out = vec![0.0f32; weight.len()];
+        let mut block = [0.0f32; BLOCK];
+        for start in (0..weight.len()).step_by(BLOCK) {
+            let end = (start + BLOCK).min(weight.len());
+            let acc = &mut block[..end - start];
+            for (a, &s) in acc.iter_mut().zip(&slots[0][start..end]) {
+                *a = b[0] * s;
+            }
+            for (&bj, sj) in b.iter().zip(slots).skip(1) {
+                for (a, &s) in acc.iter_mut().zip(&sj[start..end]) {
+                    *a += bj * s;
+                }
+            }
+            for ((o, &w), &a) in out[start..end]
+                .iter_mut()
+                .zip(&weight[start..end])
+                .zip(acc.iter())
+            {
+                *o = w * mask_value(kind, a);
             }
         }
-        for ((o, &w), &a) in out[start..end]
-            .iter_mut()
-            .zip(&weight[start..end])
-            .zip(acc.iter())
-        {
-            *o = w * mask_value(kind, a);
-        }
-    }
-    out
+        out
+    })
 }
 
 /// One mask entry from one (combined) score.
+#[inline(always)]
 pub(crate) fn mask_value(kind: MaskKind, s: f32) -> f32 {
     let on = if s >= 0.0 { 1.0f32 } else { 0.0 };
     match kind {
@@ -88,33 +96,18 @@ pub(crate) fn mask_value(kind: MaskKind, s: f32) -> f32 {
 
 /// `G = ∂L/∂W_eff ⊙ W`, the straight-through gradient with respect to the (combined) scores.
 pub(crate) fn straight_through(grad_eff: &[f32], weight: &[f32]) -> Vec<f32> {
-    grad_eff.iter().zip(weight).map(|(&g, &w)| g * w).collect()
+    with_avx2!(grad_eff.iter().zip(weight).map(|(&g, &w)| g * w).collect())
+}
+
+/// `c · v`, in place.
+pub(crate) fn scaled(mut v: Vec<f32>, c: f32) -> Vec<f32> {
+    with_avx2!(v.iter_mut().for_each(|x| *x *= c));
+    v
 }
 
 /// `∂L/∂b_j = Σ G ⊙ S_j` for every slot.
 pub(crate) fn coefficient_grads(g: &[f32], slots: &[&[f32]]) -> Vec<f32> {
     slots.iter().map(|s| dot(g, s)).collect()
-}
-
-/// `Σ a ⊙ b`: eight f32 lanes (so the loop vectorises) over blocks of 1024 entries, each
-/// block's sum added into an f64 total, so the rounding error does not grow with the length.
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    const LANES: usize = 8;
-    const BLOCK: usize = 1024;
-    let mut total = 0.0f64;
-    for (a, b) in a.chunks(BLOCK).zip(b.chunks(BLOCK)) {
-        let mut acc = [0.0f32; LANES];
-        let (a_main, a_tail) = a.split_at(a.len() / LANES * LANES);
-        let (b_main, b_tail) = b.split_at(a_main.len());
-        for (x, y) in a_main.chunks_exact(LANES).zip(b_main.chunks_exact(LANES)) {
-            for lane in 0..LANES {
-                acc[lane] += x[lane] * y[lane];
-            }
-        }
-        let tail: f32 = a_tail.iter().zip(b_tail).map(|(x, y)| x * y).sum();
-        total += acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64;
-    }
-    total as f32
 }
 
 /// The softmax Jacobian applied to `∂L/∂b`: `∂L/∂β_i = b_i (∂L/∂b_i − Σ_j b_j ∂L/∂b_j)`.
@@ -151,24 +144,6 @@ mod tests {
         assert_eq!(mask_value(MaskKind::Binary, -1e-30), 0.0);
         assert_eq!(mask_value(MaskKind::Continuous, 0.3), 0.3);
         assert_eq!(mask_value(MaskKind::Continuous, -0.3), 0.0);
-    }
-
-    #[test]
-    fn blocked_dot_matches_f64_reference() {
-        for n in [0, 1, 7, 8, 9, 1023, 1024, 1025, 5000] {
-            let a: Vec<f32> = (0..n)
-                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
-                .collect();
-            let b: Vec<f32> = (0..n)
-                .map(|i| ((i * 13 % 89) as f32 - 44.0) / 3.0)
-                .collect();
-            let want: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
-            let got = dot(&a, &b) as f64;
-            assert!(
-                (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
-                "n={n}: {got} vs {want}"
-            );
-        }
     }
 
     #[test]

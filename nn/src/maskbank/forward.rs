@@ -126,7 +126,7 @@ impl MaskBank {
                 grad_beta[offset..=offset + slot].copy_from_slice(&grad_beta_row);
                 beta_grads.push(grad_beta);
                 let b_k = b[slot];
-                g.into_iter().map(|gi| b_k * gi).collect()
+                combine::scaled(g, b_k)
             } else {
                 g
             };

@@ -103,10 +103,7 @@ impl MaskGrads {
 
     /// Σ g² over all gradients, in f64.
     pub fn squared_norm(&self) -> f64 {
-        self.iter()
-            .flat_map(|(_, g)| g.iter())
-            .map(|&x| x as f64 * x as f64)
-            .sum()
+        self.iter().map(|(_, g)| crate::simd::sum_sq(g)).sum()
     }
 }
 

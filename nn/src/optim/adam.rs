@@ -12,6 +12,7 @@ use ndarray::{ArrayD, Zip};
 
 use super::{ParamGrad, check_param, check_state, grow_state};
 use crate::error::{Error, Result};
+use crate::simd::with_avx2;
 
 /// Adam hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -134,16 +135,32 @@ impl Adam {
             let bc2 = 1.0 - f64::from(beta2).powi(t);
             let step_size = (f64::from(lr) / bc1) as f32;
             let bc2_sqrt = bc2.sqrt() as f32;
-            Zip::from(&mut p.param)
-                .and(&mut s.exp_avg)
-                .and(&mut s.exp_avg_sq)
-                .and(&p.grad)
-                .for_each(|theta, m, v, &g| {
-                    *m = *m * beta1 + (1.0 - beta1) * g;
-                    *v = *v * beta2 + (1.0 - beta2) * (g * g);
-                    let denom = v.sqrt() / bc2_sqrt + eps;
-                    *theta += -step_size * (*m / denom);
-                });
+            let update = |theta: &mut f32, m: &mut f32, v: &mut f32, g: f32| {
+                *m = *m * beta1 + (1.0 - beta1) * g;
+                *v = *v * beta2 + (1.0 - beta2) * (g * g);
+                let denom = v.sqrt() / bc2_sqrt + eps;
+                *theta += -step_size * (*m / denom);
+            };
+            match (
+                p.param.as_slice_mut(),
+                s.exp_avg.as_slice_mut(),
+                s.exp_avg_sq.as_slice_mut(),
+                p.grad.as_slice(),
+            ) {
+                (Some(theta), Some(m), Some(v), Some(g)) => with_avx2!(
+                    theta
+                        .iter_mut()
+                        .zip(m.iter_mut())
+                        .zip(v.iter_mut())
+                        .zip(g)
+                        .for_each(|(((t, m), v), &g)| update(t, m, v, g))
+                ),
+                _ => Zip::from(&mut p.param)
+                    .and(&mut s.exp_avg)
+                    .and(&mut s.exp_avg_sq)
+                    .and(&p.grad)
+                    .for_each(|t, m, v, &g| update(t, m, v, g)),
+            }
         }
         Ok(())
     }

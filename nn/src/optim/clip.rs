@@ -4,8 +4,8 @@
 //! g = ‖(‖∇_1‖₂, …, ‖∇_n‖₂)‖₂                (total L2 norm over all gradients)
 //! c = max_norm / (g + 1e-6);  if c < 1: every ∇_i ← c·∇_i
 //! ```
-//! The squares are accumulated in f64 (torch reduces in f32); the difference is far below
-//! any threshold that matters.
+//! The squares are summed in f32 lanes per block of 1024 and the blocks in f64 (torch reduces
+//! in f32); the difference is far below any threshold that matters.
 
 use ndarray::{ArrayViewD, ArrayViewMutD};
 
@@ -26,14 +26,20 @@ pub fn clip_grad_norm(grads: &mut [ArrayViewMutD<'_, f32>], max_norm: f32) -> Re
     let coef = max_norm / (norm + 1e-6);
     if coef < 1.0 {
         for g in grads.iter_mut() {
-            g.mapv_inplace(|v| v * coef);
+            match g.as_slice_mut() {
+                Some(values) => crate::simd::with_avx2!(values.iter_mut().for_each(|v| *v *= coef)),
+                None => g.mapv_inplace(|v| v * coef),
+            }
         }
     }
     Ok(norm)
 }
 
 fn sum_sq(g: &ArrayViewD<'_, f32>) -> f64 {
-    g.fold(0.0f64, |s, &v| s + f64::from(v) * f64::from(v))
+    match g.as_slice() {
+        Some(values) => crate::simd::sum_sq(values),
+        None => g.fold(0.0f64, |s, &v| s + f64::from(v) * f64::from(v)),
+    }
 }
 
 #[cfg(test)]

@@ -9,6 +9,7 @@ use ndarray::{ArrayD, Zip};
 
 use super::{ParamGrad, check_param, check_state, grow_state};
 use crate::error::{Error, Result};
+use crate::simd::with_avx2;
 
 /// RMSprop hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -114,13 +115,23 @@ impl Rmsprop {
             let v = self.square_avg[p.id].get_or_insert_with(|| ArrayD::zeros(p.param.raw_dim()));
             grow_state(v, p.param.shape());
             check_state(p.id, v.shape(), p.param.shape())?;
-            Zip::from(&mut p.param)
-                .and(v)
-                .and(&p.grad)
-                .for_each(|theta, v, &g| {
-                    *v = alpha * *v + (1.0 - alpha) * (g * g);
-                    *theta -= lr * (g / (v.sqrt() + eps));
-                });
+            let update = |theta: &mut f32, v: &mut f32, g: f32| {
+                *v = alpha * *v + (1.0 - alpha) * (g * g);
+                *theta -= lr * (g / (v.sqrt() + eps));
+            };
+            match (p.param.as_slice_mut(), v.as_slice_mut(), p.grad.as_slice()) {
+                (Some(theta), Some(v), Some(g)) => with_avx2!(
+                    theta
+                        .iter_mut()
+                        .zip(v.iter_mut())
+                        .zip(g)
+                        .for_each(|((t, v), &g)| update(t, v, g))
+                ),
+                _ => Zip::from(&mut p.param)
+                    .and(v)
+                    .and(&p.grad)
+                    .for_each(|t, v, &g| update(t, v, g)),
+            }
         }
         Ok(())
     }

@@ -1,0 +1,112 @@
+//! Runtime CPU dispatch for the element-wise hot loops (mask combination, straight-through
+//! gradients, optimiser updates, norms).
+//!
+//! The crate is built for baseline x86-64 (SSE2), so that one binary runs anywhere;
+//! [`with_avx2!`] re-compiles a loop for AVX2 and takes that path when the CPU has it. The
+//! loops do the same IEEE operations in the same order per element (no FMA contraction, and
+//! reductions keep their explicit lane layout), so both paths give bit-identical results.
+
+/// Evaluates `$body` in a function compiled with AVX2 enabled when the CPU supports it, else
+/// as plain code. `$body` must be safe code; it is inlined into the AVX2 function.
+macro_rules! with_avx2 {
+    ($body:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                #[target_feature(enable = "avx2")]
+                #[inline]
+                unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+                    f()
+                }
+                // SAFETY: AVX2 is present (checked just above); the body is safe code.
+                #[allow(unused_unsafe)]
+                let out = unsafe { avx2(|| $body) };
+                out
+            } else {
+                $body
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $body
+        }
+    }};
+}
+pub(crate) use with_avx2;
+
+const LANES: usize = 8;
+const BLOCK: usize = 1024;
+
+/// `Σ a ⊙ b`: eight f32 lanes (so the loop vectorises) over blocks of 1024 entries, each
+/// block's sum added into an f64 total, so the rounding error does not grow with the length.
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    with_avx2!(blocked_sum(a, b, |x, y| x * y) as f32)
+}
+
+/// `Σ a²`, accumulated as [`dot`] does, returned in f64.
+pub(crate) fn sum_sq(a: &[f32]) -> f64 {
+    with_avx2!(blocked_sum(a, a, |x, _| x * x))
+}
+
+#[inline(always)]
+fn blocked_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f64 {
+    let mut total = 0.0f64;
+    for (a, b) in a.chunks(BLOCK).zip(b.chunks(BLOCK)) {
+        let mut acc = [0.0f32; LANES];
+        let (a_main, a_tail) = a.split_at(a.len() / LANES * LANES);
+        let (b_main, b_tail) = b.split_at(a_main.len());
+        for (x, y) in a_main.chunks_exact(LANES).zip(b_main.chunks_exact(LANES)) {
+            for lane in 0..LANES {
+                acc[lane] += term(x[lane], y[lane]);
+            }
+        }
+        let tail: f32 = a_tail.iter().zip(b_tail).map(|(&x, &y)| term(x, y)).sum();
+        total += acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64;
+    }
+    total
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blocked_sums_match_f64_references() {
+        for n in [0, 1, 7, 8, 9, 1023, 1024, 1025, 5000] {
+            let a: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
+                .collect();
+            let b: Vec<f32> = (0..n)
+                .map(|i| ((i * 13 % 89) as f32 - 44.0) / 3.0)
+                .collect();
+            let want: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+            // f32 lanes within a block: the error scales with Σ|a·b|, not with the (cancelling) sum.
+            let magnitude: f64 = a
+                .iter()
+                .zip(&b)
+                .map(|(&x, &y)| (x as f64 * y as f64).abs())
+                .sum();
+            let got = dot(&a, &b) as f64;
+            assert!(
+                (got - want).abs() <= 1e-6 * (1.0 + magnitude),
+                "n={n}: {got} vs {want}"
+            );
+            let want_sq: f64 = a.iter().map(|&x| x as f64 * x as f64).sum();
+            let got_sq = sum_sq(&a);
+            assert!((got_sq - want_sq).abs() <= 1e-5 * (1.0 + want_sq), "n={n}");
+        }
+    }
+
+    #[test]
+    fn both_paths_agree_bit_for_bit() {
+        let a: Vec<f32> = (0..3000)
+            .map(|i| ((i * 7919 % 1013) as f32).sin())
+            .collect();
+        let b: Vec<f32> = (0..3000)
+            .map(|i| ((i * 104_729 % 997) as f32).cos())
+            .collect();
+        let plain = blocked_sum(&a, &b, |x, y| x * y) as f32;
+        assert_eq!(dot(&a, &b).to_bits(), plain.to_bits());
+    }
+}
