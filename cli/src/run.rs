@@ -22,8 +22,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ndarray::Array2;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
-use serde::Deserialize;
 use serde::de::IntoDeserializer;
+use serde::{Deserialize, Serialize};
 
 use envs::{VecEnv, registry};
 use evaluator::continual::{EvalOutcome, EvalRequest, EvaluatorThread};
@@ -32,7 +32,7 @@ use evaluator::store::{
 };
 use learner::config::{Method, RunConfig};
 use learner::ppo::ppo_update;
-use learner::trainer::for_method;
+use learner::trainer::{TrainablePolicy, for_method};
 
 /// Eval points that may queue before training waits for the evaluator.
 const EVAL_QUEUE: usize = 4;
@@ -51,8 +51,10 @@ const BUILTIN: &[(&str, &str)] = &[
 
 #[derive(clap::Args)]
 pub struct RunArgs {
-    /// Run config: a TOML file, or a shipped one by name (ct8, ct12, ct8md, mg10).
-    config: String,
+    /// Run config: a TOML file, or a shipped one by name (ct8, ct12, ct8md, mg10). With
+    /// `--resume` it may be left out; given, it must be the run's own.
+    #[arg(required_unless_present = "resume")]
+    config: Option<String>,
     /// Method, overriding the config's: ppo, mask-ri, mask-lc, mask-blc.
     #[arg(long)]
     method: Option<String>,
@@ -72,10 +74,38 @@ pub struct RunArgs {
     /// Replace an existing run folder of the same name.
     #[arg(long)]
     force: bool,
+    /// Continue the run in this folder from its last checkpoint (written at every task end).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "force")]
+    resume: Option<PathBuf>,
 }
 
+/// Where the lifelong loop stands; saved with every checkpoint as `run_state.json`.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
+struct Position {
+    /// Index into the run's task list of the next task to train.
+    next_task: usize,
+    global_iteration: u64,
+    global_step: u64,
+    /// The next eval point's index.
+    eval_index: u64,
+}
+
+const RUN_STATE_FILE: &str = "run_state.json";
+const CHECKPOINT_DIR: &str = "checkpoint";
+
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
-    let cfg = resolve_config(&args)?;
+    let (cfg, dir, run_id, resume) = match &args.resume {
+        Some(dir) => {
+            let (cfg, run_id) = resumed_config(&args, dir)?;
+            (cfg, dir.clone(), run_id, true)
+        }
+        None => {
+            let cfg = resolve_config(&args)?;
+            let run_id = run_name(&cfg);
+            let dir = Path::new(&cfg.out_dir).join(&run_id);
+            (cfg, dir, run_id, false)
+        }
+    };
     let probe = registry::make(&cfg.curriculum)
         .with_context(|| format!("config field `curriculum` = {:?}", cfg.curriculum))?;
     let n_tasks = probe.num_tasks();
@@ -86,7 +116,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         );
     };
     drop(probe);
-    let tasks: Vec<usize> = match args.single_task {
+    let tasks: Vec<usize> = match cfg.single_task {
         Some(k) if k >= n_tasks => bail!(
             "--single-task {k}: curriculum `{}` has tasks 0..{n_tasks}",
             cfg.curriculum
@@ -95,25 +125,55 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         None => (0..n_tasks).collect(),
     };
 
-    let run_id = run_name(&cfg, args.single_task);
-    let dir = Path::new(&cfg.out_dir).join(&run_id);
-    prepare_dir(&dir, args.force)?;
-    let config_toml = toml::to_string(&cfg).context("serialising the resolved config")?;
-    std::fs::write(dir.join("config.toml"), &config_toml)
-        .with_context(|| format!("writing {}", dir.join("config.toml").display()))?;
-    let mut store = Store::open(dir.join("results.sqlite"))?;
-    store.create_run(&RunInfo {
-        run_id: run_id.clone(),
-        benchmark: cfg.curriculum.to_uppercase(),
-        method: method_name(cfg.method).into(),
-        seed: cfg.seed,
-        config_toml,
-        started_at: rfc3339_now(),
-        maskrl_version: env!("CARGO_PKG_VERSION").into(),
-    })?;
-    tracing::info!(run = %run_id, dir = %dir.display(), tasks = tasks.len(), "run started");
+    let mut trainer = for_method(
+        cfg.method,
+        cfg.mask_kind,
+        envs_obs_len(&cfg)?,
+        n_actions,
+        cfg.seed,
+        &cfg.ppo,
+    )?;
+    let (mut store, start) = if resume {
+        let mut store = Store::open(dir.join("results.sqlite"))?;
+        let start = restore_checkpoint(&dir, trainer.as_mut())?;
+        let cut = store.truncate_after(&run_id, start.global_step)?;
+        store.finish_run(&run_id, RunStatus::Running)?;
+        tracing::info!(
+            run = %run_id,
+            next_task = start.next_task,
+            global_step = start.global_step,
+            dropped_eval_points = cut.eval_points,
+            dropped_train_points = cut.train_points,
+            "resuming"
+        );
+        (store, start)
+    } else {
+        prepare_dir(&dir, args.force)?;
+        let config_toml = toml::to_string(&cfg).context("serialising the resolved config")?;
+        std::fs::write(dir.join("config.toml"), &config_toml)
+            .with_context(|| format!("writing {}", dir.join("config.toml").display()))?;
+        let mut store = Store::open(dir.join("results.sqlite"))?;
+        store.create_run(&RunInfo {
+            run_id: run_id.clone(),
+            benchmark: cfg.curriculum.to_uppercase(),
+            method: method_name(cfg.method).into(),
+            seed: cfg.seed,
+            config_toml,
+            started_at: rfc3339_now(),
+            maskrl_version: env!("CARGO_PKG_VERSION").into(),
+        })?;
+        tracing::info!(run = %run_id, dir = %dir.display(), tasks = tasks.len(), "run started");
+        (store, Position::default())
+    };
 
-    let outcome = train(&cfg, &run_id, &tasks, n_tasks, n_actions, &mut store);
+    let ctx = RunContext {
+        cfg: &cfg,
+        run_id: &run_id,
+        dir: &dir,
+        tasks: &tasks,
+        n_tasks,
+    };
+    let outcome = train(&ctx, trainer.as_mut(), start, &mut store);
     let status = if outcome.is_ok() {
         RunStatus::Completed
     } else {
@@ -124,21 +184,89 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     summarise(&store, &run_id, &dir)
 }
 
+/// The stored config of the run in `dir` (and its id); a config or override given beside
+/// `--resume` must agree with it.
+fn resumed_config(args: &RunArgs, dir: &Path) -> anyhow::Result<(RunConfig, String)> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("--resume {}: reading {}", dir.display(), path.display()))?;
+    let mut stored = RunConfig::from_toml(&text)
+        .map_err(|e| anyhow::anyhow!("--resume {}: {}: {e}", dir.display(), path.display()))?;
+    if args.config.is_some() {
+        let mut given = resolve_config(args)?;
+        given.out_dir.clone_from(&stored.out_dir);
+        if given != stored {
+            bail!(
+                "--resume {}: the run was made with another config than `{}` (with its overrides); \
+                 resume without CONFIG to use the run's own",
+                dir.display(),
+                args.config.as_deref().unwrap_or_default()
+            );
+        }
+    } else if args.method.is_some()
+        || args.seed.is_some()
+        || args.scale.is_some()
+        || args.single_task.is_some()
+    {
+        bail!(
+            "--resume takes the run's own config; --method/--seed/--scale/--single-task cannot change it"
+        );
+    }
+    let parent = dir.parent().map(Path::to_path_buf).unwrap_or_default();
+    stored.out_dir = parent.display().to_string();
+    let run_id = dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| anyhow::anyhow!("--resume {}: not a run folder name", dir.display()))?
+        .to_owned();
+    Ok((stored, run_id))
+}
+
+/// Loads the checkpoint of `dir` into `trainer`; without one (killed during the first task),
+/// the run starts over.
+fn restore_checkpoint(dir: &Path, trainer: &mut dyn TrainablePolicy) -> anyhow::Result<Position> {
+    let ckpt = dir.join(CHECKPOINT_DIR);
+    if !ckpt.is_dir() {
+        tracing::warn!(dir = %dir.display(), "no checkpoint yet; the run starts over");
+        return Ok(Position::default());
+    }
+    let (state, files) = learner::checkpoint::load(&ckpt, &[RUN_STATE_FILE])?;
+    let position: Position = serde_json::from_slice(&files[RUN_STATE_FILE])
+        .with_context(|| format!("checkpoint {}: {RUN_STATE_FILE} is corrupt", ckpt.display()))?;
+    trainer.restore(state)?;
+    Ok(position)
+}
+
+/// The observation width of the curriculum's environments.
+fn envs_obs_len(cfg: &RunConfig) -> anyhow::Result<usize> {
+    Ok(registry::make(&cfg.curriculum)?.obs_spec().len())
+}
+
+/// What the training loop needs to know about the run.
+struct RunContext<'a> {
+    cfg: &'a RunConfig,
+    run_id: &'a str,
+    dir: &'a Path,
+    tasks: &'a [usize],
+    n_tasks: usize,
+}
+
 /// The config file (or shipped config) with the command-line overrides applied and validated.
 fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
-    let text = match BUILTIN.iter().find(|(name, _)| *name == args.config) {
+    let config = args.config.as_deref().unwrap_or_default();
+    let text = match BUILTIN.iter().find(|(name, _)| *name == config) {
         Some((_, text)) => (*text).to_owned(),
-        None => std::fs::read_to_string(&args.config).with_context(|| {
+        None => std::fs::read_to_string(config).with_context(|| {
             let names: Vec<_> = BUILTIN.iter().map(|(n, _)| *n).collect();
             format!(
                 "reading run config `{}` (not a file, nor one of {})",
-                args.config,
+                config,
                 names.join(", ")
             )
         })?,
     };
-    let mut cfg = RunConfig::from_toml(&text)
-        .map_err(|e| anyhow::anyhow!("run config `{}`: {e}", args.config))?;
+    let mut cfg =
+        RunConfig::from_toml(&text).map_err(|e| anyhow::anyhow!("run config `{config}`: {e}"))?;
     if let Some(m) = &args.method {
         let de: serde::de::value::StrDeserializer<'_, serde::de::value::Error> =
             m.as_str().into_deserializer();
@@ -155,33 +283,33 @@ fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
     if let Some(out) = &args.out {
         cfg.out_dir = out.display().to_string();
     }
+    if args.single_task.is_some() {
+        cfg.single_task = args.single_task;
+    }
     cfg.validate()?;
     Ok(cfg)
 }
 
-/// The curriculum's lifelong loop: each task in order, PPO iterations, eval points on pinned
-/// snapshots, everything written to `store`.
+/// The curriculum's lifelong loop from `start`: each task in order, PPO iterations, eval
+/// points on pinned snapshots, everything written to `store`, a checkpoint at every task end.
+///
+/// Each task starts from fresh environments and RNG streams derived from (seed, task
+/// position), so a run resumed from a task-end checkpoint continues exactly as the
+/// uninterrupted run does.
 fn train(
-    cfg: &RunConfig,
-    run_id: &str,
-    tasks: &[usize],
-    n_tasks: usize,
-    n_actions: usize,
+    ctx: &RunContext<'_>,
+    trainer: &mut dyn TrainablePolicy,
+    start: Position,
     store: &mut Store,
 ) -> anyhow::Result<()> {
+    let RunContext {
+        cfg,
+        run_id,
+        dir,
+        tasks,
+        n_tasks,
+    } = *ctx;
     let ppo = &cfg.ppo;
-    let envs: Vec<Box<dyn envs::Env>> = (0..ppo.n_workers)
-        .map(|_| registry::make(&cfg.curriculum))
-        .collect::<Result<_, _>>()?;
-    let mut venv = VecEnv::new(envs, cfg.seed);
-    let mut trainer = for_method(
-        cfg.method,
-        cfg.mask_kind,
-        venv.obs_len(),
-        n_actions,
-        cfg.seed,
-        ppo,
-    )?;
     let (outcomes_tx, outcomes) = sync_channel(EVAL_QUEUE * 2);
     let evaluator = EvaluatorThread::spawn(
         registry::make(&cfg.curriculum)?,
@@ -190,10 +318,6 @@ fn train(
         EVAL_QUEUE,
         outcomes_tx,
     );
-    // Separate streams for acting and minibatch shuffling, both from the run seed.
-    let mut act_rng = Pcg64::seed_from_u64(cfg.seed);
-    let mut shuffle_rng = Pcg64::seed_from_u64(cfg.seed.wrapping_add(0x9e37_79b9_7f4a_7c15));
-
     let iterations = cfg.iterations_per_task();
     let steps_per_iteration = (ppo.rollout_len * ppo.n_workers) as u64;
     let bar = ProgressBar::new(iterations * tasks.len() as u64);
@@ -204,14 +328,22 @@ fn train(
         .expect("valid template")
         .progress_chars("=> "),
     );
+    bar.set_position(iterations * start.next_task as u64);
     let started = Instant::now();
-    let mut global_iteration = 0u64;
-    let mut global_step = 0u64;
-    let mut eval_index = 0u64;
-    for &task in tasks {
-        trainer.start_task(task)?;
+    let mut at = start;
+    let mut pending = 0u64;
+    for (pos, &task) in tasks.iter().enumerate().skip(start.next_task) {
+        let task_seed = derive_seed(cfg.seed, pos as u64);
+        let envs: Vec<Box<dyn envs::Env>> = (0..ppo.n_workers)
+            .map(|_| registry::make(&cfg.curriculum))
+            .collect::<Result<_, _>>()?;
+        let mut venv = VecEnv::new(envs, task_seed);
         venv.set_task(task)?;
-        boundary(store, run_id, task, BoundaryKind::Start, global_step)?;
+        // Separate streams for acting and minibatch shuffling.
+        let mut act_rng = Pcg64::seed_from_u64(derive_seed(task_seed, 1));
+        let mut shuffle_rng = Pcg64::seed_from_u64(derive_seed(task_seed, 2));
+        trainer.start_task(task)?;
+        boundary(store, run_id, task, BoundaryKind::Start, at.global_step)?;
         for _ in 0..iterations {
             let t0 = Instant::now();
             let acting = trainer.snapshot(n_tasks)?;
@@ -219,56 +351,90 @@ fn train(
                 acting.as_ref(),
                 &mut venv,
                 task,
-                global_iteration,
+                at.global_iteration,
                 ppo.rollout_len,
                 &mut act_rng,
             )?;
-            let stats = ppo_update(trainer.as_mut(), &unroll, ppo, &mut shuffle_rng)?;
-            global_iteration += 1;
-            global_step += steps_per_iteration;
+            let stats = ppo_update(trainer, &unroll, ppo, &mut shuffle_rng)?;
+            at.global_iteration += 1;
+            at.global_step += steps_per_iteration;
             let fps = steps_per_iteration as f64 / t0.elapsed().as_secs_f64();
             store.insert_train_points(&[train_point(
                 run_id,
                 task,
-                global_step,
+                at.global_step,
                 &unroll,
                 &stats,
                 fps,
             )])?;
-            if global_iteration.is_multiple_of(cfg.eval.interval_iterations) {
+            if at
+                .global_iteration
+                .is_multiple_of(cfg.eval.interval_iterations)
+            {
                 evaluator.submit(EvalRequest {
-                    eval_index,
-                    global_step,
-                    iteration: global_iteration,
+                    eval_index: at.eval_index,
+                    global_step: at.global_step,
+                    iteration: at.global_iteration,
                     train_task: task,
-                    policy_version: global_iteration,
+                    policy_version: at.global_iteration,
                     snapshot: trainer.snapshot(n_tasks)?,
                 });
-                eval_index += 1;
+                at.eval_index += 1;
+                pending += 1;
                 // The bar is hidden when stderr is not a terminal; logs carry the progress then.
                 tracing::info!(
                     task,
-                    iteration = global_iteration,
-                    global_step,
+                    iteration = at.global_iteration,
+                    global_step = at.global_step,
                     steps_per_s = format!(
                         "{:.0}",
-                        global_step as f64 / started.elapsed().as_secs_f64()
+                        (at.global_step - start.global_step) as f64
+                            / started.elapsed().as_secs_f64()
                     ),
                     train_return = format!("{:.3}", unroll.iteration_return()),
                     "eval point queued"
                 );
             }
-            write_outcomes(store, run_id, &outcomes, started, false)?;
+            pending -= write_outcomes(store, run_id, &outcomes, started, false)?;
             bar.inc(1);
             bar.set_message(format!("task {task}, loss {:.3}", stats.loss.total));
         }
         trainer.end_task()?;
-        boundary(store, run_id, task, BoundaryKind::End, global_step)?;
-        tracing::info!(task, global_step, "task finished");
+        boundary(store, run_id, task, BoundaryKind::End, at.global_step)?;
+        // The checkpoint must not run ahead of the store: wait for this task's eval points.
+        while pending > 0 {
+            pending -= write_outcomes(store, run_id, &outcomes, started, true)?;
+        }
+        at.next_task = pos + 1;
+        checkpoint(dir, trainer, &at)?;
+        tracing::info!(
+            task,
+            global_step = at.global_step,
+            "task finished, checkpoint written"
+        );
     }
     bar.finish();
     evaluator.shutdown()?;
-    write_outcomes(store, run_id, &outcomes, started, true)?;
+    Ok(())
+}
+
+/// A seed for stream `index` derived from `seed` (SplitMix64 finaliser), so that streams of
+/// nearby seeds are unrelated.
+fn derive_seed(seed: u64, index: u64) -> u64 {
+    let mut z = seed
+        .wrapping_add(0x9e37_79b9_7f4a_7c15)
+        .wrapping_add(index.wrapping_mul(0xbf58_476d_1ce4_e5b9));
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+fn checkpoint(dir: &Path, trainer: &dyn TrainablePolicy, at: &Position) -> anyhow::Result<()> {
+    let extra = BTreeMap::from([(
+        RUN_STATE_FILE.to_owned(),
+        serde_json::to_vec_pretty(at).expect("plain data serialises"),
+    )]);
+    learner::checkpoint::save(&dir.join(CHECKPOINT_DIR), &trainer.state(), &extra)?;
     Ok(())
 }
 
@@ -325,22 +491,29 @@ fn train_point(
     }
 }
 
-/// Stores the eval outcomes that are ready (all of them, once the evaluator has shut down).
+/// Stores the eval outcomes that are ready; with `wait`, first blocks for one. Returns how
+/// many were stored.
 fn write_outcomes(
     store: &mut Store,
     run_id: &str,
     outcomes: &Receiver<EvalOutcome>,
     started: Instant,
-    drain: bool,
-) -> anyhow::Result<()> {
-    let next = || {
-        if drain {
-            outcomes.recv().ok()
-        } else {
-            outcomes.try_recv().ok()
-        }
+    wait: bool,
+) -> anyhow::Result<u64> {
+    let mut written = 0;
+    let mut next = if wait {
+        Some(
+            outcomes
+                .recv()
+                .context("the evaluator thread stopped before finishing its eval points")?,
+        )
+    } else {
+        None
     };
-    while let Some(o) = next() {
+    loop {
+        let Some(o) = next.take().or_else(|| outcomes.try_recv().ok()) else {
+            return Ok(written);
+        };
         let point = EvalPoint {
             run_id: run_id.into(),
             eval_index: o.eval_index,
@@ -358,8 +531,8 @@ fn write_outcomes(
             .map(|(k, returns)| EvalRecord::new(o.eval_index, k as u32, returns))
             .collect();
         store.insert_eval_point(&point, &records)?;
+        written += 1;
     }
-    Ok(())
 }
 
 /// Prints the run's TPOT and final per-task performance.
@@ -382,7 +555,7 @@ fn summarise(store: &Store, run_id: &str, dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run_name(cfg: &RunConfig, single_task: Option<usize>) -> String {
+fn run_name(cfg: &RunConfig) -> String {
     let mut name = format!(
         "{}-{}-s{}",
         cfg.curriculum
@@ -393,7 +566,7 @@ fn run_name(cfg: &RunConfig, single_task: Option<usize>) -> String {
         method_name(cfg.method).replace('_', "-"),
         cfg.seed
     );
-    if let Some(k) = single_task {
+    if let Some(k) = cfg.single_task {
         name.push_str(&format!("-single{k}"));
     }
     name

@@ -131,3 +131,106 @@ fn bad_input_names_the_field_and_the_value() {
         text(&run)
     );
 }
+
+/// Runs a short CT8 config into `out` and returns its run folder.
+fn short_run(out: &std::path::Path) -> std::path::PathBuf {
+    let run = maskrl(&[
+        "run",
+        "ct8",
+        "--scale",
+        "0.02",
+        "--seed",
+        "5",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run));
+    out.join("ct8-mask-lc-s5")
+}
+
+fn eval_rows(dir: &std::path::Path) -> Vec<(u64, Vec<f64>)> {
+    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    let m = store.eval_matrix("ct8-mask-lc-s5").unwrap();
+    m.global_steps.into_iter().zip(m.means).collect()
+}
+
+#[test]
+fn a_run_killed_half_way_resumes_to_the_uninterrupted_result() {
+    let reference = tempfile::tempdir().unwrap();
+    let whole = short_run(reference.path());
+
+    let killed = tempfile::tempdir().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args(["run", "ct8", "--scale", "0.02", "--seed", "5", "--out"])
+        .arg(killed.path())
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    let dir = killed.path().join("ct8-mask-lc-s5");
+    let state = dir.join("checkpoint/run_state.json");
+    // SIGKILL once the checkpoint of task 2 or later is there, mid-run.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(600);
+    loop {
+        let done = std::fs::read_to_string(&state)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["next_task"].as_u64())
+            .is_some_and(|k| k >= 3);
+        if done || std::time::Instant::now() > deadline {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    let status = child.wait().unwrap();
+    assert!(
+        !status.success(),
+        "the run finished before it could be killed"
+    );
+
+    let resumed = maskrl(&["run", "--resume", dir.to_str().unwrap()]);
+    assert!(resumed.status.success(), "{}", text(&resumed));
+    assert_eq!(eval_rows(&dir), eval_rows(&whole));
+    for file in ["bank.safetensors", "trainer.safetensors", "run_state.json"] {
+        let a = std::fs::read(whole.join("checkpoint").join(file)).unwrap();
+        let b = std::fs::read(dir.join("checkpoint").join(file)).unwrap();
+        assert!(a == b, "{file} differs after the resume");
+    }
+    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    assert_eq!(
+        store.run("ct8-mask-lc-s5").unwrap().status,
+        RunStatus::Completed
+    );
+    assert_eq!(store.train_points("ct8-mask-lc-s5").unwrap().len(), 32);
+}
+
+#[test]
+fn resume_rejects_another_config_and_a_corrupt_checkpoint() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = short_run(out.path());
+    let d = dir.to_str().unwrap();
+
+    let other = maskrl(&["run", "ct8", "--scale", "0.5", "--resume", d]);
+    assert!(!other.status.success());
+    assert!(text(&other).contains("another config"), "{}", text(&other));
+    let override_seed = maskrl(&["run", "--resume", d, "--seed", "9"]);
+    assert!(!override_seed.status.success());
+    assert!(
+        text(&override_seed).contains("--seed"),
+        "{}",
+        text(&override_seed)
+    );
+
+    let before = eval_rows(&dir);
+    let trainer = dir.join("checkpoint/trainer.safetensors");
+    let bytes = std::fs::read(&trainer).unwrap();
+    std::fs::write(&trainer, &bytes[..bytes.len() / 2]).unwrap();
+    let corrupt = maskrl(&["run", "--resume", d]);
+    assert!(!corrupt.status.success());
+    assert!(
+        text(&corrupt).contains("trainer.safetensors"),
+        "{}",
+        text(&corrupt)
+    );
+    assert_eq!(eval_rows(&dir), before, "a failed resume changed the store");
+}

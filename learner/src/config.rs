@@ -59,6 +59,10 @@ pub struct RunConfig {
     /// Multiplies the steps per task (and so the run length) — for smoke runs.
     #[serde(default = "defaults::one")]
     pub scale: f64,
+    /// Train only this task, from scratch (the single-task reference of forward transfer,
+    /// SPEC §8.4); all tasks are still evaluated. The CLI's `--single-task` sets it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub single_task: Option<usize>,
     /// Directory the run's folder (`<curriculum>-<method>-s<seed>`) is created in; the CLI's
     /// `--out` overrides it.
     #[serde(default = "defaults::out_dir")]

@@ -7,6 +7,8 @@
 //!   as mask-lrl.
 //!
 //! - [`ppo`]: one PPO iteration's update over an unroll (SPEC §3.2–3.3).
+//! - [`checkpoint`]: a trainer's learning state as an atomically written directory (the
+//!   one module here that does file IO).
 //! - [`trainer`]: the trained networks behind [`trainer::TrainablePolicy`] (mask-form MLP
 //!   with its mask bank, plain MLP baseline) and the run's optimiser.
 //!
@@ -33,6 +35,7 @@
 //! # Ok::<(), learner::Error>(())
 //! ```
 
+pub mod checkpoint;
 pub mod config;
 pub mod gae;
 pub mod losses;

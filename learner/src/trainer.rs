@@ -15,6 +15,7 @@ use nn::optim::{Adam, AdamConfig, ParamGrad, Rmsprop, RmspropConfig, all_params,
 use nn::policy::{MaskedPolicy, ZeroGrad};
 use nn::{MlpSnapshot, Policy, Threads};
 
+use crate::checkpoint::{OptimiserState, TrainerState};
 use crate::config::{MaskKindConfig, Method, OptimizerKind, PpoConfig};
 use crate::losses::OutputGrads;
 use crate::{Error, ErrorKind};
@@ -39,6 +40,10 @@ pub trait TrainablePolicy {
     fn end_task(&mut self) -> Result<(), Error>;
     /// An immutable copy for acting and evaluating tasks `0..n_tasks`.
     fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error>;
+    /// The learning state, for a checkpoint.
+    fn state(&self) -> TrainerState;
+    /// Continues from a checkpoint's state (same method, shapes and optimiser).
+    fn restore(&mut self, state: TrainerState) -> Result<(), Error>;
 }
 
 /// The optimiser of a run.
@@ -76,6 +81,27 @@ impl Optimiser {
             Optimiser::Rmsprop(_) => ZeroGrad::SetToNone,
             Optimiser::Adam(_) => ZeroGrad::Retain,
         }
+    }
+
+    fn state(&self) -> OptimiserState {
+        match self {
+            Optimiser::Rmsprop(o) => OptimiserState::Rmsprop(o.state().to_vec()),
+            Optimiser::Adam(o) => OptimiserState::Adam(o.state().to_vec()),
+        }
+    }
+
+    fn restore(&mut self, state: OptimiserState) -> Result<(), Error> {
+        match (self, state) {
+            (Optimiser::Rmsprop(o), OptimiserState::Rmsprop(s)) => o.load_state(s),
+            (Optimiser::Adam(o), OptimiserState::Adam(s)) => o.load_state(s),
+            _ => {
+                return Err(ErrorKind::Network(
+                    "the checkpoint's optimiser is not the config's".into(),
+                )
+                .into());
+            }
+        }
+        Ok(())
     }
 
     fn step<'a>(&mut self, params: impl IntoIterator<Item = ParamGrad<'a>>) -> Result<(), Error> {
@@ -243,6 +269,40 @@ impl TrainablePolicy for MaskedMlp {
             .map_err(|e| policy_error(e.into()))?;
         Ok(Arc::new(snap))
     }
+
+    fn state(&self) -> TrainerState {
+        TrainerState {
+            bank: Some(self.policy.bank().clone()),
+            net_params: Vec::new(),
+            optimiser: self.optimiser.state(),
+            ever_had_grad: self.policy.ever_had_grad().iter().copied().collect(),
+        }
+    }
+
+    fn restore(&mut self, state: TrainerState) -> Result<(), Error> {
+        let Some(bank) = state.bank else {
+            return Err(ErrorKind::Network(
+                "the checkpoint holds no mask bank, but the method is a mask method".into(),
+            )
+            .into());
+        };
+        if bank.config() != self.policy.bank().config() {
+            return Err(ErrorKind::Network(format!(
+                "the checkpoint's mask bank is {:?}, the config's {:?}",
+                bank.config(),
+                self.policy.bank().config()
+            ))
+            .into());
+        }
+        let net = self.policy.net().clone();
+        let mut policy = MaskedPolicy::from_parts(bank, net).map_err(policy_error)?;
+        policy.set_ever_had_grad(state.ever_had_grad.into_iter().collect());
+        self.optimiser.restore(state.optimiser)?;
+        self.task = policy.bank().current_visit().map(|v| v.task);
+        self.policy = policy;
+        self.grads = None;
+        Ok(())
+    }
 }
 
 /// The PPO baseline: the plain MLP (orthogonal init, biases) with the task label as input.
@@ -316,6 +376,38 @@ impl TrainablePolicy for PlainMlp {
 
     fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
         Ok(Arc::new(MlpSnapshot::plain(&self.net, n_tasks)))
+    }
+
+    fn state(&self) -> TrainerState {
+        TrainerState {
+            bank: None,
+            net_params: self.net.params().to_vec(),
+            optimiser: self.optimiser.state(),
+            ever_had_grad: Vec::new(),
+        }
+    }
+
+    fn restore(&mut self, state: TrainerState) -> Result<(), Error> {
+        if state.bank.is_some() {
+            return Err(ErrorKind::Network(
+                "the checkpoint holds a mask bank, but the method is the plain baseline".into(),
+            )
+            .into());
+        }
+        let shapes: Vec<&[usize]> = state.net_params.iter().map(|p| p.shape()).collect();
+        let expected: Vec<&[usize]> = self.net.params().iter().map(|p| p.shape()).collect();
+        if shapes != expected {
+            return Err(ErrorKind::Network(format!(
+                "the checkpoint's parameter shapes {shapes:?} are not the network's {expected:?}"
+            ))
+            .into());
+        }
+        self.optimiser.restore(state.optimiser)?;
+        for (p, saved) in self.net.params_mut().iter_mut().zip(state.net_params) {
+            *p = saved;
+        }
+        self.has_grads = false;
+        Ok(())
     }
 }
 

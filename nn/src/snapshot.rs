@@ -170,6 +170,60 @@ pub fn to_bytes(
     out.serialize(metadata).map_err(|e| at(e.into()))
 }
 
+/// Named f32 tensors with string metadata as safetensors bytes, without a bank: for state
+/// that is not a mask bank (plain networks, optimiser moments). Names are checked as
+/// [`to_bytes`] checks its extras; the bytes are deterministic.
+pub fn tensors_to_bytes(
+    tensors: &BTreeMap<String, ArrayD<f32>>,
+    metadata: &BTreeMap<String, String>,
+) -> Result<Vec<u8>, SnapshotError> {
+    let at = |kind| SnapshotError {
+        path: PathBuf::from("<memory>"),
+        kind,
+    };
+    let mut out = TensorList::default();
+    for (name, t) in tensors {
+        check_name(name).map_err(at)?;
+        out.push_f32(name.clone(), t);
+    }
+    out.serialize(metadata.clone().into_iter().collect())
+        .map_err(|e| at(e.into()))
+}
+
+/// Reads what [`tensors_to_bytes`] wrote: every tensor must be F32. `path` only names the
+/// source in errors.
+pub fn tensors_from_bytes(
+    bytes: &[u8],
+    path: &Path,
+) -> Result<(BTreeMap<String, ArrayD<f32>>, BTreeMap<String, String>), SnapshotError> {
+    let at = |kind| SnapshotError {
+        path: path.to_path_buf(),
+        kind,
+    };
+    let (_, info) = SafeTensors::read_metadata(bytes).map_err(|e| at(e.into()))?;
+    let file = SafeTensors::deserialize(bytes).map_err(|e| at(e.into()))?;
+    let metadata: BTreeMap<String, String> = info
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect();
+    let mut reader = TensorReader {
+        file: &file,
+        taken: Vec::new(),
+    };
+    let mut tensors = BTreeMap::new();
+    for name in file.names() {
+        let shape = file
+            .tensor(name)
+            .map_err(|e| at(e.into()))?
+            .shape()
+            .to_vec();
+        tensors.insert(name.to_string(), reader.f32(name, &shape).map_err(at)?);
+    }
+    Ok((tensors, metadata))
+}
+
 /// Reads a snapshot from safetensors bytes.
 pub fn from_bytes(bytes: &[u8]) -> Result<Snapshot, SnapshotError> {
     from_bytes_at(bytes, Path::new("<memory>"))

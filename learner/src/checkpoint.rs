@@ -1,0 +1,296 @@
+//! Trainer checkpoints: everything a [`crate::trainer::TrainablePolicy`] needs to continue
+//! exactly where it stopped (mask bank, plain network parameters, optimiser state).
+//!
+//! A checkpoint is a directory, written under a temporary name, flushed to disk and renamed
+//! into place, so a crash leaves either the previous checkpoint or the new one, never half
+//! of one:
+//!
+//! | file | content |
+//! |---|---|
+//! | `bank.safetensors` | the mask bank ([`nn::snapshot`], loadable from PyTorch); mask methods only |
+//! | `trainer.safetensors` | `net.{i}` plain parameters, `opt.{id}.square_avg` (RMSprop) or `opt.{id}.exp_avg` / `opt.{id}.exp_avg_sq` (Adam); metadata `format`, `format_version`, `optimiser`, `adam_steps`, `ever_had_grad` |
+//! | whatever the caller adds | e.g. the run loop's position (`run_state.json`) |
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use ndarray::ArrayD;
+
+use nn::maskbank::{MaskBank, ParamKey};
+use nn::optim::AdamState;
+
+/// `format` metadata of `trainer.safetensors`.
+pub const FORMAT: &str = "maskrl.trainer";
+/// The `format_version` this code writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+const BANK_FILE: &str = "bank.safetensors";
+const TRAINER_FILE: &str = "trainer.safetensors";
+
+/// The learning state of a trainer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainerState {
+    /// The mask bank (mask methods), else `None`.
+    pub bank: Option<MaskBank>,
+    /// The plain network's parameters, in [`nn::arch::Network::params`] order (empty in mask
+    /// form).
+    pub net_params: Vec<ArrayD<f32>>,
+    pub optimiser: OptimiserState,
+    /// The mask-bank parameters that have had a gradient (PyTorch 1.12 zero-grad semantics).
+    pub ever_had_grad: Vec<ParamKey>,
+}
+
+/// Per-parameter optimiser state, indexed by parameter id.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OptimiserState {
+    Rmsprop(Vec<Option<ArrayD<f32>>>),
+    Adam(Vec<Option<AdamState>>),
+}
+
+/// A checkpoint that could not be written or read.
+#[derive(Debug, thiserror::Error)]
+#[error("checkpoint {}: {reason}", path.display())]
+pub struct CheckpointError {
+    /// The file or directory concerned.
+    pub path: PathBuf,
+    pub reason: String,
+}
+
+fn error(path: &Path, reason: impl std::fmt::Display) -> CheckpointError {
+    CheckpointError {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+/// Writes `state` (and the caller's `extra` files, name → bytes) as the checkpoint directory
+/// `dir`, atomically: into `dir` + `.tmp`, fsynced, then renamed. An existing `dir` is
+/// replaced.
+pub fn save(
+    dir: &Path,
+    state: &TrainerState,
+    extra: &BTreeMap<String, Vec<u8>>,
+) -> Result<(), CheckpointError> {
+    let tmp = dir.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| error(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| error(&tmp, e))?;
+    let mut files: Vec<(String, Vec<u8>)> = extra.clone().into_iter().collect();
+    if let Some(bank) = &state.bank {
+        let bytes = nn::snapshot::to_bytes(bank, &BTreeMap::new(), &BTreeMap::new())
+            .map_err(|e| error(&tmp.join(BANK_FILE), e))?;
+        files.push((BANK_FILE.into(), bytes));
+    }
+    files.push((TRAINER_FILE.into(), trainer_bytes(state, &tmp)?));
+    for (name, bytes) in &files {
+        let path = tmp.join(name);
+        write_synced(&path, bytes)?;
+    }
+    sync_dir(&tmp)?;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|e| error(dir, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| error(dir, e))?;
+    if let Some(parent) = dir.parent() {
+        sync_dir(parent)?;
+    }
+    Ok(())
+}
+
+/// Reads a checkpoint directory written by [`save`]; `extra` names the caller's files to
+/// return as bytes (each must be there).
+pub fn load(
+    dir: &Path,
+    extra: &[&str],
+) -> Result<(TrainerState, BTreeMap<String, Vec<u8>>), CheckpointError> {
+    let bank_path = dir.join(BANK_FILE);
+    let bank = if bank_path.is_file() {
+        Some(
+            nn::snapshot::load(&bank_path)
+                .map_err(|e| error(&bank_path, e))?
+                .bank,
+        )
+    } else {
+        None
+    };
+    let trainer_path = dir.join(TRAINER_FILE);
+    let bytes = std::fs::read(&trainer_path).map_err(|e| error(&trainer_path, e))?;
+    let state = parse_trainer(&bytes, &trainer_path, bank)?;
+    let mut files = BTreeMap::new();
+    for name in extra {
+        let path = dir.join(name);
+        files.insert(
+            (*name).to_owned(),
+            std::fs::read(&path).map_err(|e| error(&path, e))?,
+        );
+    }
+    Ok((state, files))
+}
+
+fn trainer_bytes(state: &TrainerState, dir: &Path) -> Result<Vec<u8>, CheckpointError> {
+    let mut tensors = BTreeMap::new();
+    for (i, p) in state.net_params.iter().enumerate() {
+        tensors.insert(format!("net.{i:04}"), p.clone());
+    }
+    let mut meta = BTreeMap::from([
+        ("format".to_owned(), FORMAT.to_owned()),
+        ("format_version".to_owned(), FORMAT_VERSION.to_string()),
+    ]);
+    match &state.optimiser {
+        OptimiserState::Rmsprop(avgs) => {
+            meta.insert("optimiser".into(), "rmsprop".into());
+            for (id, v) in avgs.iter().enumerate() {
+                if let Some(v) = v {
+                    tensors.insert(format!("opt.{id}.square_avg"), v.clone());
+                }
+            }
+        }
+        OptimiserState::Adam(states) => {
+            meta.insert("optimiser".into(), "adam".into());
+            let mut steps = BTreeMap::new();
+            for (id, s) in states.iter().enumerate() {
+                if let Some(s) = s {
+                    tensors.insert(format!("opt.{id}.exp_avg"), s.exp_avg.clone());
+                    tensors.insert(format!("opt.{id}.exp_avg_sq"), s.exp_avg_sq.clone());
+                    steps.insert(id, s.step);
+                }
+            }
+            meta.insert("adam_steps".into(), json(&steps));
+        }
+    }
+    let keys: Vec<(usize, Option<usize>)> = state.ever_had_grad.iter().map(key_pair).collect();
+    meta.insert("ever_had_grad".into(), json(&keys));
+    nn::snapshot::tensors_to_bytes(&tensors, &meta).map_err(|e| error(&dir.join(TRAINER_FILE), e))
+}
+
+fn parse_trainer(
+    bytes: &[u8],
+    path: &Path,
+    bank: Option<MaskBank>,
+) -> Result<TrainerState, CheckpointError> {
+    let (mut tensors, meta) =
+        nn::snapshot::tensors_from_bytes(bytes, path).map_err(|e| error(path, e))?;
+    let get = |key: &str| {
+        meta.get(key)
+            .ok_or_else(|| error(path, format!("metadata entry `{key}` is missing")))
+    };
+    if get("format")? != FORMAT {
+        return Err(error(
+            path,
+            format!("format {:?} is not {FORMAT:?}", get("format")?),
+        ));
+    }
+    if get("format_version")? != &FORMAT_VERSION.to_string() {
+        return Err(error(
+            path,
+            format!(
+                "format_version {} is not {FORMAT_VERSION}, the one this build reads",
+                get("format_version")?
+            ),
+        ));
+    }
+    let mut net_params = Vec::new();
+    while let Some(p) = tensors.remove(&format!("net.{:04}", net_params.len())) {
+        net_params.push(p);
+    }
+    let names: Vec<String> = tensors.keys().cloned().collect();
+    let mut take = |name: String| {
+        tensors
+            .remove(&name)
+            .ok_or_else(|| error(path, format!("tensor `{name}` is missing")))
+    };
+    let optimiser = match get("optimiser")?.as_str() {
+        "rmsprop" => {
+            let ids = ids_with_suffix(&names, ".square_avg");
+            let mut avgs = vec![None; ids.last().map_or(0, |&i| i + 1)];
+            for id in ids {
+                avgs[id] = Some(take(format!("opt.{id}.square_avg"))?);
+            }
+            OptimiserState::Rmsprop(avgs)
+        }
+        "adam" => {
+            let steps: BTreeMap<usize, u64> = parse_json(get("adam_steps")?, "adam_steps", path)?;
+            let mut states = vec![None; steps.keys().last().map_or(0, |&i| i + 1)];
+            for (&id, &step) in &steps {
+                states[id] = Some(AdamState {
+                    step,
+                    exp_avg: take(format!("opt.{id}.exp_avg"))?,
+                    exp_avg_sq: take(format!("opt.{id}.exp_avg_sq"))?,
+                });
+            }
+            OptimiserState::Adam(states)
+        }
+        other => {
+            return Err(error(
+                path,
+                format!("optimiser {other:?} is not rmsprop or adam"),
+            ));
+        }
+    };
+    if let Some(name) = tensors.keys().next() {
+        return Err(error(
+            path,
+            format!("tensor `{name}` is not part of the format"),
+        ));
+    }
+    let pairs: Vec<(usize, Option<usize>)> =
+        parse_json(get("ever_had_grad")?, "ever_had_grad", path)?;
+    let ever_had_grad = pairs
+        .into_iter()
+        .map(|(layer, slot)| match slot {
+            Some(slot) => ParamKey::Scores { layer, slot },
+            None => ParamKey::Beta { layer },
+        })
+        .collect();
+    Ok(TrainerState {
+        bank,
+        net_params,
+        optimiser,
+        ever_had_grad,
+    })
+}
+
+/// Ids `id` of tensor names `opt.{id}{suffix}`, ascending.
+fn ids_with_suffix(names: &[String], suffix: &str) -> Vec<usize> {
+    let mut ids: Vec<usize> = names
+        .iter()
+        .filter_map(|n| n.strip_prefix("opt.")?.strip_suffix(suffix)?.parse().ok())
+        .collect();
+    ids.sort_unstable();
+    ids
+}
+
+fn key_pair(key: &ParamKey) -> (usize, Option<usize>) {
+    match *key {
+        ParamKey::Scores { layer, slot } => (layer, Some(slot)),
+        ParamKey::Beta { layer } => (layer, None),
+    }
+}
+
+fn json<T: serde::Serialize>(value: &T) -> String {
+    serde_json::to_string(value).expect("plain data serialises")
+}
+
+fn parse_json<T: serde::de::DeserializeOwned>(
+    text: &str,
+    key: &str,
+    path: &Path,
+) -> Result<T, CheckpointError> {
+    serde_json::from_str(text)
+        .map_err(|e| error(path, format!("metadata entry `{key}` = {text:?}: {e}")))
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    use std::io::Write;
+    let mut f = File::create(path).map_err(|e| error(path, e))?;
+    f.write_all(bytes).map_err(|e| error(path, e))?;
+    f.sync_all().map_err(|e| error(path, e))
+}
+
+fn sync_dir(dir: &Path) -> Result<(), CheckpointError> {
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| error(dir, e))
+}
