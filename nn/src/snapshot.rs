@@ -170,6 +170,9 @@ pub fn to_bytes(
     out.serialize(metadata).map_err(|e| at(e.into()))
 }
 
+/// What [`tensors_from_bytes`] reads: named tensors and the string metadata.
+pub type TensorFile = (BTreeMap<String, ArrayD<f32>>, BTreeMap<String, String>);
+
 /// Named f32 tensors with string metadata as safetensors bytes, without a bank: for state
 /// that is not a mask bank (plain networks, optimiser moments). Names are checked as
 /// [`to_bytes`] checks its extras; the bytes are deterministic.
@@ -195,7 +198,7 @@ pub fn tensors_to_bytes(
 pub fn tensors_from_bytes(
     bytes: &[u8],
     path: &Path,
-) -> Result<(BTreeMap<String, ArrayD<f32>>, BTreeMap<String, String>), SnapshotError> {
+) -> Result<TensorFile, SnapshotError> {
     let at = |kind| SnapshotError {
         path: path.to_path_buf(),
         kind,
