@@ -2,6 +2,7 @@
 //! (`{"bench":..,"case":..,"value":..,"unit":..}`).
 
 mod envs;
+mod nn;
 
 use clap::{Args, Subcommand};
 
@@ -9,6 +10,12 @@ use clap::{Args, Subcommand};
 pub enum BenchCommand {
     /// Environment steps/s: one env on one core, and vectorised on all cores.
     Envs {
+        #[command(flatten)]
+        opts: BenchOpts,
+    },
+    /// Latency of the hand-written networks: masked MLP and Nature CNN train steps and
+    /// inference, and the effective-weight recompute W ⊙ M.
+    Nn {
         #[command(flatten)]
         opts: BenchOpts,
     },
@@ -38,7 +45,6 @@ pub struct Figure {
 
 /// A performance target: at least (throughputs) or at most (latencies) `value`.
 #[derive(Clone, Copy)]
-#[allow(dead_code, reason = "AtMost serves the latency benches of `bench nn`")]
 pub enum Target {
     AtLeast(f64),
     AtMost(f64),
@@ -63,6 +69,7 @@ impl Target {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     let (opts, figures) = match command {
         BenchCommand::Envs { opts } => (opts, envs::run(opts)?),
+        BenchCommand::Nn { opts } => (opts, nn::run(opts)?),
     };
     report(&figures, opts.json);
     Ok(())

@@ -342,24 +342,27 @@ fn im2col_channel(g: &Geom, xc: ArrayView3<'_, f32>, mut rows: ArrayViewMut2<'_,
             let row = row
                 .as_slice_mut()
                 .expect("rows of a standard-layout matrix are contiguous");
-            for (bo, dst) in row.chunks_exact_mut(g.ow).enumerate() {
-                let (b, oh) = (bo / g.oh, bo % g.oh);
-                let ih = (oh * g.s + i) as isize - g.p as isize;
-                if ih < 0 || ih >= g.h as isize {
-                    dst.fill(0.0);
-                    continue;
-                }
-                dst[..lo].fill(0.0);
-                dst[hi..].fill(0.0);
-                let iw0 = (lo * g.s + j) as isize - g.p as isize;
-                // SAFETY: b < B and 0 ≤ ih < H, and for ow in [lo, hi) the column
-                // iw = iw0 + (ow − lo)·s lies in [0, W) (valid_range), so every offset is an
-                // element of the view `xc`.
-                unsafe {
-                    let base = xp.offset(b as isize * sb + ih * sh + iw0 * sw);
-                    let step = g.s as isize * sw;
-                    for (t, d) in dst[lo..hi].iter_mut().enumerate() {
-                        *d = *base.offset(t as isize * step);
+            // Nested chunks (image b, output row oh) rather than a div/mod per row chunk:
+            // the chunks are short (OW = 15, 6, 4 in the Nature CNN).
+            for (b, image) in row.chunks_exact_mut(g.oh * g.ow).enumerate() {
+                for (oh, dst) in image.chunks_exact_mut(g.ow).enumerate() {
+                    let ih = (oh * g.s + i) as isize - g.p as isize;
+                    if ih < 0 || ih >= g.h as isize {
+                        dst.fill(0.0);
+                        continue;
+                    }
+                    dst[..lo].fill(0.0);
+                    dst[hi..].fill(0.0);
+                    let iw0 = (lo * g.s + j) as isize - g.p as isize;
+                    // SAFETY: b < B and 0 ≤ ih < H, and for ow in [lo, hi) the column
+                    // iw = iw0 + (ow − lo)·s lies in [0, W) (valid_range), so every offset is
+                    // an element of the view `xc`.
+                    unsafe {
+                        let base = xp.offset(b as isize * sb + ih * sh + iw0 * sw);
+                        let step = g.s as isize * sw;
+                        for (t, d) in dst[lo..hi].iter_mut().enumerate() {
+                            *d = *base.offset(t as isize * step);
+                        }
                     }
                 }
             }
@@ -379,20 +382,21 @@ fn col2im_channel(g: &Geom, rows: ArrayView2<'_, f32>, mut dxc: ArrayViewMut3<'_
             let row = row
                 .to_slice()
                 .expect("rows of a standard-layout matrix are contiguous");
-            for (bo, src) in row.chunks_exact(g.ow).enumerate() {
-                let (b, oh) = (bo / g.oh, bo % g.oh);
-                let ih = (oh * g.s + i) as isize - g.p as isize;
-                if ih < 0 || ih >= g.h as isize {
-                    continue;
-                }
-                let iw0 = (lo * g.s + j) as isize - g.p as isize;
-                // SAFETY: same index bounds as in `im2col_channel`; `dxc` is borrowed mutably
-                // and only this call writes to it.
-                unsafe {
-                    let base = xp.offset(b as isize * sb + ih * sh + iw0 * sw);
-                    let step = g.s as isize * sw;
-                    for (t, s) in src[lo..hi].iter().enumerate() {
-                        *base.offset(t as isize * step) += *s;
+            for (b, image) in row.chunks_exact(g.oh * g.ow).enumerate() {
+                for (oh, src) in image.chunks_exact(g.ow).enumerate() {
+                    let ih = (oh * g.s + i) as isize - g.p as isize;
+                    if ih < 0 || ih >= g.h as isize {
+                        continue;
+                    }
+                    let iw0 = (lo * g.s + j) as isize - g.p as isize;
+                    // SAFETY: same index bounds as in `im2col_channel`; `dxc` is borrowed
+                    // mutably and only this call writes to it.
+                    unsafe {
+                        let base = xp.offset(b as isize * sb + ih * sh + iw0 * sw);
+                        let step = g.s as isize * sw;
+                        for (t, s) in src[lo..hi].iter().enumerate() {
+                            *base.offset(t as isize * step) += *s;
+                        }
                     }
                 }
             }

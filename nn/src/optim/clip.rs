@@ -32,8 +32,31 @@ pub fn clip_grad_norm(grads: &mut [ArrayViewMutD<'_, f32>], max_norm: f32) -> Re
     Ok(norm)
 }
 
+/// `Σ v²` in f64. Every f32 square is exact in f64; on contiguous data independent lane
+/// accumulators let the loop vectorise, so only the order of the f64 additions differs from a
+/// sequential fold.
 fn sum_sq(g: &ArrayViewD<'_, f32>) -> f64 {
-    g.fold(0.0f64, |s, &v| s + f64::from(v) * f64::from(v))
+    match g.as_slice_memory_order() {
+        Some(values) => sum_sq_lanes(values),
+        None => g.fold(0.0f64, |s, &v| s + f64::from(v) * f64::from(v)),
+    }
+}
+
+fn sum_sq_lanes(values: &[f32]) -> f64 {
+    const LANES: usize = 16;
+    let mut acc = [0.0f64; LANES];
+    let chunks = values.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for chunk in chunks {
+        for (a, &v) in acc.iter_mut().zip(chunk) {
+            *a += f64::from(v) * f64::from(v);
+        }
+    }
+    acc.iter().sum::<f64>()
+        + tail
+            .iter()
+            .map(|&v| f64::from(v) * f64::from(v))
+            .sum::<f64>()
 }
 
 #[cfg(test)]
@@ -52,6 +75,23 @@ mod tests {
         assert!((a[[0]] - 3.0 * coef).abs() < 1e-7);
         assert!((b[[0, 1]] - 4.0 * coef).abs() < 1e-7);
         assert!((total_norm(&[a.view(), b.view()]) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn lane_sum_matches_sequential_f64_sum() {
+        for n in [0, 1, 15, 16, 17, 1000, 30_401] {
+            let values: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
+                .collect();
+            let want: f64 = values.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+            let got = sum_sq_lanes(&values);
+            assert!((got - want).abs() <= 1e-12 * want, "n={n}: {got} vs {want}");
+            // A strided view takes the sequential path and agrees as well.
+            let a = ndarray::Array1::from(values).into_dyn();
+            let strided = a.slice_each_axis(|_| ndarray::Slice::new(0, None, 2));
+            let want: f64 = strided.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+            assert!((sum_sq(&strided) - want).abs() <= 1e-12 * want.max(1.0));
+        }
     }
 
     #[test]

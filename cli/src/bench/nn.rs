@@ -1,0 +1,430 @@
+//! Latency of the hand-written networks of `nn`: the masked CT8 MLP (SPEC §2.1) and the
+//! ProcGen Nature CNN (SPEC §2.3), each trained one step and run for inference, and the
+//! effective-weight recompute `W ⊙ M` that follows every optimiser step.
+//!
+//! Every figure is the median wall time of one call over repeated calls for `--seconds`.
+//! A train step is what the learner does per minibatch (`learner::trainer::MaskedMlp`):
+//!
+//! ```text
+//! split (W ⊙ M, recomputed: the last step changed the scores) → forward → categorical head
+//! backward + value gradient → network backward → mask grads → clip to 5 → RMSprop step
+//! ```
+//!
+//! Reference numbers of the hand-written prototype (STACK.md, Zen 5 EPYC; one thread unless
+//! said): MLP train step batch 64 393 µs, MLP inference batch 1 6–8 µs, conv net train step
+//! batch 640 69 ms on two threads (93 ms on one; burn 230 ms, candle 800 ms), conv net
+//! inference batch 64 2.8 ms. They are not figures of the Python original, so they are not
+//! given as anchors.
+
+use std::time::Instant;
+
+use ndarray::{Array1, Array2, Array4, ArrayD, ArrayViewMutD};
+use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig, Network, views};
+use nn::heads::Categorical;
+use nn::maskbank::{MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
+use nn::optim::{ParamGrad, Rmsprop, RmspropConfig, clip_grad_norm};
+use nn::policy::{MaskedPolicy, ZeroGrad};
+use nn::{MlpSnapshot, Policy, Threads};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+use super::{BenchOpts, Figure, Target};
+
+const SEED: u64 = 1;
+
+/// CT8: 144 observation values plus an 8-task label (SPEC §2.1).
+const CT8_INPUT_DIM: usize = 152;
+
+/// Tasks learned before the measured MASK LC task, so that its mask combines 5 score sets.
+const LC_LEARNED: usize = 4;
+
+/// Tasks in the LC effective-weight cases: the last one combines all of them.
+const LC_RECOMPUTE_TASKS: usize = 8;
+
+/// PPO's global gradient-norm clip (SPEC §3.4).
+const MAX_GRAD_NORM: f32 = 5.0;
+
+/// The IMPALA learner batch: T = 20 steps × B = 32 unrolls (SPEC §4.6).
+const CNN_TRAIN_BATCH: usize = 20 * 32;
+
+/// Threads of the conv learner step (STACK.md: two threads beat one there, and only there).
+const CNN_TRAIN_THREADS: usize = 2;
+
+/// At least this many timed calls per case, however long each takes.
+const MIN_SAMPLES: usize = 5;
+
+pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
+    let mut figures = Vec::new();
+    let mut push = |case: String, value: f64, unit: &'static str, target: Option<Target>| {
+        figures.push(Figure {
+            bench: "nn",
+            case,
+            value,
+            unit,
+            target,
+            anchor: None,
+        });
+    };
+
+    for (name, method, learned) in [
+        ("LC", MaskMethod::Lc, LC_LEARNED),
+        ("RI", MaskMethod::Ri, 0),
+    ] {
+        for (batch, target_us) in [(64, 450.0), (8, 80.0)] {
+            let mut step = MlpTrainStep::new(method, learned, batch)?;
+            let secs = median_secs(opts.seconds, || step.run())?;
+            let tasks = if learned > 0 {
+                format!(" ({} tasks)", learned + 1)
+            } else {
+                String::new()
+            };
+            push(
+                format!("mlp train b{batch} {name}{tasks}, 1 thread"),
+                secs * 1e6,
+                "µs",
+                Some(Target::AtMost(target_us)),
+            );
+        }
+    }
+
+    for (batch, target_us) in [(1, Some(10.0)), (4, None)] {
+        let (snapshot, task, obs) = mlp_inference(batch)?;
+        let secs = median_secs(opts.seconds, || {
+            snapshot.infer(task, obs.view())?;
+            Ok(())
+        })?;
+        push(
+            format!("mlp infer b{batch} LC snapshot, 1 thread"),
+            secs * 1e6,
+            "µs",
+            target_us.map(Target::AtMost),
+        );
+    }
+
+    // The target is for the learner's two threads; one thread is shown for comparison.
+    for (n_threads, target_ms) in [(CNN_TRAIN_THREADS, Some(80.0)), (1, None)] {
+        let mut step = CnnTrainStep::new(CNN_TRAIN_BATCH, Threads::new(n_threads))?;
+        let secs = median_secs(opts.seconds, || step.run())?;
+        let threads = if n_threads == 1 { "thread" } else { "threads" };
+        push(
+            format!("cnn train b{CNN_TRAIN_BATCH} (T20xB32) RI, {n_threads} {threads}"),
+            secs * 1e3,
+            "ms",
+            target_ms.map(Target::AtMost),
+        );
+    }
+
+    for (batch, target_ms) in [(64, Some(3.0)), (1, None)] {
+        let mut infer = CnnInference::new(batch)?;
+        let secs = median_secs(opts.seconds, || infer.run())?;
+        push(
+            format!("cnn infer b{batch} RI, 1 thread"),
+            secs * 1e3,
+            "ms",
+            target_ms.map(Target::AtMost),
+        );
+    }
+
+    let mlp_shapes = MlpConfig::ctgraph_minigrid(CT8_INPUT_DIM).masked_shapes();
+    let cnn_shapes = NatureCnnConfig::procgen().masked_shapes();
+    for (net, shapes, method, n_tasks) in [
+        ("mlp", &mlp_shapes, MaskMethod::Lc, LC_RECOMPUTE_TASKS),
+        ("mlp", &mlp_shapes, MaskMethod::Ri, 1),
+        ("cnn", &cnn_shapes, MaskMethod::Lc, LC_RECOMPUTE_TASKS),
+        ("cnn", &cnn_shapes, MaskMethod::Ri, 1),
+    ] {
+        let config = binary(method, UnseenTaskPolicy::MaskZero);
+        let (bank, task) = bank_at_task(config, shapes, n_tasks - 1)?;
+        let secs = median_secs(opts.seconds, || {
+            bank.compute_effective_weights(task)?;
+            Ok(())
+        })?;
+        let name = match method {
+            MaskMethod::Lc => format!("LC ({n_tasks} tasks)"),
+            _ => "RI".to_owned(),
+        };
+        push(
+            format!("W*M recompute {net} {name}"),
+            secs * 1e6,
+            "µs",
+            None,
+        );
+    }
+    Ok(figures)
+}
+
+/// Median wall time of one call of `f`, in seconds: calls for a tenth of `seconds` (at least
+/// one) to warm caches and buffers, then timed calls for `seconds` (at least [`MIN_SAMPLES`]).
+fn median_secs(seconds: f64, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
+    let warmup = Instant::now();
+    loop {
+        f()?;
+        if warmup.elapsed().as_secs_f64() >= seconds / 10.0 {
+            break;
+        }
+    }
+    let mut samples = Vec::new();
+    let start = Instant::now();
+    while samples.len() < MIN_SAMPLES || start.elapsed().as_secs_f64() < seconds {
+        let call = Instant::now();
+        f()?;
+        samples.push(call.elapsed().as_secs_f64());
+    }
+    samples.sort_by(f64::total_cmp);
+    Ok(samples[samples.len() / 2])
+}
+
+/// Binary masks, as on CT-graph, Minigrid and ProcGen.
+fn binary(method: MaskMethod, unseen_task_policy: UnseenTaskPolicy) -> MaskBankConfig {
+    MaskBankConfig {
+        method,
+        kind: MaskKind::Binary,
+        seed: SEED,
+        unseen_task_policy,
+        init_beta_on_new_task: true,
+    }
+}
+
+/// A bank whose tasks `0..task` have been visited and ended (consolidated), with `task`
+/// started: under LC/BLC its mask combines `task + 1` score sets.
+fn bank_at_task(
+    config: MaskBankConfig,
+    shapes: &[Vec<usize>],
+    task: usize,
+) -> anyhow::Result<(MaskBank, usize)> {
+    let mut bank = MaskBank::new(config, shapes)?;
+    learn_tasks(&mut bank, task)?;
+    Ok((bank, task))
+}
+
+/// Visits and ends tasks `0..task`, then starts `task`.
+fn learn_tasks(bank: &mut MaskBank, task: usize) -> anyhow::Result<()> {
+    for t in 0..task {
+        bank.start_task(t)?;
+        bank.task_train_end()?;
+    }
+    bank.start_task(task)?;
+    Ok(())
+}
+
+/// A PPO-like minibatch: observations, actions, and the loss weights of the categorical head.
+struct Minibatch {
+    actions: Vec<usize>,
+    /// `∂L/∂log π(a)` per row: −advantage / B.
+    d_log_prob: Array1<f32>,
+    /// `∂L/∂H` per row: −c_ent / B.
+    d_entropy: Array1<f32>,
+    /// Value targets; `∂L/∂V = (V − R) / B`.
+    returns: Array1<f32>,
+    /// Filled by the head's backward.
+    d_logits: Array2<f32>,
+}
+
+impl Minibatch {
+    fn new(batch: usize, n_actions: usize, rng: &mut impl Rng) -> Self {
+        let scale = 1.0 / batch as f32;
+        Self {
+            actions: (0..batch).map(|_| rng.random_range(0..n_actions)).collect(),
+            d_log_prob: Array1::from_shape_fn(batch, |_| -rng.random_range(-1.0..1.0) * scale),
+            d_entropy: Array1::from_elem(batch, -0.01 * scale),
+            returns: Array1::from_shape_fn(batch, |_| rng.random_range(-1.0..1.0)),
+            d_logits: Array2::zeros((batch, n_actions)),
+        }
+    }
+
+    /// `∂L/∂logits` (in `self.d_logits`) and `∂L/∂V` for the network's outputs.
+    fn output_grads(
+        &mut self,
+        logits: ndarray::ArrayView2<'_, f32>,
+        value: ndarray::ArrayView1<'_, f32>,
+    ) -> anyhow::Result<Array1<f32>> {
+        let scale = 1.0 / self.returns.len() as f32;
+        let d_value = (&value - &self.returns) * scale;
+        Categorical::from_logits(logits)?.backward(
+            &self.actions,
+            self.d_log_prob.view(),
+            self.d_entropy.view(),
+            self.d_logits.view_mut(),
+        )?;
+        Ok(d_value)
+    }
+}
+
+/// Clips the mask gradients of `policy`'s last backward for `task` and steps `optimiser`
+/// (RMSprop: only this step's gradients, as `learner::trainer` does).
+fn clip_and_step<N: Network>(
+    policy: &mut MaskedPolicy<N>,
+    optimiser: &mut Rmsprop,
+    task: usize,
+) -> anyhow::Result<()> {
+    let mut grads = policy.mask_grads(task)?;
+    {
+        let mut views: Vec<ArrayViewMutD<'_, f32>> = grads
+            .iter_mut()
+            .map(|(_, g)| ndarray::ArrayViewMut1::from(g).into_dyn())
+            .collect();
+        clip_grad_norm(&mut views, MAX_GRAD_NORM)?;
+    }
+    let mut steps = policy.optimiser_inputs(&grads, ZeroGrad::SetToNone)?;
+    optimiser.step(
+        steps
+            .iter_mut()
+            .map(|s| ParamGrad::new(s.id, s.param.view_mut(), s.grad.view())),
+    )?;
+    Ok(())
+}
+
+/// One masked CT8 MLP train step on a fixed minibatch.
+struct MlpTrainStep {
+    policy: MaskedPolicy<MlpActorCritic>,
+    optimiser: Rmsprop,
+    task: usize,
+    obs: Array2<f32>,
+    minibatch: Minibatch,
+}
+
+impl MlpTrainStep {
+    fn new(method: MaskMethod, learned: usize, batch: usize) -> anyhow::Result<Self> {
+        let config = MlpConfig::ctgraph_minigrid(CT8_INPUT_DIM);
+        let mut net = MlpActorCritic::masked(config.clone())?;
+        net.set_threads(Threads::single());
+        let mut policy = MaskedPolicy::new(net, binary(method, UnseenTaskPolicy::MaskZero))?;
+        learn_tasks(policy.bank_mut(), learned)?;
+        let mut rng = Pcg64Mcg::seed_from_u64(SEED);
+        Ok(Self {
+            policy,
+            optimiser: Rmsprop::new(RmspropConfig::ppo())?,
+            task: learned,
+            obs: Array2::from_shape_fn((batch, config.input_dim), |_| rng.random()),
+            minibatch: Minibatch::new(batch, config.n_actions, &mut rng),
+        })
+    }
+
+    fn run(&mut self) -> anyhow::Result<()> {
+        let (effective, net) = self.policy.split(self.task)?;
+        let out = net.forward(&effective, self.obs.view())?;
+        let d_value = self.minibatch.output_grads(out.logits, out.value)?;
+        net.backward(&effective, self.minibatch.d_logits.view(), d_value.view())?;
+        clip_and_step(&mut self.policy, &mut self.optimiser, self.task)
+    }
+}
+
+/// A pinned snapshot of the CT8 MLP under MASK LC (task `LC_LEARNED` combining the earlier
+/// ones), the task to query and a batch of observations.
+fn mlp_inference(batch: usize) -> anyhow::Result<(MlpSnapshot, usize, Array2<f32>)> {
+    let config = MlpConfig::ctgraph_minigrid(CT8_INPUT_DIM);
+    let net = MlpActorCritic::masked(config.clone())?;
+    let (bank, task) = bank_at_task(
+        binary(MaskMethod::Lc, UnseenTaskPolicy::MaskZero),
+        &config.masked_shapes(),
+        LC_LEARNED,
+    )?;
+    let snapshot = MlpSnapshot::masked(&bank, &net, task + 1)?;
+    let mut rng = Pcg64Mcg::seed_from_u64(SEED);
+    let obs = Array2::from_shape_fn((batch, config.input_dim), |_| rng.random());
+    Ok((snapshot, task, obs))
+}
+
+/// ProcGen inputs: frames (already divided by 255), clipped previous rewards and actions.
+struct Frames {
+    frames: Array4<f32>,
+    prev_reward: Array1<f32>,
+    prev_action: Vec<usize>,
+}
+
+impl Frames {
+    fn new(batch: usize, config: &NatureCnnConfig, rng: &mut impl Rng) -> Self {
+        let side = config.image_size;
+        Self {
+            frames: Array4::from_shape_fn((batch, config.in_channels, side, side), |_| {
+                f32::from(rng.random::<u8>()) / 255.0
+            }),
+            prev_reward: Array1::from_shape_fn(batch, |_| rng.random_range(-1.0..1.0)),
+            prev_action: (0..batch)
+                .map(|_| rng.random_range(0..config.n_actions))
+                .collect(),
+        }
+    }
+}
+
+/// ProcGen's bank: binary MASK RI, unseen tasks on their own slot, β rows never initialised
+/// (SPEC §4.8).
+fn procgen_bank() -> MaskBankConfig {
+    MaskBankConfig {
+        init_beta_on_new_task: false,
+        ..binary(MaskMethod::Ri, UnseenTaskPolicy::OwnSlot)
+    }
+}
+
+/// One masked Nature CNN learner step (task 0) on a fixed batch.
+struct CnnTrainStep {
+    policy: MaskedPolicy<NatureCnn>,
+    optimiser: Rmsprop,
+    inputs: Frames,
+    minibatch: Minibatch,
+}
+
+impl CnnTrainStep {
+    fn new(batch: usize, threads: Threads) -> anyhow::Result<Self> {
+        let config = NatureCnnConfig::procgen();
+        let mut net = NatureCnn::masked(config.clone())?;
+        net.set_threads(threads);
+        let mut policy = MaskedPolicy::new(net, procgen_bank())?;
+        policy.bank_mut().start_task(0)?;
+        let mut rng = Pcg64Mcg::seed_from_u64(SEED);
+        Ok(Self {
+            policy,
+            optimiser: Rmsprop::new(RmspropConfig::impala())?,
+            inputs: Frames::new(batch, &config, &mut rng),
+            minibatch: Minibatch::new(batch, config.n_actions, &mut rng),
+        })
+    }
+
+    fn run(&mut self) -> anyhow::Result<()> {
+        let (effective, net) = self.policy.split(0)?;
+        let x = &self.inputs;
+        let out = net.forward(
+            &effective,
+            x.frames.view(),
+            x.prev_reward.view(),
+            &x.prev_action,
+        )?;
+        let d_value = self.minibatch.output_grads(out.logits, out.value)?;
+        net.backward(&effective, self.minibatch.d_logits.view(), d_value.view())?;
+        clip_and_step(&mut self.policy, &mut self.optimiser, 0)
+    }
+}
+
+/// The Nature CNN forward on one thread with pinned effective weights, as an actor runs it.
+struct CnnInference {
+    net: NatureCnn,
+    effective: Vec<ArrayD<f32>>,
+    inputs: Frames,
+}
+
+impl CnnInference {
+    fn new(batch: usize) -> anyhow::Result<Self> {
+        let config = NatureCnnConfig::procgen();
+        let mut net = NatureCnn::masked(config.clone())?;
+        net.set_threads(Threads::single());
+        let (bank, task) = bank_at_task(procgen_bank(), &net.masked_shapes(), 0)?;
+        let effective = bank.compute_effective_weights(task)?;
+        let mut rng = Pcg64Mcg::seed_from_u64(SEED);
+        Ok(Self {
+            net,
+            effective,
+            inputs: Frames::new(batch, &config, &mut rng),
+        })
+    }
+
+    fn run(&mut self) -> anyhow::Result<()> {
+        let x = &self.inputs;
+        self.net.forward(
+            &views(&self.effective),
+            x.frames.view(),
+            x.prev_reward.view(),
+            &x.prev_action,
+        )?;
+        Ok(())
+    }
+}
