@@ -195,10 +195,7 @@ pub fn tensors_to_bytes(
 
 /// Reads what [`tensors_to_bytes`] wrote: every tensor must be F32. `path` only names the
 /// source in errors.
-pub fn tensors_from_bytes(
-    bytes: &[u8],
-    path: &Path,
-) -> Result<TensorFile, SnapshotError> {
+pub fn tensors_from_bytes(bytes: &[u8], path: &Path) -> Result<TensorFile, SnapshotError> {
     let at = |kind| SnapshotError {
         path: path.to_path_buf(),
         kind,

@@ -35,8 +35,9 @@ pub fn clip_grad_norm(grads: &mut [ArrayViewMutD<'_, f32>], max_norm: f32) -> Re
     Ok(norm)
 }
 
+/// `Σ v²`: on contiguous data the blocked f32-lane sum of [`crate::simd::sum_sq`].
 fn sum_sq(g: &ArrayViewD<'_, f32>) -> f64 {
-    match g.as_slice() {
+    match g.as_slice_memory_order() {
         Some(values) => crate::simd::sum_sq(values),
         None => g.fold(0.0f64, |s, &v| s + f64::from(v) * f64::from(v)),
     }
@@ -58,6 +59,26 @@ mod tests {
         assert!((a[[0]] - 3.0 * coef).abs() < 1e-7);
         assert!((b[[0, 1]] - 4.0 * coef).abs() < 1e-7);
         assert!((total_norm(&[a.view(), b.view()]) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn blocked_sum_matches_sequential_f64_sum() {
+        for n in [0, 1, 15, 16, 17, 1000, 30_401] {
+            let values: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
+                .collect();
+            let want: f64 = values.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+            let a = ndarray::Array1::from(values.clone()).into_dyn();
+            let got = sum_sq(&a.view());
+            assert!(
+                (got - want).abs() <= 1e-6 * want.max(1.0),
+                "n={n}: {got} vs {want}"
+            );
+            // A strided view takes the sequential path and agrees as well.
+            let strided = a.slice_each_axis(|_| ndarray::Slice::new(0, None, 2));
+            let want: f64 = strided.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+            assert!((sum_sq(&strided) - want).abs() <= 1e-6 * want.max(1.0));
+        }
     }
 
     #[test]
