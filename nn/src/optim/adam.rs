@@ -10,7 +10,7 @@
 
 use ndarray::{ArrayD, Zip};
 
-use super::{ParamGrad, check_param, check_state, grow_state};
+use super::{ParamGrad, check_param, check_state, flush_subnormal, grow_state};
 use crate::error::{Error, Result};
 use crate::simd::with_avx2;
 
@@ -136,8 +136,8 @@ impl Adam {
             let step_size = (f64::from(lr) / bc1) as f32;
             let bc2_sqrt = bc2.sqrt() as f32;
             let update = |theta: &mut f32, m: &mut f32, v: &mut f32, g: f32| {
-                *m = *m * beta1 + (1.0 - beta1) * g;
-                *v = *v * beta2 + (1.0 - beta2) * (g * g);
+                *m = flush_subnormal(*m * beta1 + (1.0 - beta1) * g);
+                *v = flush_subnormal(*v * beta2 + (1.0 - beta2) * (g * g));
                 let denom = v.sqrt() / bc2_sqrt + eps;
                 *theta += -step_size * (*m / denom);
             };

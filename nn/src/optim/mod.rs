@@ -56,6 +56,18 @@ fn check_param(p: &ParamGrad<'_>) -> crate::error::Result<()> {
     )
 }
 
+/// A moment that decays below `f32::MIN_POSITIVE` (1.2e-38) becomes 0.
+///
+/// Without it, the moments of parameters whose gradient has stopped (old inputs that are
+/// zero, dead units) decay geometrically into the subnormal range, where every x86 operation
+/// on them takes a microcode assist: RMSprop then took 85% of a CT8 run. The parameters are
+/// unchanged bit for bit: `√v + ε` equals ε already for v < (ε·2⁻²⁴)² ≈ 3.6e-31 at ε = 1e-8,
+/// and Adam's m/(…+ε) of a subnormal m is below half an ulp of any parameter that matters.
+#[inline(always)]
+fn flush_subnormal(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE { 0.0 } else { x }
+}
+
 /// Zero-extends a 1-D state tensor to a 1-D parameter that grew by appending entries: the mask
 /// bank's flat β grows by k+1 entries when slot k is added, and a pre-allocated tensor (the
 /// original's K×K β) holds zero state for entries that never had a gradient. Any other shape
@@ -125,6 +137,31 @@ mod tests {
             opt.step([ParamGrad::new(id, p.view_mut(), g.view())])
                 .unwrap()
         });
+    }
+
+    #[test]
+    fn decayed_moments_are_flushed_without_moving_the_parameter_differently() {
+        // One large gradient, then zeros: v decays by α per step into the subnormal range.
+        let mut opt = Rmsprop::new(RmspropConfig::ppo()).unwrap();
+        let mut theta = arr1(&[0.5f32]).into_dyn();
+        let mut theta_ref = 0.5f32;
+        let mut v_ref = 0.0f32;
+        let cfg = RmspropConfig::ppo();
+        for step in 0..20_000 {
+            let g = if step == 0 { 1e-3f32 } else { 0.0 };
+            let grad = arr1(&[g]).into_dyn();
+            opt.step([ParamGrad::new(0, theta.view_mut(), grad.view())])
+                .unwrap();
+            // The unflushed update, as torch computes it.
+            v_ref = cfg.alpha * v_ref + (1.0 - cfg.alpha) * (g * g);
+            theta_ref -= cfg.lr * (g / (v_ref.sqrt() + cfg.eps));
+        }
+        assert!(
+            v_ref > 0.0 && v_ref < f32::MIN_POSITIVE,
+            "the reference went subnormal"
+        );
+        assert_eq!(opt.square_avg(0).unwrap()[[0]], 0.0);
+        assert_eq!(theta[[0]].to_bits(), theta_ref.to_bits());
     }
 
     #[test]

@@ -7,7 +7,7 @@
 
 use ndarray::{ArrayD, Zip};
 
-use super::{ParamGrad, check_param, check_state, grow_state};
+use super::{ParamGrad, check_param, check_state, flush_subnormal, grow_state};
 use crate::error::{Error, Result};
 use crate::simd::with_avx2;
 
@@ -116,7 +116,7 @@ impl Rmsprop {
             grow_state(v, p.param.shape());
             check_state(p.id, v.shape(), p.param.shape())?;
             let update = |theta: &mut f32, v: &mut f32, g: f32| {
-                *v = alpha * *v + (1.0 - alpha) * (g * g);
+                *v = flush_subnormal(alpha * *v + (1.0 - alpha) * (g * g));
                 *theta -= lr * (g / (v.sqrt() + eps));
             };
             match (p.param.as_slice_mut(), v.as_slice_mut(), p.grad.as_slice()) {
