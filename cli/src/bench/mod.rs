@@ -3,6 +3,7 @@
 
 mod envs;
 mod nn;
+mod run;
 
 use clap::{Args, Subcommand};
 
@@ -16,6 +17,12 @@ pub enum BenchCommand {
     /// Latency of the hand-written networks: masked MLP and Nature CNN train steps and
     /// inference, and the effective-weight recompute W ⊙ M.
     Nn {
+        #[command(flatten)]
+        opts: BenchOpts,
+    },
+    /// A CT8 PPO iteration split into snapshot, rollout and update (first and last task,
+    /// MASK LC and the PPO baseline), one eval point, and the projected full-run time.
+    Run {
         #[command(flatten)]
         opts: BenchOpts,
     },
@@ -41,6 +48,18 @@ pub struct Figure {
     pub target: Option<Target>,
     /// The same figure for the original Python code on this machine kind (STACK.md).
     pub anchor: Option<f64>,
+}
+
+impl Figure {
+    /// How many times better than `anchor` the figure is: value/anchor for rates, anchor/value
+    /// for times.
+    fn speedup_over(&self, anchor: f64) -> f64 {
+        if matches!(self.unit, "s" | "ms" | "µs" | "ns") {
+            anchor / self.value
+        } else {
+            self.value / anchor
+        }
+    }
 }
 
 /// A performance target: at least (throughputs) or at most (latencies) `value`.
@@ -70,6 +89,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     let (opts, figures) = match command {
         BenchCommand::Envs { opts } => (opts, envs::run(opts)?),
         BenchCommand::Nn { opts } => (opts, nn::run(opts)?),
+        BenchCommand::Run { opts } => (opts, run::run(opts)?),
     };
     report(&figures, opts.json);
     Ok(())
@@ -88,8 +108,8 @@ fn report(figures: &[Figure], json: bool) {
     }
     println!("{}", header());
     println!(
-        "{:<8} {:<44} {:>14} {:<8} {:>14} {:>16}",
-        "bench", "case", "value", "unit", "target", "python (x)"
+        "{:<8} {:<44} {:>14} {:<8} {:>14} {:>18}",
+        "bench", "case", "value", "unit", "target", "python (speed-up)"
     );
     for f in figures {
         let (target, verdict) = match f.target {
@@ -98,10 +118,10 @@ fn report(figures: &[Figure], json: bool) {
         };
         let anchor = f
             .anchor
-            .map(|a| format!("{} ({:.0}x)", human(a), f.value / a))
+            .map(|a| format!("{} ({:.1}x)", human(a), f.speedup_over(a)))
             .unwrap_or_default();
         println!(
-            "{:<8} {:<44} {:>14} {:<8} {:>14} {:>16} {verdict}",
+            "{:<8} {:<44} {:>14} {:<8} {:>14} {:>18} {verdict}",
             f.bench,
             f.case,
             human(f.value),
