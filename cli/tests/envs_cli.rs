@@ -1,23 +1,10 @@
 //! The `maskrl envs` commands, run as a user would run them.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn maskrl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_maskrl"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run maskrl")
-}
-
-fn text(out: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
-}
+use common::{maskrl, text};
 
 #[test]
 fn replay_passes_on_every_env_vector_file() {

@@ -1,25 +1,12 @@
 //! `maskrl run`, as a user runs it: a short CT8 run end to end into its results store, and the
 //! errors bad input gets.
 
-use std::process::{Command, Output};
+mod common;
 
+use std::process::Command;
+
+use common::{maskrl, text};
 use evaluator::store::{BoundaryKind, RunStatus, Store};
-
-fn maskrl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_maskrl"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run maskrl")
-}
-
-fn text(out: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
-}
 
 #[test]
 fn a_short_ct8_run_writes_every_task_and_eval_point() {

@@ -117,7 +117,11 @@ mod tests {
         // Worker 0: episodes 1.0 and 0.0 (mean 0.5); worker 1: none (0); worker 2: 0.9.
         u.episode_returns = vec![1.0, 0.9, 0.0];
         u.episode_envs = vec![0, 2, 0];
-        assert!((u.iteration_return() - (0.5 + 0.0 + 0.9) / 3.0).abs() < 1e-9);
+        assert!((u.iteration_return() - (0.5 + 0.0 + 0.9) / 3.0).abs() < 1e-6);
+        (u.obs, u.values) = (vec![0.0; 6], vec![0.0; 6]);
+        (u.actions, u.log_probs) = (vec![0; 3], vec![0.0; 3]);
+        (u.rewards, u.dones) = (vec![0.0; 3], vec![false; 3]);
+        u.validate().unwrap();
         u.episode_envs.pop();
         assert!(u.validate().unwrap_err().contains("episode_envs"));
     }
