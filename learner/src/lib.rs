@@ -6,6 +6,8 @@
 //!   [`gae::returns_and_advantages`] and [`gae::normalize_advantages`], exactly
 //!   as mask-lrl.
 //!
+//! - [`impala`]: one IMPALA learner step over an unroll: V-trace, summed losses, clip 40
+//!   (SPEC §4), and the per-task linear LR schedule.
 //! - [`ppo`]: one PPO iteration's update over an unroll (SPEC §3.2–3.3).
 //! - [`checkpoint`]: a trainer's learning state as an atomically written directory (the
 //!   one module here that does file IO).
@@ -38,6 +40,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod gae;
+pub mod impala;
 pub mod losses;
 pub mod ppo;
 pub mod trainer;

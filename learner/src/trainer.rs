@@ -40,6 +40,8 @@ pub trait TrainablePolicy {
     fn end_task(&mut self) -> Result<(), Error>;
     /// An immutable copy for acting and evaluating tasks `0..n_tasks`.
     fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error>;
+    /// Sets the optimiser's learning rate (IMPALA's per-task schedule).
+    fn set_lr(&mut self, lr: f32) -> Result<(), Error>;
     /// The learning state, for a checkpoint.
     fn state(&self) -> TrainerState;
     /// Continues from a checkpoint's state (same method, shapes and optimiser).
@@ -81,6 +83,14 @@ impl Optimiser {
             Optimiser::Rmsprop(_) => ZeroGrad::SetToNone,
             Optimiser::Adam(_) => ZeroGrad::Retain,
         }
+    }
+
+    fn set_lr(&mut self, lr: f32) -> Result<(), Error> {
+        match self {
+            Optimiser::Rmsprop(o) => o.set_lr(lr)?,
+            Optimiser::Adam(o) => o.set_lr(lr)?,
+        }
+        Ok(())
     }
 
     fn state(&self) -> OptimiserState {
@@ -270,6 +280,10 @@ impl TrainablePolicy for MaskedMlp {
         Ok(Arc::new(snap))
     }
 
+    fn set_lr(&mut self, lr: f32) -> Result<(), Error> {
+        self.optimiser.set_lr(lr)
+    }
+
     fn state(&self) -> TrainerState {
         TrainerState {
             bank: Some(self.policy.bank().clone()),
@@ -376,6 +390,10 @@ impl TrainablePolicy for PlainMlp {
 
     fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
         Ok(Arc::new(MlpSnapshot::plain(&self.net, n_tasks)))
+    }
+
+    fn set_lr(&mut self, lr: f32) -> Result<(), Error> {
+        self.optimiser.set_lr(lr)
     }
 
     fn state(&self) -> TrainerState {
