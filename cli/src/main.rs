@@ -4,6 +4,7 @@ mod bench;
 mod envs_cmd;
 mod metrics;
 mod run;
+mod run_impala;
 
 use clap::{Parser, Subcommand};
 

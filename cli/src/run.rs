@@ -30,16 +30,16 @@ use evaluator::continual::{EvalOutcome, EvalRequest, EvaluatorThread};
 use evaluator::store::{
     BoundaryKind, EvalPoint, EvalRecord, RunInfo, RunStatus, Store, TaskBoundary, TrainPoint,
 };
-use learner::config::{Method, RunConfig};
+use learner::config::{Algorithm, Method, RunConfig};
 use learner::ppo::ppo_update;
-use learner::trainer::{TrainablePolicy, for_method};
+use learner::trainer::{OptimiserSpec, TrainablePolicy, for_method};
 
 /// Eval points that may queue before training waits for the evaluator.
-const EVAL_QUEUE: usize = 4;
+pub(crate) const EVAL_QUEUE: usize = 4;
 
 /// Upper bound on one evaluation episode; CT-graph and Minigrid episodes end on their own
 /// (Minigrid after at most 4·S² steps), so this only guards against a broken environment.
-const EVAL_MAX_STEPS: usize = 10_000;
+pub(crate) const EVAL_MAX_STEPS: usize = 10_000;
 
 /// The configs shipped in `configs/`, runnable by name.
 const BUILTIN: &[(&str, &str)] = &[
@@ -81,13 +81,14 @@ pub struct RunArgs {
 
 /// Where the lifelong loop stands; saved with every checkpoint as `run_state.json`.
 #[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
-struct Position {
+pub(crate) struct Position {
     /// Index into the run's task list of the next task to train.
-    next_task: usize,
-    global_iteration: u64,
-    global_step: u64,
+    pub(crate) next_task: usize,
+    /// PPO iterations or IMPALA learner steps so far.
+    pub(crate) global_iteration: u64,
+    pub(crate) global_step: u64,
     /// The next eval point's index.
-    eval_index: u64,
+    pub(crate) eval_index: u64,
 }
 
 const RUN_STATE_FILE: &str = "run_state.json";
@@ -125,13 +126,17 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         None => (0..n_tasks).collect(),
     };
 
+    let optimiser: OptimiserSpec = match cfg.algorithm {
+        Algorithm::Ppo => (&cfg.ppo).into(),
+        Algorithm::Impala => (&cfg.impala).into(),
+    };
     let mut trainer = for_method(
         cfg.method,
         cfg.mask_kind,
         envs_obs_len(&cfg)?,
         n_actions,
         cfg.seed,
-        &cfg.ppo,
+        optimiser,
     )?;
     let (mut store, start) = if resume {
         let mut store = Store::open(dir.join("results.sqlite"))?;
@@ -173,7 +178,12 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         tasks: &tasks,
         n_tasks,
     };
-    let outcome = train(&ctx, trainer.as_mut(), start, &mut store);
+    let outcome = match cfg.algorithm {
+        Algorithm::Ppo => train(&ctx, trainer.as_mut(), start, &mut store),
+        Algorithm::Impala => {
+            crate::run_impala::train_impala(&ctx, trainer.as_mut(), start, &mut store)
+        }
+    };
     let status = if outcome.is_ok() {
         RunStatus::Completed
     } else {
@@ -243,12 +253,12 @@ fn envs_obs_len(cfg: &RunConfig) -> anyhow::Result<usize> {
 }
 
 /// What the training loop needs to know about the run.
-struct RunContext<'a> {
-    cfg: &'a RunConfig,
-    run_id: &'a str,
-    dir: &'a Path,
-    tasks: &'a [usize],
-    n_tasks: usize,
+pub(crate) struct RunContext<'a> {
+    pub(crate) cfg: &'a RunConfig,
+    pub(crate) run_id: &'a str,
+    pub(crate) dir: &'a Path,
+    pub(crate) tasks: &'a [usize],
+    pub(crate) n_tasks: usize,
 }
 
 /// The config file (or shipped config) with the command-line overrides applied and validated.
@@ -364,7 +374,7 @@ fn train(
                 task,
                 at.global_step,
                 &unroll,
-                &stats,
+                ppo_losses(&stats),
                 fps,
             )])?;
             if at
@@ -420,7 +430,7 @@ fn train(
 
 /// A seed for stream `index` derived from `seed` (SplitMix64 finaliser), so that streams of
 /// nearby seeds are unrelated.
-fn derive_seed(seed: u64, index: u64) -> u64 {
+pub(crate) fn derive_seed(seed: u64, index: u64) -> u64 {
     let mut z = seed
         .wrapping_add(0x9e37_79b9_7f4a_7c15)
         .wrapping_add(index.wrapping_mul(0xbf58_476d_1ce4_e5b9));
@@ -429,7 +439,11 @@ fn derive_seed(seed: u64, index: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn checkpoint(dir: &Path, trainer: &dyn TrainablePolicy, at: &Position) -> anyhow::Result<()> {
+pub(crate) fn checkpoint(
+    dir: &Path,
+    trainer: &dyn TrainablePolicy,
+    at: &Position,
+) -> anyhow::Result<()> {
     let extra = BTreeMap::from([(
         RUN_STATE_FILE.to_owned(),
         serde_json::to_vec_pretty(at).expect("plain data serialises"),
@@ -438,7 +452,25 @@ fn checkpoint(dir: &Path, trainer: &dyn TrainablePolicy, at: &Position) -> anyho
     Ok(())
 }
 
-fn boundary(
+/// The PPO update's diagnostics as train-point losses.
+fn ppo_losses(stats: &learner::ppo::PpoUpdateStats) -> BTreeMap<String, f64> {
+    let l = &stats.loss;
+    BTreeMap::from([
+        ("policy".to_owned(), f64::from(l.pg)),
+        ("value".to_owned(), f64::from(l.value)),
+        ("entropy".to_owned(), f64::from(l.entropy)),
+        ("total".to_owned(), f64::from(l.total)),
+        ("approx_kl".to_owned(), f64::from(l.approx_kl)),
+        ("clipfrac".to_owned(), f64::from(l.clipfrac)),
+        ("grad_norm".to_owned(), f64::from(stats.grad_norm)),
+        (
+            "explained_variance".to_owned(),
+            f64::from(stats.explained_variance),
+        ),
+    ])
+}
+
+pub(crate) fn boundary(
     store: &mut Store,
     run_id: &str,
     task: usize,
@@ -455,31 +487,17 @@ fn boundary(
     Ok(())
 }
 
-fn train_point(
+pub(crate) fn train_point(
     run_id: &str,
     task: usize,
     global_step: u64,
     unroll: &envs::Unroll,
-    stats: &learner::ppo::PpoUpdateStats,
+    losses: BTreeMap<String, f64>,
     fps: f64,
 ) -> TrainPoint {
     let episodes = unroll.episode_returns.len();
     // The §8.5 training curve: 0 for workers whose episodes did not end in this iteration.
     let episode_return_mean = Some(unroll.iteration_return());
-    let l = &stats.loss;
-    let losses = BTreeMap::from([
-        ("policy".to_owned(), f64::from(l.pg)),
-        ("value".to_owned(), f64::from(l.value)),
-        ("entropy".to_owned(), f64::from(l.entropy)),
-        ("total".to_owned(), f64::from(l.total)),
-        ("approx_kl".to_owned(), f64::from(l.approx_kl)),
-        ("clipfrac".to_owned(), f64::from(l.clipfrac)),
-        ("grad_norm".to_owned(), f64::from(stats.grad_norm)),
-        (
-            "explained_variance".to_owned(),
-            f64::from(stats.explained_variance),
-        ),
-    ]);
     TrainPoint {
         run_id: run_id.into(),
         global_step,
@@ -493,7 +511,7 @@ fn train_point(
 
 /// Stores the eval outcomes that are ready; with `wait`, first blocks for one. Returns how
 /// many were stored.
-fn write_outcomes(
+pub(crate) fn write_outcomes(
     store: &mut Store,
     run_id: &str,
     outcomes: &Receiver<EvalOutcome>,

@@ -221,3 +221,45 @@ fn resume_rejects_another_config_and_a_corrupt_checkpoint() {
     );
     assert_eq!(eval_rows(&dir), before, "a failed resume changed the store");
 }
+
+#[test]
+fn an_impala_run_trains_every_task_with_async_actors() {
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("ct8-impala.toml");
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
+         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n",
+    )
+    .unwrap();
+    let run = maskrl(&[
+        "run",
+        config.to_str().unwrap(),
+        "--scale",
+        "0.05",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run));
+    let store = Store::open_read_only(out.path().join("ct8-mask-ri-s86/results.sqlite")).unwrap();
+    // 0.05 · 102,400 = 5,120 frames per task = 8 learner steps of 20 × 32 frames.
+    let train = store.train_points("ct8-mask-ri-s86").unwrap();
+    assert_eq!(train.len(), 8 * 8);
+    assert!(train.iter().all(|p| p.losses.contains_key("mean_rho")
+        && p.losses.contains_key("policy_lag")
+        && p.losses["total"].is_finite()));
+    // One eval point at the first learner step of each task (the interval, 512 frames
+    // after scaling, is crossed again within the task as well).
+    let matrix = store.eval_matrix("ct8-mask-ri-s86").unwrap();
+    let boundaries = store.task_boundaries("ct8-mask-ri-s86").unwrap();
+    assert_eq!(boundaries.len(), 16);
+    for k in 0..8u64 {
+        let start = 5120 * k;
+        assert!(
+            matrix.global_steps.contains(&(start + 640)),
+            "no eval point at the first learner step of task {k}: {:?}",
+            matrix.global_steps
+        );
+    }
+    assert!(matrix.means.iter().all(|row| row.len() == 8));
+}

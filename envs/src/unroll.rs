@@ -61,6 +61,53 @@ impl Unroll {
         }
     }
 
+    /// The unrolls side by side: one unroll whose env columns are theirs, in order (the
+    /// IMPALA learner's batch of B columns). They must share task, length and observation
+    /// width; the policy version is the oldest.
+    pub fn concat_envs(parts: &[Unroll]) -> Result<Unroll, String> {
+        let first = parts.first().ok_or("no unrolls to concatenate")?;
+        for (i, u) in parts.iter().enumerate() {
+            u.validate().map_err(|e| format!("unroll {i}: {e}"))?;
+            if (u.task, u.unroll_len, u.obs_len) != (first.task, first.unroll_len, first.obs_len) {
+                return Err(format!(
+                    "unroll {i} has (task, T, obs_len) = {:?}, unroll 0 {:?}",
+                    (u.task, u.unroll_len, u.obs_len),
+                    (first.task, first.unroll_len, first.obs_len)
+                ));
+            }
+        }
+        let n_envs = parts.iter().map(|u| u.n_envs).sum();
+        let version = parts.iter().map(|u| u.policy_version).min().unwrap_or(0);
+        let mut out =
+            Unroll::with_capacity(first.task, version, first.unroll_len, n_envs, first.obs_len);
+        let t_len = first.unroll_len;
+        for t in 0..=t_len {
+            for u in parts {
+                let (n, d) = (u.n_envs, u.obs_len);
+                out.obs
+                    .extend_from_slice(&u.obs[t * n * d..(t + 1) * n * d]);
+                out.values.extend_from_slice(&u.values[t * n..(t + 1) * n]);
+                if t < t_len {
+                    out.actions
+                        .extend_from_slice(&u.actions[t * n..(t + 1) * n]);
+                    out.log_probs
+                        .extend_from_slice(&u.log_probs[t * n..(t + 1) * n]);
+                    out.rewards
+                        .extend_from_slice(&u.rewards[t * n..(t + 1) * n]);
+                    out.dones.extend_from_slice(&u.dones[t * n..(t + 1) * n]);
+                }
+            }
+        }
+        let mut offset = 0;
+        for u in parts {
+            out.episode_returns.extend_from_slice(&u.episode_returns);
+            out.episode_envs
+                .extend(u.episode_envs.iter().map(|&e| e + offset));
+            offset += u.n_envs;
+        }
+        Ok(out)
+    }
+
     /// The training-curve value of this unroll (SPEC §8.5, mask-lrl `iteration_reward/avg`):
     /// per worker the mean return of its episodes that finished here, 0 for a worker whose
     /// episodes did not finish, then the mean over workers.
@@ -110,6 +157,50 @@ impl Unroll {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn filled(n_envs: usize, tag: f32) -> Unroll {
+        let mut u = Unroll::with_capacity(1, tag as u64, 2, n_envs, 1);
+        for t in 0..=2 {
+            for n in 0..n_envs {
+                let x = tag + (t * 10 + n) as f32;
+                u.obs.push(x);
+                u.values.push(x);
+                if t < 2 {
+                    u.actions.push(n);
+                    u.log_probs.push(-x);
+                    u.rewards.push(x);
+                    u.dones.push(n == 0);
+                }
+            }
+        }
+        u.episode_returns = vec![tag];
+        u.episode_envs = vec![n_envs - 1];
+        u
+    }
+
+    #[test]
+    fn concatenated_unrolls_keep_time_major_columns() {
+        let (a, b) = (filled(2, 100.0), filled(1, 200.0));
+        let c = Unroll::concat_envs(&[a, b]).unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.n_envs, 3);
+        assert_eq!(
+            c.obs,
+            vec![
+                100.0, 101.0, 200.0, 110.0, 111.0, 210.0, 120.0, 121.0, 220.0
+            ]
+        );
+        assert_eq!(c.rewards, vec![100.0, 101.0, 200.0, 110.0, 111.0, 210.0]);
+        assert_eq!(c.episode_envs, vec![1, 2]);
+        assert_eq!(c.policy_version, 100);
+        let mut other = filled(1, 300.0);
+        other.task = 2;
+        assert!(
+            Unroll::concat_envs(&[filled(1, 1.0), other])
+                .unwrap_err()
+                .contains("task")
+        );
+    }
 
     #[test]
     fn iteration_return_averages_per_worker_then_over_workers() {

@@ -18,6 +18,17 @@ pub enum Method {
     MaskBlc,
 }
 
+/// The learning algorithm (SPEC §3 PPO, §4 IMPALA).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algorithm {
+    /// Synchronous PPO (CT-graph, Minigrid, Continual World in the paper).
+    #[default]
+    Ppo,
+    /// Asynchronous actors and a V-trace learner (ProcGen in the paper).
+    Impala,
+}
+
 /// Binary masks (`S >= 0`) or continuous masks (`(S >= 0)·S`) (SPEC §1.3).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -44,6 +55,9 @@ pub struct RunConfig {
     pub curriculum: String,
     /// The method; the CLI's `--method` overrides it.
     pub method: Method,
+    /// PPO (the paper's CT/MG/CW runs) or IMPALA (its ProcGen runs).
+    #[serde(default)]
+    pub algorithm: Algorithm,
     /// Mask binarisation (mask methods only).
     #[serde(default)]
     pub mask_kind: MaskKindConfig,
@@ -69,6 +83,8 @@ pub struct RunConfig {
     pub out_dir: String,
     #[serde(default)]
     pub ppo: PpoConfig,
+    #[serde(default)]
+    pub impala: ImpalaRunConfig,
     #[serde(default)]
     pub eval: EvalConfig,
 }
@@ -103,6 +119,55 @@ pub struct PpoConfig {
     pub epochs: usize,
     /// Number of minibatches per epoch (Table 14's "mini batch" is this count, SPEC §11 #1).
     pub n_minibatches: usize,
+}
+
+/// IMPALA hyper-parameters (SPEC §4, appendix Table 15; used when `algorithm = "impala"`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImpalaRunConfig {
+    /// Actor threads.
+    pub n_actors: usize,
+    /// Environments each actor steps in lock-step (one unroll holds all of them).
+    pub envs_per_actor: usize,
+    /// Unroll length T (T+1 observations, the last one bootstraps).
+    pub unroll_len: usize,
+    /// Environment columns per learner step, B (a multiple of `envs_per_actor`).
+    pub batch_size: usize,
+    /// Learning rate at the start of every task visit, decayed linearly to 0 over the visit.
+    pub lr: f32,
+    /// RMSprop α.
+    pub rmsprop_alpha: f32,
+    /// RMSprop ε, outside the square root.
+    pub eps: f32,
+    pub discount: f32,
+    pub baseline_cost: f32,
+    pub entropy_cost: f32,
+    /// Global gradient-norm clip.
+    pub grad_clip: f32,
+    /// Rewards clipped to ±this for the loss (`abs_one`); 0 disables clipping.
+    pub reward_clip: f32,
+    /// Evaluate whenever this many more frames were consumed (scaled by `scale`).
+    pub eval_interval_steps: u64,
+}
+
+impl Default for ImpalaRunConfig {
+    fn default() -> Self {
+        ImpalaRunConfig {
+            n_actors: 4,
+            envs_per_actor: 8,
+            unroll_len: 20,
+            batch_size: 32,
+            lr: 4e-4,
+            rmsprop_alpha: 0.99,
+            eps: 0.01,
+            discount: 0.99,
+            baseline_cost: 0.5,
+            entropy_cost: 0.01,
+            grad_clip: 40.0,
+            reward_clip: 1.0,
+            eval_interval_steps: 250_000,
+        }
+    }
 }
 
 /// Continual evaluation (SPEC §8.1).
@@ -216,6 +281,29 @@ impl RunConfig {
                 "ppo.n_minibatches",
                 &p.n_minibatches,
                 "must be between 1 and rollout_len × n_workers",
+            ));
+        }
+        let im = &self.impala;
+        if im.n_actors == 0
+            || im.envs_per_actor == 0
+            || im.unroll_len == 0
+            || im.batch_size == 0
+            || !im.batch_size.is_multiple_of(im.envs_per_actor)
+        {
+            return Err(bad(
+                "impala.n_actors / envs_per_actor / unroll_len / batch_size",
+                &format!(
+                    "{} / {} / {} / {}",
+                    im.n_actors, im.envs_per_actor, im.unroll_len, im.batch_size
+                ),
+                "must be positive, with batch_size a multiple of envs_per_actor",
+            ));
+        }
+        if im.lr.is_nan() || im.lr <= 0.0 || im.eval_interval_steps == 0 {
+            return Err(bad(
+                "impala.lr / eval_interval_steps",
+                &format!("{} / {}", im.lr, im.eval_interval_steps),
+                "must be positive",
             ));
         }
         if self.eval.interval_iterations == 0 || self.eval.episodes == 0 {

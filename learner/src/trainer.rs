@@ -16,7 +16,7 @@ use nn::policy::{MaskedPolicy, ZeroGrad};
 use nn::{MlpSnapshot, Policy, Threads};
 
 use crate::checkpoint::{OptimiserState, TrainerState};
-use crate::config::{MaskKindConfig, Method, OptimizerKind, PpoConfig};
+use crate::config::{ImpalaRunConfig, MaskKindConfig, Method, OptimizerKind, PpoConfig};
 use crate::losses::OutputGrads;
 use crate::{Error, ErrorKind};
 
@@ -55,10 +55,44 @@ pub enum Optimiser {
     Adam(Adam),
 }
 
+/// Which optimiser a run uses, with its hyper-parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OptimiserSpec {
+    pub kind: OptimizerKind,
+    pub lr: f32,
+    /// RMSprop α (ignored by Adam).
+    pub rmsprop_alpha: f32,
+    pub eps: f32,
+}
+
+impl From<&PpoConfig> for OptimiserSpec {
+    fn from(c: &PpoConfig) -> Self {
+        Self {
+            kind: c.optimizer,
+            lr: c.lr,
+            rmsprop_alpha: c.rmsprop_alpha,
+            eps: c.eps,
+        }
+    }
+}
+
+impl From<&ImpalaRunConfig> for OptimiserSpec {
+    /// IMPALA always uses RMSprop (SPEC §4.6).
+    fn from(c: &ImpalaRunConfig) -> Self {
+        Self {
+            kind: OptimizerKind::Rmsprop,
+            lr: c.lr,
+            rmsprop_alpha: c.rmsprop_alpha,
+            eps: c.eps,
+        }
+    }
+}
+
 impl Optimiser {
-    /// The optimiser `cfg` names, with its learning rate and ε.
-    pub fn new(cfg: &PpoConfig) -> Result<Self, Error> {
-        Ok(match cfg.optimizer {
+    /// The optimiser `spec` names, with its learning rate and ε.
+    pub fn new(spec: impl Into<OptimiserSpec>) -> Result<Self, Error> {
+        let cfg = spec.into();
+        Ok(match cfg.kind {
             OptimizerKind::Rmsprop => Optimiser::Rmsprop(Rmsprop::new(RmspropConfig {
                 lr: cfg.lr,
                 alpha: cfg.rmsprop_alpha,
@@ -130,13 +164,13 @@ pub fn for_method(
     obs_dim: usize,
     n_actions: usize,
     seed: u64,
-    ppo: &PpoConfig,
+    optimiser: impl Into<OptimiserSpec>,
 ) -> Result<Box<dyn TrainablePolicy + Send>, Error> {
     let config = MlpConfig {
         n_actions,
         ..MlpConfig::ctgraph_minigrid(obs_dim)
     };
-    let optimiser = Optimiser::new(ppo)?;
+    let optimiser = Optimiser::new(optimiser)?;
     let mask_method = match method {
         Method::Ppo => return Ok(Box::new(PlainMlp::new(config, seed, optimiser)?)),
         Method::MaskRi => MaskMethod::Ri,
