@@ -38,6 +38,10 @@ pub fn list() -> Vec<(String, String)> {
         "one Minigrid crossing layout (seed defaults to 0), e.g. MiniGrid-SimpleCrossingS9N1-v0@860".into(),
     ));
     out.push((
+        "procgen".into(),
+        "the paper's ProcGen curriculum: 6 games, train task 2i and test task 2i+1, observations with the previous reward and action appended; needs libenv.so".into(),
+    ));
+    out.push((
         "procgen:<game>".into(),
         "a ProcGen game's train task (easy, 200 levels from 0), e.g. procgen:starpilot; needs libenv.so (scripts/fetch-procgen.sh)".into(),
     ));
@@ -69,6 +73,9 @@ pub fn make(name: &str) -> Result<Box<dyn Env>, EnvError> {
         return Ok(Box::new(Crossing::new(vec![CrossingTask::from_gym_id(
             id, seed,
         )?])?));
+    }
+    if name == "procgen" {
+        return Ok(Box::new(crate::procgen::curriculum::paper_curriculum()?));
     }
     if let Some(game) = name.strip_prefix("procgen:") {
         return Ok(Box::new(Procgen::from_name(game)?));

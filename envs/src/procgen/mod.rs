@@ -13,6 +13,7 @@
 //! All `unsafe` code lives in `ffi`. The library itself is never committed: `scripts/fetch-procgen.sh`
 //! downloads the wheel with pip and unpacks it into the cache.
 
+pub mod curriculum;
 mod ffi;
 mod options;
 mod spaces;
