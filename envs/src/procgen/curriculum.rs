@@ -5,8 +5,6 @@
 //! 2i and its test task (the full level distribution, never trained) is task 2i + 1; both
 //! share mask slot i ([`mask_slot`]).
 
-use std::sync::Arc;
-
 use super::{CURRICULUM_GAMES, Procgen, ProcgenLib, ProcgenOptions};
 use crate::{Action, ActionSpec, Env, EnvError, ObsSpec, Step, render};
 
