@@ -1,7 +1,7 @@
 //! The paper's ProcGen curriculum through the real `libenv.so` (fetched by
 //! `scripts/fetch-procgen.sh`; `MASKRL_SKIP_PROCGEN=1` skips when it is absent).
 
-use envs::{Action, Env, registry};
+use envs::{Action, registry};
 
 #[test]
 fn the_procgen_curriculum_has_twelve_tasks_and_previous_reward_action() {
