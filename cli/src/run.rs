@@ -32,14 +32,10 @@ use evaluator::store::{
 };
 use learner::config::{Algorithm, Method, RunConfig};
 use learner::ppo::ppo_update;
-use learner::trainer::{OptimiserSpec, TrainablePolicy, for_method};
+use learner::trainer::{OptimiserSpec, TrainablePolicy, for_method, for_procgen};
 
 /// Eval points that may queue before training waits for the evaluator.
 pub(crate) const EVAL_QUEUE: usize = 4;
-
-/// Upper bound on one evaluation episode; CT-graph and Minigrid episodes end on their own
-/// (Minigrid after at most 4·S² steps), so this only guards against a broken environment.
-pub(crate) const EVAL_MAX_STEPS: usize = 10_000;
 
 /// The configs shipped in `configs/`, runnable by name.
 const BUILTIN: &[(&str, &str)] = &[
@@ -47,11 +43,12 @@ const BUILTIN: &[(&str, &str)] = &[
     ("ct12", include_str!("../../configs/ct12.toml")),
     ("ct8md", include_str!("../../configs/ct8md.toml")),
     ("mg10", include_str!("../../configs/mg10.toml")),
+    ("procgen", include_str!("../../configs/procgen.toml")),
 ];
 
 #[derive(clap::Args)]
 pub struct RunArgs {
-    /// Run config: a TOML file, or a shipped one by name (ct8, ct12, ct8md, mg10). With
+    /// Run config: a TOML file, or a shipped one by name (ct8, ct12, ct8md, mg10, procgen). With
     /// `--resume` it may be left out; given, it must be the run's own.
     #[arg(required_unless_present = "resume")]
     config: Option<String>,
@@ -117,27 +114,34 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         );
     };
     drop(probe);
-    let tasks: Vec<usize> = match cfg.single_task {
-        Some(k) if k >= n_tasks => bail!(
-            "--single-task {k}: curriculum `{}` has tasks 0..{n_tasks}",
-            cfg.curriculum
-        ),
-        Some(k) => vec![k],
-        None => (0..n_tasks).collect(),
-    };
-
+    let tasks = task_schedule(&cfg, n_tasks)?;
     let optimiser: OptimiserSpec = match cfg.algorithm {
         Algorithm::Ppo => (&cfg.ppo).into(),
         Algorithm::Impala => (&cfg.impala).into(),
     };
-    let mut trainer = for_method(
-        cfg.method,
-        cfg.mask_kind,
-        envs_obs_len(&cfg)?,
-        n_actions,
-        cfg.seed,
-        optimiser,
-    )?;
+    let mut trainer = if cfg.curriculum == "procgen" {
+        let slots = match &cfg.mask_slots {
+            Some(s) => s.clone(),
+            None => (0..n_tasks)
+                .map(envs::procgen::curriculum::mask_slot)
+                .collect(),
+        };
+        for_procgen(cfg.method, cfg.mask_kind, cfg.seed, optimiser, slots)?
+    } else {
+        if let Some(slots) = &cfg.mask_slots {
+            bail!(
+                "config field `mask_slots` = {slots:?}: only the procgen curriculum shares masks"
+            );
+        }
+        for_method(
+            cfg.method,
+            cfg.mask_kind,
+            envs_obs_len(&cfg)?,
+            n_actions,
+            cfg.seed,
+            optimiser,
+        )?
+    };
     let (mut store, start) = if resume {
         let mut store = Store::open(dir.join("results.sqlite"))?;
         let start = restore_checkpoint(&dir, trainer.as_mut())?;
@@ -192,6 +196,39 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     store.finish_run(&run_id, status)?;
     outcome?;
     summarise(&store, &run_id, &dir)
+}
+
+/// The tasks trained, in order: `single_task` alone, else `train_tasks` (default all) repeated
+/// for `cycles`.
+fn task_schedule(cfg: &RunConfig, n_tasks: usize) -> anyhow::Result<Vec<usize>> {
+    if let Some(k) = cfg.single_task {
+        if k >= n_tasks {
+            bail!(
+                "--single-task {k}: curriculum `{}` has tasks 0..{n_tasks}",
+                cfg.curriculum
+            );
+        }
+        return Ok(vec![k]);
+    }
+    let train: Vec<usize> = match &cfg.train_tasks {
+        Some(t) => t.clone(),
+        None => (0..n_tasks).collect(),
+    };
+    if let Some(&bad) = train.iter().find(|&&k| k >= n_tasks) {
+        bail!(
+            "config field `train_tasks` = {train:?}: task {bad} is outside the curriculum's 0..{n_tasks}"
+        );
+    }
+    if let Some(slots) = &cfg.mask_slots
+        && slots.len() != n_tasks
+    {
+        bail!(
+            "config field `mask_slots` = {slots:?}: needs one slot per curriculum task ({n_tasks})"
+        );
+    }
+    Ok((0..cfg.cycles)
+        .flat_map(|_| train.iter().copied())
+        .collect())
 }
 
 /// The stored config of the run in `dir` (and its id); a config or override given beside
@@ -324,7 +361,7 @@ fn train(
     let evaluator = EvaluatorThread::spawn(
         registry::make(&cfg.curriculum)?,
         cfg.eval.episodes,
-        EVAL_MAX_STEPS,
+        cfg.eval.max_episode_steps,
         EVAL_QUEUE,
         outcomes_tx,
     );
@@ -344,6 +381,7 @@ fn train(
     let mut pending = 0u64;
     for (pos, &task) in tasks.iter().enumerate().skip(start.next_task) {
         let task_seed = derive_seed(cfg.seed, pos as u64);
+        let cycle = (pos / (tasks.len() / cfg.cycles.max(1) as usize).max(1)) as u32;
         let envs: Vec<Box<dyn envs::Env>> = (0..ppo.n_workers)
             .map(|_| registry::make(&cfg.curriculum))
             .collect::<Result<_, _>>()?;
@@ -353,7 +391,14 @@ fn train(
         let mut act_rng = Pcg64::seed_from_u64(derive_seed(task_seed, 1));
         let mut shuffle_rng = Pcg64::seed_from_u64(derive_seed(task_seed, 2));
         trainer.start_task(task)?;
-        boundary(store, run_id, task, BoundaryKind::Start, at.global_step)?;
+        boundary(
+            store,
+            run_id,
+            task,
+            cycle,
+            BoundaryKind::Start,
+            at.global_step,
+        )?;
         for _ in 0..iterations {
             let t0 = Instant::now();
             let acting = trainer.snapshot(n_tasks)?;
@@ -386,6 +431,7 @@ fn train(
                     global_step: at.global_step,
                     iteration: at.global_iteration,
                     train_task: task,
+                    cycle,
                     policy_version: at.global_iteration,
                     snapshot: trainer.snapshot(n_tasks)?,
                 });
@@ -410,7 +456,14 @@ fn train(
             bar.set_message(format!("task {task}, loss {:.3}", stats.loss.total));
         }
         trainer.end_task()?;
-        boundary(store, run_id, task, BoundaryKind::End, at.global_step)?;
+        boundary(
+            store,
+            run_id,
+            task,
+            cycle,
+            BoundaryKind::End,
+            at.global_step,
+        )?;
         // The checkpoint must not run ahead of the store: wait for this task's eval points.
         while pending > 0 {
             pending -= write_outcomes(store, run_id, &outcomes, started, true)?;
@@ -474,13 +527,14 @@ pub(crate) fn boundary(
     store: &mut Store,
     run_id: &str,
     task: usize,
+    cycle: u32,
     kind: BoundaryKind,
     global_step: u64,
 ) -> anyhow::Result<()> {
     store.insert_task_boundary(&TaskBoundary {
         run_id: run_id.into(),
         task_k: task as u32,
-        cycle: 0,
+        cycle,
         kind,
         global_step,
     })?;
@@ -538,7 +592,7 @@ pub(crate) fn write_outcomes(
             global_step: o.global_step,
             learner_step: o.iteration,
             train_task_k: o.train_task as u32,
-            cycle: 0,
+            cycle: o.cycle,
             policy_version: o.policy_version,
             wall_time_s: started.elapsed().as_secs_f64(),
         };

@@ -26,8 +26,8 @@ use learner::vtrace::VtraceClip;
 use nn::Policy;
 
 use crate::run::{
-    EVAL_MAX_STEPS, EVAL_QUEUE, Position, RunContext, boundary, checkpoint, derive_seed,
-    train_point, write_outcomes,
+    EVAL_QUEUE, Position, RunContext, boundary, checkpoint, derive_seed, train_point,
+    write_outcomes,
 };
 
 /// The snapshot actors act with, and its version (learner steps so far).
@@ -64,7 +64,7 @@ pub(crate) fn train_impala(
     let evaluator = EvaluatorThread::spawn(
         registry::make(&cfg.curriculum)?,
         cfg.eval.episodes,
-        EVAL_MAX_STEPS,
+        cfg.eval.max_episode_steps,
         EVAL_QUEUE,
         outcomes_tx,
     );
@@ -73,8 +73,16 @@ pub(crate) fn train_impala(
     let mut pending = 0u64;
     for (pos, &task) in tasks.iter().enumerate().skip(start.next_task) {
         let task_seed = derive_seed(cfg.seed, pos as u64);
+        let cycle = (pos / (tasks.len() / cfg.cycles.max(1) as usize).max(1)) as u32;
         trainer.start_task(task)?;
-        boundary(store, run_id, task, BoundaryKind::Start, at.global_step)?;
+        boundary(
+            store,
+            run_id,
+            task,
+            cycle,
+            BoundaryKind::Start,
+            at.global_step,
+        )?;
         // The learner's parameters are published before the first action (SPEC §4.1
         // `sync_before_first_step`).
         let published: Published = Arc::new(RwLock::new((
@@ -160,6 +168,7 @@ pub(crate) fn train_impala(
                             global_step: at.global_step,
                             iteration: at.global_iteration,
                             train_task: task,
+                            cycle,
                             policy_version: at.global_iteration,
                             snapshot,
                         });
@@ -195,7 +204,14 @@ pub(crate) fn train_impala(
         });
         result?;
         trainer.end_task()?;
-        boundary(store, run_id, task, BoundaryKind::End, at.global_step)?;
+        boundary(
+            store,
+            run_id,
+            task,
+            cycle,
+            BoundaryKind::End,
+            at.global_step,
+        )?;
         while pending > 0 {
             pending -= write_outcomes(store, run_id, &outcomes, started, true)?;
         }

@@ -263,3 +263,45 @@ fn an_impala_run_trains_every_task_with_async_actors() {
     }
     assert!(matrix.means.iter().all(|row| row.len() == 8));
 }
+
+#[test]
+fn a_procgen_smoke_run_evaluates_all_twelve_tasks() {
+    if envs::procgen::library_path().is_err()
+        && std::env::var("MASKRL_SKIP_PROCGEN").as_deref() == Ok("1")
+    {
+        eprintln!("SKIP (MASKRL_SKIP_PROCGEN=1): no libenv.so");
+        return;
+    }
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("procgen-smoke.toml");
+    // The shipped curriculum, cut down: two train tasks, tiny batches, short eval episodes.
+    std::fs::write(
+        &config,
+        "curriculum = 'procgen'\nmethod = 'mask-lc'\nalgorithm = 'impala'\n\
+         steps_per_task = 5000000\ntrain_tasks = [0, 2]\n\
+         mask_slots = [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]\n\
+         [impala]\nn_actors = 1\nenvs_per_actor = 2\nunroll_len = 5\nbatch_size = 2\n\
+         eval_interval_steps = 5000000\n[eval]\nepisodes = 1\nmax_episode_steps = 20\n",
+    )
+    .unwrap();
+    // 4e-6 · 5M = 20 frames per task: two learner steps of 5 × 2 frames.
+    let run = maskrl(&[
+        "run",
+        config.to_str().unwrap(),
+        "--scale",
+        "0.000004",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run));
+    let store =
+        Store::open_read_only(out.path().join("procgen-mask-lc-s86/results.sqlite")).unwrap();
+    let matrix = store.eval_matrix("procgen-mask-lc-s86").unwrap();
+    // One eval point at the first learner step of each visit, over all 12 tasks.
+    assert_eq!(matrix.global_steps, vec![10, 30]);
+    assert!(matrix.means.iter().all(|row| row.len() == 12));
+    let boundaries = store.task_boundaries("procgen-mask-lc-s86").unwrap();
+    let trained: Vec<u32> = boundaries.iter().map(|b| b.task_k).collect();
+    assert_eq!(trained, vec![0, 0, 2, 2]);
+    assert_eq!(store.train_points("procgen-mask-lc-s86").unwrap().len(), 4);
+}

@@ -70,6 +70,8 @@ pub struct EvalRequest {
     pub global_step: u64,
     pub iteration: u64,
     pub train_task: usize,
+    /// The curriculum cycle (0-based) of the training visit.
+    pub cycle: u32,
     pub policy_version: u64,
     pub snapshot: Arc<dyn Policy>,
 }
@@ -80,6 +82,8 @@ pub struct EvalOutcome {
     pub global_step: u64,
     pub iteration: u64,
     pub train_task: usize,
+    /// The curriculum cycle (0-based) of the training visit.
+    pub cycle: u32,
     pub policy_version: u64,
     /// `[task][episode]`.
     pub returns: Vec<Vec<f64>>,
@@ -125,6 +129,7 @@ impl EvaluatorThread {
                         global_step: req.global_step,
                         iteration: req.iteration,
                         train_task: req.train_task,
+                        cycle: req.cycle,
                         policy_version: req.policy_version,
                         returns,
                     };

@@ -73,6 +73,18 @@ pub struct RunConfig {
     /// Multiplies the steps per task (and so the run length) — for smoke runs.
     #[serde(default = "defaults::one")]
     pub scale: f64,
+    /// Passes over the trained tasks (ProcGen: 5); revisits train the consolidated masks
+    /// (SPEC §1.8).
+    #[serde(default = "defaults::cycles")]
+    pub cycles: u32,
+    /// The curriculum tasks that are trained, in order, each cycle (default: all). The others
+    /// are only evaluated (ProcGen's test tasks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_tasks: Option<Vec<usize>>,
+    /// The mask slot of each curriculum task (default: its own). ProcGen's train and test
+    /// variant of a game share one: `[0, 0, 1, 1, …]`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask_slots: Option<Vec<usize>>,
     /// Train only this task, from scratch (the single-task reference of forward transfer,
     /// SPEC §8.4); all tasks are still evaluated. The CLI's `--single-task` sets it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -178,6 +190,10 @@ pub struct EvalConfig {
     pub interval_iterations: u64,
     /// Episodes per task and eval point.
     pub episodes: usize,
+    /// An eval episode is cut after this many steps. CT-graph and Minigrid episodes end on
+    /// their own (Minigrid within 4·S² steps) and ProcGen's within its time limit, so the
+    /// default only guards against a broken environment; smoke runs lower it.
+    pub max_episode_steps: usize,
 }
 
 mod defaults {
@@ -186,6 +202,9 @@ mod defaults {
     }
     pub fn one() -> f64 {
         1.0
+    }
+    pub fn cycles() -> u32 {
+        1
     }
     pub fn steps_per_task() -> u64 {
         102_400
@@ -220,6 +239,7 @@ impl Default for EvalConfig {
         EvalConfig {
             interval_iterations: 10,
             episodes: 10,
+            max_episode_steps: 10_000,
         }
     }
 }
@@ -249,6 +269,9 @@ impl RunConfig {
             value: value.to_string(),
             reason,
         };
+        if self.cycles == 0 {
+            return Err(bad("cycles", &self.cycles, "must be at least 1"));
+        }
         if self.steps_per_task == 0 {
             return Err(bad(
                 "steps_per_task",
@@ -306,10 +329,16 @@ impl RunConfig {
                 "must be positive",
             ));
         }
-        if self.eval.interval_iterations == 0 || self.eval.episodes == 0 {
+        if self.eval.interval_iterations == 0
+            || self.eval.episodes == 0
+            || self.eval.max_episode_steps == 0
+        {
             return Err(bad(
-                "eval.interval_iterations / episodes",
-                &format!("{} / {}", self.eval.interval_iterations, self.eval.episodes),
+                "eval.interval_iterations / episodes / max_episode_steps",
+                &format!(
+                    "{} / {} / {}",
+                    self.eval.interval_iterations, self.eval.episodes, self.eval.max_episode_steps
+                ),
                 "must be positive",
             ));
         }

@@ -9,11 +9,11 @@ use ndarray::{Array1, Array2, ArrayView2, ArrayViewMutD};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
-use nn::arch::{MlpActorCritic, MlpConfig, Network};
+use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig};
 use nn::maskbank::{MaskBankConfig, MaskGrads, MaskKind, MaskMethod, UnseenTaskPolicy};
 use nn::optim::{Adam, AdamConfig, ParamGrad, Rmsprop, RmspropConfig, all_params, clip_grad_norm};
 use nn::policy::{MaskedPolicy, ZeroGrad};
-use nn::{MlpSnapshot, Policy, Threads};
+use nn::{NetSnapshot, Policy, RowNet, Threads};
 
 use crate::checkpoint::{OptimiserState, TrainerState};
 use crate::config::{ImpalaRunConfig, MaskKindConfig, Method, OptimizerKind, PpoConfig};
@@ -171,56 +171,108 @@ pub fn for_method(
         ..MlpConfig::ctgraph_minigrid(obs_dim)
     };
     let optimiser = Optimiser::new(optimiser)?;
-    let mask_method = match method {
-        Method::Ppo => return Ok(Box::new(PlainMlp::new(config, seed, optimiser)?)),
-        Method::MaskRi => MaskMethod::Ri,
-        Method::MaskLc => MaskMethod::Lc,
-        Method::MaskBlc => MaskMethod::Blc,
+    let Some(mask_method) = mask_method(method) else {
+        let mut rng = Pcg64::seed_from_u64(seed);
+        let net = MlpActorCritic::plain(config, 1, &mut rng)?;
+        return Ok(Box::new(Plain::new(net, optimiser)));
     };
+    // mask-lrl's PPO code: unseen tasks use mask 0, new tasks initialise their β row.
     let bank = MaskBankConfig {
         method: mask_method,
-        kind: match mask_kind {
-            MaskKindConfig::Binary => MaskKind::Binary,
-            MaskKindConfig::Continuous => MaskKind::Continuous,
-        },
+        kind: mask_kind_of(mask_kind),
         seed,
         unseen_task_policy: UnseenTaskPolicy::MaskZero,
         init_beta_on_new_task: true,
     };
-    Ok(Box::new(MaskedMlp::new(config, bank, optimiser)?))
+    let net = MlpActorCritic::masked(config)?;
+    Ok(Box::new(Masked::new(net, bank, optimiser, Vec::new())?))
 }
 
-/// The mask-form MLP and its mask bank; only the current task's scores and β row train.
+/// Builds the ProcGen Nature CNN (SPEC §2.3) and optimiser for `method`. Curriculum task k
+/// trains and evaluates with the mask of task `slots[k]` (a game's train and test task share
+/// one); as the ProcGen code, an unseen task uses its own slot and β rows start at zero.
+pub fn for_procgen(
+    method: Method,
+    mask_kind: MaskKindConfig,
+    seed: u64,
+    optimiser: impl Into<OptimiserSpec>,
+    slots: Vec<usize>,
+) -> Result<Box<dyn TrainablePolicy + Send>, Error> {
+    let config = NatureCnnConfig::procgen();
+    let optimiser = Optimiser::new(optimiser)?;
+    let Some(mask_method) = mask_method(method) else {
+        let mut rng = Pcg64::seed_from_u64(seed);
+        let net = NatureCnn::plain(config, 1, &mut rng)?;
+        return Ok(Box::new(Plain::new(net, optimiser)));
+    };
+    let bank = MaskBankConfig {
+        method: mask_method,
+        kind: mask_kind_of(mask_kind),
+        seed,
+        unseen_task_policy: UnseenTaskPolicy::OwnSlot,
+        init_beta_on_new_task: false,
+    };
+    let net = NatureCnn::masked(config)?;
+    Ok(Box::new(Masked::new(net, bank, optimiser, slots)?))
+}
+
+fn mask_method(method: Method) -> Option<MaskMethod> {
+    match method {
+        Method::Ppo => None,
+        Method::MaskRi => Some(MaskMethod::Ri),
+        Method::MaskLc => Some(MaskMethod::Lc),
+        Method::MaskBlc => Some(MaskMethod::Blc),
+    }
+}
+
+fn mask_kind_of(kind: MaskKindConfig) -> MaskKind {
+    match kind {
+        MaskKindConfig::Binary => MaskKind::Binary,
+        MaskKindConfig::Continuous => MaskKind::Continuous,
+    }
+}
+
+/// A mask-form network and its mask bank; only the current task's scores and β row train.
 #[derive(Debug)]
-pub struct MaskedMlp {
-    policy: MaskedPolicy<MlpActorCritic>,
+pub struct Masked<N: RowNet> {
+    policy: MaskedPolicy<N>,
     optimiser: Optimiser,
     grads: Option<MaskGrads>,
+    /// The bank task (mask slot) being trained.
     task: Option<usize>,
+    /// Curriculum task → bank task; empty means the identity.
+    slots: Vec<usize>,
 }
 
-impl MaskedMlp {
+impl<N: RowNet> Masked<N> {
     pub fn new(
-        config: MlpConfig,
+        mut net: N,
         bank: MaskBankConfig,
         optimiser: Optimiser,
+        slots: Vec<usize>,
     ) -> Result<Self, Error> {
-        let mut net = MlpActorCritic::masked(config)?;
         net.set_threads(Threads::single());
         Ok(Self {
             policy: MaskedPolicy::new(net, bank).map_err(policy_error)?,
             optimiser,
             grads: None,
             task: None,
+            slots,
         })
     }
 
     /// The policy, for snapshots to disk and inspection.
-    pub fn policy(&self) -> &MaskedPolicy<MlpActorCritic> {
+    pub fn policy(&self) -> &MaskedPolicy<N> {
         &self.policy
     }
 
+    /// The bank task of curriculum task `task`.
+    fn slot(&self, task: usize) -> usize {
+        self.slots.get(task).copied().unwrap_or(task)
+    }
+
     fn current_task(&self, task: usize) -> Result<usize, Error> {
+        let task = self.slot(task);
         match self.task {
             Some(t) if t == task => Ok(t),
             other => Err(ErrorKind::Parameter {
@@ -237,7 +289,7 @@ impl MaskedMlp {
     }
 }
 
-impl TrainablePolicy for MaskedMlp {
+impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
     fn forward_train(
         &mut self,
         task: usize,
@@ -245,8 +297,7 @@ impl TrainablePolicy for MaskedMlp {
     ) -> Result<(Array2<f32>, Array1<f32>), Error> {
         let task = self.current_task(task)?;
         let (effective, net) = self.policy.split(task).map_err(policy_error)?;
-        let out = net.forward(&effective, obs)?;
-        Ok((out.logits.to_owned(), out.value.to_owned()))
+        Ok(net.forward_rows(&effective, obs)?)
     }
 
     fn backward(&mut self, grads: &OutputGrads) -> Result<(), Error> {
@@ -256,7 +307,7 @@ impl TrainablePolicy for MaskedMlp {
             rule: "no task is being trained (start_task first)",
         })?;
         let (effective, net) = self.policy.split(task).map_err(policy_error)?;
-        net.backward(&effective, grads.d_logits.view(), grads.d_values.view())?;
+        net.backward_rows(&effective, grads.d_logits.view(), grads.d_values.view())?;
         self.grads = Some(self.policy.mask_grads(task).map_err(policy_error)?);
         Ok(())
     }
@@ -291,11 +342,12 @@ impl TrainablePolicy for MaskedMlp {
     }
 
     fn start_task(&mut self, task: usize) -> Result<(), Error> {
+        let slot = self.slot(task);
         self.policy
             .bank_mut()
-            .start_task(task)
+            .start_task(slot)
             .map_err(|e| policy_error(e.into()))?;
-        self.task = Some(task);
+        self.task = Some(slot);
         Ok(())
     }
 
@@ -309,7 +361,8 @@ impl TrainablePolicy for MaskedMlp {
     }
 
     fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
-        let snap = MlpSnapshot::masked(self.policy.bank(), self.policy.net(), n_tasks)
+        let slots: Vec<usize> = (0..n_tasks).map(|k| self.slot(k)).collect();
+        let snap = NetSnapshot::masked_slots(self.policy.bank(), self.policy.net(), &slots)
             .map_err(|e| policy_error(e.into()))?;
         Ok(Arc::new(snap))
     }
@@ -353,40 +406,38 @@ impl TrainablePolicy for MaskedMlp {
     }
 }
 
-/// The PPO baseline: the plain MLP (orthogonal init, biases) with the task label as input.
+/// The PPO baseline: a plain network (own weights and biases), one head; on CT/MG the task
+/// label is part of the input.
 #[derive(Debug)]
-pub struct PlainMlp {
-    net: MlpActorCritic,
+pub struct Plain<N: RowNet> {
+    net: N,
     optimiser: Optimiser,
     has_grads: bool,
 }
 
-impl PlainMlp {
-    pub fn new(config: MlpConfig, seed: u64, optimiser: Optimiser) -> Result<Self, Error> {
-        let mut rng = Pcg64::seed_from_u64(seed);
-        let mut net = MlpActorCritic::plain(config, 1, &mut rng)?;
+impl<N: RowNet> Plain<N> {
+    pub fn new(mut net: N, optimiser: Optimiser) -> Self {
         net.set_threads(Threads::single());
-        Ok(Self {
+        Self {
             net,
             optimiser,
             has_grads: false,
-        })
+        }
     }
 }
 
-impl TrainablePolicy for PlainMlp {
+impl<N: RowNet + Sync + 'static> TrainablePolicy for Plain<N> {
     fn forward_train(
         &mut self,
         _task: usize,
         obs: ArrayView2<'_, f32>,
     ) -> Result<(Array2<f32>, Array1<f32>), Error> {
-        let out = self.net.forward(&[], obs)?;
-        Ok((out.logits.to_owned(), out.value.to_owned()))
+        Ok(self.net.forward_rows(&[], obs)?)
     }
 
     fn backward(&mut self, grads: &OutputGrads) -> Result<(), Error> {
         self.net
-            .backward(&[], grads.d_logits.view(), grads.d_values.view())?;
+            .backward_rows(&[], grads.d_logits.view(), grads.d_values.view())?;
         self.has_grads = true;
         Ok(())
     }
@@ -423,7 +474,7 @@ impl TrainablePolicy for PlainMlp {
     }
 
     fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
-        Ok(Arc::new(MlpSnapshot::plain(&self.net, n_tasks)))
+        Ok(Arc::new(NetSnapshot::plain(&self.net, n_tasks)))
     }
 
     fn set_lr(&mut self, lr: f32) -> Result<(), Error> {

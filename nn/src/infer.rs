@@ -3,19 +3,23 @@
 //! A snapshot is immutable once taken: the effective weights `W ⊙ M_k` of every task are
 //! computed when it is made, so a learner that keeps training never changes what an eval
 //! point or an in-flight unroll sees (SPEC §8.1, "pinned at each eval boundary").
+//!
+//! Actors, learners and the evaluator pass observations as flat rows (`[B, obs_dim]`, what
+//! the environments write); [`RowNet`] adapts each architecture's inputs to them.
 
+use std::fmt;
 use std::sync::Mutex;
 
-use ndarray::{Array1, Array2, ArrayD, ArrayView2, ArrayViewD};
+use ndarray::{Array1, Array2, Array4, ArrayD, ArrayView1, ArrayView2, ArrayViewD};
 
-use crate::arch::{MlpActorCritic, Network};
-use crate::error::Result;
+use crate::arch::{MlpActorCritic, NatureCnn, Network};
+use crate::error::{Error, Result};
 use crate::maskbank::{MaskBank, MaskBankError};
 use crate::matmul::Threads;
 
 /// A policy that maps observations to action logits and state values.
 pub trait Policy: Send + Sync {
-    /// Width of one observation row (observation plus task label).
+    /// Width of one observation row.
     fn obs_dim(&self) -> usize;
     /// Number of discrete actions (the logits' width).
     fn n_actions(&self) -> usize;
@@ -23,51 +27,174 @@ pub trait Policy: Send + Sync {
     fn infer(&self, task: usize, obs: ArrayView2<'_, f32>) -> Result<(Array2<f32>, Array1<f32>)>;
 }
 
-/// A frozen copy of the CT-graph/Minigrid actor-critic MLP (SPEC §2.1).
+/// An actor-critic network fed with observation rows.
+pub trait RowNet: Network + Clone + Send + fmt::Debug {
+    /// Width of one observation row.
+    fn obs_dim(&self) -> usize;
+    fn n_actions(&self) -> usize;
+    /// Logits `[B, A]` and values `[B]`, keeping what `backward_rows` needs.
+    fn forward_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        obs: ArrayView2<'_, f32>,
+    ) -> Result<(Array2<f32>, Array1<f32>)>;
+    /// Gradients of the last forward given dL/dlogits and dL/dV (kept in `grads()`).
+    fn backward_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        d_logits: ArrayView2<'_, f32>,
+        d_values: ArrayView1<'_, f32>,
+    ) -> Result<()>;
+}
+
+/// CT-graph / Minigrid rows: observation ++ one-hot task label (SPEC §2.1).
+impl RowNet for MlpActorCritic {
+    fn obs_dim(&self) -> usize {
+        self.config().input_dim
+    }
+
+    fn n_actions(&self) -> usize {
+        self.config().n_actions
+    }
+
+    fn forward_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        obs: ArrayView2<'_, f32>,
+    ) -> Result<(Array2<f32>, Array1<f32>)> {
+        let out = self.forward(effective, obs)?;
+        Ok((out.logits.to_owned(), out.value.to_owned()))
+    }
+
+    fn backward_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        d_logits: ArrayView2<'_, f32>,
+        d_values: ArrayView1<'_, f32>,
+    ) -> Result<()> {
+        self.backward(effective, d_logits, d_values).map(|_| ())
+    }
+}
+
+/// ProcGen rows (`envs::procgen::curriculum::WithPrevious`): the 64×64×3 frame in HWC order
+/// with values 0..255, then the previous reward and the previous action (SPEC §2.3, §4.2).
+impl RowNet for NatureCnn {
+    fn obs_dim(&self) -> usize {
+        let c = self.config();
+        c.in_channels * c.image_size * c.image_size + 2
+    }
+
+    fn n_actions(&self) -> usize {
+        self.config().n_actions
+    }
+
+    fn forward_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        obs: ArrayView2<'_, f32>,
+    ) -> Result<(Array2<f32>, Array1<f32>)> {
+        let dim = RowNet::obs_dim(self);
+        crate::error::check_shape("procgen observation rows", obs.shape(), &[obs.nrows(), dim])?;
+        let (c, side) = (self.config().in_channels, self.config().image_size);
+        let b = obs.nrows();
+        let frame = c * side * side;
+        let mut frames = Array4::<f32>::zeros((b, c, side, side));
+        let mut prev_reward = Array1::<f32>::zeros(b);
+        let mut prev_action = vec![0usize; b];
+        for (i, row) in obs.rows().into_iter().enumerate() {
+            // HWC → CHW, ÷ 255 as torchbeast's `x.float() / 255.0`.
+            for h in 0..side {
+                for w in 0..side {
+                    for ch in 0..c {
+                        frames[[i, ch, h, w]] = row[(h * side + w) * c + ch] / 255.0;
+                    }
+                }
+            }
+            prev_reward[i] = row[frame];
+            let a = row[frame + 1];
+            if !(a >= 0.0 && a.fract() == 0.0) {
+                return Err(Error::value(
+                    "previous action",
+                    a,
+                    "must be a non-negative integer",
+                ));
+            }
+            prev_action[i] = a as usize;
+        }
+        let out = self.forward(effective, frames.view(), prev_reward.view(), &prev_action)?;
+        Ok((out.logits.to_owned(), out.value.to_owned()))
+    }
+
+    fn backward_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        d_logits: ArrayView2<'_, f32>,
+        d_values: ArrayView1<'_, f32>,
+    ) -> Result<()> {
+        self.backward(effective, d_logits, d_values).map(|_| ())
+    }
+}
+
+/// A frozen copy of a [`RowNet`].
 ///
-/// Mask form: one list of effective weights per task, taken from the bank at snapshot time
-/// (unseen tasks get the slot the bank's [`crate::maskbank::UnseenTaskPolicy`] names).
-/// Plain form: the network's own parameters, the same for every task (the task label is part
-/// of the observation).
+/// Mask form: one list of effective weights per curriculum task, taken from the bank at
+/// snapshot time from the task's mask slot (unseen slots as the bank's
+/// [`crate::maskbank::UnseenTaskPolicy`] says). Plain form: the network's own parameters, the
+/// same for every task (the CT/MG task label is part of the observation).
 #[derive(Debug)]
-pub struct MlpSnapshot {
+pub struct NetSnapshot<N: RowNet> {
     /// `[task][layer]`; empty in plain form.
     effective: Vec<Vec<ArrayD<f32>>>,
     n_tasks: usize,
     obs_dim: usize,
     n_actions: usize,
     /// The forward pass keeps activations in the network's buffers, hence the lock; actors
-    /// and the evaluator each hold their own snapshot, so it is never contended in practice.
-    net: Mutex<MlpActorCritic>,
+    /// and the evaluator each hold their own snapshot, so it is rarely contended.
+    net: Mutex<N>,
 }
 
-impl MlpSnapshot {
+/// The CT-graph / Minigrid MLP snapshot.
+pub type MlpSnapshot = NetSnapshot<MlpActorCritic>;
+
+impl<N: RowNet> NetSnapshot<N> {
     /// Snapshot of a mask-form `net` with the masks of tasks `0..n_tasks` from `bank`.
     pub fn masked(
         bank: &MaskBank,
-        net: &MlpActorCritic,
+        net: &N,
         n_tasks: usize,
     ) -> std::result::Result<Self, MaskBankError> {
-        let effective = (0..n_tasks)
-            .map(|task| bank.compute_effective_weights(task))
+        let slots: Vec<usize> = (0..n_tasks).collect();
+        Self::masked_slots(bank, net, &slots)
+    }
+
+    /// As [`NetSnapshot::masked`], curriculum task k using the bank's task `slots[k]`
+    /// (ProcGen: a game's train and test task share one mask).
+    pub fn masked_slots(
+        bank: &MaskBank,
+        net: &N,
+        slots: &[usize],
+    ) -> std::result::Result<Self, MaskBankError> {
+        let effective = slots
+            .iter()
+            .map(|&slot| bank.compute_effective_weights(slot))
             .collect::<std::result::Result<_, _>>()?;
-        Ok(Self::new(effective, n_tasks, net))
+        Ok(Self::new(effective, slots.len(), net))
     }
 
     /// Snapshot of a plain-form (single-head) `net`, valid for any of `n_tasks` tasks.
-    pub fn plain(net: &MlpActorCritic, n_tasks: usize) -> Self {
+    pub fn plain(net: &N, n_tasks: usize) -> Self {
         Self::new(Vec::new(), n_tasks, net)
     }
 
-    fn new(effective: Vec<Vec<ArrayD<f32>>>, n_tasks: usize, net: &MlpActorCritic) -> Self {
+    fn new(effective: Vec<Vec<ArrayD<f32>>>, n_tasks: usize, net: &N) -> Self {
         let mut net = net.clone();
         // Inference batches are small (one row per env); threads would cost more than they save.
         net.set_threads(Threads::single());
         Self {
             effective,
             n_tasks,
-            obs_dim: net.config().input_dim,
-            n_actions: net.config().n_actions,
+            obs_dim: RowNet::obs_dim(&net),
+            n_actions: RowNet::n_actions(&net),
             net: Mutex::new(net),
         }
     }
@@ -78,7 +205,7 @@ impl MlpSnapshot {
     }
 }
 
-impl Policy for MlpSnapshot {
+impl<N: RowNet> Policy for NetSnapshot<N> {
     fn obs_dim(&self) -> usize {
         self.obs_dim
     }
@@ -89,7 +216,7 @@ impl Policy for MlpSnapshot {
 
     fn infer(&self, task: usize, obs: ArrayView2<'_, f32>) -> Result<(Array2<f32>, Array1<f32>)> {
         if task >= self.n_tasks {
-            return Err(crate::Error::value(
+            return Err(Error::value(
                 "task",
                 task,
                 format!("the snapshot holds tasks 0..{}", self.n_tasks),
@@ -102,7 +229,6 @@ impl Policy for MlpSnapshot {
         // A poisoned lock only means another thread panicked mid-forward; the buffers are
         // overwritten by the next forward, so the network is still usable.
         let mut net = self.net.lock().unwrap_or_else(|e| e.into_inner());
-        let out = net.forward(&effective, obs)?;
-        Ok((out.logits.to_owned(), out.value.to_owned()))
+        net.forward_rows(&effective, obs)
     }
 }

@@ -41,5 +41,5 @@ pub(crate) mod gradcheck;
 
 pub use buffer::Buffer;
 pub use error::{Error, ErrorKind, Result};
-pub use infer::{MlpSnapshot, Policy};
+pub use infer::{MlpSnapshot, NetSnapshot, Policy, RowNet};
 pub use matmul::Threads;
