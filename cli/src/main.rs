@@ -3,7 +3,9 @@
 mod bench;
 mod envs_cmd;
 mod metrics;
+mod report;
 mod run;
+mod runs;
 
 use clap::{Parser, Subcommand};
 
@@ -30,6 +32,11 @@ enum Command {
     /// The paper's metrics of runs: TPOT, final per-task eval, time to 75% of optimal,
     /// forward transfer against `--single-task` reference runs.
     Metrics(metrics::MetricsArgs),
+    /// The appendix's significance tables, per-task tables and figures from many runs.
+    Report {
+        #[command(subcommand)]
+        command: report::ReportCommand,
+    },
     /// Print performance figures (add --json for one JSON object per line).
     Bench {
         #[command(subcommand)]
@@ -49,6 +56,7 @@ fn main() -> anyhow::Result<()> {
         Command::Envs { command } => envs_cmd::run(command),
         Command::Run(args) => run::run(args),
         Command::Metrics(args) => metrics::run(args),
+        Command::Report { command } => report::run(command),
         Command::Bench { command } => bench::run(command),
     }
 }

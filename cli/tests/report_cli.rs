@@ -1,0 +1,237 @@
+//! `maskrl report` on real (short) runs: the significance table, the per-task tables, the
+//! figures, and the messages bad input gets.
+//!
+//! Four CT8 runs are made once and shared: mask-lc seeds 1 and 2, ppo seed 1 (a method with
+//! one seed: no variance, no test) and a ppo single-task reference of task 3 (so forward
+//! transfer exists for task 3; the task 1 reference of this seed reaches AUC 1, where FT is
+//! undefined). Evaluating every 2 iterations gives each 4-iteration task two
+//! eval points inside its window.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+
+use common::{maskrl, text};
+use evaluator::store::Store;
+
+struct Runs {
+    /// Keeps the folders alive for the whole test binary.
+    _dir: tempfile::TempDir,
+    /// mask-lc s1, mask-lc s2, ppo s1, ppo s1 single task 3.
+    folders: Vec<PathBuf>,
+}
+
+fn runs() -> &'static Runs {
+    static RUNS: OnceLock<Runs> = OnceLock::new();
+    RUNS.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join("short.toml");
+        std::fs::write(
+            &config,
+            "curriculum = 'ct8'\nmethod = 'mask-lc'\nscale = 0.02\n[eval]\ninterval_iterations = 2\n",
+        )
+        .unwrap();
+        let cases: [&[&str]; 4] = [
+            &["--seed", "1"],
+            &["--seed", "2"],
+            &["--seed", "1", "--method", "ppo"],
+            &["--seed", "1", "--method", "ppo", "--single-task", "3"],
+        ];
+        // All four at once; each is waited for below.
+        let children: Vec<_> = cases
+            .iter()
+            .map(|extra| {
+                Command::new(env!("CARGO_BIN_EXE_maskrl"))
+                    .arg("run")
+                    .arg(&config)
+                    .arg("--out")
+                    .arg(dir.path())
+                    .args(*extra)
+                    .env("RUST_LOG", "warn")
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::piped())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        for child in children {
+            let out = child.wait_with_output().unwrap();
+            assert!(out.status.success(), "{}", text(&out));
+        }
+        let folders = [
+            "ct8-mask-lc-s1",
+            "ct8-mask-lc-s2",
+            "ct8-ppo-s1",
+            "ct8-ppo-s1-single3",
+        ]
+        .iter()
+        .map(|f| dir.path().join(f))
+        .collect();
+        Runs { _dir: dir, folders }
+    })
+}
+
+fn report(args: &[&str], folders: &[&Path]) -> std::process::Output {
+    let mut all: Vec<&str> = vec!["report"];
+    all.extend(args);
+    all.extend(folders.iter().map(|f| f.to_str().unwrap()));
+    maskrl(&all)
+}
+
+fn all_folders() -> Vec<&'static Path> {
+    runs().folders.iter().map(PathBuf::as_path).collect()
+}
+
+fn stdout(out: &std::process::Output) -> String {
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn significance_compares_every_method_with_the_baseline() {
+    let out = report(&["significance", "--baseline", "mask-lc"], &all_folders());
+    assert!(out.status.success(), "{}", text(&out));
+    let s = stdout(&out);
+    assert!(
+        s.starts_with(
+            "CT8: 16 eval points per run; ppo (1 seed: 1); mask-lc (2 seeds: 1, 2); 1 \
+             single-task reference run(s)\n"
+        ),
+        "{s}"
+    );
+    assert!(s.contains("μ1 = mask-lc"), "{s}");
+    // ppo has one seed: no TPOT test; FT pools 2 mask-lc values (task 3) against 1.
+    let rows: Vec<&str> = s.lines().filter(|l| l.starts_with("ppo ")).collect();
+    assert_eq!(rows.len(), 2, "a TPOT and a forward-transfer row:\n{s}");
+    for row in rows {
+        assert!(row.contains("2 vs 1") && row.contains("n/a"), "{row}");
+    }
+    assert!(s.contains("n/a: a side has fewer than 2 samples"), "{s}");
+    assert!(!s.contains("NaN"), "{s}");
+
+    let csv = report(&["significance", "--csv"], &all_folders());
+    assert!(csv.status.success(), "{}", text(&csv));
+    let csv = stdout(&csv);
+    let lines: Vec<&str> = csv.lines().collect();
+    assert!(
+        lines[0].starts_with("curriculum,metric,baseline,method,"),
+        "{csv}"
+    );
+    assert_eq!(lines.len(), 3, "tpot and forward_transfer for ppo:\n{csv}");
+    assert!(lines[1].starts_with("CT8,tpot,mask-lc,ppo,2,1,"), "{csv}");
+
+    let md = report(&["significance", "--markdown"], &all_folders());
+    assert!(
+        stdout(&md).contains("| method | CT8 n | CT8 p | CT8 BCI |"),
+        "{}",
+        text(&md)
+    );
+}
+
+#[test]
+fn tables_average_the_seeds_of_each_method() {
+    let out = report(&["tables"], &all_folders());
+    assert!(out.status.success(), "{}", text(&out));
+    let s = stdout(&out);
+    for title in [
+        "Total evaluation performance (TPOT, SPEC §8.3), mean ± std over seeds",
+        "Final performance",
+        "Training steps to reach 75% of optimal",
+        "Forward transfer per task (SPEC §8.4), mean over seeds",
+    ] {
+        assert!(s.contains(title), "no `{title}`:\n{s}");
+    }
+    assert!(s.contains("tasks: 1 = d3t0, 2 = d3t1,"), "{s}");
+    assert!(!s.contains("NaN"), "{s}");
+    // The FT rows have a value for column 4 (curriculum position 3) only.
+    let ft = s.split("Forward transfer per task").nth(1).unwrap();
+    let ppo = ft.lines().find(|l| l.starts_with("ppo")).unwrap();
+    let cells: Vec<&str> = ppo.split_whitespace().collect();
+    assert_eq!(cells.len(), 10, "{ppo}");
+    assert!(cells[4].parse::<f64>().is_ok(), "{ppo}");
+    let others = [1, 2, 3, 5, 6, 7, 8];
+    assert!(others.iter().all(|&i| cells[i] == "-"), "{ppo}");
+    assert_eq!(
+        cells[9], cells[4],
+        "Avg over the one task with a value: {ppo}"
+    );
+}
+
+#[test]
+fn plots_write_svg_and_png_figures() {
+    let out_dir = tempfile::tempdir().unwrap();
+    let fig_dir = out_dir.path().join("figs");
+    let out = report(
+        &["plots", "--out", fig_dir.to_str().unwrap()],
+        &all_folders(),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    for name in ["ct8-eval", "ct8-training"] {
+        let svg = std::fs::read_to_string(fig_dir.join(format!("{name}.svg"))).unwrap();
+        assert!(svg.starts_with("<svg"), "{name}.svg: {}", &svg[..40]);
+        assert!(
+            svg.contains("mask-lc") && svg.contains("ppo"),
+            "{name}.svg has a legend"
+        );
+        let png = std::fs::read(fig_dir.join(format!("{name}.png"))).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{name}.png");
+        assert!(
+            stdout(&out).contains(&format!("{name}.png")),
+            "{}",
+            text(&out)
+        );
+    }
+    let eval = std::fs::read_to_string(fig_dir.join("ct8-eval.svg")).unwrap();
+    assert!(eval.contains("task 8 (d3t7)"), "one panel per task");
+}
+
+#[test]
+fn bad_input_gets_a_message_and_no_table_of_nan() {
+    let runs = all_folders();
+    let scratch = tempfile::tempdir().unwrap();
+
+    // An empty store: left out, named, and the exit status says so; the rest is reported.
+    let empty = scratch.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    drop(Store::open(empty.join("results.sqlite")).unwrap());
+    let out = report(&["tables"], &[&empty, runs[0]]);
+    assert!(!out.status.success());
+    let t = text(&out);
+    assert!(
+        t.contains("left out") && t.contains("the store holds no run"),
+        "{t}"
+    );
+    assert!(stdout(&out).contains("mask-lc (1 seed: 1)"), "{t}");
+
+    let cases: Vec<(Vec<&Path>, &[&str], &str)> = vec![
+        (
+            vec![empty.as_path()],
+            &["tables"],
+            "none of the 1 run folder(s)",
+        ),
+        (vec![scratch.path()], &["tables"], "no results.sqlite"),
+        (
+            vec![runs[0], runs[0]],
+            &["significance"],
+            "are both CT8 mask-lc seed 1",
+        ),
+        (
+            runs.clone(),
+            &["significance", "--baseline", "mask-blc"],
+            "--baseline mask-blc: no run of that method among the folders given (methods: ppo, \
+             mask-lc)",
+        ),
+        (
+            vec![runs[3]],
+            &["tables"],
+            "only single-task reference runs were given",
+        ),
+    ];
+    for (folders, args, needle) in cases {
+        let out = report(args, &folders);
+        assert!(!out.status.success(), "{args:?} {folders:?} succeeded");
+        assert!(text(&out).contains(needle), "{args:?}: {}", text(&out));
+        assert!(!text(&out).contains("NaN"), "{}", text(&out));
+    }
+}
