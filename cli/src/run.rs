@@ -64,6 +64,10 @@ pub struct RunArgs {
     /// Directory the run folder is created in, overriding the config's `out_dir`.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Passes over the trained tasks, overriding the config's `cycles` (e.g. 1 for a ProcGen
+    /// smoke run).
+    #[arg(long)]
+    cycles: Option<u32>,
     /// Train only task K, from scratch: the single-task reference run that forward transfer
     /// is measured against (SPEC §8.4). All tasks are still evaluated.
     #[arg(long, value_name = "K")]
@@ -254,9 +258,10 @@ fn resumed_config(args: &RunArgs, dir: &Path) -> anyhow::Result<(RunConfig, Stri
         || args.seed.is_some()
         || args.scale.is_some()
         || args.single_task.is_some()
+        || args.cycles.is_some()
     {
         bail!(
-            "--resume takes the run's own config; --method/--seed/--scale/--single-task cannot change it"
+            "--resume takes the run's own config; --method/--seed/--scale/--single-task/--cycles cannot change it"
         );
     }
     let parent = dir.parent().map(Path::to_path_buf).unwrap_or_default();
@@ -332,6 +337,9 @@ fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
     }
     if args.single_task.is_some() {
         cfg.single_task = args.single_task;
+    }
+    if let Some(cycles) = args.cycles {
+        cfg.cycles = cycles;
     }
     cfg.validate()?;
     Ok(cfg)

@@ -305,3 +305,32 @@ fn a_procgen_smoke_run_evaluates_all_twelve_tasks() {
     assert_eq!(trained, vec![0, 0, 2, 2]);
     assert_eq!(store.train_points("procgen-mask-lc-s86").unwrap().len(), 4);
 }
+
+#[test]
+fn a_second_cycle_revisits_every_task() {
+    let out = tempfile::tempdir().unwrap();
+    let run = maskrl(&[
+        "run",
+        "ct8",
+        "--scale",
+        "0.01",
+        "--cycles",
+        "2",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run));
+    let store = Store::open_read_only(out.path().join("ct8-mask-lc-s86/results.sqlite")).unwrap();
+    let boundaries = store.task_boundaries("ct8-mask-lc-s86").unwrap();
+    assert_eq!(boundaries.len(), 2 * 2 * 8);
+    for (i, pair) in boundaries.chunks(2).enumerate() {
+        assert_eq!(pair[0].task_k as usize, i % 8);
+        assert_eq!(pair[0].cycle as usize, i / 8);
+        assert_eq!(
+            (pair[0].kind, pair[1].kind),
+            (BoundaryKind::Start, BoundaryKind::End)
+        );
+    }
+    // ⌈0.01 · 102400 / 512⌉ = 2 iterations per visit.
+    assert_eq!(store.train_points("ct8-mask-lc-s86").unwrap().len(), 32);
+}
