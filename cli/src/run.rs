@@ -119,10 +119,11 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     };
     drop(probe);
     let tasks = task_schedule(&cfg, n_tasks)?;
-    let optimiser: OptimiserSpec = match cfg.algorithm {
+    let mut optimiser: OptimiserSpec = match cfg.algorithm {
         Algorithm::Ppo => (&cfg.ppo).into(),
         Algorithm::Impala => (&cfg.impala).into(),
     };
+    optimiser.revisits = cfg.cycles > 1 && cfg.single_task.is_none();
     let mut trainer = if cfg.curriculum == "procgen" {
         let slots = match &cfg.mask_slots {
             Some(s) => s.clone(),

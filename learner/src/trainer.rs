@@ -51,7 +51,8 @@ pub trait TrainablePolicy {
 /// The optimiser of a run.
 #[derive(Debug)]
 pub enum Optimiser {
-    Rmsprop(Rmsprop),
+    /// RMSprop, and whether tasks are revisited (see [`Optimiser::zero_grad`]).
+    Rmsprop(Rmsprop, bool),
     Adam(Adam),
 }
 
@@ -63,6 +64,9 @@ pub struct OptimiserSpec {
     /// RMSprop α (ignored by Adam).
     pub rmsprop_alpha: f32,
     pub eps: f32,
+    /// Whether a task is trained again after other tasks (ProcGen cycles): then PyTorch
+    /// 1.12's zero-gradient semantics are kept exactly (see [`Optimiser::zero_grad`]).
+    pub revisits: bool,
 }
 
 impl From<&PpoConfig> for OptimiserSpec {
@@ -72,6 +76,7 @@ impl From<&PpoConfig> for OptimiserSpec {
             lr: c.lr,
             rmsprop_alpha: c.rmsprop_alpha,
             eps: c.eps,
+            revisits: false,
         }
     }
 }
@@ -84,6 +89,7 @@ impl From<&ImpalaRunConfig> for OptimiserSpec {
             lr: c.lr,
             rmsprop_alpha: c.rmsprop_alpha,
             eps: c.eps,
+            revisits: false,
         }
     }
 }
@@ -93,11 +99,14 @@ impl Optimiser {
     pub fn new(spec: impl Into<OptimiserSpec>) -> Result<Self, Error> {
         let cfg = spec.into();
         Ok(match cfg.kind {
-            OptimizerKind::Rmsprop => Optimiser::Rmsprop(Rmsprop::new(RmspropConfig {
-                lr: cfg.lr,
-                alpha: cfg.rmsprop_alpha,
-                eps: cfg.eps,
-            })?),
+            OptimizerKind::Rmsprop => Optimiser::Rmsprop(
+                Rmsprop::new(RmspropConfig {
+                    lr: cfg.lr,
+                    alpha: cfg.rmsprop_alpha,
+                    eps: cfg.eps,
+                })?,
+                cfg.revisits,
+            ),
             OptimizerKind::Adam => Optimiser::Adam(Adam::new(AdamConfig {
                 lr: cfg.lr,
                 eps: cfg.eps,
@@ -107,21 +116,22 @@ impl Optimiser {
     }
 
     /// Which parameters a step sees. PyTorch 1.12 keeps a zero gradient on every parameter
-    /// that ever had one, so old tasks' scores are still stepped. Under RMSprop a zero
-    /// gradient leaves the parameter unchanged (only its square average decays, and the PPO
-    /// curricula never revisit a task), so stepping only this step's gradients gives the same
-    /// parameters at a fraction of the cost. Adam's moments keep moving such a parameter, so
-    /// there the faithful behaviour is kept.
+    /// that ever had one, so old tasks' scores are still stepped (SPEC §3.5, §4.6). Under
+    /// RMSprop a zero gradient leaves the parameter unchanged and only decays its square
+    /// average, which matters only if the task is trained again: without revisits, stepping
+    /// only this step's gradients gives the same parameters at a fraction of the cost. With
+    /// revisits (ProcGen cycles), and always under Adam (whose moments keep moving such a
+    /// parameter), the faithful behaviour is kept.
     fn zero_grad(&self) -> ZeroGrad {
         match self {
-            Optimiser::Rmsprop(_) => ZeroGrad::SetToNone,
-            Optimiser::Adam(_) => ZeroGrad::Retain,
+            Optimiser::Rmsprop(_, false) => ZeroGrad::SetToNone,
+            Optimiser::Rmsprop(_, true) | Optimiser::Adam(_) => ZeroGrad::Retain,
         }
     }
 
     fn set_lr(&mut self, lr: f32) -> Result<(), Error> {
         match self {
-            Optimiser::Rmsprop(o) => o.set_lr(lr)?,
+            Optimiser::Rmsprop(o, _) => o.set_lr(lr)?,
             Optimiser::Adam(o) => o.set_lr(lr)?,
         }
         Ok(())
@@ -129,14 +139,14 @@ impl Optimiser {
 
     fn state(&self) -> OptimiserState {
         match self {
-            Optimiser::Rmsprop(o) => OptimiserState::Rmsprop(o.state().to_vec()),
+            Optimiser::Rmsprop(o, _) => OptimiserState::Rmsprop(o.state().to_vec()),
             Optimiser::Adam(o) => OptimiserState::Adam(o.state().to_vec()),
         }
     }
 
     fn restore(&mut self, state: OptimiserState) -> Result<(), Error> {
         match (self, state) {
-            (Optimiser::Rmsprop(o), OptimiserState::Rmsprop(s)) => o.load_state(s),
+            (Optimiser::Rmsprop(o, _), OptimiserState::Rmsprop(s)) => o.load_state(s),
             (Optimiser::Adam(o), OptimiserState::Adam(s)) => o.load_state(s),
             _ => {
                 return Err(ErrorKind::Network(
@@ -150,7 +160,7 @@ impl Optimiser {
 
     fn step<'a>(&mut self, params: impl IntoIterator<Item = ParamGrad<'a>>) -> Result<(), Error> {
         match self {
-            Optimiser::Rmsprop(o) => o.step(params)?,
+            Optimiser::Rmsprop(o, _) => o.step(params)?,
             Optimiser::Adam(o) => o.step(params)?,
         }
         Ok(())
