@@ -35,7 +35,7 @@ use learner::ppo::ppo_update;
 use learner::trainer::{OptimiserSpec, TrainablePolicy, for_method, for_procgen};
 
 /// Eval points that may queue before training waits for the evaluator.
-pub(crate) const EVAL_QUEUE: usize = 4;
+const EVAL_QUEUE: usize = 4;
 
 /// The configs shipped in `configs/`, runnable by name.
 const BUILTIN: &[(&str, &str)] = &[
@@ -361,19 +361,12 @@ fn train(
     let RunContext {
         cfg,
         run_id,
-        dir,
         tasks,
         n_tasks,
+        ..
     } = *ctx;
     let ppo = &cfg.ppo;
-    let (outcomes_tx, outcomes) = sync_channel(EVAL_QUEUE * 2);
-    let evaluator = EvaluatorThread::spawn(
-        registry::make(&cfg.curriculum)?,
-        cfg.eval.episodes,
-        cfg.eval.max_episode_steps,
-        EVAL_QUEUE,
-        outcomes_tx,
-    );
+    let mut evals = Continual::spawn(cfg)?;
     let iterations = cfg.iterations_per_task();
     let steps_per_iteration = (ppo.rollout_len * ppo.n_workers) as u64;
     let bar = ProgressBar::new(iterations * tasks.len() as u64);
@@ -387,10 +380,9 @@ fn train(
     bar.set_position(iterations * start.next_task as u64);
     let started = Instant::now();
     let mut at = start;
-    let mut pending = 0u64;
     for (pos, &task) in tasks.iter().enumerate().skip(start.next_task) {
         let task_seed = derive_seed(cfg.seed, pos as u64);
-        let cycle = (pos / (tasks.len() / cfg.cycles.max(1) as usize).max(1)) as u32;
+        let cycle = cycle_of(ctx, pos);
         let envs: Vec<Box<dyn envs::Env>> = (0..ppo.n_workers)
             .map(|_| registry::make(&cfg.curriculum))
             .collect::<Result<_, _>>()?;
@@ -435,7 +427,7 @@ fn train(
                 .global_iteration
                 .is_multiple_of(cfg.eval.interval_iterations)
             {
-                evaluator.submit(EvalRequest {
+                evals.submit(EvalRequest {
                     eval_index: at.eval_index,
                     global_step: at.global_step,
                     iteration: at.global_iteration,
@@ -445,7 +437,6 @@ fn train(
                     snapshot: trainer.snapshot(n_tasks)?,
                 });
                 at.eval_index += 1;
-                pending += 1;
                 // The bar is hidden when stderr is not a terminal; logs carry the progress then.
                 tracing::info!(
                     task,
@@ -460,34 +451,14 @@ fn train(
                     "eval point queued"
                 );
             }
-            pending -= write_outcomes(store, run_id, &outcomes, started, false)?;
+            evals.poll(store, run_id)?;
             bar.inc(1);
             bar.set_message(format!("task {task}, loss {:.3}", stats.loss.total));
         }
-        trainer.end_task()?;
-        boundary(
-            store,
-            run_id,
-            task,
-            cycle,
-            BoundaryKind::End,
-            at.global_step,
-        )?;
-        // The checkpoint must not run ahead of the store: wait for this task's eval points.
-        while pending > 0 {
-            pending -= write_outcomes(store, run_id, &outcomes, started, true)?;
-        }
-        at.next_task = pos + 1;
-        checkpoint(dir, trainer, &at)?;
-        tracing::info!(
-            task,
-            global_step = at.global_step,
-            "task finished, checkpoint written"
-        );
+        finish_task(ctx, trainer, store, &mut evals, pos, &mut at)?;
     }
     bar.finish();
-    evaluator.shutdown()?;
-    Ok(())
+    evals.shutdown()
 }
 
 /// A seed for stream `index` derived from `seed` (SplitMix64 finaliser), so that streams of
@@ -501,7 +472,7 @@ pub(crate) fn derive_seed(seed: u64, index: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-pub(crate) fn checkpoint(
+fn checkpoint(
     dir: &Path,
     trainer: &dyn TrainablePolicy,
     at: &Position,
@@ -572,29 +543,66 @@ pub(crate) fn train_point(
     }
 }
 
-/// Stores the eval outcomes that are ready; with `wait`, first blocks for one. Returns how
-/// many were stored.
-pub(crate) fn write_outcomes(
-    store: &mut Store,
-    run_id: &str,
-    outcomes: &Receiver<EvalOutcome>,
+/// The continual evaluator beside a training loop: its thread, the outcomes it sends back,
+/// and how many submitted eval points are not stored yet.
+pub(crate) struct Continual {
+    evaluator: EvaluatorThread,
+    outcomes: Receiver<EvalOutcome>,
+    pending: u64,
     started: Instant,
-    wait: bool,
-) -> anyhow::Result<u64> {
-    let mut written = 0;
-    let mut next = if wait {
-        Some(
-            outcomes
+}
+
+impl Continual {
+    pub(crate) fn spawn(cfg: &RunConfig) -> anyhow::Result<Self> {
+        let (outcomes_tx, outcomes) = sync_channel(EVAL_QUEUE * 2);
+        let evaluator = EvaluatorThread::spawn(
+            registry::make(&cfg.curriculum)?,
+            cfg.eval.episodes,
+            cfg.eval.max_episode_steps,
+            EVAL_QUEUE,
+            outcomes_tx,
+        );
+        Ok(Self {
+            evaluator,
+            outcomes,
+            pending: 0,
+            started: Instant::now(),
+        })
+    }
+
+    /// Queues an eval point (blocks while the evaluator is `EVAL_QUEUE` points behind).
+    pub(crate) fn submit(&mut self, req: EvalRequest) {
+        self.evaluator.submit(req);
+        self.pending += 1;
+    }
+
+    /// Stores the outcomes that are ready.
+    pub(crate) fn poll(&mut self, store: &mut Store, run_id: &str) -> anyhow::Result<()> {
+        while let Ok(o) = self.outcomes.try_recv() {
+            self.store(store, run_id, o)?;
+        }
+        Ok(())
+    }
+
+    /// Waits for and stores every submitted eval point, so that a checkpoint never runs ahead
+    /// of the store.
+    pub(crate) fn drain(&mut self, store: &mut Store, run_id: &str) -> anyhow::Result<()> {
+        while self.pending > 0 {
+            let o = self
+                .outcomes
                 .recv()
-                .context("the evaluator thread stopped before finishing its eval points")?,
-        )
-    } else {
-        None
-    };
-    loop {
-        let Some(o) = next.take().or_else(|| outcomes.try_recv().ok()) else {
-            return Ok(written);
-        };
+                .context("the evaluator thread stopped before finishing its eval points")?;
+            self.store(store, run_id, o)?;
+        }
+        Ok(())
+    }
+
+    pub(crate) fn shutdown(self) -> anyhow::Result<()> {
+        self.evaluator.shutdown()?;
+        Ok(())
+    }
+
+    fn store(&mut self, store: &mut Store, run_id: &str, o: EvalOutcome) -> anyhow::Result<()> {
         let point = EvalPoint {
             run_id: run_id.into(),
             eval_index: o.eval_index,
@@ -603,7 +611,7 @@ pub(crate) fn write_outcomes(
             train_task_k: o.train_task as u32,
             cycle: o.cycle,
             policy_version: o.policy_version,
-            wall_time_s: started.elapsed().as_secs_f64(),
+            wall_time_s: self.started.elapsed().as_secs_f64(),
         };
         let records: Vec<EvalRecord> = o
             .returns
@@ -612,8 +620,46 @@ pub(crate) fn write_outcomes(
             .map(|(k, returns)| EvalRecord::new(o.eval_index, k as u32, returns))
             .collect();
         store.insert_eval_point(&point, &records)?;
-        written += 1;
+        self.pending -= 1;
+        Ok(())
     }
+}
+
+/// The cycle (0-based) of position `pos` in the task schedule.
+pub(crate) fn cycle_of(ctx: &RunContext<'_>, pos: usize) -> u32 {
+    let per_cycle = (ctx.tasks.len() / ctx.cfg.cycles.max(1) as usize).max(1);
+    (pos / per_cycle) as u32
+}
+
+/// Task-end event: mask consolidation, the End boundary, every eval point of the task
+/// stored, then the checkpoint (which resumes at position `pos + 1`).
+pub(crate) fn finish_task(
+    ctx: &RunContext<'_>,
+    trainer: &mut dyn TrainablePolicy,
+    store: &mut Store,
+    evals: &mut Continual,
+    pos: usize,
+    at: &mut Position,
+) -> anyhow::Result<()> {
+    let task = ctx.tasks[pos];
+    trainer.end_task()?;
+    boundary(
+        store,
+        ctx.run_id,
+        task,
+        cycle_of(ctx, pos),
+        BoundaryKind::End,
+        at.global_step,
+    )?;
+    evals.drain(store, ctx.run_id)?;
+    at.next_task = pos + 1;
+    checkpoint(ctx.dir, trainer, at)?;
+    tracing::info!(
+        task,
+        global_step = at.global_step,
+        "task finished, checkpoint written"
+    );
+    Ok(())
 }
 
 /// Prints the run's TPOT and final per-task performance.

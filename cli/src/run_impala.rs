@@ -18,7 +18,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
 use envs::{Unroll, VecEnv, registry};
-use evaluator::continual::{EvalRequest, EvaluatorThread};
+use evaluator::continual::EvalRequest;
 use evaluator::store::{BoundaryKind, Store};
 use learner::impala::{ImpalaConfig, ImpalaStepStats, impala_step, linear_decay_lr};
 use learner::trainer::TrainablePolicy;
@@ -26,8 +26,7 @@ use learner::vtrace::VtraceClip;
 use nn::Policy;
 
 use crate::run::{
-    EVAL_QUEUE, Position, RunContext, boundary, checkpoint, derive_seed, train_point,
-    write_outcomes,
+    Continual, Position, RunContext, boundary, cycle_of, derive_seed, finish_task, train_point,
 };
 
 /// The snapshot actors act with, and its version (learner steps so far).
@@ -42,9 +41,9 @@ pub(crate) fn train_impala(
     let RunContext {
         cfg,
         run_id,
-        dir,
         tasks,
         n_tasks,
+        ..
     } = *ctx;
     let im = &cfg.impala;
     let step_cfg = ImpalaConfig {
@@ -60,20 +59,12 @@ pub(crate) fn train_impala(
     let unrolls_per_step = im.batch_size / im.envs_per_actor;
     let frames_per_step = (im.unroll_len * im.batch_size) as u64;
 
-    let (outcomes_tx, outcomes) = sync_channel(EVAL_QUEUE * 2);
-    let evaluator = EvaluatorThread::spawn(
-        registry::make(&cfg.curriculum)?,
-        cfg.eval.episodes,
-        cfg.eval.max_episode_steps,
-        EVAL_QUEUE,
-        outcomes_tx,
-    );
+    let mut evals = Continual::spawn(cfg)?;
     let started = Instant::now();
     let mut at = start;
-    let mut pending = 0u64;
     for (pos, &task) in tasks.iter().enumerate().skip(start.next_task) {
         let task_seed = derive_seed(cfg.seed, pos as u64);
-        let cycle = (pos / (tasks.len() / cfg.cycles.max(1) as usize).max(1)) as u32;
+        let cycle = cycle_of(ctx, pos);
         trainer.start_task(task)?;
         boundary(
             store,
@@ -163,7 +154,7 @@ pub(crate) fn train_impala(
                     let first = task_frames == frames_per_step;
                     if first || at.global_step > last_eval_step + eval_every {
                         last_eval_step = at.global_step;
-                        evaluator.submit(EvalRequest {
+                        evals.submit(EvalRequest {
                             eval_index: at.eval_index,
                             global_step: at.global_step,
                             iteration: at.global_iteration,
@@ -173,7 +164,6 @@ pub(crate) fn train_impala(
                             snapshot,
                         });
                         at.eval_index += 1;
-                        pending += 1;
                         tracing::info!(
                             task,
                             learner_step = at.global_iteration,
@@ -188,7 +178,7 @@ pub(crate) fn train_impala(
                             "eval point queued"
                         );
                     }
-                    pending -= write_outcomes(store, run_id, &outcomes, started, false)?;
+                    evals.poll(store, run_id)?;
                 }
                 Ok(())
             })();
@@ -203,28 +193,9 @@ pub(crate) fn train_impala(
             learn
         });
         result?;
-        trainer.end_task()?;
-        boundary(
-            store,
-            run_id,
-            task,
-            cycle,
-            BoundaryKind::End,
-            at.global_step,
-        )?;
-        while pending > 0 {
-            pending -= write_outcomes(store, run_id, &outcomes, started, true)?;
-        }
-        at.next_task = pos + 1;
-        checkpoint(dir, trainer, &at)?;
-        tracing::info!(
-            task,
-            global_step = at.global_step,
-            "task finished, checkpoint written"
-        );
+        finish_task(ctx, trainer, store, &mut evals, pos, &mut at)?;
     }
-    evaluator.shutdown()?;
-    Ok(())
+    evals.shutdown()
 }
 
 fn impala_losses(stats: &ImpalaStepStats, lag: u64) -> BTreeMap<String, f64> {
