@@ -472,11 +472,7 @@ pub(crate) fn derive_seed(seed: u64, index: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn checkpoint(
-    dir: &Path,
-    trainer: &dyn TrainablePolicy,
-    at: &Position,
-) -> anyhow::Result<()> {
+fn checkpoint(dir: &Path, trainer: &dyn TrainablePolicy, at: &Position) -> anyhow::Result<()> {
     let extra = BTreeMap::from([(
         RUN_STATE_FILE.to_owned(),
         serde_json::to_vec_pretty(at).expect("plain data serialises"),
