@@ -7,6 +7,7 @@ mod report;
 mod run;
 mod run_impala;
 mod runs;
+mod service;
 
 use clap::{Parser, Subcommand};
 
@@ -38,6 +39,15 @@ enum Command {
         #[command(subcommand)]
         command: report::ReportCommand,
     },
+    /// The IMPALA learner as a gRPC service (actors and an evaluator join it).
+    Learner(service::learner::LearnerArgs),
+    /// An actor process: joins a learner, acts, streams unrolls.
+    Actor(service::actor::ActorArgs),
+    /// The evaluator process: evaluates the learner's pinned snapshots, stores them, answers
+    /// queries.
+    Evaluator(service::evaluator::EvaluatorArgs),
+    /// A multi-process run on this machine: learner, evaluator and N actors, supervised.
+    Launch(service::launch::LaunchArgs),
     /// Print performance figures (add --json for one JSON object per line).
     Bench {
         #[command(subcommand)]
@@ -52,6 +62,8 @@ fn main() -> anyhow::Result<()> {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: `maskrl launch` and log files read children's stderr.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match Cli::parse().command {
         Command::Envs { command } => envs_cmd::run(command),
@@ -59,5 +71,9 @@ fn main() -> anyhow::Result<()> {
         Command::Metrics(args) => metrics::run(args),
         Command::Report { command } => report::run(command),
         Command::Bench { command } => bench::run(command),
+        Command::Learner(args) => service::learner::run(args),
+        Command::Actor(args) => service::actor::run(args),
+        Command::Evaluator(args) => service::evaluator::run(args),
+        Command::Launch(args) => service::launch::run(args),
     }
 }

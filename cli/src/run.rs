@@ -14,8 +14,9 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::mpsc::{Receiver, sync_channel};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -33,9 +34,12 @@ use evaluator::store::{
 use learner::config::{Algorithm, Method, RunConfig};
 use learner::ppo::ppo_update;
 use learner::trainer::{OptimiserSpec, TrainablePolicy, for_method, for_procgen};
+use transport::board::{EvalBoard, EvalJob};
+
+use crate::run_impala::ServiceOpts;
 
 /// Eval points that may queue before training waits for the evaluator.
-const EVAL_QUEUE: usize = 4;
+pub(crate) const EVAL_QUEUE: usize = 4;
 
 /// The configs shipped in `configs/`, runnable by name.
 const BUILTIN: &[(&str, &str)] = &[
@@ -93,9 +97,14 @@ pub(crate) struct Position {
 }
 
 const RUN_STATE_FILE: &str = "run_state.json";
-const CHECKPOINT_DIR: &str = "checkpoint";
+pub(crate) const CHECKPOINT_DIR: &str = "checkpoint";
 
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    execute(args, None)
+}
+
+/// A run: embedded (`service` = None) or as the learner service (`maskrl learner`).
+pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::Result<()> {
     let (cfg, dir, run_id, resume) = match &args.resume {
         Some(dir) => {
             let (cfg, run_id) = resumed_config(&args, dir)?;
@@ -119,34 +128,13 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     };
     drop(probe);
     let tasks = task_schedule(&cfg, n_tasks)?;
-    let mut optimiser: OptimiserSpec = match cfg.algorithm {
-        Algorithm::Ppo => (&cfg.ppo).into(),
-        Algorithm::Impala => (&cfg.impala).into(),
-    };
-    optimiser.revisits = cfg.cycles > 1 && cfg.single_task.is_none();
-    let mut trainer = if cfg.curriculum == "procgen" {
-        let slots = match &cfg.mask_slots {
-            Some(s) => s.clone(),
-            None => (0..n_tasks)
-                .map(envs::procgen::curriculum::mask_slot)
-                .collect(),
-        };
-        for_procgen(cfg.method, cfg.mask_kind, cfg.seed, optimiser, slots)?
-    } else {
-        if let Some(slots) = &cfg.mask_slots {
-            bail!(
-                "config field `mask_slots` = {slots:?}: only the procgen curriculum shares masks"
-            );
-        }
-        for_method(
-            cfg.method,
-            cfg.mask_kind,
-            envs_obs_len(&cfg)?,
-            n_actions,
-            cfg.seed,
-            optimiser,
-        )?
-    };
+    if service.is_some() && cfg.algorithm != Algorithm::Impala {
+        bail!(
+            "config field `algorithm` = {:?}: the learner service trains IMPALA; run PPO curricula with `maskrl run`",
+            cfg.algorithm
+        );
+    }
+    let mut trainer = build_trainer(&cfg, n_tasks, n_actions)?;
     let (mut store, start) = if resume {
         let mut store = Store::open(dir.join("results.sqlite"))?;
         let start = restore_checkpoint(&dir, trainer.as_mut())?;
@@ -186,11 +174,13 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         dir: &dir,
         tasks: &tasks,
         n_tasks,
+        n_actions,
+        obs_len: envs_obs_len(&cfg)?,
     };
     let outcome = match cfg.algorithm {
         Algorithm::Ppo => train(&ctx, trainer.as_mut(), start, &mut store),
         Algorithm::Impala => {
-            crate::run_impala::train_impala(&ctx, trainer.as_mut(), start, &mut store)
+            crate::run_impala::train_impala(&ctx, trainer.as_mut(), start, &mut store, service)
         }
     };
     let status = if outcome.is_ok() {
@@ -201,6 +191,43 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     store.finish_run(&run_id, status)?;
     outcome?;
     summarise(&store, &run_id, &dir)
+}
+
+/// The network and optimiser of `cfg`: the learner's, and the template every remote actor
+/// and evaluator rebuilds published weights on (same config and seed, same network).
+pub(crate) fn build_trainer(
+    cfg: &RunConfig,
+    n_tasks: usize,
+    n_actions: usize,
+) -> anyhow::Result<Box<dyn TrainablePolicy + Send>> {
+    let mut optimiser: OptimiserSpec = match cfg.algorithm {
+        Algorithm::Ppo => (&cfg.ppo).into(),
+        Algorithm::Impala => (&cfg.impala).into(),
+    };
+    optimiser.revisits = cfg.cycles > 1 && cfg.single_task.is_none();
+    Ok(if cfg.curriculum == "procgen" {
+        let slots = match &cfg.mask_slots {
+            Some(s) => s.clone(),
+            None => (0..n_tasks)
+                .map(envs::procgen::curriculum::mask_slot)
+                .collect(),
+        };
+        for_procgen(cfg.method, cfg.mask_kind, cfg.seed, optimiser, slots)?
+    } else {
+        if let Some(slots) = &cfg.mask_slots {
+            bail!(
+                "config field `mask_slots` = {slots:?}: only the procgen curriculum shares masks"
+            );
+        }
+        for_method(
+            cfg.method,
+            cfg.mask_kind,
+            envs_obs_len(cfg)?,
+            n_actions,
+            cfg.seed,
+            optimiser,
+        )?
+    })
 }
 
 /// The tasks trained, in order: `single_task` alone, else `train_tasks` (default all) repeated
@@ -234,6 +261,57 @@ fn task_schedule(cfg: &RunConfig, n_tasks: usize) -> anyhow::Result<Vec<usize>> 
     Ok((0..cfg.cycles)
         .flat_map(|_| train.iter().copied())
         .collect())
+}
+
+impl RunArgs {
+    /// The folder the run writes to (a `--resume` folder, or `out_dir`/run name).
+    pub(crate) fn run_dir(&self) -> anyhow::Result<PathBuf> {
+        if let Some(dir) = &self.resume {
+            return Ok(dir.clone());
+        }
+        let cfg = resolve_config(self)?;
+        Ok(Path::new(&cfg.out_dir).join(run_name(&cfg)))
+    }
+
+    /// The same arguments on a command line (for a child `maskrl learner`).
+    pub(crate) fn to_cli(&self) -> Vec<String> {
+        let mut out: Vec<String> = self.config.iter().cloned().collect();
+        let mut flag = |name: &str, value: Option<String>| {
+            if let Some(v) = value {
+                out.push(format!("--{name}"));
+                out.push(v);
+            }
+        };
+        flag("method", self.method.clone());
+        flag("seed", self.seed.map(|s| s.to_string()));
+        flag("scale", self.scale.map(|s| s.to_string()));
+        flag("out", self.out.as_ref().map(|p| p.display().to_string()));
+        flag("cycles", self.cycles.map(|c| c.to_string()));
+        flag("single-task", self.single_task.map(|k| k.to_string()));
+        flag(
+            "resume",
+            self.resume.as_ref().map(|p| p.display().to_string()),
+        );
+        if self.force {
+            out.push("--force".into());
+        }
+        out
+    }
+
+    /// Arguments that resume the run in `dir` (a restarted learner).
+    pub(crate) fn resume_of(dir: &Path) -> RunArgs {
+        RunArgs {
+            config: None,
+            method: None,
+            seed: None,
+            scale: None,
+            out: None,
+            cycles: None,
+            single_task: None,
+            force: false,
+            resume: Some(dir.to_path_buf()),
+        }
+    }
 }
 
 /// The stored config of the run in `dir` (and its id); a config or override given beside
@@ -302,10 +380,12 @@ pub(crate) struct RunContext<'a> {
     pub(crate) dir: &'a Path,
     pub(crate) tasks: &'a [usize],
     pub(crate) n_tasks: usize,
+    pub(crate) n_actions: usize,
+    pub(crate) obs_len: usize,
 }
 
 /// The config file (or shipped config) with the command-line overrides applied and validated.
-fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
+pub(crate) fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
     let config = args.config.as_deref().unwrap_or_default();
     let text = match BUILTIN.iter().find(|(name, _)| *name == config) {
         Some((_, text)) => (*text).to_owned(),
@@ -427,15 +507,18 @@ fn train(
                 .global_iteration
                 .is_multiple_of(cfg.eval.interval_iterations)
             {
-                evals.submit(EvalRequest {
-                    eval_index: at.eval_index,
-                    global_step: at.global_step,
-                    iteration: at.global_iteration,
-                    train_task: task,
-                    cycle,
-                    policy_version: at.global_iteration,
-                    snapshot: trainer.snapshot(n_tasks)?,
-                });
+                evals.submit(
+                    EvalRequest {
+                        eval_index: at.eval_index,
+                        global_step: at.global_step,
+                        iteration: at.global_iteration,
+                        train_task: task,
+                        cycle,
+                        policy_version: at.global_iteration,
+                        snapshot: trainer.snapshot(n_tasks)?,
+                    },
+                    trainer,
+                )?;
                 at.eval_index += 1;
                 // The bar is hidden when stderr is not a terminal; logs carry the progress then.
                 tracing::info!(
@@ -461,16 +544,7 @@ fn train(
     evals.shutdown()
 }
 
-/// A seed for stream `index` derived from `seed` (SplitMix64 finaliser), so that streams of
-/// nearby seeds are unrelated.
-pub(crate) fn derive_seed(seed: u64, index: u64) -> u64 {
-    let mut z = seed
-        .wrapping_add(0x9e37_79b9_7f4a_7c15)
-        .wrapping_add(index.wrapping_mul(0xbf58_476d_1ce4_e5b9));
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
+pub(crate) use envs::derive_seed;
 
 fn checkpoint(dir: &Path, trainer: &dyn TrainablePolicy, at: &Position) -> anyhow::Result<()> {
     let extra = BTreeMap::from([(
@@ -539,13 +613,25 @@ pub(crate) fn train_point(
     }
 }
 
-/// The continual evaluator beside a training loop: its thread, the outcomes it sends back,
-/// and how many submitted eval points are not stored yet.
+/// The continual evaluator beside a training loop: its thread (and the outcomes it sends
+/// back), or the board an evaluator process pulls pinned snapshots from; and how many
+/// submitted eval points are not stored yet.
 pub(crate) struct Continual {
-    evaluator: EvaluatorThread,
-    outcomes: Receiver<EvalOutcome>,
+    kind: EvalKind,
     pending: u64,
     started: Instant,
+}
+
+enum EvalKind {
+    Thread {
+        evaluator: EvaluatorThread,
+        outcomes: Receiver<EvalOutcome>,
+    },
+    /// `maskrl evaluator` stores the points itself and acknowledges them.
+    Remote {
+        board: Arc<EvalBoard>,
+        n_tasks: usize,
+    },
 }
 
 impl Continual {
@@ -559,66 +645,129 @@ impl Continual {
             outcomes_tx,
         );
         Ok(Self {
-            evaluator,
-            outcomes,
+            kind: EvalKind::Thread {
+                evaluator,
+                outcomes,
+            },
             pending: 0,
             started: Instant::now(),
         })
     }
 
+    /// Eval points go to `board` for an evaluator process.
+    pub(crate) fn remote(board: Arc<EvalBoard>, n_tasks: usize) -> Self {
+        Self {
+            kind: EvalKind::Remote { board, n_tasks },
+            pending: 0,
+            started: Instant::now(),
+        }
+    }
+
     /// Queues an eval point (blocks while the evaluator is `EVAL_QUEUE` points behind).
-    pub(crate) fn submit(&mut self, req: EvalRequest) {
-        self.evaluator.submit(req);
+    /// A remote evaluator gets every task's weights from `trainer`.
+    pub(crate) fn submit(
+        &mut self,
+        req: EvalRequest,
+        trainer: &dyn TrainablePolicy,
+    ) -> anyhow::Result<()> {
+        match &self.kind {
+            EvalKind::Thread { evaluator, .. } => evaluator.submit(req),
+            EvalKind::Remote { board, n_tasks } => {
+                let tasks: Vec<usize> = (0..*n_tasks).collect();
+                let weights = trainer.publish(&tasks)?.to_bytes()?;
+                board.submit(EvalJob {
+                    eval_index: req.eval_index,
+                    global_step: req.global_step,
+                    iteration: req.iteration,
+                    train_task: req.train_task,
+                    cycle: req.cycle,
+                    policy_version: req.policy_version,
+                    weights: weights.into(),
+                });
+            }
+        }
         self.pending += 1;
+        Ok(())
     }
 
     /// Stores the outcomes that are ready.
     pub(crate) fn poll(&mut self, store: &mut Store, run_id: &str) -> anyhow::Result<()> {
-        while let Ok(o) = self.outcomes.try_recv() {
+        while let EvalKind::Thread { outcomes, .. } = &self.kind
+            && let Ok(o) = outcomes.try_recv()
+        {
             self.store(store, run_id, o)?;
         }
         Ok(())
     }
 
-    /// Waits for and stores every submitted eval point, so that a checkpoint never runs ahead
-    /// of the store.
+    /// Waits until every submitted eval point is stored, so that a checkpoint never runs
+    /// ahead of the store.
     pub(crate) fn drain(&mut self, store: &mut Store, run_id: &str) -> anyhow::Result<()> {
-        while self.pending > 0 {
-            let o = self
-                .outcomes
-                .recv()
-                .context("the evaluator thread stopped before finishing its eval points")?;
-            self.store(store, run_id, o)?;
+        match &self.kind {
+            EvalKind::Thread { .. } => {
+                while self.pending > 0 {
+                    let EvalKind::Thread { outcomes, .. } = &self.kind else {
+                        unreachable!()
+                    };
+                    let o = outcomes
+                        .recv()
+                        .context("the evaluator thread stopped before finishing its eval points")?;
+                    self.store(store, run_id, o)?;
+                }
+            }
+            EvalKind::Remote { board, .. } => {
+                while !board.wait_all_acked(Duration::from_secs(10)) {
+                    tracing::info!(
+                        pending = board.pending(),
+                        "waiting for the evaluator to store its eval points"
+                    );
+                }
+                self.pending = 0;
+            }
         }
         Ok(())
     }
 
     pub(crate) fn shutdown(self) -> anyhow::Result<()> {
-        self.evaluator.shutdown()?;
+        match self.kind {
+            EvalKind::Thread { evaluator, .. } => evaluator.shutdown()?,
+            EvalKind::Remote { board, .. } => board.finish(),
+        }
         Ok(())
     }
 
     fn store(&mut self, store: &mut Store, run_id: &str, o: EvalOutcome) -> anyhow::Result<()> {
-        let point = EvalPoint {
-            run_id: run_id.into(),
-            eval_index: o.eval_index,
-            global_step: o.global_step,
-            learner_step: o.iteration,
-            train_task_k: o.train_task as u32,
-            cycle: o.cycle,
-            policy_version: o.policy_version,
-            wall_time_s: self.started.elapsed().as_secs_f64(),
-        };
-        let records: Vec<EvalRecord> = o
-            .returns
-            .into_iter()
-            .enumerate()
-            .map(|(k, returns)| EvalRecord::new(o.eval_index, k as u32, returns))
-            .collect();
-        store.insert_eval_point(&point, &records)?;
+        store_outcome(store, run_id, o, self.started.elapsed().as_secs_f64())?;
         self.pending -= 1;
         Ok(())
     }
+}
+
+/// Writes one eval point and its per-task episode returns.
+pub(crate) fn store_outcome(
+    store: &mut Store,
+    run_id: &str,
+    o: EvalOutcome,
+    wall_time_s: f64,
+) -> anyhow::Result<()> {
+    let point = EvalPoint {
+        run_id: run_id.into(),
+        eval_index: o.eval_index,
+        global_step: o.global_step,
+        learner_step: o.iteration,
+        train_task_k: o.train_task as u32,
+        cycle: o.cycle,
+        policy_version: o.policy_version,
+        wall_time_s,
+    };
+    let records: Vec<EvalRecord> = o
+        .returns
+        .into_iter()
+        .enumerate()
+        .map(|(k, returns)| EvalRecord::new(o.eval_index, k as u32, returns))
+        .collect();
+    store.insert_eval_point(&point, &records)?;
+    Ok(())
 }
 
 /// The cycle (0-based) of position `pos` in the task schedule.
@@ -695,7 +844,7 @@ fn run_name(cfg: &RunConfig) -> String {
     name
 }
 
-fn method_name(method: Method) -> &'static str {
+pub(crate) fn method_name(method: Method) -> &'static str {
     match method {
         Method::Ppo => "ppo",
         Method::MaskRi => "mask_ri",
@@ -718,7 +867,7 @@ fn prepare_dir(dir: &Path, force: bool) -> anyhow::Result<()> {
 }
 
 /// Now as RFC 3339 UTC (seconds), without a date-time dependency.
-fn rfc3339_now() -> String {
+pub(crate) fn rfc3339_now() -> String {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());

@@ -54,6 +54,18 @@ pub fn evaluate_task(
     Ok(returns)
 }
 
+/// One eval point: [`evaluate_task`] for every curriculum task of `env`, `[task][episode]`.
+pub fn evaluate_all(
+    policy: &dyn Policy,
+    env: &mut dyn Env,
+    episodes: usize,
+    max_steps: usize,
+) -> Result<Vec<Vec<f64>>, EvalError> {
+    (0..env.num_tasks())
+        .map(|task| evaluate_task(policy, env, task, episodes, max_steps))
+        .collect()
+}
+
 fn argmax(xs: &[f32]) -> usize {
     let mut best = 0;
     for (i, &x) in xs.iter().enumerate() {
@@ -113,17 +125,8 @@ impl EvaluatorThread {
             .name("evaluator".into())
             .spawn(move || {
                 for req in rx {
-                    let n_tasks = env.num_tasks();
-                    let mut returns = Vec::with_capacity(n_tasks);
-                    for task in 0..n_tasks {
-                        returns.push(evaluate_task(
-                            req.snapshot.as_ref(),
-                            env.as_mut(),
-                            task,
-                            episodes,
-                            max_steps,
-                        )?);
-                    }
+                    let returns =
+                        evaluate_all(req.snapshot.as_ref(), env.as_mut(), episodes, max_steps)?;
                     let outcome = EvalOutcome {
                         eval_index: req.eval_index,
                         global_step: req.global_step,

@@ -47,4 +47,5 @@
 //! ```
 
 pub mod continual;
+pub mod service;
 pub mod store;

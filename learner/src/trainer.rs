@@ -13,6 +13,7 @@ use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig};
 use nn::maskbank::{MaskBankConfig, MaskGrads, MaskKind, MaskMethod, UnseenTaskPolicy};
 use nn::optim::{Adam, AdamConfig, ParamGrad, Rmsprop, RmspropConfig, all_params, clip_grad_norm};
 use nn::policy::{MaskedPolicy, ZeroGrad};
+use nn::wire::PolicyWeights;
 use nn::{NetSnapshot, Policy, RowNet, Threads};
 
 use crate::checkpoint::{OptimiserState, TrainerState};
@@ -40,6 +41,16 @@ pub trait TrainablePolicy {
     fn end_task(&mut self) -> Result<(), Error>;
     /// An immutable copy for acting and evaluating tasks `0..n_tasks`.
     fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error>;
+    /// The weights of curriculum `tasks` for another process (`nn::wire`): bit-packed
+    /// binary masks, float effective weights, or the plain network's parameters.
+    fn publish(&self, tasks: &[usize]) -> Result<PolicyWeights, Error>;
+    /// The snapshot that `weights` (from [`Self::publish`] of a trainer of the same config)
+    /// describe: what a remote actor or evaluator acts with.
+    fn snapshot_from(
+        &self,
+        weights: PolicyWeights,
+        n_tasks: usize,
+    ) -> Result<Arc<dyn Policy>, Error>;
     /// Sets the optimiser's learning rate (IMPALA's per-task schedule).
     fn set_lr(&mut self, lr: f32) -> Result<(), Error>;
     /// The learning state, for a checkpoint.
@@ -377,6 +388,25 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
         Ok(Arc::new(snap))
     }
 
+    fn publish(&self, tasks: &[usize]) -> Result<PolicyWeights, Error> {
+        let slots: Vec<usize> = tasks.iter().map(|&k| self.slot(k)).collect();
+        Ok(PolicyWeights::from_bank(self.policy.bank(), tasks, &slots)?)
+    }
+
+    fn snapshot_from(
+        &self,
+        weights: PolicyWeights,
+        n_tasks: usize,
+    ) -> Result<Arc<dyn Policy>, Error> {
+        if matches!(weights, PolicyWeights::Plain { .. }) {
+            return Err(ErrorKind::Network(
+                "plain-network weights were sent to a mask-method actor".into(),
+            )
+            .into());
+        }
+        Ok(Arc::new(weights.into_snapshot(self.policy.net(), n_tasks)?))
+    }
+
     fn set_lr(&mut self, lr: f32) -> Result<(), Error> {
         self.optimiser.set_lr(lr)
     }
@@ -485,6 +515,26 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Plain<N> {
 
     fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
         Ok(Arc::new(NetSnapshot::plain(&self.net, n_tasks)))
+    }
+
+    fn publish(&self, _tasks: &[usize]) -> Result<PolicyWeights, Error> {
+        Ok(PolicyWeights::Plain {
+            params: self.net.params().to_vec(),
+        })
+    }
+
+    fn snapshot_from(
+        &self,
+        weights: PolicyWeights,
+        n_tasks: usize,
+    ) -> Result<Arc<dyn Policy>, Error> {
+        if !matches!(weights, PolicyWeights::Plain { .. }) {
+            return Err(ErrorKind::Network(
+                "mask weights were sent to a plain-network actor".into(),
+            )
+            .into());
+        }
+        Ok(Arc::new(weights.into_snapshot(&self.net, n_tasks)?))
     }
 
     fn set_lr(&mut self, lr: f32) -> Result<(), Error> {

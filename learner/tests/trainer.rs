@@ -166,3 +166,57 @@ fn training_a_task_that_was_not_started_is_an_error() {
     let wrong = Array2::<f32>::zeros((2, OBS + 1));
     assert!(policy.forward_train(0, wrong.view()).is_err());
 }
+
+#[test]
+fn published_weights_rebuild_the_learners_snapshot_bit_for_bit() {
+    use nn::wire::PolicyWeights;
+    let cfg = small_ppo();
+    for (method, kind) in [
+        (Method::Ppo, MaskKindConfig::Binary),
+        (Method::MaskRi, MaskKindConfig::Binary),
+        (Method::MaskLc, MaskKindConfig::Binary),
+        (Method::MaskLc, MaskKindConfig::Continuous),
+    ] {
+        let mut learner = for_method(method, kind, OBS, 3, 7, &cfg).unwrap();
+        // The remote side builds its template from the same config and seed.
+        let remote = for_method(method, kind, OBS, 3, 7, &cfg).unwrap();
+        let mut rng = Pcg64::seed_from_u64(8);
+        learner.start_task(0).unwrap();
+        let u = bandit_unroll(learner.as_mut(), 0, cfg.rollout_len, &mut rng);
+        ppo_update(learner.as_mut(), &u, &cfg, &mut rng).unwrap();
+        learner.end_task().unwrap();
+        learner.start_task(1).unwrap();
+        let u = bandit_unroll(learner.as_mut(), 1, cfg.rollout_len, &mut rng);
+        ppo_update(learner.as_mut(), &u, &cfg, &mut rng).unwrap();
+
+        let n_tasks = 3;
+        let bytes = learner.publish(&[0, 1, 2]).unwrap().to_bytes().unwrap();
+        let weights = PolicyWeights::from_bytes(&bytes).unwrap();
+        let rebuilt = remote.snapshot_from(weights, n_tasks).unwrap();
+        let local = learner.snapshot(n_tasks).unwrap();
+        let obs = Array2::from_shape_fn((3, OBS), |(n, i)| ((n + 2 * i) % 7) as f32 / 7.0);
+        for k in 0..n_tasks {
+            assert_eq!(
+                rebuilt.infer(k, obs.view()).unwrap(),
+                local.infer(k, obs.view()).unwrap(),
+                "{method:?} {kind:?} task {k}"
+            );
+        }
+        // An actor gets only its task's weights; others are refused, not guessed.
+        if method != Method::Ppo {
+            let only = learner.publish(&[1]).unwrap();
+            let actor = remote.snapshot_from(only, n_tasks).unwrap();
+            assert_eq!(
+                actor.infer(1, obs.view()).unwrap(),
+                local.infer(1, obs.view()).unwrap()
+            );
+            let err = actor.infer(0, obs.view()).unwrap_err().to_string();
+            assert!(err.contains("without that task"), "{err}");
+        }
+        // Garbage is refused with the field named.
+        let err = PolicyWeights::from_bytes(&bytes[..bytes.len() / 2])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("policy weights"), "{err}");
+    }
+}

@@ -143,8 +143,9 @@ impl RowNet for NatureCnn {
 /// same for every task (the CT/MG task label is part of the observation).
 #[derive(Debug)]
 pub struct NetSnapshot<N: RowNet> {
-    /// `[task][layer]`; empty in plain form.
-    effective: Vec<Vec<ArrayD<f32>>>,
+    /// `[task][layer]` (`None`: the snapshot was not given that task's weights); empty in
+    /// plain form.
+    effective: Vec<Option<Vec<ArrayD<f32>>>>,
     n_tasks: usize,
     obs_dim: usize,
     n_actions: usize,
@@ -176,9 +177,41 @@ impl<N: RowNet> NetSnapshot<N> {
     ) -> std::result::Result<Self, MaskBankError> {
         let effective = slots
             .iter()
-            .map(|&slot| bank.compute_effective_weights(slot))
+            .map(|&slot| bank.compute_effective_weights(slot).map(Some))
             .collect::<std::result::Result<_, _>>()?;
         Ok(Self::new(effective, slots.len(), net))
+    }
+
+    /// Snapshot of a mask-form `net` from effective weights received for some of the tasks
+    /// `0..n_tasks` (`(task, [layer])`); the others answer with an error.
+    pub fn for_tasks(
+        net: &N,
+        n_tasks: usize,
+        weights: Vec<(usize, Vec<ArrayD<f32>>)>,
+    ) -> Result<Self> {
+        let shapes = net.masked_shapes();
+        let mut effective = vec![None; n_tasks];
+        for (task, layers) in weights {
+            if task >= n_tasks {
+                return Err(Error::value(
+                    "task",
+                    task,
+                    format!("the curriculum has tasks 0..{n_tasks}"),
+                ));
+            }
+            if layers.len() != shapes.len() {
+                return Err(Error::count(
+                    "effective weights",
+                    layers.len(),
+                    shapes.len(),
+                ));
+            }
+            for (w, shape) in layers.iter().zip(&shapes) {
+                crate::error::check_shape("effective weight", w.shape(), shape)?;
+            }
+            effective[task] = Some(layers);
+        }
+        Ok(Self::new(effective, n_tasks, net))
     }
 
     /// Snapshot of a plain-form (single-head) `net`, valid for any of `n_tasks` tasks.
@@ -186,7 +219,7 @@ impl<N: RowNet> NetSnapshot<N> {
         Self::new(Vec::new(), n_tasks, net)
     }
 
-    fn new(effective: Vec<Vec<ArrayD<f32>>>, n_tasks: usize, net: &N) -> Self {
+    fn new(effective: Vec<Option<Vec<ArrayD<f32>>>>, n_tasks: usize, net: &N) -> Self {
         let mut net = net.clone();
         // Inference batches are small (one row per env); threads would cost more than they save.
         net.set_threads(Threads::single());
@@ -223,7 +256,14 @@ impl<N: RowNet> Policy for NetSnapshot<N> {
             ));
         }
         let effective: Vec<ArrayViewD<'_, f32>> = match self.effective.get(task) {
-            Some(weights) => weights.iter().map(ArrayD::view).collect(),
+            Some(Some(weights)) => weights.iter().map(ArrayD::view).collect(),
+            Some(None) => {
+                return Err(Error::value(
+                    "task",
+                    task,
+                    "this snapshot was sent without that task's weights",
+                ));
+            }
             None => Vec::new(),
         };
         // A poisoned lock only means another thread panicked mid-forward; the buffers are

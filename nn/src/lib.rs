@@ -33,6 +33,7 @@ pub mod matmul;
 pub mod optim;
 pub mod policy;
 pub mod snapshot;
+pub mod wire;
 
 mod simd;
 

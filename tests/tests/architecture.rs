@@ -1,12 +1,14 @@
 //! The dependency rule of ARCHITECTURE.md: the leaves `proto envs nn stats`
-//! depend on no other maskrl crate; the services `learner actor evaluator`
-//! depend only on leaves; `cli` may depend on anything but `tests`; nothing
-//! depends on `tests`.
+//! depend on no other maskrl crate; `transport` only on leaves; the services
+//! `learner actor evaluator` only on leaves and `transport`; `cli` may depend on
+//! anything but `tests`; nothing depends on `tests`.
 
 use std::collections::BTreeMap;
 
 const LEAVES: &[&str] = &["proto", "envs", "nn", "stats"];
 const SERVICES: &[&str] = &["learner", "actor", "evaluator"];
+/// The links between services.
+const WIRE: &[&str] = &["transport"];
 /// Support crates any crate may use in `[dev-dependencies]` only.
 const DEV_SUPPORT: &[&str] = &["testkit"];
 
@@ -59,8 +61,10 @@ fn dependency_edges_follow_the_code_map() {
         for dep in deps {
             let allowed = if LEAVES.contains(&krate.as_str()) {
                 false
-            } else if SERVICES.contains(&krate.as_str()) {
+            } else if WIRE.contains(&krate.as_str()) {
                 LEAVES.contains(&dep.as_str())
+            } else if SERVICES.contains(&krate.as_str()) {
+                LEAVES.contains(&dep.as_str()) || WIRE.contains(&dep.as_str())
             } else {
                 krate == "cli" || krate == "tests"
             };

@@ -46,6 +46,20 @@ impl Store {
         query_eval_points(&self.conn, run_id, None).map_err(self.err("reading eval points"))
     }
 
+    /// The highest stored eval index of the run (`None` before the first point): where an
+    /// evaluator process that restarts picks up.
+    pub fn last_eval_index(&self, run_id: &str) -> Result<Option<u64>, StoreError> {
+        ensure_run(&self.conn, &self.path, run_id)?;
+        self.conn
+            .query_row(
+                "SELECT MAX(eval_index) FROM eval_points WHERE run_id = ?1",
+                [run_id],
+                |row| row.get::<_, Option<i64>>(0),
+            )
+            .map(|i| i.map(|i| i as u64))
+            .map_err(self.err("reading the last eval index"))
+    }
+
     /// The run's eval means as a dense `[point][task]` matrix, for the metrics.
     pub fn eval_matrix(&self, run_id: &str) -> Result<EvalMatrix, StoreError> {
         ensure_run(&self.conn, &self.path, run_id)?;

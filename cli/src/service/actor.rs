@@ -1,0 +1,78 @@
+//! `maskrl actor`: joins a learner, acts with the policy it publishes, streams unrolls back.
+//! A lost connection is a new incarnation: the actor joins again and starts a fresh stream
+//! (the learner refuses the old incarnation's leftovers).
+
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use anyhow::Context;
+
+use ::actor::act::{ActorError, ActorSpec};
+use transport::grpc::client::LearnerLink;
+
+use crate::service::{Template, interrupted, joined_config};
+
+#[derive(clap::Args)]
+pub struct ActorArgs {
+    /// The learner's address (host:port).
+    #[arg(long)]
+    pub(crate) learner: String,
+    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
+    pub(crate) token: Option<String>,
+    /// A name for the learner's logs (default host:pid).
+    #[arg(long)]
+    pub(crate) name: Option<String>,
+    /// How long to keep trying to reach the learner before giving up.
+    #[arg(long, default_value_t = 60)]
+    pub(crate) patience_s: u64,
+}
+
+pub fn run(args: ActorArgs) -> anyhow::Result<()> {
+    let stop = interrupted();
+    let name = args
+        .name
+        .clone()
+        .unwrap_or_else(|| format!("actor-{}", std::process::id()));
+    let patience = Duration::from_secs(args.patience_s);
+    let mut backoff = Duration::from_millis(200);
+    loop {
+        let link = LearnerLink::connect(&args.learner, args.token.as_deref(), patience)?;
+        let join = link.join(&name, "grpc")?;
+        let cfg = joined_config(&join.config_toml)?;
+        let template = Template::new(&cfg)?;
+        let spec = ActorSpec {
+            curriculum: cfg.curriculum.clone(),
+            envs_per_actor: join.envs_per_actor as usize,
+            unroll_len: join.unroll_len as usize,
+            seed: cfg.seed,
+            index: join.actor_id,
+        };
+        tracing::info!(
+            actor_id = join.actor_id,
+            incarnation = join.incarnation,
+            run = join.run_id,
+            "joined the learner"
+        );
+        let mut source = link.policy_source(template.decode);
+        let mut sink = link.unroll_sink(&join);
+        match ::actor::act::run(&spec, &mut source, &mut sink, &stop) {
+            Ok(report) => {
+                let summary = sink.finish().context("closing the unroll stream")?;
+                tracing::info!(
+                    unrolls = report.unrolls,
+                    frames = report.frames,
+                    accepted = summary.accepted,
+                    rejected = summary.rejected,
+                    "actor done"
+                );
+                return Ok(());
+            }
+            Err(ActorError::Link { source, .. }) if !stop.load(Ordering::Relaxed) => {
+                tracing::warn!(error = %source, retry_in = ?backoff, "lost the learner; joining again");
+                std::thread::sleep(backoff);
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+}

@@ -1,0 +1,321 @@
+//! `maskrl launch`: one command for a multi-process run on this machine. Starts the learner,
+//! the evaluator and N actors as child processes, streams their logs with a prefix, restarts
+//! a child that dies (a learner with `--resume`), records who runs where in
+//! `RUN_DIR/run.json`, and stops everything on Ctrl-C.
+
+use std::io::{BufRead, BufReader};
+use std::net::{SocketAddr, TcpListener};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use serde::Serialize;
+
+use crate::run::RunArgs;
+use crate::run_impala::LEARNER_ADDR_FILE;
+use crate::service::interrupted;
+
+/// A child that keeps dying is given up on after this many restarts.
+const MAX_RESTARTS: u32 = 5;
+/// How long actors may run on after the learner finished before they are stopped.
+const WIND_DOWN: Duration = Duration::from_secs(60);
+
+#[derive(clap::Args)]
+pub struct LaunchArgs {
+    #[command(flatten)]
+    pub(crate) run: RunArgs,
+    /// gRPC actor processes (default: the config's `impala.n_actors`).
+    #[arg(long)]
+    pub(crate) actors: Option<usize>,
+    /// The learner's port on loopback (default: a free one).
+    #[arg(long)]
+    pub(crate) port: Option<u16>,
+    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
+    pub(crate) token: Option<String>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+enum Role {
+    Learner,
+    Evaluator,
+    Actor,
+}
+
+struct Proc {
+    role: Role,
+    name: String,
+    args: Vec<String>,
+    child: Option<Child>,
+    restarts: u32,
+    /// Exited successfully (or was stopped on purpose).
+    done: bool,
+    restart_at: Option<Instant>,
+}
+
+#[derive(Serialize)]
+struct Manifest<'a> {
+    run_dir: String,
+    learner: String,
+    children: Vec<ManifestEntry<'a>>,
+}
+
+#[derive(Serialize)]
+struct ManifestEntry<'a> {
+    role: Role,
+    name: &'a str,
+    pid: Option<u32>,
+    restarts: u32,
+    running: bool,
+}
+
+pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
+    let stop = interrupted();
+    let dir = args.run.run_dir()?;
+    let n_actors = match args.actors {
+        Some(n) => n,
+        None => crate::run::resolve_config(&args.run)
+            .map(|c| c.impala.n_actors)
+            .unwrap_or(1),
+    };
+    let port = match args.port {
+        Some(p) => p,
+        None => free_port()?,
+    };
+    let addr: SocketAddr = ([127, 0, 0, 1], port).into();
+    let exe = std::env::current_exe().context("finding the maskrl binary")?;
+    let _ = std::fs::remove_file(dir.join(LEARNER_ADDR_FILE));
+
+    let learner_args = |run: &RunArgs| -> Vec<String> {
+        let mut a = vec!["learner".to_owned()];
+        a.extend(run.to_cli());
+        a.extend([
+            "--listen".into(),
+            addr.to_string(),
+            "--external-evaluator".into(),
+        ]);
+        a
+    };
+    let mut procs = vec![Proc::new(Role::Learner, "learner", learner_args(&args.run))];
+    let spawn = |p: &mut Proc| -> anyhow::Result<()> {
+        let mut cmd = Command::new(&exe);
+        cmd.args(&p.args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        if let Some(t) = &args.token {
+            cmd.env("MASKRL_TOKEN", t);
+        }
+        let mut child = cmd
+            .spawn()
+            .with_context(|| format!("starting {} ({})", p.name, exe.display()))?;
+        for stream in [
+            child
+                .stdout
+                .take()
+                .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
+            child
+                .stderr
+                .take()
+                .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            let prefix = p.name.clone();
+            std::thread::spawn(move || {
+                for line in BufReader::new(stream).lines().map_while(Result::ok) {
+                    eprintln!("[{prefix}] {line}");
+                }
+            });
+        }
+        tracing::info!(child = p.name, pid = child.id(), "started");
+        p.child = Some(child);
+        Ok(())
+    };
+    spawn(&mut procs[0])?;
+    wait_for_learner(&dir, &mut procs[0])?;
+    let addr_s = addr.to_string();
+    let store = dir.join("results.sqlite").display().to_string();
+    procs.push(Proc::new(
+        Role::Evaluator,
+        "evaluator",
+        vec![
+            "evaluator".into(),
+            "--learner".into(),
+            addr_s.clone(),
+            "--store".into(),
+            store,
+        ],
+    ));
+    for i in 0..n_actors {
+        let name = format!("actor-{i}");
+        procs.push(Proc::new(
+            Role::Actor,
+            &name,
+            vec![
+                "actor".into(),
+                "--learner".into(),
+                addr_s.clone(),
+                "--name".into(),
+                name.clone(),
+            ],
+        ));
+    }
+    for p in procs.iter_mut().skip(1) {
+        spawn(p)?;
+    }
+    write_manifest(&dir, &addr_s, &procs)?;
+
+    let mut learner_done_at: Option<Instant> = None;
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            stop_all(&mut procs);
+            write_manifest(&dir, &addr_s, &procs)?;
+            bail!(
+                "interrupted: every child stopped (resume with `maskrl launch --resume {}`)",
+                dir.display()
+            );
+        }
+        let mut changed = false;
+        for i in 0..procs.len() {
+            let p = &mut procs[i];
+            if let Some(at) = p.restart_at
+                && Instant::now() >= at
+            {
+                p.restart_at = None;
+                if p.role == Role::Learner {
+                    p.args = learner_args(&RunArgs::resume_of(&dir));
+                }
+                spawn(p)?;
+                changed = true;
+                continue;
+            }
+            let Some(child) = p.child.as_mut() else {
+                continue;
+            };
+            let Some(status) = child.try_wait()? else {
+                continue;
+            };
+            p.child = None;
+            changed = true;
+            let finished_role = learner_done_at.is_some() && p.role == Role::Actor;
+            if status.success() || finished_role {
+                p.done = true;
+                if p.role == Role::Learner {
+                    learner_done_at = Some(Instant::now());
+                }
+                tracing::info!(child = p.name, %status, "exited");
+                continue;
+            }
+            if p.restarts >= MAX_RESTARTS {
+                stop_all(&mut procs);
+                write_manifest(&dir, &addr_s, &procs)?;
+                bail!(
+                    "{} failed {} times ({status}); the run is stopped",
+                    procs[i].name,
+                    MAX_RESTARTS + 1
+                );
+            }
+            p.restarts += 1;
+            let backoff = Duration::from_millis(500) * 2u32.pow(p.restarts.min(5));
+            tracing::warn!(child = p.name, %status, restart_in = ?backoff, "died; restarting");
+            p.restart_at = Some(Instant::now() + backoff);
+        }
+        if changed {
+            write_manifest(&dir, &addr_s, &procs)?;
+        }
+        if let Some(at) = learner_done_at {
+            let evaluator_done = procs.iter().any(|p| p.role == Role::Evaluator && p.done);
+            let actors_done = procs.iter().all(|p| p.role != Role::Actor || p.done);
+            if evaluator_done && (actors_done || at.elapsed() > Duration::from_secs(5)) {
+                break;
+            }
+            if at.elapsed() > WIND_DOWN {
+                tracing::warn!(
+                    "children still running {WIND_DOWN:?} after the learner finished; stopping them"
+                );
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    stop_all(&mut procs);
+    write_manifest(&dir, &addr_s, &procs)?;
+    if !procs.iter().any(|p| p.role == Role::Evaluator && p.done) {
+        bail!("the evaluator did not finish its eval points");
+    }
+    tracing::info!(dir = %dir.display(), "run finished");
+    Ok(())
+}
+
+impl Proc {
+    fn new(role: Role, name: &str, args: Vec<String>) -> Self {
+        Self {
+            role,
+            name: name.to_owned(),
+            args,
+            child: None,
+            restarts: 0,
+            done: false,
+            restart_at: None,
+        }
+    }
+}
+
+/// Waits for the learner to write its address (it is then serving), or to die trying.
+fn wait_for_learner(dir: &Path, learner: &mut Proc) -> anyhow::Result<()> {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !dir.join(LEARNER_ADDR_FILE).exists() {
+        if let Some(status) = learner
+            .child
+            .as_mut()
+            .and_then(|c| c.try_wait().ok().flatten())
+        {
+            bail!("the learner exited ({status}) before serving; see its log above");
+        }
+        if Instant::now() > deadline {
+            bail!("the learner did not start serving within 300 s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Ok(())
+}
+
+fn stop_all(procs: &mut [Proc]) {
+    for p in procs {
+        if let Some(mut c) = p.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        p.restart_at = None;
+    }
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+fn write_manifest(dir: &Path, learner: &str, procs: &[Proc]) -> anyhow::Result<()> {
+    let manifest = Manifest {
+        run_dir: dir.display().to_string(),
+        learner: learner.to_owned(),
+        children: procs
+            .iter()
+            .map(|p| ManifestEntry {
+                role: p.role,
+                name: &p.name,
+                pid: p.child.as_ref().map(Child::id),
+                restarts: p.restarts,
+                running: p.child.is_some(),
+            })
+            .collect(),
+    };
+    let path: PathBuf = dir.join("run.json");
+    let tmp = dir.join("run.json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(&manifest)?)?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}

@@ -1,0 +1,59 @@
+//! The multi-process run (ARCHITECTURE.md, "service"): `maskrl learner`, `maskrl actor`,
+//! `maskrl evaluator`, each usable alone given addresses, and `maskrl launch`, which starts
+//! them as child processes on one machine and keeps them running.
+
+pub mod actor;
+pub mod evaluator;
+pub mod launch;
+pub mod learner;
+
+use std::sync::{Arc, Mutex};
+
+use anyhow::Context;
+
+use ::learner::config::RunConfig;
+use nn::wire::PolicyWeights;
+use transport::grpc::client::DecodePolicy;
+
+use crate::run::build_trainer;
+
+/// What a remote actor or evaluator needs to act like the learner: the curriculum's sizes
+/// and a decoder of published weights on a template network built from the same config.
+pub(crate) struct Template {
+    pub(crate) n_tasks: usize,
+    pub(crate) decode: DecodePolicy,
+}
+
+impl Template {
+    pub(crate) fn new(cfg: &RunConfig) -> anyhow::Result<Self> {
+        let probe = envs::registry::make(&cfg.curriculum)
+            .with_context(|| format!("config field `curriculum` = {:?}", cfg.curriculum))?;
+        let n_tasks = probe.num_tasks();
+        let envs::ActionSpec::Discrete(n_actions) = *probe.action_spec() else {
+            anyhow::bail!("curriculum `{}` has continuous actions", cfg.curriculum);
+        };
+        let net = Mutex::new(build_trainer(cfg, n_tasks, n_actions)?);
+        let decode: DecodePolicy = Box::new(move |bytes: &[u8]| {
+            let weights = PolicyWeights::from_bytes(bytes).map_err(|e| e.to_string())?;
+            let net = net.lock().unwrap_or_else(|e| e.into_inner());
+            net.snapshot_from(weights, n_tasks)
+                .map_err(|e| e.to_string())
+        });
+        Ok(Self { n_tasks, decode })
+    }
+}
+
+/// The run config a learner sent in its `JoinReply`.
+pub(crate) fn joined_config(toml: &str) -> anyhow::Result<RunConfig> {
+    RunConfig::from_toml(toml).map_err(|e| anyhow::anyhow!("the learner's run config: {e}"))
+}
+
+/// A tiny shared flag set by Ctrl-C.
+pub(crate) fn interrupted() -> Arc<std::sync::atomic::AtomicBool> {
+    let flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let f = flag.clone();
+    // A second handler (tests call this more than once per process) is not an error worth
+    // failing on: the first one already sets a flag.
+    let _ = ctrlc::set_handler(move || f.store(true, std::sync::atomic::Ordering::Relaxed));
+    flag
+}

@@ -1,0 +1,13 @@
+//! Generates the prost messages and tonic services from `proto/maskrl.proto` with `protox`
+//! (a pure-Rust protobuf compiler), so `cargo build` needs no `protoc` on the machine.
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    println!("cargo:rerun-if-changed=proto");
+    let descriptors = protox::compile(["maskrl.proto"], ["proto"])?;
+    // `bytes(".")`: every `bytes` field decodes as `bytes::Bytes`, a view into the received
+    // buffer, so a 250 KB observation block is never copied on the way in.
+    tonic_prost_build::configure()
+        .bytes(".")
+        .compile_fds(descriptors)?;
+    Ok(())
+}

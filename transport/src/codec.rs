@@ -1,0 +1,300 @@
+//! [`envs::Unroll`] ⇄ `maskrl.v1.Unroll`: little-endian byte blocks, and the checks that
+//! keep a malformed unroll out of the learner.
+
+use bytes::{BufMut, Bytes, BytesMut};
+
+use envs::Unroll;
+use proto::v1;
+
+use crate::TransportError;
+
+/// Who sent an unroll and where it sits in its stream.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Origin {
+    pub actor_id: u64,
+    pub incarnation: u64,
+    pub seq: u64,
+    /// The curriculum position (task visit) the unroll was collected in.
+    pub position: u32,
+}
+
+/// What the learner accepts: the run's shapes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct UnrollShape {
+    pub unroll_len: usize,
+    pub n_envs: usize,
+    pub obs_len: usize,
+    pub n_tasks: usize,
+    pub n_actions: usize,
+}
+
+pub fn encode(unroll: &Unroll, origin: Origin) -> v1::Unroll {
+    v1::Unroll {
+        actor_id: origin.actor_id,
+        incarnation: origin.incarnation,
+        seq: origin.seq,
+        task: unroll.task as u32,
+        position: origin.position,
+        policy_version: unroll.policy_version,
+        unroll_len: unroll.unroll_len as u32,
+        n_envs: unroll.n_envs as u32,
+        obs_len: unroll.obs_len as u32,
+        obs: f32_bytes(&unroll.obs),
+        actions: u32_bytes(unroll.actions.iter().map(|&a| a as u32)),
+        log_probs: f32_bytes(&unroll.log_probs),
+        values: f32_bytes(&unroll.values),
+        rewards: f32_bytes(&unroll.rewards),
+        dones: unroll
+            .dones
+            .iter()
+            .map(|&d| u8::from(d))
+            .collect::<Vec<_>>()
+            .into(),
+        episode_returns: f32_bytes(&unroll.episode_returns),
+        episode_envs: u32_bytes(unroll.episode_envs.iter().map(|&e| e as u32)),
+    }
+}
+
+/// Decodes and validates an unroll against the run's shapes. Every failure names the field.
+pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin), TransportError> {
+    let check = |field: &'static str, got: usize, want: usize| {
+        if got == want {
+            Ok(())
+        } else {
+            Err(TransportError::invalid(
+                field,
+                got,
+                format!("the run uses {want}"),
+            ))
+        }
+    };
+    let (t, n, d) = (shape.unroll_len, shape.n_envs, shape.obs_len);
+    check("unroll_len", msg.unroll_len as usize, t)?;
+    check("n_envs", msg.n_envs as usize, n)?;
+    check("obs_len", msg.obs_len as usize, d)?;
+    if msg.task as usize >= shape.n_tasks {
+        return Err(TransportError::invalid(
+            "task",
+            msg.task,
+            format!("the curriculum has tasks 0..{}", shape.n_tasks),
+        ));
+    }
+    let obs = f32s("obs", &msg.obs, (t + 1) * n * d)?;
+    let actions: Vec<usize> = u32s("actions", &msg.actions, t * n)?
+        .into_iter()
+        .map(|a| a as usize)
+        .collect();
+    if let Some(&bad) = actions.iter().find(|&&a| a >= shape.n_actions) {
+        return Err(TransportError::invalid(
+            "actions",
+            bad,
+            format!("the action space has {} actions", shape.n_actions),
+        ));
+    }
+    let log_probs = f32s("log_probs", &msg.log_probs, t * n)?;
+    let values = f32s("values", &msg.values, (t + 1) * n)?;
+    let rewards = f32s("rewards", &msg.rewards, t * n)?;
+    check("dones (bytes)", msg.dones.len(), t * n)?;
+    if let Some(&bad) = msg.dones.iter().find(|&&b| b > 1) {
+        return Err(TransportError::invalid(
+            "dones",
+            bad,
+            "a done flag is 0 or 1",
+        ));
+    }
+    let dones = msg.dones.iter().map(|&b| b == 1).collect();
+    let episode_returns = f32s_any("episode_returns", &msg.episode_returns)?;
+    let episode_envs: Vec<usize> = u32s_any("episode_envs", &msg.episode_envs)?
+        .into_iter()
+        .map(|e| e as usize)
+        .collect();
+    check(
+        "episode_envs (count)",
+        episode_envs.len(),
+        episode_returns.len(),
+    )?;
+    if let Some(&bad) = episode_envs.iter().find(|&&e| e >= n) {
+        return Err(TransportError::invalid(
+            "episode_envs",
+            bad,
+            format!("the unroll has envs 0..{n}"),
+        ));
+    }
+    for (field, xs) in [
+        ("obs", &obs),
+        ("log_probs", &log_probs),
+        ("values", &values),
+        ("rewards", &rewards),
+    ] {
+        if let Some(bad) = xs.iter().find(|x| !x.is_finite()) {
+            return Err(TransportError::invalid(field, bad, "values must be finite"));
+        }
+    }
+    let unroll = Unroll {
+        task: msg.task as usize,
+        policy_version: msg.policy_version,
+        unroll_len: t,
+        n_envs: n,
+        obs_len: d,
+        obs,
+        actions,
+        log_probs,
+        values,
+        rewards,
+        dones,
+        episode_returns,
+        episode_envs,
+    };
+    let origin = Origin {
+        actor_id: msg.actor_id,
+        incarnation: msg.incarnation,
+        seq: msg.seq,
+        position: msg.position,
+    };
+    Ok((unroll, origin))
+}
+
+/// f32 little-endian bytes of `xs`.
+pub fn f32_bytes(xs: &[f32]) -> Bytes {
+    let mut out = BytesMut::with_capacity(xs.len() * 4);
+    for &x in xs {
+        out.put_f32_le(x);
+    }
+    out.freeze()
+}
+
+fn u32_bytes(xs: impl ExactSizeIterator<Item = u32>) -> Bytes {
+    let mut out = BytesMut::with_capacity(xs.len() * 4);
+    for x in xs {
+        out.put_u32_le(x);
+    }
+    out.freeze()
+}
+
+fn f32s(field: &'static str, bytes: &[u8], n: usize) -> Result<Vec<f32>, TransportError> {
+    if bytes.len() != n * 4 {
+        return Err(TransportError::invalid(
+            field,
+            format!("{} bytes", bytes.len()),
+            format!("the run's shapes need {n} f32 = {} bytes", n * 4),
+        ));
+    }
+    f32s_any(field, bytes)
+}
+
+fn f32s_any(field: &'static str, bytes: &[u8]) -> Result<Vec<f32>, TransportError> {
+    words(field, bytes).map(|w| w.map(f32::from_le_bytes).collect())
+}
+
+fn u32s(field: &'static str, bytes: &[u8], n: usize) -> Result<Vec<u32>, TransportError> {
+    if bytes.len() != n * 4 {
+        return Err(TransportError::invalid(
+            field,
+            format!("{} bytes", bytes.len()),
+            format!("the run's shapes need {n} u32 = {} bytes", n * 4),
+        ));
+    }
+    u32s_any(field, bytes)
+}
+
+fn u32s_any(field: &'static str, bytes: &[u8]) -> Result<Vec<u32>, TransportError> {
+    words(field, bytes).map(|w| w.map(u32::from_le_bytes).collect())
+}
+
+fn words<'a>(
+    field: &'static str,
+    bytes: &'a [u8],
+) -> Result<impl Iterator<Item = [u8; 4]> + 'a, TransportError> {
+    if !bytes.len().is_multiple_of(4) {
+        return Err(TransportError::invalid(
+            field,
+            format!("{} bytes", bytes.len()),
+            "a whole number of 4-byte words",
+        ));
+    }
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|c| c.try_into().expect("4-byte chunk")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shape() -> UnrollShape {
+        UnrollShape {
+            unroll_len: 2,
+            n_envs: 3,
+            obs_len: 4,
+            n_tasks: 8,
+            n_actions: 3,
+        }
+    }
+
+    fn unroll() -> Unroll {
+        let (t, n, d) = (2, 3, 4);
+        Unroll {
+            task: 5,
+            policy_version: 17,
+            unroll_len: t,
+            n_envs: n,
+            obs_len: d,
+            obs: (0..(t + 1) * n * d).map(|i| i as f32 * 0.5).collect(),
+            actions: vec![0, 1, 2, 2, 1, 0],
+            log_probs: vec![-0.1, -0.2, -0.3, -0.4, -0.5, -0.6],
+            values: (0..(t + 1) * n).map(|i| i as f32).collect(),
+            rewards: vec![0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            dones: vec![false, true, false, false, false, true],
+            episode_returns: vec![1.0, 1.0],
+            episode_envs: vec![1, 2],
+        }
+    }
+
+    const ORIGIN: Origin = Origin {
+        actor_id: 3,
+        incarnation: 9,
+        seq: 41,
+        position: 5,
+    };
+
+    #[test]
+    fn round_trip_is_exact() {
+        let u = unroll();
+        let (back, origin) = decode(&encode(&u, ORIGIN), &shape()).unwrap();
+        assert_eq!(back, u);
+        assert_eq!(origin, ORIGIN);
+    }
+
+    #[test]
+    fn each_malformed_field_is_named() {
+        let good = encode(&unroll(), ORIGIN);
+        type Breaker = Box<dyn Fn(&mut v1::Unroll)>;
+        let cases: Vec<(&str, Breaker)> = vec![
+            ("n_envs", Box::new(|m| m.n_envs = 4)),
+            ("task", Box::new(|m| m.task = 8)),
+            ("obs", Box::new(|m| m.obs = m.obs.slice(1..))),
+            (
+                "actions",
+                Box::new(|m| m.actions = u32_bytes([0, 1, 3, 0, 0, 0].into_iter())),
+            ),
+            (
+                "dones",
+                Box::new(|m| m.dones = Bytes::from_static(&[0, 0, 2, 0, 0, 0])),
+            ),
+            (
+                "rewards",
+                Box::new(|m| m.rewards = f32_bytes(&[f32::NAN; 6])),
+            ),
+            (
+                "episode_envs",
+                Box::new(|m| m.episode_envs = u32_bytes([1, 7].into_iter())),
+            ),
+        ];
+        for (field, break_it) in cases {
+            let mut m = good.clone();
+            break_it(&mut m);
+            let err = decode(&m, &shape()).unwrap_err().to_string();
+            assert!(err.contains(field), "{field}: {err}");
+        }
+    }
+}

@@ -1,0 +1,157 @@
+//! gRPC (tonic) links: the learner's endpoint ([`server`]) and the actor's and evaluator's
+//! clients ([`client`]). HTTP/2 windows and message limits are raised so that a 250 KB
+//! ProcGen unroll moves at memory speed (STACK.md), and control RPCs use a connection of
+//! their own so that a saturated unroll stream does not delay them.
+
+pub mod client;
+pub mod server;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::thread::JoinHandle;
+
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::{Request, Status};
+
+use proto::v1;
+
+use crate::TransportError;
+use crate::board::{Head, RunState};
+
+/// Largest message either side accepts (a batch of ProcGen unrolls as f32 is ~8 MB).
+pub const MAX_MESSAGE: usize = 64 << 20;
+
+/// A server builder with the raised HTTP/2 windows.
+pub fn tuned_server() -> tonic::transport::Server {
+    tonic::transport::Server::builder()
+        .initial_stream_window_size(16 << 20)
+        .initial_connection_window_size(64 << 20)
+        .max_frame_size(1 << 20)
+        .tcp_nodelay(true)
+}
+
+/// The `authorization: Bearer <token>` check of every RPC (none when no token is set).
+#[derive(Clone)]
+pub struct BearerCheck {
+    expected: Option<String>,
+}
+
+impl BearerCheck {
+    pub fn new(token: Option<String>) -> Self {
+        Self {
+            expected: token.map(|t| format!("Bearer {t}")),
+        }
+    }
+
+    /// The interceptor: refuses a request without the expected token.
+    #[allow(clippy::result_large_err)]
+    pub fn check(&self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(expected) = &self.expected else {
+            return Ok(req);
+        };
+        match req.metadata().get("authorization") {
+            Some(got) if got.as_bytes() == expected.as_bytes() => Ok(req),
+            Some(_) => Err(Status::unauthenticated("invalid bearer token")),
+            None => Err(Status::unauthenticated(
+                "missing `authorization: Bearer <token>` metadata",
+            )),
+        }
+    }
+}
+
+/// What [`Server::start`] runs.
+pub type ServeFuture = Pin<Box<dyn Future<Output = Result<(), tonic::transport::Error>> + Send>>;
+
+/// A gRPC server on its own runtime thread; dropping it shuts the server down.
+pub struct Server {
+    addr: SocketAddr,
+    shutdown: Option<oneshot::Sender<()>>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Server {
+    /// Binds `addr` and runs `serve(incoming, shutdown)` on a two-thread runtime.
+    pub fn start(
+        name: &'static str,
+        addr: SocketAddr,
+        serve: impl FnOnce(TcpListenerStream, Pin<Box<dyn Future<Output = ()> + Send>>) -> ServeFuture
+        + Send
+        + 'static,
+    ) -> Result<Server, TransportError> {
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .thread_name(format!("{name}-grpc"))
+            .enable_all()
+            .build()?;
+        let listener = runtime.block_on(TcpListener::bind(addr))?;
+        let addr = listener.local_addr()?;
+        let (tx, rx) = oneshot::channel::<()>();
+        let thread = std::thread::Builder::new()
+            .name(format!("{name}-grpc"))
+            .spawn(move || {
+                let signal: Pin<Box<dyn Future<Output = ()> + Send>> = Box::pin(async move {
+                    let _ = rx.await;
+                });
+                if let Err(e) = runtime.block_on(serve(TcpListenerStream::new(listener), signal)) {
+                    tracing::error!(server = name, error = %e, "gRPC server failed");
+                }
+            })?;
+        tracing::info!(server = name, %addr, "gRPC server listening");
+        Ok(Server {
+            addr,
+            shutdown: Some(tx),
+            thread: Some(thread),
+        })
+    }
+
+    /// The bound address (the real port when 0 was asked for).
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn head_to_wire(h: Head) -> v1::PolicyVersion {
+    let state = match h.state {
+        RunState::Starting => v1::RunState::Unspecified,
+        RunState::Training => v1::RunState::Training,
+        RunState::Switching => v1::RunState::Switching,
+        RunState::Finished => v1::RunState::Finished,
+    };
+    v1::PolicyVersion {
+        generation: h.generation,
+        version: h.version,
+        state: state as i32,
+        task: h.task as u32,
+        position: h.position,
+    }
+}
+
+fn head_from_wire(v: &v1::PolicyVersion) -> Head {
+    let state = match v1::RunState::try_from(v.state) {
+        Ok(v1::RunState::Training) => RunState::Training,
+        Ok(v1::RunState::Switching) => RunState::Switching,
+        Ok(v1::RunState::Finished) => RunState::Finished,
+        _ => RunState::Starting,
+    };
+    Head {
+        generation: v.generation,
+        version: v.version,
+        state,
+        task: v.task as usize,
+        position: v.position,
+    }
+}

@@ -1,0 +1,246 @@
+//! The learner's ingress: one bounded FIFO of unrolls that every link (in-process actor
+//! threads, gRPC streams) feeds, and the counters `Status` reports.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use envs::Unroll;
+
+/// What a push does when the queue is full.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WhenFull {
+    /// The producer waits (in-process actors: torchbeast's backpressure).
+    Block,
+    /// The oldest queued unroll is dropped and counted (remote actors must never stall
+    /// the learner's network threads).
+    DropOldest,
+}
+
+/// Counters of everything the ingress saw, for `Status` and the logs.
+#[derive(Debug, Default)]
+pub struct IngressCounters {
+    pub accepted: AtomicU64,
+    pub rejected: AtomicU64,
+    pub dropped_oldest: AtomicU64,
+    pub dropped_stale: AtomicU64,
+    /// Σ policy lag of consumed unrolls, and how many were consumed.
+    lag_sum: AtomicU64,
+    consumed: AtomicU64,
+}
+
+impl IngressCounters {
+    pub fn mean_policy_lag(&self) -> f64 {
+        let n = self.consumed.load(Ordering::Relaxed);
+        if n == 0 {
+            0.0
+        } else {
+            self.lag_sum.load(Ordering::Relaxed) as f64 / n as f64
+        }
+    }
+
+    fn count(counter: &AtomicU64) {
+        counter.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+#[derive(Debug)]
+struct Queued {
+    unroll: Unroll,
+    position: u32,
+}
+
+/// The bounded unroll queue; consumers take the oldest first.
+#[derive(Debug)]
+pub struct UnrollQueue {
+    items: Mutex<State>,
+    changed: Condvar,
+    capacity: usize,
+    pub counters: IngressCounters,
+}
+
+#[derive(Debug, Default)]
+struct State {
+    queue: VecDeque<Queued>,
+    closed: bool,
+}
+
+/// Why a pop returned nothing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PopError {
+    Timeout,
+    /// [`UnrollQueue::close`] was called and the queue is empty.
+    Closed,
+}
+
+impl UnrollQueue {
+    pub fn new(capacity: usize) -> Self {
+        assert!(capacity > 0, "an unroll queue holds at least one unroll");
+        Self {
+            items: Mutex::new(State::default()),
+            changed: Condvar::new(),
+            capacity,
+            counters: IngressCounters::default(),
+        }
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    pub fn len(&self) -> usize {
+        self.lock().queue.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Adds an unroll collected in curriculum `position`. Returns false when the queue is
+    /// closed (the learner is gone) and the unroll was not taken.
+    pub fn push(&self, unroll: Unroll, position: u32, when_full: WhenFull) -> bool {
+        let mut state = self.lock();
+        while state.queue.len() >= self.capacity && !state.closed {
+            match when_full {
+                WhenFull::Block => {
+                    state = self.changed.wait(state).unwrap_or_else(|e| e.into_inner());
+                }
+                WhenFull::DropOldest => {
+                    state.queue.pop_front();
+                    IngressCounters::count(&self.counters.dropped_oldest);
+                }
+            }
+        }
+        if state.closed {
+            return false;
+        }
+        state.queue.push_back(Queued { unroll, position });
+        IngressCounters::count(&self.counters.accepted);
+        drop(state);
+        self.changed.notify_all();
+        true
+    }
+
+    /// The oldest unroll of curriculum `position` whose policy is at most `max_lag` versions
+    /// behind `current_version`. Unrolls of other positions or staler policies are dropped
+    /// and counted as stale on the way.
+    pub fn pop(
+        &self,
+        position: u32,
+        current_version: u64,
+        max_lag: u64,
+        timeout: Duration,
+    ) -> Result<Unroll, PopError> {
+        let deadline = Instant::now() + timeout;
+        let mut state = self.lock();
+        loop {
+            while let Some(q) = state.queue.pop_front() {
+                let lag = current_version.saturating_sub(q.unroll.policy_version);
+                if q.position != position || lag > max_lag {
+                    IngressCounters::count(&self.counters.dropped_stale);
+                    continue;
+                }
+                drop(state);
+                self.changed.notify_all();
+                self.counters.lag_sum.fetch_add(lag, Ordering::Relaxed);
+                IngressCounters::count(&self.counters.consumed);
+                return Ok(q.unroll);
+            }
+            self.changed.notify_all();
+            if state.closed {
+                return Err(PopError::Closed);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(PopError::Timeout);
+            }
+            state = self
+                .changed
+                .wait_timeout(state, deadline - now)
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+    }
+
+    /// Counts an unroll a link refused before it reached the queue.
+    pub fn reject(&self) {
+        IngressCounters::count(&self.counters.rejected);
+    }
+
+    /// Drops everything queued (a task switch) and returns how many were dropped.
+    pub fn clear(&self) -> usize {
+        let n = {
+            let mut state = self.lock();
+            let n = state.queue.len();
+            state.queue.clear();
+            n
+        };
+        self.changed.notify_all();
+        n
+    }
+
+    /// Wakes every waiter; pushes fail from now on and pops fail once the queue is empty.
+    pub fn close(&self) {
+        self.lock().closed = true;
+        self.changed.notify_all();
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        // The state is a plain VecDeque: a panic while holding the lock cannot leave it torn.
+        self.items.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unroll(version: u64) -> Unroll {
+        Unroll::with_capacity(0, version, 1, 1, 1)
+    }
+
+    const NOW: Duration = Duration::from_millis(1);
+
+    #[test]
+    fn drop_oldest_keeps_the_newest_and_counts() {
+        let q = UnrollQueue::new(2);
+        for v in 0..5 {
+            assert!(q.push(unroll(v), 0, WhenFull::DropOldest));
+        }
+        assert_eq!(q.counters.dropped_oldest.load(Ordering::Relaxed), 3);
+        assert_eq!(q.pop(0, 4, 10, NOW).unwrap().policy_version, 3);
+        assert_eq!(q.pop(0, 4, 10, NOW).unwrap().policy_version, 4);
+        assert_eq!(q.pop(0, 4, 10, NOW), Err(PopError::Timeout));
+    }
+
+    #[test]
+    fn stale_and_other_position_unrolls_are_skipped() {
+        let q = UnrollQueue::new(8);
+        q.push(unroll(1), 0, WhenFull::Block);
+        q.push(unroll(9), 1, WhenFull::Block);
+        q.push(unroll(8), 0, WhenFull::Block);
+        let got = q.pop(0, 10, 3, NOW).unwrap();
+        assert_eq!(got.policy_version, 8);
+        assert_eq!(q.counters.dropped_stale.load(Ordering::Relaxed), 2);
+        assert!((q.counters.mean_policy_lag() - 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn block_waits_for_room_and_close_releases() {
+        let q = std::sync::Arc::new(UnrollQueue::new(1));
+        q.push(unroll(0), 0, WhenFull::Block);
+        let producer = {
+            let q = q.clone();
+            std::thread::spawn(move || q.push(unroll(1), 0, WhenFull::Block))
+        };
+        std::thread::sleep(Duration::from_millis(20));
+        assert_eq!(q.len(), 1, "the producer waits while the queue is full");
+        assert_eq!(q.pop(0, 1, 5, NOW).unwrap().policy_version, 0);
+        assert!(producer.join().unwrap());
+        q.close();
+        assert_eq!(q.pop(0, 1, 5, NOW).unwrap().policy_version, 1);
+        assert_eq!(q.pop(0, 1, 5, NOW), Err(PopError::Closed));
+        assert!(!q.push(unroll(2), 0, WhenFull::Block));
+    }
+}
