@@ -683,6 +683,7 @@ impl Continual {
                     cycle: req.cycle,
                     policy_version: req.policy_version,
                     weights: weights.into(),
+                    epoch: 0,
                 });
             }
         }

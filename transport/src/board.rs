@@ -147,6 +147,8 @@ pub struct EvalJob {
     pub policy_version: u64,
     /// Every curriculum task's weights (`nn::wire` bytes).
     pub weights: Bytes,
+    /// The epoch of the learner that handed the job out (0 inside the learner).
+    pub epoch: u64,
 }
 
 #[derive(Default)]
@@ -290,6 +292,7 @@ mod tests {
             cycle: 0,
             policy_version: i,
             weights: Bytes::new(),
+            epoch: 0,
         }
     }
 

@@ -26,11 +26,8 @@ pub trait UnrollSink: Send {
 pub trait PolicySource: Send {
     /// The newest head with a generation above `since`, waiting up to `wait`; `None` when
     /// nothing newer appeared. The policy is `None` only before the first publication.
-    fn newer(
-        &mut self,
-        since: u64,
-        wait: Duration,
-    ) -> Result<Option<PolicyUpdate>, TransportError>;
+    fn newer(&mut self, since: u64, wait: Duration)
+    -> Result<Option<PolicyUpdate>, TransportError>;
 }
 
 impl UnrollSink for Arc<UnrollQueue> {

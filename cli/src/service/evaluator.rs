@@ -98,6 +98,19 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
             cfg.eval.episodes,
             cfg.eval.max_episode_steps,
         )?;
+        // Store only while the learner that handed the job out is still the learner: a
+        // restarted one has truncated the store to its checkpoint and hands the point out again.
+        let epoch = link
+            .status()
+            .context("checking the learner before storing an eval point")?
+            .epoch;
+        if epoch != job.epoch {
+            tracing::warn!(
+                eval_index = job.eval_index,
+                "the learner restarted; dropping its old eval point"
+            );
+            continue;
+        }
         store_outcome(
             &mut store,
             &join.run_id,

@@ -196,6 +196,7 @@ impl LearnerLink {
                 cycle: job.cycle,
                 policy_version: job.policy_version,
                 weights: job.weights,
+                epoch: job.epoch,
             })
         } else if job.finished {
             NextEval::Finished

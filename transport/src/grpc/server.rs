@@ -238,10 +238,15 @@ impl learner_server::Learner for Service {
                 policy_version: job.policy_version,
                 weights: job.weights,
                 finished: false,
+                epoch: self.actors.epoch,
             },
-            NextEval::NotYet => v1::EvalJob::default(),
+            NextEval::NotYet => v1::EvalJob {
+                epoch: self.actors.epoch,
+                ..v1::EvalJob::default()
+            },
             NextEval::Finished => v1::EvalJob {
                 finished: true,
+                epoch: self.actors.epoch,
                 ..v1::EvalJob::default()
             },
         }))
@@ -276,6 +281,7 @@ impl learner_server::Learner for Service {
             actors_connected: self.actors.connected.load(Ordering::Relaxed),
             evals_pending: e.evals.pending() as u32,
             mean_policy_lag: c.mean_policy_lag(),
+            epoch: self.actors.epoch,
         }))
     }
 

@@ -1,0 +1,126 @@
+//! The multi-process run as a user launches it (`maskrl launch`): learner, evaluator and
+//! actors as separate processes on loopback, with an actor, the evaluator and the learner
+//! each SIGKILLed at a different moment of the run.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use evaluator::store::{RunStatus, Store};
+
+const RUN: &str = "ct8-mask-ri-s86";
+
+fn write_config(dir: &Path) -> std::path::PathBuf {
+    let config = dir.join("ct8-impala.toml");
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
+         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n",
+    )
+    .unwrap();
+    config
+}
+
+/// The pid of `name` in `run.json`, once it is running.
+fn pid_of(run_dir: &Path, name: &str) -> Option<u32> {
+    let text = std::fs::read_to_string(run_dir.join("run.json")).ok()?;
+    let manifest: serde_json::Value = serde_json::from_str(&text).ok()?;
+    manifest["children"]
+        .as_array()?
+        .iter()
+        .find(|c| c["name"] == name)?["pid"]
+        .as_u64()
+        .map(|p| p as u32)
+}
+
+fn eval_points(run_dir: &Path) -> usize {
+    Store::open_read_only(run_dir.join("results.sqlite"))
+        .and_then(|s| s.eval_matrix(RUN))
+        .map_or(0, |m| m.eval_indices.len())
+}
+
+fn sigkill(pid: u32) {
+    let ok = Command::new("kill")
+        .args(["-KILL", &pid.to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill -KILL {pid}");
+}
+
+#[test]
+fn a_launched_run_finishes_with_every_eval_point_once_despite_kills() {
+    let out = tempfile::tempdir().unwrap();
+    let config = write_config(out.path());
+    let log_path = out.path().join("launch.log");
+    let log = std::fs::File::create(&log_path).unwrap();
+    let mut launch = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args([
+            "launch",
+            config.to_str().unwrap(),
+            "--scale",
+            "0.05",
+            "--actors",
+            "2",
+            "--out",
+            out.path().to_str().unwrap(),
+        ])
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let run_dir = out.path().join(RUN);
+    // 8 tasks × 8 learner steps, an eval point after every step (the scaled interval, 512
+    // frames, is shorter than a step's 640): 64 points. Kill at different depths of the run.
+    let mut plan = vec![(8, "actor-0"), (20, "evaluator"), (36, "learner")];
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let status = loop {
+        if let Some(status) = launch.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "the launched run did not finish");
+        if let Some(&(at, name)) = plan.first()
+            && eval_points(&run_dir) >= at
+            && let Some(pid) = pid_of(&run_dir, name)
+        {
+            sigkill(pid);
+            plan.remove(0);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(status.success(), "launch failed:\n{log}");
+    assert!(plan.is_empty(), "not every kill happened: {plan:?}\n{log}");
+    assert!(!log.contains("panicked"), "a process panicked:\n{log}");
+
+    let store = Store::open_read_only(run_dir.join("results.sqlite")).unwrap();
+    assert_eq!(store.run(RUN).unwrap().status, RunStatus::Completed);
+    let matrix = store.eval_matrix(RUN).unwrap();
+    assert_eq!(
+        matrix.eval_indices,
+        (0..64).collect::<Vec<u64>>(),
+        "every eval point exactly once"
+    );
+    assert!(matrix.means.iter().all(|row| row.len() == 8));
+    let boundaries = store.task_boundaries(RUN).unwrap();
+    assert_eq!(boundaries.len(), 16, "{boundaries:?}");
+    assert_eq!(store.train_points(RUN).unwrap().len(), 64);
+
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("run.json")).unwrap()).unwrap();
+    for name in ["actor-0", "evaluator", "learner"] {
+        let child = manifest["children"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["name"] == name)
+            .unwrap();
+        assert!(child["restarts"].as_u64().unwrap() >= 1, "{name}: {child}");
+    }
+    // The same folder works with the single-process tools.
+    let metrics = common::maskrl(&["metrics", run_dir.to_str().unwrap()]);
+    assert!(metrics.status.success(), "{}", common::text(&metrics));
+}

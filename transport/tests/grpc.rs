@@ -1,0 +1,230 @@
+//! The learner endpoint over real loopback sockets: what it accepts, what it refuses and
+//! counts, and that a flooding actor cannot grow the learner's memory.
+
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use envs::Unroll;
+use proto::v1;
+use transport::TransportError;
+use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
+use transport::codec::{self, Origin, UnrollShape};
+use transport::grpc::client::LearnerLink;
+use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges, serve};
+use transport::link::UnrollSink;
+use transport::queue::UnrollQueue;
+
+const SHAPE: UnrollShape = UnrollShape {
+    unroll_len: 2,
+    n_envs: 2,
+    obs_len: 3,
+    n_tasks: 4,
+    n_actions: 3,
+};
+
+fn endpoint(capacity: usize, token: Option<&str>) -> LearnerEndpoint {
+    let policy = Arc::new(PolicyBoard::default());
+    policy.publish(
+        Head {
+            version: 5,
+            state: RunState::Training,
+            task: 1,
+            position: 1,
+            ..Head::default()
+        },
+        None,
+        bytes::Bytes::from_static(b"weights"),
+    );
+    LearnerEndpoint {
+        queue: Arc::new(UnrollQueue::new(capacity)),
+        policy,
+        evals: Arc::new(EvalBoard::new(4)),
+        gauges: Arc::new(LearnerGauges::default()),
+        shape: SHAPE,
+        join: JoinInfo {
+            config_toml: "curriculum = 'ct8'".into(),
+            envs_per_actor: SHAPE.n_envs,
+            unroll_len: SHAPE.unroll_len,
+            run_id: "test-run".into(),
+        },
+        token: token.map(str::to_owned),
+        checkpoint: Arc::new(Mutex::new(None)),
+    }
+}
+
+fn unroll(version: u64) -> Unroll {
+    let (t, n, d) = (SHAPE.unroll_len, SHAPE.n_envs, SHAPE.obs_len);
+    Unroll {
+        task: 1,
+        policy_version: version,
+        unroll_len: t,
+        n_envs: n,
+        obs_len: d,
+        obs: vec![0.5; (t + 1) * n * d],
+        actions: vec![0, 1, 2, 1],
+        log_probs: vec![-1.0; t * n],
+        values: vec![0.0; (t + 1) * n],
+        rewards: vec![0.0, 1.0, 0.0, 0.0],
+        dones: vec![false, true, false, false],
+        episode_returns: vec![1.0],
+        episode_envs: vec![1],
+    }
+}
+
+fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
+    for _ in 0..200 {
+        if f() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    panic!("timed out waiting for {what}");
+}
+
+#[test]
+fn a_joined_actor_streams_and_malformed_unrolls_are_refused_and_counted() {
+    let ep = endpoint(64, None);
+    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let link =
+        LearnerLink::connect(&server.addr().to_string(), None, Duration::from_secs(5)).unwrap();
+    let join = link.join("test", "grpc").unwrap();
+    assert_eq!(join.run_id, "test-run");
+    assert_eq!(join.unroll_len, 2);
+
+    let mut sink = link.unroll_sink(&join);
+    sink.send(unroll(5), 1).unwrap();
+    sink.send(unroll(4), 1).unwrap();
+    let summary = sink.finish().unwrap();
+    assert_eq!((summary.accepted, summary.rejected), (2, 0));
+    assert_eq!(ep.queue.len(), 2);
+    let got = ep.queue.pop(1, 5, 10, Duration::ZERO).unwrap();
+    assert_eq!(got, unroll(5), "the unroll arrives bit for bit");
+
+    // Raw messages, to break them in ways the client never would.
+    let good = |seq| {
+        codec::encode(
+            &unroll(5),
+            Origin {
+                actor_id: join.actor_id,
+                incarnation: join.incarnation,
+                seq,
+                position: 1,
+            },
+        )
+    };
+    let cases: Vec<(&str, v1::Unroll)> = vec![
+        ("obs", {
+            let mut m = good(0);
+            m.obs = m.obs.slice(..8);
+            m
+        }),
+        ("task", {
+            let mut m = good(0);
+            m.task = 9;
+            m
+        }),
+        ("policy_version", {
+            let mut m = good(0);
+            m.policy_version = 99;
+            m
+        }),
+        ("incarnation", {
+            let mut m = good(0);
+            m.incarnation += 1;
+            m
+        }),
+        ("actor_id", {
+            let mut m = good(0);
+            m.actor_id = 12345;
+            m
+        }),
+        ("actions", {
+            let mut m = good(0);
+            m.actions = bytes::Bytes::from_static(&[0xff; 7]);
+            m
+        }),
+    ];
+    let rejected_before = ep.queue.counters.rejected.load(Ordering::Relaxed);
+    for (field, msg) in &cases {
+        let summary = raw_stream(&server.addr().to_string(), vec![msg.clone()]);
+        assert_eq!(summary.rejected, 1, "{field}");
+        assert!(
+            summary.last_error.contains(field),
+            "{field}: {}",
+            summary.last_error
+        );
+    }
+    // A gap in the sequence numbers of one stream is refused too.
+    let summary = raw_stream(&server.addr().to_string(), vec![good(0), good(2)]);
+    assert_eq!((summary.accepted, summary.rejected), (1, 1));
+    assert!(summary.last_error.contains("seq"), "{}", summary.last_error);
+    assert_eq!(
+        ep.queue.counters.rejected.load(Ordering::Relaxed) - rejected_before,
+        cases.len() as u64 + 1
+    );
+    // The service is still up and answering.
+    let status = link.status().unwrap();
+    assert_eq!(status.unrolls_rejected, cases.len() as u64 + 1);
+    assert_eq!(status.version.unwrap().version, 5);
+}
+
+/// Streams `msgs` as they are (the decode side must cope with anything).
+fn raw_stream(addr: &str, msgs: Vec<v1::Unroll>) -> v1::UnrollSummary {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut client = v1::learner_client::LearnerClient::connect(format!("http://{addr}"))
+            .await
+            .unwrap();
+        client
+            .stream_unrolls(tokio_stream::iter(msgs))
+            .await
+            .unwrap()
+            .into_inner()
+    })
+}
+
+#[test]
+fn a_wrong_or_missing_token_is_refused() {
+    let server = serve(endpoint(4, Some("s3cret")), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let addr = server.addr().to_string();
+    for token in [None, Some("wrong")] {
+        let link = LearnerLink::connect(&addr, token, Duration::from_secs(5)).unwrap();
+        match link.join("intruder", "grpc") {
+            Err(TransportError::Rpc { status, .. }) => {
+                assert_eq!(status.code(), tonic::Code::Unauthenticated, "{status}")
+            }
+            other => panic!("token {token:?} was let in: {other:?}"),
+        }
+    }
+    let link = LearnerLink::connect(&addr, Some("s3cret"), Duration::from_secs(5)).unwrap();
+    assert!(link.join("friend", "grpc").is_ok());
+}
+
+#[test]
+fn a_flooding_actor_drops_the_oldest_and_memory_stays_bounded() {
+    let ep = endpoint(3, None);
+    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let link =
+        LearnerLink::connect(&server.addr().to_string(), None, Duration::from_secs(5)).unwrap();
+    let join = link.join("flood", "grpc").unwrap();
+    let mut sink = link.unroll_sink(&join);
+    for _ in 0..200 {
+        sink.send(unroll(5), 1).unwrap();
+        assert!(ep.queue.len() <= 3);
+    }
+    let summary = sink.finish().unwrap();
+    assert_eq!(summary.accepted, 200);
+    wait_until("the queue to settle", || {
+        ep.queue.counters.accepted.load(Ordering::Relaxed) == 200
+    });
+    assert_eq!(ep.queue.len(), 3);
+    assert_eq!(
+        ep.queue.counters.dropped_oldest.load(Ordering::Relaxed),
+        197
+    );
+    assert_eq!(link.status().unwrap().dropped_oldest, 197);
+}
