@@ -48,6 +48,11 @@ enum Command {
     Evaluator(service::evaluator::EvaluatorArgs),
     /// A multi-process run on this machine: learner, evaluator and N actors, supervised.
     Launch(service::launch::LaunchArgs),
+    /// The state of a multi-process run: learner (step, frames/s, queue, actors, drops) and
+    /// evaluator (eval points stored).
+    Status(service::query::StatusArgs),
+    /// Ask a running evaluator: tasks, a task's curve, metrics, or watch new eval points.
+    Query(service::query::QueryArgs),
     /// Print performance figures (add --json for one JSON object per line).
     Bench {
         #[command(subcommand)]
@@ -56,6 +61,14 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    // A command-line tool whose output is piped into `head` should end quietly when the pipe
+    // closes, as C tools do, instead of panicking on the next print: restore SIGPIPE's
+    // default action, which Rust's runtime sets to "ignore".
+    // SAFETY: called first thing in main, before any thread exists; `signal` with SIG_DFL
+    // has no other precondition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -75,5 +88,7 @@ fn main() -> anyhow::Result<()> {
         Command::Actor(args) => service::actor::run(args),
         Command::Evaluator(args) => service::evaluator::run(args),
         Command::Launch(args) => service::launch::run(args),
+        Command::Status(args) => service::query::status(args),
+        Command::Query(args) => service::query::query(args),
     }
 }

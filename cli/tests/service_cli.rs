@@ -77,11 +77,30 @@ fn a_launched_run_finishes_with_every_eval_point_once_despite_kills() {
     // frames, is shorter than a step's 640): 64 points. Kill at different depths of the run.
     let mut plan = vec![(8, "actor-0"), (20, "evaluator"), (36, "learner")];
     let deadline = Instant::now() + Duration::from_secs(600);
+    let mut queried = false;
     let status = loop {
         if let Some(status) = launch.try_wait().unwrap() {
             break status;
         }
         assert!(Instant::now() < deadline, "the launched run did not finish");
+        // Query the running services once, before the kills.
+        if !queried && eval_points(&run_dir) >= 2 && run_dir.join("evaluator.addr").exists() {
+            let dir = run_dir.to_str().unwrap();
+            let tasks = common::maskrl(&["query", dir, "tasks"]);
+            assert!(tasks.status.success(), "{}", common::text(&tasks));
+            assert!(
+                common::text(&tasks).contains("d3t7"),
+                "{}",
+                common::text(&tasks)
+            );
+            let status = common::maskrl(&["status", dir]);
+            assert!(
+                common::text(&status).contains("state Training"),
+                "{}",
+                common::text(&status)
+            );
+            queried = true;
+        }
         if let Some(&(at, name)) = plan.first()
             && eval_points(&run_dir) >= at
             && let Some(pid) = pid_of(&run_dir, name)
@@ -94,6 +113,7 @@ fn a_launched_run_finishes_with_every_eval_point_once_despite_kills() {
     let log = std::fs::read_to_string(&log_path).unwrap();
     assert!(status.success(), "launch failed:\n{log}");
     assert!(plan.is_empty(), "not every kill happened: {plan:?}\n{log}");
+    assert!(queried, "the run ended before it could be queried");
     assert!(!log.contains("panicked"), "a process panicked:\n{log}");
 
     let store = Store::open_read_only(run_dir.join("results.sqlite")).unwrap();

@@ -6,6 +6,7 @@ pub mod actor;
 pub mod evaluator;
 pub mod launch;
 pub mod learner;
+pub mod query;
 
 use std::sync::{Arc, Mutex};
 

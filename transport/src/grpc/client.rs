@@ -32,6 +32,19 @@ pub type DecodePolicy =
 #[derive(Clone)]
 pub struct Bearer(Option<MetadataValue<Ascii>>);
 
+impl Bearer {
+    pub fn new(token: Option<&str>) -> Result<Self, TransportError> {
+        token
+            .map(|t| {
+                format!("Bearer {t}")
+                    .parse::<MetadataValue<Ascii>>()
+                    .map_err(|e| TransportError::invalid("token", "<hidden>", e))
+            })
+            .transpose()
+            .map(Bearer)
+    }
+}
+
 impl Interceptor for Bearer {
     fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
         if let Some(v) = &self.0 {
@@ -68,14 +81,7 @@ impl LearnerLink {
             addr: addr.to_owned(),
             reason,
         };
-        let bearer = match token {
-            Some(t) => Some(
-                format!("Bearer {t}")
-                    .parse::<MetadataValue<Ascii>>()
-                    .map_err(|e| TransportError::invalid("token", "<hidden>", e))?,
-            ),
-            None => None,
-        };
+        let bearer = Bearer::new(token)?;
         let endpoint = Endpoint::from_shared(uri)
             .map_err(|e| connect_err(e.to_string()))?
             .initial_stream_window_size(16 << 20)
@@ -107,7 +113,7 @@ impl LearnerLink {
             }
         };
         let client = |ch: Channel| {
-            LearnerClient::with_interceptor(ch, Bearer(bearer.clone()))
+            LearnerClient::with_interceptor(ch, bearer.clone())
                 .max_decoding_message_size(MAX_MESSAGE)
                 .max_encoding_message_size(MAX_MESSAGE)
         };
