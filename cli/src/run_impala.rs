@@ -20,6 +20,7 @@ use anyhow::Context;
 use envs::Unroll;
 use evaluator::continual::EvalRequest;
 use evaluator::store::{BoundaryKind, Store};
+use learner::config::ImpalaRunConfig;
 use learner::impala::{ImpalaConfig, ImpalaStepStats, impala_step, linear_decay_lr};
 use learner::trainer::TrainablePolicy;
 use learner::vtrace::VtraceClip;
@@ -207,14 +208,7 @@ fn learn(
         ..
     } = *ctx;
     let im = &cfg.impala;
-    let step_cfg = ImpalaConfig {
-        discount: im.discount,
-        reward_clip: (im.reward_clip > 0.0).then_some(im.reward_clip),
-        baseline_cost: im.baseline_cost,
-        entropy_cost: im.entropy_cost,
-        grad_clip: im.grad_clip,
-        vtrace: VtraceClip::torchbeast(),
-    };
+    let step_cfg = step_config(im);
     let frames_per_task = ((cfg.scale * cfg.steps_per_task as f64).ceil() as u64).max(1);
     let eval_every = ((cfg.scale * im.eval_interval_steps as f64).ceil() as u64).max(1);
     let unrolls_per_step = im.batch_size / im.envs_per_actor;
@@ -327,6 +321,18 @@ fn learn(
         finish_task(ctx, trainer, store, &mut evals, pos, &mut at)?;
     }
     evals.shutdown()
+}
+
+/// One learner step's settings from the run config (SPEC §4).
+pub(crate) fn step_config(im: &ImpalaRunConfig) -> ImpalaConfig {
+    ImpalaConfig {
+        discount: im.discount,
+        reward_clip: (im.reward_clip > 0.0).then_some(im.reward_clip),
+        baseline_cost: im.baseline_cost,
+        entropy_cost: im.entropy_cost,
+        grad_clip: im.grad_clip,
+        vtrace: VtraceClip::torchbeast(),
+    }
 }
 
 fn impala_losses(stats: &ImpalaStepStats, lag: u64) -> BTreeMap<String, f64> {

@@ -1,7 +1,7 @@
 //! [`envs::Unroll`] ⇄ `maskrl.v1.Unroll`: little-endian byte blocks, and the checks that
 //! keep a malformed unroll out of the learner.
 
-use bytes::{BufMut, Bytes, BytesMut};
+use bytes::Bytes;
 
 use envs::Unroll;
 use proto::v1;
@@ -156,19 +156,21 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
 
 /// f32 little-endian bytes of `xs`.
 pub fn f32_bytes(xs: &[f32]) -> Bytes {
-    let mut out = BytesMut::with_capacity(xs.len() * 4);
-    for &x in xs {
-        out.put_f32_le(x);
+    // A plain Vec and fixed-size copies compile to a straight memory copy on little-endian
+    // machines (BytesMut's per-call capacity checks ran at a third of the speed).
+    let mut out = Vec::with_capacity(xs.len() * 4);
+    for x in xs {
+        out.extend_from_slice(&x.to_le_bytes());
     }
-    out.freeze()
+    out.into()
 }
 
 fn u32_bytes(xs: impl ExactSizeIterator<Item = u32>) -> Bytes {
-    let mut out = BytesMut::with_capacity(xs.len() * 4);
+    let mut out = Vec::with_capacity(xs.len() * 4);
     for x in xs {
-        out.put_u32_le(x);
+        out.extend_from_slice(&x.to_le_bytes());
     }
-    out.freeze()
+    out.into()
 }
 
 fn f32s(field: &'static str, bytes: &[u8], n: usize) -> Result<Vec<f32>, TransportError> {

@@ -4,6 +4,7 @@
 mod envs;
 mod nn;
 mod run;
+mod service;
 
 use clap::{Args, Subcommand};
 
@@ -23,6 +24,13 @@ pub enum BenchCommand {
     /// A CT8 PPO iteration split into snapshot, rollout and update (first and last task,
     /// MASK LC and the PPO baseline), one eval point, and the projected full-run time.
     Run {
+        #[command(flatten)]
+        opts: BenchOpts,
+    },
+    /// The transport's cost: the IMPALA learner's frames/s on unrolls in memory and fed by
+    /// 1, 2, 4 gRPC actors over loopback, and raw delivery rates of CT-graph and
+    /// ProcGen-sized unrolls.
+    Service {
         #[command(flatten)]
         opts: BenchOpts,
     },
@@ -90,6 +98,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Envs { opts } => (opts, envs::run(opts)?),
         BenchCommand::Nn { opts } => (opts, nn::run(opts)?),
         BenchCommand::Run { opts } => (opts, run::run(opts)?),
+        BenchCommand::Service { opts } => (opts, service::run(opts)?),
     };
     report(&figures, opts.json);
     Ok(())

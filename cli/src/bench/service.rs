@@ -1,0 +1,246 @@
+//! `maskrl bench service`: what the transport costs the learner. The IMPALA learner's
+//! frames/s on unrolls already in memory (its ceiling), then fed by 1, 2, 4 gRPC actors over
+//! loopback (the overhead is the gap), and the raw gRPC delivery rate of CT-graph and
+//! ProcGen-sized (64×64×3 frames) unrolls with no learner.
+//!
+//! The actors here resend a pre-collected unroll (encoding it each time, as a real actor
+//! does) and keep the learner's queue half full, standing in for HTTP/2 flow control; they
+//! share the machine's cores with the learner, as `maskrl launch` actors do.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+
+use envs::{Unroll, VecEnv, registry};
+use learner::config::{Algorithm, Method, RunConfig};
+use learner::impala::impala_step;
+use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
+use transport::codec::UnrollShape;
+use transport::grpc::client::LearnerLink;
+use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges, serve};
+use transport::link::UnrollSink;
+use transport::queue::UnrollQueue;
+
+use super::{BenchOpts, Figure, Target};
+use crate::run::build_trainer;
+use crate::run_impala::step_config;
+
+const CT8: &str = include_str!("../../../configs/ct8.toml");
+/// The bound on the transport's cost, as a fraction of the learner ceiling.
+const MAX_OVERHEAD: f64 = 0.05;
+
+pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
+    let mut cfg = RunConfig::from_toml(CT8).map_err(anyhow::Error::msg)?;
+    cfg.algorithm = Algorithm::Impala;
+    cfg.method = Method::MaskLc;
+    let im = cfg.impala.clone();
+    let probe = registry::make(&cfg.curriculum)?;
+    let (n_tasks, obs_len) = (probe.num_tasks(), probe.obs_spec().len());
+    let mut trainer = build_trainer(&cfg, n_tasks, 3)?;
+    trainer.start_task(0)?;
+    // One real unroll per actor slot of a batch, collected with the initial policy.
+    let envs: Vec<Box<dyn envs::Env>> = (0..im.envs_per_actor)
+        .map(|_| registry::make(&cfg.curriculum))
+        .collect::<Result<_, _>>()?;
+    let mut venv = VecEnv::new(envs, cfg.seed);
+    venv.set_task(0)?;
+    let mut rng = Pcg64::seed_from_u64(cfg.seed);
+    let acting = trainer.snapshot(n_tasks)?;
+    let unroll = actor::collect_unroll(acting.as_ref(), &mut venv, 0, 0, im.unroll_len, &mut rng)?;
+    let per_step = im.batch_size / im.envs_per_actor;
+    let frames_per_step = (im.unroll_len * im.batch_size) as f64;
+    let step_cfg = step_config(&im);
+
+    let mut figures = Vec::new();
+    // The ceiling: learner steps on a batch already in memory.
+    let batch = Unroll::concat_envs(&vec![unroll.clone(); per_step]).map_err(anyhow::Error::msg)?;
+    let start = Instant::now();
+    let mut steps = 0u64;
+    while steps < 3 || start.elapsed().as_secs_f64() < opts.seconds {
+        impala_step(trainer.as_mut(), &batch, &step_cfg)?;
+        steps += 1;
+    }
+    let ceiling = steps as f64 * frames_per_step / start.elapsed().as_secs_f64();
+    figures.push(Figure {
+        bench: "service",
+        case: "ct8 learner ceiling (unrolls in memory)".into(),
+        value: ceiling,
+        unit: "frames/s",
+        target: None,
+        anchor: None,
+    });
+
+    let shape = UnrollShape {
+        unroll_len: im.unroll_len,
+        n_envs: im.envs_per_actor,
+        obs_len,
+        n_tasks,
+        n_actions: 3,
+    };
+    for actors in [1, 2, 4] {
+        let fed = feed(shape, &unroll, actors, opts.seconds, |queue, stop| {
+            let (t0, mut steps) = (Instant::now(), 0u64);
+            while !stop.load(Ordering::Relaxed) && t0.elapsed().as_secs_f64() < opts.seconds {
+                let mut got = Vec::with_capacity(per_step);
+                while got.len() < per_step {
+                    if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
+                        got.push(u);
+                    }
+                }
+                let b = Unroll::concat_envs(&got).map_err(anyhow::Error::msg)?;
+                impala_step(trainer.as_mut(), &b, &step_cfg)?;
+                steps += 1;
+            }
+            Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
+        })?;
+        figures.push(Figure {
+            bench: "service",
+            case: format!("ct8 learner fed by {actors} gRPC actor(s)"),
+            value: fed,
+            unit: "frames/s",
+            target: Some(Target::AtLeast(ceiling * (1.0 - MAX_OVERHEAD))),
+            anchor: None,
+        });
+        figures.push(Figure {
+            bench: "service",
+            case: format!("ct8 transport overhead, {actors} actor(s)"),
+            value: 100.0 * (1.0 - fed / ceiling),
+            unit: "%",
+            target: Some(Target::AtMost(100.0 * MAX_OVERHEAD)),
+            anchor: None,
+        });
+    }
+
+    // Raw delivery, no learner: CT-graph unrolls and ProcGen-sized ones.
+    let procgen_obs = 64 * 64 * 3 + 1 + 15;
+    let procgen = synthetic(im.unroll_len, im.envs_per_actor, procgen_obs);
+    for (name, u, obs) in [
+        ("ct8", &unroll, obs_len),
+        ("procgen-sized", &procgen, procgen_obs),
+    ] {
+        let shape = UnrollShape {
+            obs_len: obs,
+            ..shape
+        };
+        for actors in [1, 2] {
+            let rate = feed(shape, u, actors, opts.seconds, |queue, _| {
+                let (t0, mut n) = (Instant::now(), 0u64);
+                while t0.elapsed().as_secs_f64() < opts.seconds {
+                    if queue
+                        .pop(0, 0, u64::MAX, Duration::from_millis(100))
+                        .is_ok()
+                    {
+                        n += 1;
+                    }
+                }
+                Ok(n as f64 / t0.elapsed().as_secs_f64())
+            })?;
+            figures.push(Figure {
+                bench: "service",
+                case: format!("{name} unrolls delivered over gRPC, {actors} actor(s)"),
+                value: rate,
+                unit: "unrolls/s",
+                target: None,
+                anchor: None,
+            });
+        }
+    }
+    Ok(figures)
+}
+
+/// Serves a learner endpoint, starts `actors` sender threads resending `unroll`, and runs
+/// `consume` on the learner's queue; returns what `consume` measured.
+fn feed(
+    shape: UnrollShape,
+    unroll: &Unroll,
+    actors: usize,
+    seconds: f64,
+    consume: impl FnOnce(&UnrollQueue, &AtomicBool) -> anyhow::Result<f64>,
+) -> anyhow::Result<f64> {
+    let queue = Arc::new(UnrollQueue::new(16));
+    let policy = Arc::new(PolicyBoard::default());
+    policy.publish(
+        Head {
+            state: RunState::Training,
+            ..Head::default()
+        },
+        None,
+        Default::default(),
+    );
+    let endpoint = LearnerEndpoint {
+        queue: queue.clone(),
+        policy,
+        evals: Arc::new(EvalBoard::new(1)),
+        gauges: Arc::new(LearnerGauges::default()),
+        shape,
+        join: JoinInfo {
+            config_toml: String::new(),
+            envs_per_actor: shape.n_envs,
+            unroll_len: shape.unroll_len,
+            run_id: "bench".into(),
+        },
+        token: None,
+        checkpoint: Default::default(),
+    };
+    let server = serve(endpoint, "127.0.0.1:0".parse()?)?;
+    let addr = server.addr().to_string();
+    let stop = AtomicBool::new(false);
+    let deadline = Instant::now() + Duration::from_secs_f64(seconds * 2.0 + 5.0);
+    std::thread::scope(|scope| -> anyhow::Result<f64> {
+        let senders: Vec<_> = (0..actors)
+            .map(|_| {
+                let (addr, queue, stop) = (&addr, &queue, &stop);
+                scope.spawn(move || -> anyhow::Result<()> {
+                    let link = LearnerLink::connect(addr, None, Duration::from_secs(5))?;
+                    let join = link.join("bench", "grpc")?;
+                    let mut sink = link.unroll_sink(&join);
+                    while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+                        if queue.len() >= queue.capacity() / 2 {
+                            std::thread::sleep(Duration::from_micros(200));
+                            continue;
+                        }
+                        sink.send(unroll.clone(), 0)?;
+                    }
+                    sink.finish()?;
+                    Ok(())
+                })
+            })
+            .collect();
+        let measured = consume(&queue, &stop);
+        stop.store(true, Ordering::Relaxed);
+        // Senders may wait on a full queue; make room until they are gone.
+        while senders.iter().any(|s| !s.is_finished()) {
+            let _ = queue.pop(0, 0, u64::MAX, Duration::from_millis(10));
+        }
+        for s in senders {
+            s.join()
+                .map_err(|_| anyhow::anyhow!("a sender thread panicked"))??;
+        }
+        measured
+    })
+}
+
+/// An unroll of `obs_len`-wide observations (values do not matter to the transport).
+fn synthetic(unroll_len: usize, n_envs: usize, obs_len: usize) -> Unroll {
+    let steps = unroll_len * n_envs;
+    Unroll {
+        task: 0,
+        policy_version: 0,
+        unroll_len,
+        n_envs,
+        obs_len,
+        obs: (0..(unroll_len + 1) * n_envs * obs_len)
+            .map(|i| (i % 256) as f32)
+            .collect(),
+        actions: (0..steps).map(|i| i % 3).collect(),
+        log_probs: vec![-1.1; steps],
+        values: vec![0.0; (unroll_len + 1) * n_envs],
+        rewards: vec![0.0; steps],
+        dones: vec![false; steps],
+        episode_returns: Vec::new(),
+        episode_envs: Vec::new(),
+    }
+}
