@@ -53,6 +53,18 @@ pub enum ErrorKind {
         /// The step of the point before it.
         previous: u64,
     },
+    /// One of several equal-length inputs has another length.
+    #[error("{field}[{index}] has {len} value(s), expected {expected} like {field}[0]")]
+    LengthMismatch {
+        /// The argument holding the inputs.
+        field: &'static str,
+        /// Position of the first input of the wrong length.
+        index: usize,
+        /// Its length.
+        len: usize,
+        /// The length of the first input.
+        expected: usize,
+    },
     /// Forward transfer divides by 1 − AUC_ref, which is 0 here.
     #[error("forward transfer is undefined: the reference AUC is {auc_ref}, so 1 − AUC_ref = 0")]
     ReferenceAucIsOne {

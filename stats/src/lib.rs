@@ -8,6 +8,8 @@
 //! - [`metrics`]: total evaluation performance ([`total_eval_performance`],
 //!   [`TepRule`]), forward transfer ([`window_auc`], [`forward_transfer`]),
 //!   time to X % of optimal ([`time_to_threshold`]) and [`final_performance`].
+//! - [`masks`]: what a trained mask bank shows (appendix E): the combination weights of a β
+//!   row ([`masks::softmax`]) and pairwise mask distances ([`masks::pairwise_l2`]).
 //!
 //! Bad input (too few values, NaN, unsorted curves, bad parameters) gives an
 //! [`Error`] naming the field and the value.
@@ -26,6 +28,7 @@
 //! ```
 
 pub mod bootstrap;
+pub mod masks;
 pub mod metrics;
 pub mod welch;
 
