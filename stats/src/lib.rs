@@ -10,6 +10,8 @@
 //!   time to X % of optimal ([`time_to_threshold`]) and [`final_performance`].
 //! - [`masks`]: what a trained mask bank shows (appendix E): the combination weights of a β
 //!   row ([`masks::softmax`]) and pairwise mask distances ([`masks::pairwise_l2`]).
+//! - [`tensorboard`]: TensorBoard event files as bytes (scalars; tfrecord framing with
+//!   masked CRC-32C) and their reader, for exporting runs to TensorBoard.
 //!
 //! Bad input (too few values, NaN, unsorted curves, bad parameters) gives an
 //! [`Error`] naming the field and the value.
@@ -30,6 +32,7 @@
 pub mod bootstrap;
 pub mod masks;
 pub mod metrics;
+pub mod tensorboard;
 pub mod welch;
 
 mod error;
