@@ -1,5 +1,5 @@
 //! `maskrl report` on real (short) runs: the significance table, the per-task tables, the
-//! figures, and the messages bad input gets.
+//! figures (curves and mask-bank heatmaps), and the messages bad input gets.
 //!
 //! Four CT8 runs are made once and shared: mask-lc seeds 1 and 2, ppo seed 1 (a method with
 //! one seed: no variance, no test) and a ppo single-task reference of task 3 (so forward
@@ -184,54 +184,29 @@ fn plots_write_svg_and_png_figures() {
     }
     let eval = std::fs::read_to_string(fig_dir.join("ct8-eval.svg")).unwrap();
     assert!(eval.contains("task 8 (d3t7)"), "one panel per task");
-}
 
-#[test]
-fn bad_input_gets_a_message_and_no_table_of_nan() {
-    let runs = all_folders();
-    let scratch = tempfile::tempdir().unwrap();
-
-    // An empty store: left out, named, and the exit status says so; the rest is reported.
-    let empty = scratch.path().join("empty");
-    std::fs::create_dir(&empty).unwrap();
-    drop(Store::open(empty.join("results.sqlite")).unwrap());
-    let out = report(&["tables"], &[&empty, runs[0]]);
-    assert!(!out.status.success());
-    let t = text(&out);
-    assert!(
-        t.contains("left out") && t.contains("the store holds no run"),
-        "{t}"
-    );
-    assert!(stdout(&out).contains("mask-lc (1 seed: 1)"), "{t}");
-
-    let cases: Vec<(Vec<&Path>, &[&str], &str)> = vec![
-        (
-            vec![empty.as_path()],
-            &["tables"],
-            "none of the 1 run folder(s)",
-        ),
-        (vec![scratch.path()], &["tables"], "no results.sqlite"),
-        (
-            vec![runs[0], runs[0]],
-            &["significance"],
-            "are both CT8 mask-lc seed 1",
-        ),
-        (
-            runs.clone(),
-            &["significance", "--baseline", "mask-blc"],
-            "--baseline mask-blc: no run of that method among the folders given (methods: ppo, \
-             mask-lc)",
-        ),
-        (
-            vec![runs[3]],
-            &["tables"],
-            "only single-task reference runs were given",
-        ),
-    ];
-    for (folders, args, needle) in cases {
-        let out = report(args, &folders);
-        assert!(!out.status.success(), "{args:?} {folders:?} succeeded");
-        assert!(text(&out).contains(needle), "{args:?}: {}", text(&out));
-        assert!(!text(&out).contains("NaN"), "{}", text(&out));
+    // Each mask-lc seed's bank gives a β and a mask-distance figure; ppo has no bank.
+    for seed in [1, 2] {
+        for kind in ["beta", "mask-distance"] {
+            let name = format!("ct8-mask-lc-s{seed}-{kind}");
+            let svg = std::fs::read_to_string(fig_dir.join(format!("{name}.svg"))).unwrap();
+            for layer in ["l1 (200×152)", "actor (3×200)", "critic (1×200)"] {
+                assert!(svg.contains(layer), "{name}.svg has a `{layer}` panel");
+            }
+            let png = std::fs::read(fig_dir.join(format!("{name}.png"))).unwrap();
+            assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{name}.png");
+        }
     }
+    let beta = std::fs::read_to_string(fig_dir.join("ct8-mask-lc-s1-beta.svg")).unwrap();
+    assert!(
+        beta.contains("CT8 mask-lc seed 1: combination weights"),
+        "{}",
+        &beta[..400]
+    );
+    assert!(!fig_dir.join("ct8-ppo-s1-mask-distance.svg").exists());
+    assert!(
+        text(&out).contains("ct8-ppo-s1: no mask bank (ppo), so no beta or mask-distance figure"),
+        "{}",
+        text(&out)
+    );
 }

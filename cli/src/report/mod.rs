@@ -11,8 +11,11 @@
 //!   appendix Tables 7–13).
 //! - [`tables`]: per-task forward transfer, time to X% of optimal, final performance and TPOT
 //!   (appendix Tables 19–23, 25–29).
-//! - [`plots`]: continual-evaluation curves per task and the lifelong training curve (SVG, PNG).
+//! - [`plots`]: continual-evaluation curves per task and the lifelong training curve (SVG, PNG),
+//!   and from each mask run's trained bank the β coefficients and mask distances per layer
+//!   ([`masks`], appendix Figures 7, 15–17).
 
+mod masks;
 mod plots;
 mod significance;
 mod table;
@@ -39,7 +42,8 @@ pub enum ReportCommand {
     /// seed never got there), final performance, and TPOT mean ± std.
     Tables(tables::TablesArgs),
     /// Figures (SVG and PNG): continual-evaluation curves per task with task boundaries and
-    /// seed bands, and the lifelong training curve.
+    /// seed bands, the lifelong training curve, and per mask run the β coefficients and the
+    /// pairwise mask distances of every layer (appendix Figures 7, 15–17).
     Plots(plots::PlotsArgs),
 }
 

@@ -1,5 +1,6 @@
 //! `maskrl report plots`: per curriculum, the continual-evaluation curves of every task and
-//! the lifelong training curve, as SVG and PNG.
+//! the lifelong training curve, as SVG and PNG; per mask run, the β and mask-distance
+//! heatmaps of its trained bank ([`super::masks`]).
 //!
 //! Each method is one colour: the line is the mean over seeds, the band ± one standard error
 //! of the mean (SPEC §8.6's curves; no band for one seed). Vertical lines mark the task
@@ -25,8 +26,9 @@ use super::{CurriculumRuns, MethodRuns, RunsArgs};
 pub struct PlotsArgs {
     #[command(flatten)]
     runs: RunsArgs,
-    /// Folder the figures are written to (created if missing): `<curriculum>-eval.{svg,png}`
-    /// and `<curriculum>-training.{svg,png}`.
+    /// Folder the figures are written to (created if missing): `<curriculum>-eval.{svg,png}`,
+    /// `<curriculum>-training.{svg,png}`, and per mask run `<curriculum>-<method>-s<seed>-beta`
+    /// (LC/BLC) and `-mask-distance` `.{svg,png}`.
     #[arg(long)]
     out: PathBuf,
     /// The training curve's trailing moving average, in iterations (1: the raw curve).
@@ -36,7 +38,7 @@ pub struct PlotsArgs {
 
 /// DejaVu Sans cut to ASCII and a few symbols (see `cli/assets/FONT-LICENSE.txt`).
 const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans-subset.ttf");
-const FAMILY: &str = "sans-serif";
+pub(super) const FAMILY: &str = "sans-serif";
 
 /// Tableau 10: one colour per method, in the methods' order.
 const COLOURS: [RGBColor; 8] = [
@@ -110,12 +112,13 @@ pub(super) fn run(args: PlotsArgs) -> anyhow::Result<usize> {
             svg,
             png,
         )?;
+        super::masks::draw_all(&args.out, c)?;
     }
     Ok(collection.n_skipped)
 }
 
 /// Writes `DIR/NAME.svg` and `DIR/NAME.png` and prints their paths.
-fn write_both(
+pub(super) fn write_both(
     dir: &Path,
     name: &str,
     (w, h): (u32, u32),
@@ -144,7 +147,7 @@ fn write_both(
 }
 
 /// `CT8` → `ct8`; anything but letters and digits becomes `-`.
-fn file_stem(label: &str) -> String {
+pub(super) fn file_stem(label: &str) -> String {
     label
         .chars()
         .map(|c| {
