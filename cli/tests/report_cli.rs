@@ -1,5 +1,6 @@
 //! `maskrl report` on real (short) runs: the significance table, the per-task tables, the
-//! figures (curves and mask-bank heatmaps), and the messages bad input gets.
+//! figures (curves and mask-bank heatmaps), the TensorBoard export, and the messages bad
+//! input gets.
 //!
 //! Four CT8 runs are made once and shared: mask-lc seeds 1 and 2, ppo seed 1 (a method with
 //! one seed: no variance, no test) and a ppo single-task reference of task 3 (so forward
@@ -209,4 +210,69 @@ fn plots_write_svg_and_png_figures() {
         "{}",
         text(&out)
     );
+}
+
+#[test]
+fn tensorboard_export_reads_back_as_the_store_holds_it() {
+    let out_dir = tempfile::tempdir().unwrap();
+    let tb = out_dir.path().join("tb");
+    let runs = all_folders();
+    let out = report(
+        &["tensorboard", "--out", tb.to_str().unwrap()],
+        &[runs[0], runs[2]],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    for (folder, id) in [(runs[0], "ct8-mask-lc-s1"), (runs[2], "ct8-ppo-s1")] {
+        let files: Vec<PathBuf> = std::fs::read_dir(tb.join(id))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        assert_eq!(files.len(), 1, "{files:?}");
+        let name = files[0].file_name().unwrap().to_str().unwrap();
+        assert!(name.starts_with("events.out.tfevents."), "{name}");
+        assert!(stdout(&out).contains(name), "{}", text(&out));
+
+        // Every record's CRCs are checked by the reader.
+        let events = stats::tensorboard::read_events(&std::fs::read(&files[0]).unwrap()).unwrap();
+        assert_eq!(events[0].file_version.as_deref(), Some("brain.Event:2"));
+        let mut by_tag: std::collections::BTreeMap<&str, Vec<(i64, f64, f32)>> = Default::default();
+        for e in &events[1..] {
+            assert_eq!(e.scalars.len(), 1, "{e:?}");
+            let (tag, v) = &e.scalars[0];
+            by_tag
+                .entry(tag)
+                .or_default()
+                .push((e.step, e.wall_time, *v));
+        }
+        let store = Store::open_read_only(folder.join("results.sqlite")).unwrap();
+        let matrix = store.eval_matrix(id).unwrap();
+        let start = events[0].wall_time;
+        for (k, task) in ["d3t0", "d3t3", "d3t7"].iter().enumerate() {
+            let k = [0, 3, 7][k];
+            let got = &by_tag[format!("eval/{task}").as_str()];
+            assert_eq!(got.len(), matrix.means.len(), "eval/{task}");
+            for ((step, wall, v), (&want_step, row)) in got
+                .iter()
+                .zip(matrix.global_steps.iter().zip(&matrix.means))
+            {
+                assert_eq!((*step as u64, *v), (want_step, row[k] as f32));
+                assert!(*wall >= start, "{wall} < {start}");
+            }
+        }
+        let train = store.train_points(id).unwrap();
+        let fps = &by_tag["train/fps"];
+        assert_eq!(fps.len(), train.len());
+        assert!(fps.iter().all(|&(_, _, v)| v > 0.0));
+        let returns = &by_tag["train/episode_return"];
+        let with_return = train
+            .iter()
+            .filter(|p| p.episode_return_mean.is_some())
+            .count();
+        assert_eq!(returns.len(), with_return);
+        for tag in ["losses/policy", "losses/value", "losses/approx_kl"] {
+            assert!(by_tag.contains_key(tag), "no {tag}: {:?}", by_tag.keys());
+        }
+        // Interpolated training wall times never run backwards.
+        assert!(fps.windows(2).all(|w| w[0].1 <= w[1].1));
+    }
 }

@@ -14,12 +14,15 @@
 //! - [`plots`]: continual-evaluation curves per task and the lifelong training curve (SVG, PNG),
 //!   and from each mask run's trained bank the β coefficients and mask distances per layer
 //!   ([`masks`], appendix Figures 7, 15–17).
+//! - [`tensorboard`]: each run's eval, training-return, frames/s and loss curves as a
+//!   TensorBoard event file.
 
 mod masks;
 mod plots;
 mod significance;
 mod table;
 mod tables;
+mod tensorboard;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -45,6 +48,9 @@ pub enum ReportCommand {
     /// seed bands, the lifelong training curve, and per mask run the β coefficients and the
     /// pairwise mask distances of every layer (appendix Figures 7, 15–17).
     Plots(plots::PlotsArgs),
+    /// TensorBoard event files, one folder per run: eval/<task> per eval point,
+    /// train/episode_return, train/fps and the recorded losses per iteration.
+    Tensorboard(tensorboard::TensorboardArgs),
 }
 
 pub fn run(command: ReportCommand) -> anyhow::Result<()> {
@@ -52,6 +58,7 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         ReportCommand::Significance(args) => significance::run(args)?,
         ReportCommand::Tables(args) => tables::run(args)?,
         ReportCommand::Plots(args) => plots::run(args)?,
+        ReportCommand::Tensorboard(args) => tensorboard::run(args)?,
     };
     if skipped > 0 {
         bail!("{skipped} run folder(s) left out of the report (see the lines above)");
