@@ -1,6 +1,6 @@
 //! `maskrl report` on real (short) runs: the significance table, the per-task tables, the
-//! figures (curves and mask-bank heatmaps), the TensorBoard export, and the messages bad
-//! input gets.
+//! figures (curves and mask-bank heatmaps), the TensorBoard and CSV exports, and the messages
+//! bad input gets.
 //!
 //! Four CT8 runs are made once and shared: mask-lc seeds 1 and 2, ppo seed 1 (a method with
 //! one seed: no variance, no test) and a ppo single-task reference of task 3 (so forward
@@ -274,5 +274,71 @@ fn tensorboard_export_reads_back_as_the_store_holds_it() {
         }
         // Interpolated training wall times never run backwards.
         assert!(fps.windows(2).all(|w| w[0].1 <= w[1].1));
+    }
+}
+
+#[test]
+fn csv_dumps_every_table_of_each_run() {
+    let out_dir = tempfile::tempdir().unwrap();
+    let runs = all_folders();
+    let out = report(
+        &["csv", "--out", out_dir.path().to_str().unwrap()],
+        &[runs[0], runs[3]],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    for id in ["ct8-mask-lc-s1", "ct8-ppo-s1-single3"] {
+        let eval = std::fs::read_to_string(out_dir.path().join(id).join("eval_points.csv"))
+            .unwrap_or_else(|e| panic!("{id}: {e}\n{}", text(&out)));
+        assert!(eval.lines().count() > 1, "{eval}");
+    }
+}
+
+#[test]
+fn bad_input_gets_a_message_and_no_table_of_nan() {
+    let runs = all_folders();
+    let scratch = tempfile::tempdir().unwrap();
+
+    // An empty store: left out, named, and the exit status says so; the rest is reported.
+    let empty = scratch.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    drop(Store::open(empty.join("results.sqlite")).unwrap());
+    let out = report(&["tables"], &[&empty, runs[0]]);
+    assert!(!out.status.success());
+    let t = text(&out);
+    assert!(
+        t.contains("left out") && t.contains("the store holds no run"),
+        "{t}"
+    );
+    assert!(stdout(&out).contains("mask-lc (1 seed: 1)"), "{t}");
+
+    let cases: Vec<(Vec<&Path>, &[&str], &str)> = vec![
+        (
+            vec![empty.as_path()],
+            &["tables"],
+            "none of the 1 run folder(s)",
+        ),
+        (vec![scratch.path()], &["tables"], "no results.sqlite"),
+        (
+            vec![runs[0], runs[0]],
+            &["significance"],
+            "are both CT8 mask-lc seed 1",
+        ),
+        (
+            runs.clone(),
+            &["significance", "--baseline", "mask-blc"],
+            "--baseline mask-blc: no run of that method among the folders given (methods: ppo, \
+             mask-lc)",
+        ),
+        (
+            vec![runs[3]],
+            &["tables"],
+            "only single-task reference runs were given",
+        ),
+    ];
+    for (folders, args, needle) in cases {
+        let out = report(args, &folders);
+        assert!(!out.status.success(), "{args:?} {folders:?} succeeded");
+        assert!(text(&out).contains(needle), "{args:?}: {}", text(&out));
+        assert!(!text(&out).contains("NaN"), "{}", text(&out));
     }
 }

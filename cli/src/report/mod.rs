@@ -16,7 +16,9 @@
 //!   ([`masks`], appendix Figures 7, 15–17).
 //! - [`tensorboard`]: each run's eval, training-return, frames/s and loss curves as a
 //!   TensorBoard event file.
+//! - [`csv`]: each run's store as one CSV file per table.
 
+mod csv;
 mod masks;
 mod plots;
 mod significance;
@@ -51,6 +53,8 @@ pub enum ReportCommand {
     /// TensorBoard event files, one folder per run: eval/<task> per eval point,
     /// train/episode_return, train/fps and the recorded losses per iteration.
     Tensorboard(tensorboard::TensorboardArgs),
+    /// Each run's results store as CSV, one folder per run and one file per table.
+    Csv(csv::CsvArgs),
 }
 
 pub fn run(command: ReportCommand) -> anyhow::Result<()> {
@@ -59,6 +63,7 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         ReportCommand::Tables(args) => tables::run(args)?,
         ReportCommand::Plots(args) => plots::run(args)?,
         ReportCommand::Tensorboard(args) => tensorboard::run(args)?,
+        ReportCommand::Csv(args) => csv::run(args)?,
     };
     if skipped > 0 {
         bail!("{skipped} run folder(s) left out of the report (see the lines above)");
