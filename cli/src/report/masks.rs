@@ -35,10 +35,6 @@ use nn::maskbank::{MaskBank, MaskMethod};
 use super::plots::{FAMILY, file_stem, write_both};
 use super::{CurriculumRuns, Run};
 
-/// The checkpoint directory inside a run folder, as `maskrl run` writes it (README: run
-/// folder); its layout is `learner::checkpoint`'s.
-const CHECKPOINT_DIR: &str = "checkpoint";
-
 /// One heatmap: a matrix of optional cells (`None`: blank), labelled rows and columns.
 #[derive(Debug)]
 pub(super) struct Heatmap {
@@ -121,7 +117,8 @@ pub(super) fn draw_all(out: &Path, c: &CurriculumRuns) -> anyhow::Result<()> {
 }
 
 fn bank_of(r: &Run) -> anyhow::Result<MaskBank> {
-    let dir = r.loaded.dir.join(CHECKPOINT_DIR);
+    // The folder is `maskrl run`'s; the layout inside it is `learner::checkpoint`'s.
+    let dir = r.loaded.dir.join(crate::run::CHECKPOINT_DIR);
     let (state, _) = learner::checkpoint::load(&dir, &[])?;
     state
         .bank
