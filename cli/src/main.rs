@@ -48,6 +48,8 @@ enum Command {
     Evaluator(service::evaluator::EvaluatorArgs),
     /// A multi-process run on this machine: learner, evaluator and N actors, supervised.
     Launch(service::launch::LaunchArgs),
+    /// Start or stop actors of a running `maskrl launch` (RUN_DIR --actors N).
+    Scale(service::launch::ScaleArgs),
     /// The state of a multi-process run: learner (step, frames/s, queue, actors, drops) and
     /// evaluator (eval points stored).
     Status(service::query::StatusArgs),
@@ -88,6 +90,7 @@ fn main() -> anyhow::Result<()> {
         Command::Actor(args) => service::actor::run(args),
         Command::Evaluator(args) => service::evaluator::run(args),
         Command::Launch(args) => service::launch::run(args),
+        Command::Scale(args) => service::launch::scale(args),
         Command::Status(args) => service::query::status(args),
         Command::Query(args) => service::query::query(args),
     }

@@ -1,6 +1,6 @@
 //! The multi-process run as a user launches it (`maskrl launch`): learner, evaluator and
-//! actors as separate processes on loopback, with an actor, the evaluator and the learner
-//! each SIGKILLed at a different moment of the run.
+//! actors as separate processes on loopback, queried and scaled up while it runs, with an
+//! actor, the evaluator and the learner each SIGKILLed at a different moment of the run.
 
 mod common;
 
@@ -99,6 +99,9 @@ fn a_launched_run_finishes_with_every_eval_point_once_despite_kills() {
                 "{}",
                 common::text(&status)
             );
+            // Scale up while it runs: the launcher starts actor-2.
+            let scale = common::maskrl(&["scale", dir, "--actors", "3"]);
+            assert!(scale.status.success(), "{}", common::text(&scale));
             queried = true;
         }
         if let Some(&(at, name)) = plan.first()
@@ -131,6 +134,16 @@ fn a_launched_run_finishes_with_every_eval_point_once_despite_kills() {
 
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("run.json")).unwrap()).unwrap();
+    let names: Vec<&str> = manifest["children"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert!(
+        names.contains(&"actor-2"),
+        "scaling did not add an actor: {names:?}"
+    );
     for name in ["actor-0", "evaluator", "learner"] {
         let child = manifest["children"]
             .as_array()

@@ -17,6 +17,9 @@ use crate::run::RunArgs;
 use crate::run_impala::LEARNER_ADDR_FILE;
 use crate::service::interrupted;
 
+/// The file in the run folder `maskrl scale` writes the wanted number of actors to.
+pub(crate) const SCALE_FILE: &str = "actors.target";
+
 /// A child that keeps dying is given up on after this many restarts.
 const MAX_RESTARTS: u32 = 5;
 /// How long actors may run on after the learner finished before they are stopped.
@@ -150,20 +153,20 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
             store,
         ],
     ));
-    for i in 0..n_actors {
+    let new_actor = |i: usize| {
         let name = format!("actor-{i}");
-        procs.push(Proc::new(
-            Role::Actor,
-            &name,
-            vec![
-                "actor".into(),
-                "--learner".into(),
-                addr_s.clone(),
-                "--name".into(),
-                name.clone(),
-            ],
-        ));
-    }
+        let args = vec![
+            "actor".into(),
+            "--learner".into(),
+            addr_s.clone(),
+            "--name".into(),
+            name.clone(),
+        ];
+        Proc::new(Role::Actor, &name, args)
+    };
+    procs.extend((0..n_actors).map(&new_actor));
+    let _ = std::fs::remove_file(dir.join(SCALE_FILE));
+    let mut next_actor = n_actors;
     for p in procs.iter_mut().skip(1) {
         spawn(p)?;
     }
@@ -180,6 +183,37 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
             );
         }
         let mut changed = false;
+        if learner_done_at.is_none()
+            && let Some(wanted) = wanted_actors(&dir)
+        {
+            let live: Vec<usize> = (0..procs.len())
+                .filter(|&i| procs[i].role == Role::Actor && !procs[i].done)
+                .collect();
+            if wanted > live.len() {
+                for _ in live.len()..wanted {
+                    let mut p = new_actor(next_actor);
+                    next_actor += 1;
+                    spawn(&mut p)?;
+                    procs.push(p);
+                }
+                changed = true;
+            } else if wanted < live.len() {
+                for &i in live.iter().rev().take(live.len() - wanted) {
+                    let p = &mut procs[i];
+                    if let Some(mut c) = p.child.take() {
+                        let _ = c.kill();
+                        let _ = c.wait();
+                    }
+                    p.restart_at = None;
+                    p.done = true;
+                    tracing::info!(child = p.name, "stopped (scaled down)");
+                }
+                changed = true;
+            }
+            if changed {
+                tracing::info!(actors = wanted, "scaled");
+            }
+        }
         for i in 0..procs.len() {
             let p = &mut procs[i];
             if let Some(at) = p.restart_at
@@ -248,6 +282,43 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         bail!("the evaluator did not finish its eval points");
     }
     tracing::info!(dir = %dir.display(), "run finished");
+    Ok(())
+}
+
+/// The actor count `maskrl scale` asked for, if any.
+fn wanted_actors(dir: &Path) -> Option<usize> {
+    std::fs::read_to_string(dir.join(SCALE_FILE))
+        .ok()?
+        .trim()
+        .parse()
+        .ok()
+}
+
+#[derive(clap::Args)]
+pub struct ScaleArgs {
+    /// The run folder of a `maskrl launch`.
+    run: PathBuf,
+    /// The number of actor processes to run from now on.
+    #[arg(long)]
+    actors: usize,
+}
+
+/// `maskrl scale RUN --actors N`: asks the run's `maskrl launch` to start or stop actors.
+pub fn scale(args: ScaleArgs) -> anyhow::Result<()> {
+    if !args.run.join("run.json").exists() {
+        bail!(
+            "{} has no run.json: not the folder of a running `maskrl launch`",
+            args.run.display()
+        );
+    }
+    let tmp = args.run.join(format!("{SCALE_FILE}.tmp"));
+    std::fs::write(&tmp, args.actors.to_string())?;
+    std::fs::rename(&tmp, args.run.join(SCALE_FILE))?;
+    println!(
+        "asked the launcher of {} for {} actor(s); run.json lists them",
+        args.run.display(),
+        args.actors
+    );
     Ok(())
 }
 
