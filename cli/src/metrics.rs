@@ -28,6 +28,9 @@ pub struct MetricsArgs {
     /// The X of time-to-X% of optimal, as a fraction (0.75 for CT-graph and Minigrid).
     #[arg(long, default_value_t = 0.75)]
     threshold: f64,
+    /// The curve forward transfer's AUCs come from: `eval` (continual evaluation) or `train`.
+    #[arg(long, value_enum, default_value_t)]
+    ft_curve: runs::FtCurve,
 }
 
 pub fn run(args: MetricsArgs) -> anyhow::Result<()> {
@@ -47,7 +50,7 @@ pub fn run(args: MetricsArgs) -> anyhow::Result<()> {
         .iter()
         .map(|d| runs::load(d))
         .collect::<anyhow::Result<_>>()?;
-    let all = runs::metrics_of_all(&loaded, rule, args.threshold)?;
+    let all = runs::metrics_of_all(&loaded, rule, args.threshold, args.ft_curve)?;
     if args.json {
         for m in &all {
             println!("{}", serde_json::to_string(m)?);

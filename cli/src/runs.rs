@@ -104,14 +104,25 @@ pub(crate) fn load(dir: &Path) -> anyhow::Result<LoadedRun> {
     })
 }
 
+/// The curve forward transfer takes its AUCs from (SPEC §8.4 leaves it unconfirmed).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum FtCurve {
+    /// The continual-evaluation curve (greedy episodes on pinned snapshots).
+    #[default]
+    Eval,
+    /// The training curve (mean return of the episodes that ended in each iteration).
+    Train,
+}
+
 /// The metrics of every run, forward transfer measured against the single-task runs among
-/// them. `fraction` is the X of time-to-X% of optimal.
+/// them on `ft_curve`. `fraction` is the X of time-to-X% of optimal.
 pub(crate) fn metrics_of_all(
     loaded: &[LoadedRun],
     rule: TepRule,
     fraction: f64,
+    ft_curve: FtCurve,
 ) -> anyhow::Result<Vec<RunMetrics>> {
-    let references = references(loaded);
+    let references = references(loaded, ft_curve);
     let mut optimal_cache: BTreeMap<String, Vec<(String, f64)>> = BTreeMap::new();
     let mut all = Vec::new();
     for r in loaded {
@@ -120,19 +131,19 @@ pub(crate) fn metrics_of_all(
             optimal_cache.insert(curriculum.clone(), optimal_returns(curriculum)?);
         }
         let tasks = &optimal_cache[curriculum];
-        all.push(metrics_of(r, tasks, &references, rule, fraction)?);
+        all.push(metrics_of(r, tasks, &references, rule, fraction, ft_curve)?);
     }
     Ok(all)
 }
 
 /// The reference AUCs of the single-task runs among `loaded`.
-pub(crate) fn references(loaded: &[LoadedRun]) -> References {
+pub(crate) fn references(loaded: &[LoadedRun], ft_curve: FtCurve) -> References {
     let mut aucs: BTreeMap<(String, usize), Vec<f64>> = BTreeMap::new();
     for r in loaded {
         let Some(k) = r.config.single_task else {
             continue;
         };
-        let auc = r.windows.get(&k).and_then(|&w| window_auc(&r.matrix, k, w));
+        let auc = r.windows.get(&k).and_then(|&w| task_auc(r, k, w, ft_curve));
         if let Some(auc) = auc {
             let key = (r.config.curriculum.clone(), k);
             aucs.entry(key).or_default().push(auc);
@@ -186,6 +197,27 @@ fn expert_return(env: &mut dyn Env, obs: &mut [f32]) -> anyhow::Result<f64> {
     bail!("the expert episode did not end")
 }
 
+/// Task k's AUC over its window on `curve`.
+fn task_auc(r: &LoadedRun, task: usize, window: (u64, u64), curve: FtCurve) -> Option<f64> {
+    match curve {
+        FtCurve::Eval => window_auc(&r.matrix, task, window),
+        FtCurve::Train => {
+            let points: Vec<CurvePoint> = r
+                .train
+                .iter()
+                .filter(|p| p.task_k as usize == task)
+                .filter_map(|p| {
+                    p.episode_return_mean.map(|value| CurvePoint {
+                        step: p.global_step,
+                        value,
+                    })
+                })
+                .collect();
+            stats::window_auc(&points, window.0.saturating_add(1)..=window.1).ok()
+        }
+    }
+}
+
 /// Mean of task k's eval values over the eval points inside its window `(start, end]`.
 fn window_auc(matrix: &EvalMatrix, task: usize, (start, end): (u64, u64)) -> Option<f64> {
     let curve: Vec<CurvePoint> = matrix
@@ -203,6 +235,7 @@ fn metrics_of(
     references: &References,
     rule: TepRule,
     fraction: f64,
+    ft_curve: FtCurve,
 ) -> anyhow::Result<RunMetrics> {
     let m = &r.matrix;
     let single_task = r.config.single_task;
@@ -246,7 +279,7 @@ fn metrics_of(
         let time_to_target = time_to_target_steps
             .map(|s| stats::round_steps(s, 1000))
             .transpose()?;
-        let auc = window.and_then(|w| window_auc(m, k, w));
+        let auc = window.and_then(|w| task_auc(r, k, w, ft_curve));
         let reference = references.get(&(r.config.curriculum.clone(), k));
         let forward_transfer = match (single_task, auc, reference) {
             (None, Some(auc), Some(&auc_ref)) => stats::forward_transfer(auc, auc_ref).ok(),

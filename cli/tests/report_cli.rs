@@ -342,3 +342,41 @@ fn bad_input_gets_a_message_and_no_table_of_nan() {
         assert!(!text(&out).contains("NaN"), "{}", text(&out));
     }
 }
+
+#[test]
+fn forward_transfer_can_come_from_the_training_curve() {
+    let folders = all_folders();
+    let args: Vec<&str> = std::iter::once("metrics")
+        .chain(["--json", "--ft-curve", "train"])
+        .chain(folders.iter().map(|f| f.to_str().unwrap()))
+        .collect();
+    let out = maskrl(&args);
+    assert!(out.status.success(), "{}", text(&out));
+    // The mean training return of task 3's points inside its window, by hand from the store.
+    let train_auc = |folder: &Path, run: &str| {
+        let store = Store::open_read_only(folder.join("results.sqlite")).unwrap();
+        let bounds = store.task_boundaries(run).unwrap();
+        let start = bounds.iter().find(|b| b.task_k == 3).unwrap().global_step;
+        let values: Vec<f64> = store
+            .train_points(run)
+            .unwrap()
+            .into_iter()
+            .filter(|p| p.task_k == 3 && p.global_step > start)
+            .filter_map(|p| p.episode_return_mean)
+            .collect();
+        values.iter().sum::<f64>() / values.len() as f64
+    };
+    let reference = train_auc(folders[3], "ct8-ppo-s1-single3");
+    let lifelong = train_auc(folders[0], "ct8-mask-lc-s1");
+    let want = (lifelong - reference) / (1.0 - reference);
+    let run: serde_json::Value = stdout(&out)
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find(|v| v["run"] == "ct8-mask-lc-s1")
+        .unwrap();
+    let got = run["tasks"][3]["forward_transfer"].as_f64().unwrap();
+    assert!(
+        (got - want).abs() < 1e-9,
+        "FT from the training curve {got}, by hand {want}"
+    );
+}

@@ -78,6 +78,9 @@ struct RunsArgs {
     /// method; `--single-task` runs among them are the forward-transfer references.
     #[arg(required = true)]
     runs: Vec<PathBuf>,
+    /// The curve forward transfer's AUCs come from: `eval` (continual evaluation) or `train`.
+    #[arg(long, value_enum, default_value_t)]
+    ft_curve: runs::FtCurve,
 }
 
 /// One run: what was read and its metrics.
@@ -190,7 +193,8 @@ fn schedule(config: &RunConfig) -> String {
 }
 
 /// Reads, filters, checks and groups the run folders (see the module doc).
-fn collect(dirs: &[PathBuf], rule: TepRule, fraction: f64) -> anyhow::Result<Collection> {
+fn collect(runs_args: &RunsArgs, rule: TepRule, fraction: f64) -> anyhow::Result<Collection> {
+    let dirs = &runs_args.runs;
     let mut loaded = Vec::new();
     let mut n_skipped = 0;
     for dir in dirs {
@@ -218,7 +222,7 @@ fn collect(dirs: &[PathBuf], rule: TepRule, fraction: f64) -> anyhow::Result<Col
     }
     check_duplicates(&loaded)?;
     check_schedules(&loaded)?;
-    let metrics = runs::metrics_of_all(&loaded, rule, fraction)?;
+    let metrics = runs::metrics_of_all(&loaded, rule, fraction, runs_args.ft_curve)?;
     Ok(Collection {
         curricula: group(loaded, metrics),
         n_skipped,

@@ -76,7 +76,7 @@ pub(super) fn run(args: PlotsArgs) -> anyhow::Result<usize> {
     if args.smooth == 0 {
         bail!("--smooth 0: the moving average needs at least 1 iteration");
     }
-    let collection = super::collect(&args.runs.runs, stats::TepRule::Sum, 0.75)?;
+    let collection = super::collect(&args.runs, stats::TepRule::Sum, 0.75)?;
     if collection.curricula.is_empty() {
         bail!("only single-task reference runs were given: there is no curve to plot");
     }

@@ -99,7 +99,7 @@ enum Comparison {
 
 pub(super) fn run(args: SignificanceArgs) -> anyhow::Result<usize> {
     let baseline = super::normalise_method(&args.baseline);
-    let collection = super::collect(&args.runs.runs, super::tep_rule(&args.tep), 0.75)?;
+    let collection = super::collect(&args.runs, super::tep_rule(&args.tep), 0.75)?;
     if collection.curricula.is_empty() {
         bail!("only single-task reference runs were given: there is no method to compare");
     }

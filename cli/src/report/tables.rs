@@ -30,7 +30,7 @@ pub(super) fn run(args: TablesArgs) -> anyhow::Result<usize> {
             args.threshold
         );
     }
-    let collection = super::collect(&args.runs.runs, super::tep_rule(&args.tep), args.threshold)?;
+    let collection = super::collect(&args.runs, super::tep_rule(&args.tep), args.threshold)?;
     if collection.curricula.is_empty() {
         bail!("only single-task reference runs were given: there is no method to tabulate");
     }
