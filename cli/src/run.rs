@@ -15,6 +15,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::{Duration, Instant};
 
@@ -82,6 +83,10 @@ pub struct RunArgs {
     /// Continue the run in this folder from its last checkpoint (written at every task end).
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "force")]
     resume: Option<PathBuf>,
+    /// Write TensorBoard event files to RUN_DIR/tensorboard while the run goes on (eval per
+    /// task, training return, frames/s, losses).
+    #[arg(long)]
+    tensorboard: bool,
 }
 
 /// Where the lifelong loop stands; saved with every checkpoint as `run_state.json`.
@@ -177,12 +182,38 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
         n_actions,
         obs_len: envs_obs_len(&cfg)?,
     };
-    let outcome = match cfg.algorithm {
-        Algorithm::Ppo => train(&ctx, trainer.as_mut(), start, &mut store),
-        Algorithm::Impala => {
-            crate::run_impala::train_impala(&ctx, trainer.as_mut(), start, &mut store, service)
+    let stop_events = AtomicBool::new(false);
+    let outcome = std::thread::scope(|scope| {
+        let events = args.tensorboard.then(|| {
+            let (store_path, tb_dir) = (dir.join("results.sqlite"), dir.join("tensorboard"));
+            let (run_id, curriculum, stop) = (&run_id, &cfg.curriculum, &stop_events);
+            scope.spawn(move || {
+                crate::report::tensorboard::follow(
+                    &store_path,
+                    run_id,
+                    curriculum,
+                    n_tasks,
+                    &tb_dir,
+                    stop,
+                )
+            })
+        });
+        let outcome = match cfg.algorithm {
+            Algorithm::Ppo => train(&ctx, trainer.as_mut(), start, &mut store),
+            Algorithm::Impala => {
+                crate::run_impala::train_impala(&ctx, trainer.as_mut(), start, &mut store, service)
+            }
+        };
+        stop_events.store(true, Ordering::Relaxed);
+        if let Some(events) = events {
+            match events.join() {
+                Ok(Err(e)) => tracing::warn!(error = %e, "TensorBoard event files"),
+                Err(_) => tracing::warn!("the TensorBoard writer panicked"),
+                Ok(Ok(())) => {}
+            }
         }
-    };
+        outcome
+    });
     let status = if outcome.is_ok() {
         RunStatus::Completed
     } else {
@@ -295,6 +326,9 @@ impl RunArgs {
         if self.force {
             out.push("--force".into());
         }
+        if self.tensorboard {
+            out.push("--tensorboard".into());
+        }
         out
     }
 
@@ -310,6 +344,8 @@ impl RunArgs {
             single_task: None,
             force: false,
             resume: Some(dir.to_path_buf()),
+            // A restarted learner keeps the folder's event files going if it has them.
+            tensorboard: dir.join("tensorboard").is_dir(),
         }
     }
 }

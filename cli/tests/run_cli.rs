@@ -334,3 +334,49 @@ fn a_second_cycle_revisits_every_task() {
     // ⌈0.01 · 102400 / 512⌉ = 2 iterations per visit.
     assert_eq!(store.train_points("ct8-mask-lc-s86").unwrap().len(), 32);
 }
+
+#[test]
+fn tensorboard_events_are_written_while_the_run_goes_on() {
+    let out = tempfile::tempdir().unwrap();
+    let run = maskrl(&[
+        "run",
+        "ct8",
+        "--scale",
+        "0.02",
+        "--tensorboard",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run));
+    let dir = out.path().join("ct8-mask-lc-s86");
+    let files: Vec<_> = std::fs::read_dir(dir.join("tensorboard"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    let events = stats::tensorboard::read_events(&std::fs::read(&files[0]).unwrap()).unwrap();
+    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    let matrix = store.eval_matrix("ct8-mask-lc-s86").unwrap();
+    let eval: Vec<(u64, f32)> = events
+        .iter()
+        .flat_map(|e| {
+            e.scalars
+                .iter()
+                .map(move |(tag, v)| (e.step as u64, tag, *v))
+        })
+        .filter(|(_, tag, _)| tag.as_str() == "eval/d3t0")
+        .map(|(step, _, v)| (step, v))
+        .collect();
+    let want: Vec<(u64, f32)> = matrix
+        .global_steps
+        .iter()
+        .zip(&matrix.means)
+        .map(|(&s, row)| (s, row[0] as f32))
+        .collect();
+    assert_eq!(eval, want, "every eval point of task 0, once, in order");
+    let train = events
+        .iter()
+        .filter(|e| e.scalars.iter().any(|(t, _)| t == "train/fps"))
+        .count();
+    assert_eq!(train, store.train_points("ct8-mask-lc-s86").unwrap().len());
+}

@@ -85,6 +85,12 @@ impl EventWriter {
         self.bytes
     }
 
+    /// Takes the bytes added since the last call (for a writer that appends to a file as
+    /// it goes).
+    pub fn take_bytes(&mut self) -> Vec<u8> {
+        std::mem::take(&mut self.bytes)
+    }
+
     fn record(&mut self, data: &[u8]) {
         let len = (data.len() as u64).to_le_bytes();
         self.bytes.extend_from_slice(&len);

@@ -24,7 +24,7 @@ mod plots;
 mod significance;
 mod table;
 mod tables;
-mod tensorboard;
+pub(crate) mod tensorboard;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;

@@ -14,7 +14,10 @@
 //! around them. Runs still in progress are exported as far as they got.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, bail};
 
@@ -150,6 +153,80 @@ fn events(e: &Export, start: f64) -> EventWriter {
         }
     }
     file
+}
+
+/// Follows run `run_id`'s store while it trains (`maskrl run --tensorboard`): every few
+/// seconds, appends the eval and training points stored since the last look to
+/// `dir/events.out.tfevents.<now>.maskrl`, with the same tags as the export and wall times
+/// read off the clock. Returns once `stop` is set, after a last look.
+pub(crate) fn follow(
+    store_path: &Path,
+    run_id: &str,
+    curriculum: &str,
+    n_tasks: usize,
+    dir: &Path,
+    stop: &AtomicBool,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let now = || {
+        SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64())
+    };
+    let path = dir.join(format!("events.out.tfevents.{}.maskrl", now() as u64));
+    let mut out =
+        std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    let mut file = EventWriter::new(now());
+    let tags = eval_tags(curriculum, n_tasks);
+    let (mut next_eval, mut next_train_step) = (0u64, 0u64);
+    loop {
+        let last_look = stop.load(Ordering::Relaxed);
+        // The run creates its store before this thread starts; a failed read (a writer
+        // mid-checkpoint) is retried at the next look.
+        if let Ok(store) = Store::open_read_only(store_path) {
+            let wall = now();
+            for (p, records) in store.eval_points(run_id).unwrap_or_default() {
+                if p.eval_index < next_eval {
+                    continue;
+                }
+                next_eval = p.eval_index + 1;
+                for r in records {
+                    if let Some(tag) = tags.get(r.task_k as usize) {
+                        file.scalar(tag, p.global_step, wall, r.mean as f32);
+                    }
+                }
+            }
+            for p in store.train_points(run_id).unwrap_or_default() {
+                if p.global_step < next_train_step {
+                    continue;
+                }
+                next_train_step = p.global_step + 1;
+                if let Some(v) = p.episode_return_mean.filter(|v| v.is_finite()) {
+                    file.scalar("train/episode_return", p.global_step, wall, v as f32);
+                }
+                if p.fps.is_finite() && p.fps > 0.0 {
+                    file.scalar("train/fps", p.global_step, wall, p.fps as f32);
+                }
+                for (key, &v) in &p.losses {
+                    if v.is_finite() {
+                        file.scalar(&loss_tag(key), p.global_step, wall, v as f32);
+                    }
+                }
+            }
+        }
+        out.write_all(&file.take_bytes())
+            .and_then(|()| out.flush())
+            .with_context(|| format!("writing {}", path.display()))?;
+        if last_look {
+            return Ok(());
+        }
+        for _ in 0..20 {
+            if stop.load(Ordering::Relaxed) {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
 }
 
 /// A stored loss key as a tag: `losses/<key>` (the PPO loop stores bare names: `policy`,
