@@ -543,19 +543,7 @@ fn train(
                 .global_iteration
                 .is_multiple_of(cfg.eval.interval_iterations)
             {
-                evals.submit(
-                    EvalRequest {
-                        eval_index: at.eval_index,
-                        global_step: at.global_step,
-                        iteration: at.global_iteration,
-                        train_task: task,
-                        cycle,
-                        policy_version: at.global_iteration,
-                        snapshot: trainer.snapshot(n_tasks)?,
-                    },
-                    trainer,
-                )?;
-                at.eval_index += 1;
+                evals.submit_at(&mut at, task, cycle, trainer.snapshot(n_tasks)?, trainer)?;
                 // The bar is hidden when stderr is not a terminal; logs carry the progress then.
                 tracing::info!(
                     task,
@@ -699,13 +687,33 @@ impl Continual {
         }
     }
 
-    /// Queues an eval point (blocks while the evaluator is `EVAL_QUEUE` points behind).
-    /// A remote evaluator gets every task's weights from `trainer`.
-    pub(crate) fn submit(
+    /// Queues the eval point at `at` on `snapshot`, taken while training `task` in `cycle`,
+    /// and moves `at` to the next point's index.
+    pub(crate) fn submit_at(
         &mut self,
-        req: EvalRequest,
+        at: &mut Position,
+        task: usize,
+        cycle: u32,
+        snapshot: Arc<dyn nn::Policy>,
         trainer: &dyn TrainablePolicy,
     ) -> anyhow::Result<()> {
+        let req = EvalRequest {
+            eval_index: at.eval_index,
+            global_step: at.global_step,
+            iteration: at.global_iteration,
+            train_task: task,
+            cycle,
+            policy_version: at.global_iteration,
+            snapshot,
+        };
+        self.submit(req, trainer)?;
+        at.eval_index += 1;
+        Ok(())
+    }
+
+    /// Queues an eval point (blocks while the evaluator is `EVAL_QUEUE` points behind).
+    /// A remote evaluator gets every task's weights from `trainer`.
+    fn submit(&mut self, req: EvalRequest, trainer: &dyn TrainablePolicy) -> anyhow::Result<()> {
         match &self.kind {
             EvalKind::Thread { evaluator, .. } => evaluator.submit(req),
             EvalKind::Remote { board, n_tasks } => {

@@ -18,7 +18,6 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 
 use envs::Unroll;
-use evaluator::continual::EvalRequest;
 use evaluator::store::{BoundaryKind, Store};
 use learner::config::ImpalaRunConfig;
 use learner::impala::{ImpalaConfig, ImpalaStepStats, impala_step, linear_decay_lr};
@@ -285,19 +284,7 @@ fn learn(
             let first = task_frames == frames_per_step;
             if first || at.global_step > last_eval_step + eval_every {
                 last_eval_step = at.global_step;
-                evals.submit(
-                    EvalRequest {
-                        eval_index: at.eval_index,
-                        global_step: at.global_step,
-                        iteration: at.global_iteration,
-                        train_task: task,
-                        cycle,
-                        policy_version: at.global_iteration,
-                        snapshot,
-                    },
-                    trainer,
-                )?;
-                at.eval_index += 1;
+                evals.submit_at(&mut at, task, cycle, snapshot, trainer)?;
                 tracing::info!(
                     task,
                     learner_step = at.global_iteration,
