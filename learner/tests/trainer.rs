@@ -220,3 +220,40 @@ fn published_weights_rebuild_the_learners_snapshot_bit_for_bit() {
         assert!(err.contains("policy weights"), "{err}");
     }
 }
+
+#[test]
+fn procgen_weights_with_shared_mask_slots_travel_once_per_slot() {
+    use learner::config::ImpalaRunConfig;
+    use learner::trainer::for_procgen;
+    use nn::wire::PolicyWeights;
+    let im = ImpalaRunConfig::default();
+    // Curriculum tasks 0, 1 share slot 0 and tasks 2, 3 slot 1 (a game's train and test).
+    let slots = vec![0, 0, 1, 1];
+    let make = || {
+        for_procgen(
+            Method::MaskLc,
+            MaskKindConfig::Binary,
+            3,
+            &im,
+            slots.clone(),
+        )
+        .unwrap()
+    };
+    let mut learner = make();
+    learner.start_task(0).unwrap();
+    learner.end_task().unwrap();
+    learner.start_task(2).unwrap();
+    let bytes = learner.publish(&[0, 1, 2, 3]).unwrap().to_bytes().unwrap();
+    let rebuilt = make()
+        .snapshot_from(PolicyWeights::from_bytes(&bytes).unwrap(), 4)
+        .unwrap();
+    let local = learner.snapshot(4).unwrap();
+    let obs = Array2::from_shape_fn((1, local.obs_dim()), |(_, i)| (i % 256) as f32);
+    for k in 0..4 {
+        assert_eq!(
+            rebuilt.infer(k, obs.view()).unwrap(),
+            local.infer(k, obs.view()).unwrap(),
+            "task {k}"
+        );
+    }
+}

@@ -58,11 +58,17 @@ impl PolicyWeights {
             ));
         }
         Ok(match bank.config().kind {
-            MaskKind::Binary => PolicyWeights::Bits {
-                tasks: tasks.to_vec(),
-                slots: slots.to_vec(),
-                bits: BitMasks::export(bank, slots).map_err(wire_error)?,
-            },
+            MaskKind::Binary => {
+                // Tasks may share a slot (ProcGen's train and test levels): pack each once.
+                let mut unique = slots.to_vec();
+                unique.sort_unstable();
+                unique.dedup();
+                PolicyWeights::Bits {
+                    tasks: tasks.to_vec(),
+                    slots: slots.to_vec(),
+                    bits: BitMasks::export(bank, &unique).map_err(wire_error)?,
+                }
+            }
             MaskKind::Continuous => PolicyWeights::Effective {
                 tasks: tasks.to_vec(),
                 weights: slots
