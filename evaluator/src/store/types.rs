@@ -130,7 +130,8 @@ pub struct TrainPoint {
     pub episodes: u64,
     /// Environment steps per second over the interval.
     pub fps: f64,
-    /// Loss diagnostics keyed by metric name (`losses/pg`, `losses/approx_kl`, ...); stored as a
+    /// Loss diagnostics keyed by metric name (PPO: `policy`, `value`, `entropy`, `approx_kl`,
+    /// ...; IMPALA: `policy`, `baseline`, `mean_rho`, `policy_lag`, ...); stored as a
     /// JSON object in one column so new keys need no migration.
     pub losses: BTreeMap<String, f64>,
 }
