@@ -39,7 +39,17 @@ pub fn encode(unroll: &Unroll, origin: Origin) -> v1::Unroll {
         unroll_len: unroll.unroll_len as u32,
         n_envs: unroll.n_envs as u32,
         obs_len: unroll.obs_len as u32,
-        obs: f32_bytes(&unroll.obs),
+        obs_encoding: u32::from(bytes_fit(&unroll.obs)),
+        obs: if bytes_fit(&unroll.obs) {
+            unroll
+                .obs
+                .iter()
+                .map(|&x| x as u8)
+                .collect::<Vec<u8>>()
+                .into()
+        } else {
+            f32_bytes(&unroll.obs)
+        },
         actions: u32_bytes(unroll.actions.iter().map(|&a| a as u32)),
         log_probs: f32_bytes(&unroll.log_probs),
         values: f32_bytes(&unroll.values),
@@ -79,7 +89,20 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
             format!("the curriculum has tasks 0..{}", shape.n_tasks),
         ));
     }
-    let obs = f32s("obs", &msg.obs, (t + 1) * n * d)?;
+    let obs = match msg.obs_encoding {
+        0 => f32s("obs", &msg.obs, (t + 1) * n * d)?,
+        1 => {
+            check("obs (bytes)", msg.obs.len(), (t + 1) * n * d)?;
+            msg.obs.iter().map(|&b| f32::from(b)).collect()
+        }
+        other => {
+            return Err(TransportError::invalid(
+                "obs_encoding",
+                other,
+                "0 (f32) or 1 (u8)",
+            ));
+        }
+    };
     let actions: Vec<usize> = u32s("actions", &msg.actions, t * n)?
         .into_iter()
         .map(|a| a as usize)
@@ -152,6 +175,12 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
         position: msg.position,
     };
     Ok((unroll, origin))
+}
+
+/// Whether one byte each carries every value bit for bit (integers 0..=255; not -0.0).
+fn bytes_fit(xs: &[f32]) -> bool {
+    xs.iter()
+        .all(|&x| f32::from(x as u8).to_bits() == x.to_bits())
 }
 
 /// f32 little-endian bytes of `xs`.
@@ -268,6 +297,20 @@ mod tests {
     }
 
     #[test]
+    fn integer_frames_travel_as_bytes_and_come_back_exact() {
+        let mut u = unroll();
+        u.obs = (0..u.obs.len()).map(|i| (i * 37 % 256) as f32).collect();
+        let msg = encode(&u, ORIGIN);
+        assert_eq!((msg.obs_encoding, msg.obs.len()), (1, u.obs.len()));
+        assert_eq!(decode(&msg, &shape()).unwrap().0, u);
+        // One value that a byte cannot hold keeps the whole block in f32.
+        u.obs[3] = -0.0;
+        let msg = encode(&u, ORIGIN);
+        assert_eq!((msg.obs_encoding, msg.obs.len()), (0, 4 * u.obs.len()));
+        assert_eq!(decode(&msg, &shape()).unwrap().0, u);
+    }
+
+    #[test]
     fn each_malformed_field_is_named() {
         let good = encode(&unroll(), ORIGIN);
         type Breaker = Box<dyn Fn(&mut v1::Unroll)>;
@@ -275,6 +318,7 @@ mod tests {
             ("n_envs", Box::new(|m| m.n_envs = 4)),
             ("task", Box::new(|m| m.task = 8)),
             ("obs", Box::new(|m| m.obs = m.obs.slice(1..))),
+            ("obs_encoding", Box::new(|m| m.obs_encoding = 7)),
             (
                 "actions",
                 Box::new(|m| m.actions = u32_bytes([0, 1, 3, 0, 0, 0].into_iter())),
