@@ -122,16 +122,7 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
             (cfg, dir, run_id, false)
         }
     };
-    let probe = registry::make(&cfg.curriculum)
-        .with_context(|| format!("config field `curriculum` = {:?}", cfg.curriculum))?;
-    let n_tasks = probe.num_tasks();
-    let envs::ActionSpec::Discrete(n_actions) = *probe.action_spec() else {
-        bail!(
-            "curriculum `{}` has continuous actions; `maskrl run` trains discrete-action PPO curricula",
-            cfg.curriculum
-        );
-    };
-    drop(probe);
+    let (n_tasks, n_actions) = curriculum_sizes(&cfg)?;
     let tasks = task_schedule(&cfg, n_tasks)?;
     if service.is_some() && cfg.algorithm != Algorithm::Impala {
         bail!(
@@ -222,6 +213,19 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
     store.finish_run(&run_id, status)?;
     outcome?;
     summarise(&store, &run_id, &dir)
+}
+
+/// The curriculum's number of tasks and of (discrete) actions.
+pub(crate) fn curriculum_sizes(cfg: &RunConfig) -> anyhow::Result<(usize, usize)> {
+    let probe = registry::make(&cfg.curriculum)
+        .with_context(|| format!("config field `curriculum` = {:?}", cfg.curriculum))?;
+    let envs::ActionSpec::Discrete(n_actions) = *probe.action_spec() else {
+        bail!(
+            "curriculum `{}` has continuous actions; `maskrl run` trains discrete-action PPO curricula",
+            cfg.curriculum
+        );
+    };
+    Ok((probe.num_tasks(), n_actions))
 }
 
 /// The network and optimiser of `cfg`: the learner's, and the template every remote actor

@@ -10,13 +10,11 @@ pub mod query;
 
 use std::sync::{Arc, Mutex};
 
-use anyhow::Context;
-
 use ::learner::config::RunConfig;
 use nn::wire::PolicyWeights;
 use transport::grpc::client::DecodePolicy;
 
-use crate::run::build_trainer;
+use crate::run::{build_trainer, curriculum_sizes};
 
 /// What a remote actor or evaluator needs to act like the learner: the curriculum's sizes
 /// and a decoder of published weights on a template network built from the same config.
@@ -27,12 +25,7 @@ pub(crate) struct Template {
 
 impl Template {
     pub(crate) fn new(cfg: &RunConfig) -> anyhow::Result<Self> {
-        let probe = envs::registry::make(&cfg.curriculum)
-            .with_context(|| format!("config field `curriculum` = {:?}", cfg.curriculum))?;
-        let n_tasks = probe.num_tasks();
-        let envs::ActionSpec::Discrete(n_actions) = *probe.action_spec() else {
-            anyhow::bail!("curriculum `{}` has continuous actions", cfg.curriculum);
-        };
+        let (n_tasks, n_actions) = curriculum_sizes(cfg)?;
         let net = Mutex::new(build_trainer(cfg, n_tasks, n_actions)?);
         let decode: DecodePolicy = Box::new(move |bytes: &[u8]| {
             let weights = PolicyWeights::from_bytes(bytes).map_err(|e| e.to_string())?;
