@@ -48,7 +48,7 @@ enum Command {
     Evaluator(service::evaluator::EvaluatorArgs),
     /// A multi-process run on this machine: learner, evaluator and N actors, supervised.
     Launch(service::launch::LaunchArgs),
-    /// Start or stop actors of a running `maskrl launch` (RUN_DIR --actors N).
+    /// Start or stop actors of a running `maskrl launch` (RUN_DIR --actors N --shm-actors M).
     Scale(service::launch::ScaleArgs),
     /// The state of a multi-process run: learner (step, frames/s, queue, actors, drops) and
     /// evaluator (eval points stored).

@@ -23,10 +23,12 @@ use learner::config::ImpalaRunConfig;
 use learner::impala::{ImpalaConfig, ImpalaStepStats, impala_step, linear_decay_lr};
 use learner::trainer::TrainablePolicy;
 use learner::vtrace::VtraceClip;
+use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
 use transport::codec::UnrollShape;
 use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges};
 use transport::queue::{PopError, UnrollQueue};
+use transport::shm::{self, IngressTarget};
 
 use crate::run::{
     CHECKPOINT_DIR, Continual, EVAL_QUEUE, Position, RunContext, boundary, cycle_of, finish_task,
@@ -45,6 +47,8 @@ pub(crate) struct ServiceOpts {
     pub(crate) local_actors: usize,
     /// Unrolls whose policy is more than this many versions old are dropped (counted).
     pub(crate) max_policy_lag: Option<u64>,
+    /// Also take unrolls from same-host actors over iceoryx2 shared memory.
+    pub(crate) shm: bool,
 }
 
 /// The file in the run folder that holds the learner's bound address.
@@ -62,7 +66,7 @@ pub(crate) fn train_impala(
     let board = Arc::new(PolicyBoard::default());
     let gauges = Arc::new(LearnerGauges::default());
     let unrolls_per_step = im.batch_size / im.envs_per_actor;
-    let (queue, evals, server, local_actors) = match service {
+    let (queue, evals, remote, local_actors) = match service {
         None => (
             Arc::new(UnrollQueue::new(2 * im.n_actors)),
             Continual::spawn(cfg)?,
@@ -72,23 +76,40 @@ pub(crate) fn train_impala(
         Some(opts) => {
             let queue = Arc::new(UnrollQueue::new(4 * unrolls_per_step.max(1)));
             let eval_board = Arc::new(EvalBoard::new(EVAL_QUEUE));
+            let admission = Arc::new(Admission::new());
+            let shape = UnrollShape {
+                unroll_len: im.unroll_len,
+                n_envs: im.envs_per_actor,
+                obs_len: ctx.obs_len,
+                n_tasks: ctx.n_tasks,
+                n_actions: ctx.n_actions,
+            };
+            // Before the server: a joining shm actor must find the subscriber there.
+            let shm = opts
+                .shm
+                .then(|| {
+                    let target = IngressTarget {
+                        queue: queue.clone(),
+                        policy: board.clone(),
+                        admission: admission.clone(),
+                        shape,
+                    };
+                    shm::Ingress::start(ctx.run_id, target)
+                })
+                .transpose()?;
             let endpoint = LearnerEndpoint {
                 queue: queue.clone(),
                 policy: board.clone(),
                 evals: eval_board.clone(),
                 gauges: gauges.clone(),
-                shape: UnrollShape {
-                    unroll_len: im.unroll_len,
-                    n_envs: im.envs_per_actor,
-                    obs_len: ctx.obs_len,
-                    n_tasks: ctx.n_tasks,
-                    n_actions: ctx.n_actions,
-                },
+                admission,
+                shape,
                 join: JoinInfo {
                     config_toml: toml::to_string(cfg).context("serialising the run config")?,
                     envs_per_actor: im.envs_per_actor,
                     unroll_len: im.unroll_len,
                     run_id: ctx.run_id.to_owned(),
+                    shm_service: shm.as_ref().map(|i| i.service().to_owned()),
                 },
                 token: opts.token.clone(),
                 checkpoint: Arc::new(Mutex::new(Some(
@@ -104,14 +125,14 @@ pub(crate) fn train_impala(
             } else {
                 Continual::spawn(cfg)?
             };
-            (queue, evals, Some(server), opts.local_actors)
+            (queue, evals, Some((server, shm)), opts.local_actors)
         }
     };
     let links = Links {
         queue,
         board,
         gauges,
-        encode: server.is_some(),
+        encode: remote.is_some(),
         max_policy_lag: service.and_then(|s| s.max_policy_lag).unwrap_or(u64::MAX),
     };
     let stop = AtomicBool::new(false);
@@ -143,9 +164,9 @@ pub(crate) fn train_impala(
         learned
     });
     // Remote actors and evaluators see `Finished` before the server goes away.
-    if let Some(server) = server {
+    if let Some(remote) = remote {
         std::thread::sleep(Duration::from_millis(500));
-        drop(server);
+        drop(remote);
     }
     outcome
 }

@@ -4,16 +4,19 @@
 //! ([`board::PolicyBoard`], [`board::EvalBoard`]). Actors reach them through the
 //! [`link::UnrollSink`] and [`link::PolicySource`] traits: in-process (the embedded `maskrl
 //! run`: the queue and the board themselves) or over gRPC ([`grpc`]: `maskrl learner`,
-//! `maskrl actor`). [`codec`] turns unrolls into wire messages and refuses malformed ones.
+//! `maskrl actor`) or, for same-host actors, over iceoryx2 shared memory ([`shm`]).
+//! [`admission`] decides, for both, which actors may stream. [`codec`] turns unrolls into wire messages and refuses malformed ones.
 //!
 //! Knows unrolls and policies only as values and bytes: how a policy is encoded is the
 //! caller's (`nn::wire`), what the learner does with an unroll is the learner's.
 
+pub mod admission;
 pub mod board;
 pub mod codec;
 pub mod grpc;
 pub mod link;
 pub mod queue;
+pub mod shm;
 
 use std::fmt::Display;
 
@@ -37,6 +40,8 @@ pub enum TransportError {
     },
     #[error("decoding the policy of generation {generation}: {reason}")]
     Policy { generation: u64, reason: String },
+    #[error("shared memory {what}: {reason}")]
+    Shm { what: &'static str, reason: String },
     #[error("{0}")]
     Io(#[from] std::io::Error),
 }

@@ -168,6 +168,12 @@ impl UnrollQueue {
         IngressCounters::count(&self.counters.rejected);
     }
 
+    /// Counts `n` unrolls a link lost to overflow before they reached the queue (the
+    /// shared-memory buffer overwrites its oldest, like the queue itself when full).
+    pub fn count_dropped_oldest(&self, n: u64) {
+        self.counters.dropped_oldest.fetch_add(n, Ordering::Relaxed);
+    }
+
     /// Drops everything queued (a task switch) and returns how many were dropped.
     pub fn clear(&self) -> usize {
         let n = {

@@ -1,86 +1,19 @@
 //! The learner endpoint over real loopback sockets: what it accepts, what it refuses and
 //! counts, and that a flooding actor cannot grow the learner's memory.
 
+mod common;
+
 use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use envs::Unroll;
 use proto::v1;
 use transport::TransportError;
-use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
-use transport::codec::{self, Origin, UnrollShape};
+use transport::codec::{self, Origin};
 use transport::grpc::client::LearnerLink;
-use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges, serve};
+use transport::grpc::server::serve;
 use transport::link::UnrollSink;
-use transport::queue::UnrollQueue;
 
-const SHAPE: UnrollShape = UnrollShape {
-    unroll_len: 2,
-    n_envs: 2,
-    obs_len: 3,
-    n_tasks: 4,
-    n_actions: 3,
-};
-
-fn endpoint(capacity: usize, token: Option<&str>) -> LearnerEndpoint {
-    let policy = Arc::new(PolicyBoard::default());
-    policy.publish(
-        Head {
-            version: 5,
-            state: RunState::Training,
-            task: 1,
-            position: 1,
-            ..Head::default()
-        },
-        None,
-        bytes::Bytes::from_static(b"weights"),
-    );
-    LearnerEndpoint {
-        queue: Arc::new(UnrollQueue::new(capacity)),
-        policy,
-        evals: Arc::new(EvalBoard::new(4)),
-        gauges: Arc::new(LearnerGauges::default()),
-        shape: SHAPE,
-        join: JoinInfo {
-            config_toml: "curriculum = 'ct8'".into(),
-            envs_per_actor: SHAPE.n_envs,
-            unroll_len: SHAPE.unroll_len,
-            run_id: "test-run".into(),
-        },
-        token: token.map(str::to_owned),
-        checkpoint: Arc::new(Mutex::new(None)),
-    }
-}
-
-fn unroll(version: u64) -> Unroll {
-    let (t, n, d) = (SHAPE.unroll_len, SHAPE.n_envs, SHAPE.obs_len);
-    Unroll {
-        task: 1,
-        policy_version: version,
-        unroll_len: t,
-        n_envs: n,
-        obs_len: d,
-        obs: vec![0.5; (t + 1) * n * d],
-        actions: vec![0, 1, 2, 1],
-        log_probs: vec![-1.0; t * n],
-        values: vec![0.0; (t + 1) * n],
-        rewards: vec![0.0, 1.0, 0.0, 0.0],
-        dones: vec![false, true, false, false],
-        episode_returns: vec![1.0],
-        episode_envs: vec![1],
-    }
-}
-
-fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
-    for _ in 0..200 {
-        if f() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    panic!("timed out waiting for {what}");
-}
+use common::{endpoint, unroll, wait_until};
 
 #[test]
 fn a_joined_actor_streams_and_malformed_unrolls_are_refused_and_counted() {

@@ -1,7 +1,7 @@
 //! `maskrl bench service`: what the transport costs the learner. The IMPALA learner's
-//! frames/s on unrolls already in memory (its ceiling), then fed by 1, 2, 4 gRPC actors over
-//! loopback (the overhead is the gap), and the raw gRPC delivery rate of CT-graph and
-//! ProcGen-sized (64×64×3 frames) unrolls with no learner.
+//! frames/s on unrolls already in memory (its ceiling), then fed by 1, 2, 4, 8 actors over
+//! gRPC on loopback and over iceoryx2 shared memory (the overhead is the gap), and the raw
+//! delivery rate of CT-graph and ProcGen-sized (64×64×3 frames) unrolls with no learner.
 //!
 //! The actors here resend a pre-collected unroll (encoding it each time, as a real actor
 //! does) and keep the learner's queue half full, standing in for HTTP/2 flow control; they
@@ -17,12 +17,14 @@ use rand_pcg::Pcg64;
 use envs::{Unroll, VecEnv, registry};
 use learner::config::{Algorithm, Method, RunConfig};
 use learner::impala::impala_step;
+use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
 use transport::codec::UnrollShape;
 use transport::grpc::client::LearnerLink;
 use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges, serve};
 use transport::link::UnrollSink;
 use transport::queue::UnrollQueue;
+use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
 
 use super::{BenchOpts, Figure, Target};
 use crate::run::build_trainer;
@@ -80,25 +82,35 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         n_tasks,
         n_actions: 3,
     };
-    for actors in [1, 2, 4] {
-        let fed = feed(shape, &unroll, actors, opts.seconds, |queue, stop| {
-            let (t0, mut steps) = (Instant::now(), 0u64);
-            while !stop.load(Ordering::Relaxed) && t0.elapsed().as_secs_f64() < opts.seconds {
-                let mut got = Vec::with_capacity(per_step);
-                while got.len() < per_step {
-                    if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
-                        got.push(u);
+    for (transport, actors) in Transport::ALL
+        .into_iter()
+        .flat_map(|t| [1, 2, 4, 8].map(|n| (t, n)))
+    {
+        let fed = feed(
+            transport,
+            shape,
+            &unroll,
+            actors,
+            opts.seconds,
+            |queue, stop| {
+                let (t0, mut steps) = (Instant::now(), 0u64);
+                while !stop.load(Ordering::Relaxed) && t0.elapsed().as_secs_f64() < opts.seconds {
+                    let mut got = Vec::with_capacity(per_step);
+                    while got.len() < per_step {
+                        if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
+                            got.push(u);
+                        }
                     }
+                    let b = Unroll::concat_envs(&got).map_err(anyhow::Error::msg)?;
+                    impala_step(trainer.as_mut(), &b, &step_cfg)?;
+                    steps += 1;
                 }
-                let b = Unroll::concat_envs(&got).map_err(anyhow::Error::msg)?;
-                impala_step(trainer.as_mut(), &b, &step_cfg)?;
-                steps += 1;
-            }
-            Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
-        })?;
+                Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
+            },
+        )?;
         figures.push(Figure {
             bench: "service",
-            case: format!("ct8 learner fed by {actors} gRPC actor(s)"),
+            case: format!("ct8 learner fed by {actors} {} actor(s)", transport.name()),
             value: fed,
             unit: "frames/s",
             target: Some(Target::AtLeast(ceiling * (1.0 - MAX_OVERHEAD))),
@@ -106,7 +118,10 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         });
         figures.push(Figure {
             bench: "service",
-            case: format!("ct8 transport overhead, {actors} actor(s)"),
+            case: format!(
+                "ct8 {} transport overhead, {actors} actor(s)",
+                transport.name()
+            ),
             value: 100.0 * (1.0 - fed / ceiling),
             unit: "%",
             target: Some(Target::AtMost(100.0 * MAX_OVERHEAD)),
@@ -125,8 +140,11 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
             obs_len: obs,
             ..shape
         };
-        for actors in [1, 2] {
-            let rate = feed(shape, u, actors, opts.seconds, |queue, _| {
+        for (transport, actors) in Transport::ALL
+            .into_iter()
+            .flat_map(|t| [1, 2].map(|n| (t, n)))
+        {
+            let rate = feed(transport, shape, u, actors, opts.seconds, |queue, _| {
                 let (t0, mut n) = (Instant::now(), 0u64);
                 while t0.elapsed().as_secs_f64() < opts.seconds {
                     if queue
@@ -140,7 +158,10 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
             })?;
             figures.push(Figure {
                 bench: "service",
-                case: format!("{name} unrolls delivered over gRPC, {actors} actor(s)"),
+                case: format!(
+                    "{name} unrolls delivered over {}, {actors} actor(s)",
+                    transport.name()
+                ),
                 value: rate,
                 unit: "unrolls/s",
                 target: None,
@@ -151,9 +172,28 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     Ok(figures)
 }
 
-/// Serves a learner endpoint, starts `actors` sender threads resending `unroll`, and runs
-/// `consume` on the learner's queue; returns what `consume` measured.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Transport {
+    Grpc,
+    Shm,
+}
+
+impl Transport {
+    const ALL: [Transport; 2] = [Transport::Grpc, Transport::Shm];
+
+    fn name(self) -> &'static str {
+        match self {
+            Transport::Grpc => "gRPC",
+            Transport::Shm => "iceoryx2",
+        }
+    }
+}
+
+/// Serves a learner endpoint (and its shared-memory ingress), starts `actors` sender
+/// threads resending `unroll` over `transport`, and runs `consume` on the learner's queue;
+/// returns what `consume` measured.
 fn feed(
+    transport: Transport,
     shape: UnrollShape,
     unroll: &Unroll,
     actors: usize,
@@ -170,17 +210,32 @@ fn feed(
         None,
         Default::default(),
     );
+    let admission = Arc::new(Admission::new());
+    let ingress = match transport {
+        Transport::Grpc => None,
+        Transport::Shm => Some(Ingress::start(
+            "bench",
+            IngressTarget {
+                queue: queue.clone(),
+                policy: policy.clone(),
+                admission: admission.clone(),
+                shape,
+            },
+        )?),
+    };
     let endpoint = LearnerEndpoint {
         queue: queue.clone(),
         policy,
         evals: Arc::new(EvalBoard::new(1)),
         gauges: Arc::new(LearnerGauges::default()),
+        admission,
         shape,
         join: JoinInfo {
             config_toml: String::new(),
             envs_per_actor: shape.n_envs,
             unroll_len: shape.unroll_len,
             run_id: "bench".into(),
+            shm_service: ingress.as_ref().map(|i| i.service().to_owned()),
         },
         token: None,
         checkpoint: Default::default(),
@@ -194,17 +249,29 @@ fn feed(
             .map(|_| {
                 let (addr, queue, stop) = (&addr, &queue, &stop);
                 scope.spawn(move || -> anyhow::Result<()> {
-                    let link = LearnerLink::connect(addr, None, Duration::from_secs(5))?;
-                    let join = link.join("bench", "grpc")?;
-                    let mut sink = link.unroll_sink(&join);
-                    while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
-                        if queue.len() >= queue.capacity() / 2 {
-                            std::thread::sleep(Duration::from_micros(200));
-                            continue;
+                    let pump = |sink: &mut dyn UnrollSink| -> anyhow::Result<()> {
+                        while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+                            if queue.len() >= queue.capacity() / 2 {
+                                std::thread::sleep(Duration::from_micros(200));
+                                continue;
+                            }
+                            sink.send(unroll.clone(), 0)?;
                         }
-                        sink.send(unroll.clone(), 0)?;
+                        Ok(())
+                    };
+                    let link = LearnerLink::connect(addr, None, Duration::from_secs(5))?;
+                    match transport {
+                        Transport::Grpc => {
+                            let join = link.join("bench", "grpc")?;
+                            let mut sink = link.unroll_sink(&join);
+                            pump(&mut sink)?;
+                            sink.finish()?;
+                        }
+                        Transport::Shm => {
+                            let join = link.join("bench", "shm")?;
+                            pump(&mut ShmUnrollSink::open(&join)?)?;
+                        }
                     }
-                    sink.finish()?;
                     Ok(())
                 })
             })

@@ -5,10 +5,9 @@
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use anyhow::Context;
-
 use ::actor::act::{ActorError, ActorSpec};
 use transport::grpc::client::LearnerLink;
+use transport::shm::ShmUnrollSink;
 
 use crate::service::{Template, interrupted, joined_config};
 
@@ -25,6 +24,10 @@ pub struct ActorArgs {
     /// How long to keep trying to reach the learner before giving up.
     #[arg(long, default_value_t = 60)]
     pub(crate) patience_s: u64,
+    /// Stream unrolls over iceoryx2 shared memory (the learner runs on this host with
+    /// `--shm`); joining and the policy still go over gRPC.
+    #[arg(long)]
+    pub(crate) shm: bool,
 }
 
 pub fn run(args: ActorArgs) -> anyhow::Result<()> {
@@ -37,7 +40,7 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
     let mut backoff = Duration::from_millis(200);
     loop {
         let link = LearnerLink::connect(&args.learner, args.token.as_deref(), patience)?;
-        let join = link.join(&name, "grpc")?;
+        let join = link.join(&name, if args.shm { "shm" } else { "grpc" })?;
         let cfg = joined_config(&join.config_toml)?;
         let template = Template::new(&cfg)?;
         let spec = ActorSpec {
@@ -54,15 +57,26 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
             "joined the learner"
         );
         let mut source = link.policy_source(template.decode);
-        let mut sink = link.unroll_sink(&join);
-        match ::actor::act::run(&spec, &mut source, &mut sink, &stop) {
-            Ok(report) => {
-                let summary = sink.finish().context("closing the unroll stream")?;
+        let acted = if args.shm {
+            let mut sink = ShmUnrollSink::open(&join)?;
+            ::actor::act::run(&spec, &mut source, &mut sink, &stop).map(|report| (report, None))
+        } else {
+            let mut sink = link.unroll_sink(&join);
+            ::actor::act::run(&spec, &mut source, &mut sink, &stop).and_then(|report| {
+                let summary = sink.finish().map_err(|source| ActorError::Link {
+                    index: join.actor_id,
+                    source,
+                })?;
+                Ok((report, Some(summary)))
+            })
+        };
+        match acted {
+            Ok((report, summary)) => {
                 tracing::info!(
                     unrolls = report.unrolls,
                     frames = report.frames,
-                    accepted = summary.accepted,
-                    rejected = summary.rejected,
+                    accepted = summary.as_ref().map(|s| s.accepted),
+                    rejected = summary.as_ref().map(|s| s.rejected),
                     "actor done"
                 );
                 return Ok(());

@@ -17,7 +17,8 @@ use crate::run::RunArgs;
 use crate::run_impala::LEARNER_ADDR_FILE;
 use crate::service::interrupted;
 
-/// The file in the run folder `maskrl scale` writes the wanted number of actors to.
+/// The file in the run folder `maskrl scale` writes the wanted actor counts to (JSON,
+/// [`Wanted`]).
 pub(crate) const SCALE_FILE: &str = "actors.target";
 
 /// A child that keeps dying is given up on after this many restarts.
@@ -29,9 +30,12 @@ const WIND_DOWN: Duration = Duration::from_secs(60);
 pub struct LaunchArgs {
     #[command(flatten)]
     pub(crate) run: RunArgs,
-    /// gRPC actor processes (default: the config's `impala.n_actors`).
+    /// gRPC actor processes (default: the config's `impala.n_actors`, less `--shm-actors`).
     #[arg(long)]
     pub(crate) actors: Option<usize>,
+    /// Actor processes that stream over iceoryx2 shared memory instead of gRPC.
+    #[arg(long, default_value_t = 0)]
+    pub(crate) shm_actors: usize,
     /// The learner's port on loopback (default: a free one).
     #[arg(long)]
     pub(crate) port: Option<u16>,
@@ -47,8 +51,40 @@ enum Role {
     Actor,
 }
 
+/// How an actor's unrolls reach the learner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+enum Transport {
+    Grpc,
+    Shm,
+}
+
+impl Transport {
+    const ALL: [Transport; 2] = [Transport::Grpc, Transport::Shm];
+}
+
+/// What `maskrl scale` asks for; `None` leaves that kind of actor as it is.
+#[derive(Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub(crate) struct Wanted {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    actors: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    shm_actors: Option<usize>,
+}
+
+impl Wanted {
+    fn of(&self, t: Transport) -> Option<usize> {
+        match t {
+            Transport::Grpc => self.actors,
+            Transport::Shm => self.shm_actors,
+        }
+    }
+}
+
 struct Proc {
     role: Role,
+    /// Actors only.
+    transport: Option<Transport>,
     name: String,
     args: Vec<String>,
     child: Option<Child>,
@@ -68,6 +104,8 @@ struct Manifest<'a> {
 #[derive(Serialize)]
 struct ManifestEntry<'a> {
     role: Role,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    transport: Option<Transport>,
     name: &'a str,
     pid: Option<u32>,
     restarts: u32,
@@ -80,7 +118,7 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
     let n_actors = match args.actors {
         Some(n) => n,
         None => crate::run::resolve_config(&args.run)
-            .map(|c| c.impala.n_actors)
+            .map(|c| c.impala.n_actors.saturating_sub(args.shm_actors))
             .unwrap_or(1),
     };
     let port = match args.port {
@@ -98,6 +136,8 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
             "--listen".into(),
             addr.to_string(),
             "--external-evaluator".into(),
+            // Always: `maskrl scale --shm-actors` may add same-host actors later.
+            "--shm".into(),
         ]);
         a
     };
@@ -153,20 +193,29 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
             store,
         ],
     ));
-    let new_actor = |i: usize| {
-        let name = format!("actor-{i}");
-        let args = vec![
+    let new_actor = |i: usize, transport: Transport| {
+        let name = match transport {
+            Transport::Grpc => format!("actor-{i}"),
+            Transport::Shm => format!("shm-actor-{i}"),
+        };
+        let mut args = vec![
             "actor".into(),
             "--learner".into(),
             addr_s.clone(),
             "--name".into(),
             name.clone(),
         ];
-        Proc::new(Role::Actor, &name, args)
+        if transport == Transport::Shm {
+            args.push("--shm".into());
+        }
+        let mut p = Proc::new(Role::Actor, &name, args);
+        p.transport = Some(transport);
+        p
     };
-    procs.extend((0..n_actors).map(&new_actor));
+    procs.extend((0..n_actors).map(|i| new_actor(i, Transport::Grpc)));
+    procs.extend((0..args.shm_actors).map(|i| new_actor(n_actors + i, Transport::Shm)));
     let _ = std::fs::remove_file(dir.join(SCALE_FILE));
-    let mut next_actor = n_actors;
+    let mut next_actor = n_actors + args.shm_actors;
     for p in procs.iter_mut().skip(1) {
         spawn(p)?;
     }
@@ -186,32 +235,36 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         if learner_done_at.is_none()
             && let Some(wanted) = wanted_actors(&dir)
         {
-            let live: Vec<usize> = (0..procs.len())
-                .filter(|&i| procs[i].role == Role::Actor && !procs[i].done)
-                .collect();
-            if wanted > live.len() {
-                for _ in live.len()..wanted {
-                    let mut p = new_actor(next_actor);
-                    next_actor += 1;
-                    spawn(&mut p)?;
-                    procs.push(p);
-                }
-                changed = true;
-            } else if wanted < live.len() {
-                for &i in live.iter().rev().take(live.len() - wanted) {
-                    let p = &mut procs[i];
-                    if let Some(mut c) = p.child.take() {
-                        let _ = c.kill();
-                        let _ = c.wait();
+            for transport in Transport::ALL {
+                let Some(wanted) = wanted.of(transport) else {
+                    continue;
+                };
+                let live: Vec<usize> = (0..procs.len())
+                    .filter(|&i| procs[i].transport == Some(transport) && !procs[i].done)
+                    .collect();
+                if wanted > live.len() {
+                    for _ in live.len()..wanted {
+                        let mut p = new_actor(next_actor, transport);
+                        next_actor += 1;
+                        spawn(&mut p)?;
+                        procs.push(p);
                     }
-                    p.restart_at = None;
-                    p.done = true;
-                    tracing::info!(child = p.name, "stopped (scaled down)");
+                } else {
+                    for &i in live.iter().rev().take(live.len() - wanted) {
+                        let p = &mut procs[i];
+                        if let Some(mut c) = p.child.take() {
+                            let _ = c.kill();
+                            let _ = c.wait();
+                        }
+                        p.restart_at = None;
+                        p.done = true;
+                        tracing::info!(child = p.name, "stopped (scaled down)");
+                    }
                 }
-                changed = true;
-            }
-            if changed {
-                tracing::info!(actors = wanted, "scaled");
+                if wanted != live.len() {
+                    tracing::info!(?transport, actors = wanted, "scaled");
+                    changed = true;
+                }
             }
         }
         for i in 0..procs.len() {
@@ -285,25 +338,33 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The actor count `maskrl scale` asked for, if any.
-fn wanted_actors(dir: &Path) -> Option<usize> {
-    std::fs::read_to_string(dir.join(SCALE_FILE))
-        .ok()?
-        .trim()
-        .parse()
-        .ok()
+/// The actor counts `maskrl scale` asked for, if any. A file that does not parse is
+/// ignored with a warning (the launcher keeps running).
+fn wanted_actors(dir: &Path) -> Option<Wanted> {
+    let text = std::fs::read_to_string(dir.join(SCALE_FILE)).ok()?;
+    match serde_json::from_str(&text) {
+        Ok(w) => Some(w),
+        Err(e) => {
+            tracing::warn!(file = SCALE_FILE, text, error = %e, "ignored");
+            None
+        }
+    }
 }
 
 #[derive(clap::Args)]
 pub struct ScaleArgs {
     /// The run folder of a `maskrl launch`.
     run: PathBuf,
-    /// The number of actor processes to run from now on.
+    /// The number of gRPC actor processes to run from now on.
+    #[arg(long, required_unless_present = "shm_actors")]
+    actors: Option<usize>,
+    /// The number of shared-memory actor processes to run from now on.
     #[arg(long)]
-    actors: usize,
+    shm_actors: Option<usize>,
 }
 
-/// `maskrl scale RUN --actors N`: asks the run's `maskrl launch` to start or stop actors.
+/// `maskrl scale RUN [--actors N] [--shm-actors M]`: asks the run's `maskrl launch` to
+/// start or stop actors.
 pub fn scale(args: ScaleArgs) -> anyhow::Result<()> {
     if !args.run.join("run.json").exists() {
         bail!(
@@ -311,13 +372,17 @@ pub fn scale(args: ScaleArgs) -> anyhow::Result<()> {
             args.run.display()
         );
     }
+    let wanted = Wanted {
+        actors: args.actors,
+        shm_actors: args.shm_actors,
+    };
     let tmp = args.run.join(format!("{SCALE_FILE}.tmp"));
-    std::fs::write(&tmp, args.actors.to_string())?;
+    std::fs::write(&tmp, serde_json::to_vec(&wanted)?)?;
     std::fs::rename(&tmp, args.run.join(SCALE_FILE))?;
     println!(
-        "asked the launcher of {} for {} actor(s); run.json lists them",
+        "asked the launcher of {} for {}; run.json lists them",
         args.run.display(),
-        args.actors
+        serde_json::to_string(&wanted)?
     );
     Ok(())
 }
@@ -326,6 +391,7 @@ impl Proc {
     fn new(role: Role, name: &str, args: Vec<String>) -> Self {
         Self {
             role,
+            transport: None,
             name: name.to_owned(),
             args,
             child: None,
@@ -377,6 +443,7 @@ fn write_manifest(dir: &Path, learner: &str, procs: &[Proc]) -> anyhow::Result<(
             .iter()
             .map(|p| ManifestEntry {
                 role: p.role,
+                transport: p.transport,
                 name: &p.name,
                 pid: p.child.as_ref().map(Child::id),
                 restarts: p.restarts,

@@ -28,6 +28,10 @@ pub struct LearnerArgs {
     /// Drop unrolls acted with a policy more than this many learner steps old (counted).
     #[arg(long)]
     pub(crate) max_policy_lag: Option<u64>,
+    /// Also take unrolls from same-host actors (`maskrl actor --shm`) over iceoryx2 shared
+    /// memory; the service's name reaches them in their `JoinReply`.
+    #[arg(long)]
+    pub(crate) shm: bool,
 }
 
 pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
@@ -37,6 +41,7 @@ pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
         external_evaluator: args.external_evaluator,
         local_actors: args.local_actors,
         max_policy_lag: args.max_policy_lag,
+        shm: args.shm,
     };
     run::execute(args.run, Some(&opts))
 }

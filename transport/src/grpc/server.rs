@@ -2,10 +2,9 @@
 //! the boards, and counts what it refuses. One tokio runtime on its own threads, so the
 //! learner's own loop stays synchronous.
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -15,6 +14,7 @@ use tonic::{Request, Response, Status, Streaming};
 use proto::v1::{self, learner_server};
 
 use crate::TransportError;
+use crate::admission::{Admission, Live};
 use crate::board::{EvalBoard, NextEval, PolicyBoard};
 use crate::codec::{self, UnrollShape};
 use crate::grpc::{BearerCheck, Server, head_to_wire, tuned_server};
@@ -30,6 +30,9 @@ pub struct JoinInfo {
     pub envs_per_actor: usize,
     pub unroll_len: usize,
     pub run_id: String,
+    /// The shared-memory ingress actors on this host may publish to
+    /// ([`crate::shm::Ingress::service`]).
+    pub shm_service: Option<String>,
 }
 
 /// Numbers the learner loop updates for `Status`.
@@ -57,6 +60,8 @@ pub struct LearnerEndpoint {
     pub policy: Arc<PolicyBoard>,
     pub evals: Arc<EvalBoard>,
     pub gauges: Arc<LearnerGauges>,
+    /// Who may stream; shared with the shared-memory ingress.
+    pub admission: Arc<Admission>,
     pub shape: UnrollShape,
     pub join: JoinInfo,
     /// Clients must send `authorization: Bearer <token>` when set.
@@ -68,38 +73,12 @@ pub struct LearnerEndpoint {
 /// The service state behind the endpoint.
 struct Service {
     endpoint: LearnerEndpoint,
-    actors: Arc<Actors>,
-}
-
-#[derive(Default)]
-struct Actors {
-    next_id: AtomicU64,
-    /// The live incarnation of each actor id.
-    incarnations: Mutex<HashMap<u64, u64>>,
-    connected: AtomicU32,
-    /// Distinguishes incarnations across learner restarts.
-    epoch: u64,
-}
-
-impl Actors {
-    fn new() -> Self {
-        let epoch = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos() as u64);
-        Self {
-            epoch,
-            ..Self::default()
-        }
-    }
 }
 
 /// Starts the endpoint on `addr` (port 0 picks a free one; see [`Server::addr`]).
 pub fn serve(endpoint: LearnerEndpoint, addr: SocketAddr) -> Result<Server, TransportError> {
     let check = BearerCheck::new(endpoint.token.clone());
-    let service = Service {
-        endpoint,
-        actors: Arc::new(Actors::new()),
-    };
+    let service = Service { endpoint };
     let svc = learner_server::LearnerServer::new(service)
         .max_decoding_message_size(crate::grpc::MAX_MESSAGE)
         .max_encoding_message_size(crate::grpc::MAX_MESSAGE);
@@ -127,13 +106,7 @@ impl learner_server::Learner for Service {
                 proto::PROTOCOL_VERSION
             )));
         }
-        let actor_id = self.actors.next_id.fetch_add(1, Ordering::Relaxed);
-        let incarnation = self.actors.epoch.wrapping_add(actor_id);
-        self.actors
-            .incarnations
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(actor_id, incarnation);
+        let (actor_id, incarnation) = self.endpoint.admission.join();
         tracing::info!(
             actor_id,
             name = req.name,
@@ -149,6 +122,7 @@ impl learner_server::Learner for Service {
             envs_per_actor: join.envs_per_actor as u32,
             unroll_len: join.unroll_len as u32,
             run_id: join.run_id.clone(),
+            shm_service: join.shm_service.clone().unwrap_or_default(),
         }))
     }
 
@@ -157,7 +131,7 @@ impl learner_server::Learner for Service {
         req: Request<Streaming<v1::Unroll>>,
     ) -> Result<Response<v1::UnrollSummary>, Status> {
         let mut stream = req.into_inner();
-        let _connected = Connected::new(&self.actors.connected);
+        let _live = Live::new(&self.endpoint.admission.streams);
         let queue = &self.endpoint.queue;
         let mut summary = v1::UnrollSummary::default();
         let mut next_seq: Option<(u64, u64, u64)> = None;
@@ -238,15 +212,15 @@ impl learner_server::Learner for Service {
                 policy_version: job.policy_version,
                 weights: job.weights,
                 finished: false,
-                epoch: self.actors.epoch,
+                epoch: self.endpoint.admission.epoch(),
             },
             NextEval::NotYet => v1::EvalJob {
-                epoch: self.actors.epoch,
+                epoch: self.endpoint.admission.epoch(),
                 ..v1::EvalJob::default()
             },
             NextEval::Finished => v1::EvalJob {
                 finished: true,
-                epoch: self.actors.epoch,
+                epoch: self.endpoint.admission.epoch(),
                 ..v1::EvalJob::default()
             },
         }))
@@ -278,10 +252,10 @@ impl learner_server::Learner for Service {
             unrolls_rejected: c.rejected.load(Ordering::Relaxed),
             dropped_oldest: c.dropped_oldest.load(Ordering::Relaxed),
             dropped_stale: c.dropped_stale.load(Ordering::Relaxed),
-            actors_connected: self.actors.connected.load(Ordering::Relaxed),
+            actors_connected: e.admission.connected(),
             evals_pending: e.evals.pending() as u32,
             mean_policy_lag: c.mean_policy_lag(),
-            epoch: self.actors.epoch,
+            epoch: self.endpoint.admission.epoch(),
         }))
     }
 
@@ -303,37 +277,17 @@ impl learner_server::Learner for Service {
 }
 
 impl Service {
-    /// The SEED RL rule: only the live incarnation of a joined actor may stream, and its
-    /// sequence numbers run without gaps within one stream.
+    /// The SEED RL rule ([`Admission::check`]), and sequence numbers that run without gaps
+    /// within one stream (HTTP/2 loses nothing, so a gap is a broken actor).
     fn check_origin(
         &self,
         msg: &v1::Unroll,
         next_seq: &mut Option<(u64, u64, u64)>,
     ) -> Result<(), TransportError> {
-        let live = self
-            .actors
-            .incarnations
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(&msg.actor_id)
-            .copied();
-        match live {
-            None => {
-                return Err(TransportError::invalid(
-                    "actor_id",
-                    msg.actor_id,
-                    "no actor joined with this id (Join first)",
-                ));
-            }
-            Some(live) if live != msg.incarnation => {
-                return Err(TransportError::invalid(
-                    "incarnation",
-                    msg.incarnation,
-                    format!("actor {} is now incarnation {live}", msg.actor_id),
-                ));
-            }
-            Some(_) => {}
-        }
+        let endpoint = &self.endpoint;
+        endpoint
+            .admission
+            .check(msg, endpoint.policy.head().version)?;
         if let Some((actor, incarnation, seq)) = *next_seq
             && actor == msg.actor_id
             && incarnation == msg.incarnation
@@ -345,31 +299,7 @@ impl Service {
                 format!("the stream's next sequence number is {seq}"),
             ));
         }
-        let version = self.endpoint.policy.head().version;
-        if msg.policy_version > version {
-            return Err(TransportError::invalid(
-                "policy_version",
-                msg.policy_version,
-                format!("the learner has published versions up to {version}"),
-            ));
-        }
         *next_seq = Some((msg.actor_id, msg.incarnation, msg.seq + 1));
         Ok(())
-    }
-}
-
-/// Counts a connected stream for as long as it lives.
-struct Connected<'a>(&'a AtomicU32);
-
-impl<'a> Connected<'a> {
-    fn new(counter: &'a AtomicU32) -> Self {
-        counter.fetch_add(1, Ordering::Relaxed);
-        Self(counter)
-    }
-}
-
-impl Drop for Connected<'_> {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::Relaxed);
     }
 }

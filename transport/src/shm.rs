@@ -1,0 +1,427 @@
+//! Same-host actors' unrolls through iceoryx2 shared memory: the same `Unroll` messages as
+//! the gRPC stream (prost-encoded, one per sample), without the TCP and HTTP/2 work. Actors
+//! still join, and long-poll their policy, over gRPC: those are small and rare, and keeping
+//! them there means one admission and one policy path for both transports.
+//!
+//! The learner's [`Ingress`] owns the only subscriber. It is created before the learner
+//! accepts joins, so an actor's publisher always finds it connected. The service overflows
+//! safely (a full subscriber buffer drops its oldest sample, the publisher never blocks: a
+//! dead learner must not hang an actor), and the ingress counts what overflow lost from the
+//! gaps in each actor's sequence numbers.
+//!
+//! Dead nodes' files (a SIGKILLed actor's) are removed when any node is created and every
+//! few seconds by the ingress. Files are created 0600: every process runs as one user.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::{Node, NodeBuilder};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::{AllocationStrategy, ServiceName, SignalHandlingMode};
+use iceoryx2::prelude::{NodeName, PortFactory as _};
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::service::{Service, ipc, ipc_threadsafe};
+use prost::Message;
+
+use envs::Unroll;
+use proto::v1;
+
+use crate::TransportError;
+use crate::admission::Admission;
+use crate::board::PolicyBoard;
+use crate::codec::{self, Origin, UnrollShape};
+use crate::link::UnrollSink;
+use crate::queue::{UnrollQueue, WhenFull};
+
+/// Same-host actors the service admits at once.
+const MAX_PUBLISHERS: usize = 256;
+/// Samples waiting in the ingress's buffer per publisher before the oldest is overwritten.
+/// The ingress drains into the learner's queue as they arrive, so this only absorbs bursts.
+const BUFFER: usize = 8;
+/// The longest the ingress sleeps between looks at its buffer, woken or not.
+const WAKE_TIMEOUT: Duration = Duration::from_millis(20);
+const CLEANUP_EVERY: Duration = Duration::from_secs(5);
+
+fn shm_err(what: &'static str) -> impl Fn(String) -> TransportError {
+    move |reason| TransportError::Shm { what, reason }
+}
+
+fn node<S: Service>(name: &str) -> Result<Node<S>, TransportError> {
+    let name = NodeName::new(name).map_err(|e| shm_err("node name")(format!("{name:?}: {e:?}")))?;
+    NodeBuilder::new()
+        .name(&name)
+        // The processes handle their own signals (Ctrl-C in `maskrl launch`).
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<S>()
+        .map_err(|e| shm_err("node")(format!("{e:?}")))
+}
+
+fn service_name(service: &str, part: &str) -> Result<ServiceName, TransportError> {
+    let name = format!("{service}/{part}");
+    ServiceName::new(&name).map_err(|e| shm_err("service name")(format!("{name:?}: {e:?}")))
+}
+
+/// Both ends open the services with these settings (iceoryx2 refuses mismatches).
+fn unroll_service<S: Service>(
+    node: &Node<S>,
+    service: &str,
+) -> Result<publish_subscribe::PortFactory<S, [u8], ()>, TransportError> {
+    node.service_builder(&service_name(service, "unrolls")?)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(1)
+        .max_nodes(MAX_PUBLISHERS + 1)
+        .subscriber_max_buffer_size(BUFFER)
+        .subscriber_max_borrowed_samples(1)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| shm_err("unroll service")(format!("{service}: {e:?}")))
+}
+
+fn wake_service<S: Service>(
+    node: &Node<S>,
+    service: &str,
+) -> Result<event::PortFactory<S>, TransportError> {
+    node.service_builder(&service_name(service, "wake")?)
+        .event()
+        .max_notifiers(MAX_PUBLISHERS)
+        .max_listeners(1)
+        .max_nodes(MAX_PUBLISHERS + 1)
+        .open_or_create()
+        .map_err(|e| shm_err("wake service")(format!("{service}: {e:?}")))
+}
+
+/// What the ingress feeds and checks against.
+#[derive(Clone)]
+pub struct IngressTarget {
+    pub queue: Arc<UnrollQueue>,
+    pub policy: Arc<PolicyBoard>,
+    pub admission: Arc<Admission>,
+    pub shape: UnrollShape,
+}
+
+/// The learner's shared-memory ingress: a thread that moves published unrolls into the
+/// learner's queue. Stops when dropped.
+pub struct Ingress {
+    service: String,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Ingress {
+    /// Opens the ingress of run `run_id` for this learner incarnation and starts its thread.
+    pub fn start(run_id: &str, target: IngressTarget) -> Result<Self, TransportError> {
+        // The epoch keeps two learners of one run (a restart, two output folders) apart.
+        let service = format!("maskrl/{run_id}/{}", target.admission.epoch());
+        let stop = Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
+        let thread = {
+            let (service, stop) = (service.clone(), stop.clone());
+            std::thread::Builder::new()
+                .name("shm-ingress".into())
+                .spawn(move || {
+                    // Ports are not `Send`: everything lives on this thread.
+                    let ports = IngressPorts::open(&service);
+                    let ports = match ports {
+                        Ok(p) => {
+                            let _ = ready_tx.send(Ok(()));
+                            p
+                        }
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e));
+                            return;
+                        }
+                    };
+                    ports.serve(&target, &stop);
+                })?
+        };
+        match ready_rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(e),
+            Err(_) => return Err(shm_err("ingress")("its thread died while opening".into())),
+        }
+        tracing::info!(service, "shared-memory ingress open");
+        Ok(Self {
+            service,
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// The name actors open ([`ShmUnrollSink::open`]); sent to them in `JoinReply`.
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+impl Drop for Ingress {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+struct IngressPorts {
+    node: Node<ipc::Service>,
+    unrolls: publish_subscribe::PortFactory<ipc::Service, [u8], ()>,
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], ()>,
+    listener: iceoryx2::port::listener::Listener<ipc::Service>,
+}
+
+impl IngressPorts {
+    fn open(service: &str) -> Result<Self, TransportError> {
+        let node = node::<ipc::Service>(&format!("maskrl-learner-{}", std::process::id()))?;
+        let unrolls = unroll_service(&node, service)?;
+        let subscriber = unrolls
+            .subscriber_builder()
+            .create()
+            .map_err(|e| shm_err("subscriber")(format!("{e:?}")))?;
+        let listener = wake_service(&node, service)?
+            .listener_builder()
+            .create()
+            .map_err(|e| shm_err("listener")(format!("{e:?}")))?;
+        Ok(Self {
+            node,
+            unrolls,
+            subscriber,
+            listener,
+        })
+    }
+
+    fn serve(&self, target: &IngressTarget, stop: &AtomicBool) {
+        let mut check = SeqCheck::default();
+        let mut last_cleanup = Instant::now();
+        let publishers = &target.admission.shm_publishers;
+        while !stop.load(Ordering::Relaxed) {
+            if let Err(e) = self.listener.timed_wait(|_| {}, WAKE_TIMEOUT) {
+                tracing::warn!(error = ?e, "shared-memory wake-up failed");
+                std::thread::sleep(WAKE_TIMEOUT);
+            }
+            loop {
+                match self.subscriber.receive() {
+                    Ok(Some(sample)) => {
+                        if !admit(sample.payload(), target, &mut check) {
+                            return; // the learner's queue closed
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!(error = ?e, "shared-memory receive failed");
+                        break;
+                    }
+                }
+            }
+            let n = self.unrolls.dynamic_config().number_of_publishers();
+            publishers.store(n as u32, Ordering::Relaxed);
+            if last_cleanup.elapsed() > CLEANUP_EVERY {
+                let _ = self.node.try_cleanup_dead_nodes();
+                last_cleanup = Instant::now();
+            }
+        }
+        publishers.store(0, Ordering::Relaxed);
+    }
+}
+
+/// Per actor: its incarnation and the next sequence number expected from it.
+#[derive(Default)]
+struct SeqCheck(HashMap<u64, (u64, u64)>);
+
+impl SeqCheck {
+    /// How many unrolls overflow lost before `msg`, or an error for one already seen.
+    fn gap(&mut self, msg: &v1::Unroll) -> Result<u64, TransportError> {
+        let next = self
+            .0
+            .entry(msg.actor_id)
+            .or_insert((msg.incarnation, msg.seq));
+        if next.0 != msg.incarnation {
+            *next = (msg.incarnation, msg.seq);
+        }
+        if msg.seq < next.1 {
+            return Err(TransportError::invalid(
+                "seq",
+                msg.seq,
+                format!("already past it: the next sequence number is {}", next.1),
+            ));
+        }
+        let gap = msg.seq - next.1;
+        next.1 = msg.seq + 1;
+        Ok(gap)
+    }
+}
+
+/// Checks one published message into the queue; false once the queue is closed.
+fn admit(bytes: &[u8], target: &IngressTarget, seqs: &mut SeqCheck) -> bool {
+    let queue = &target.queue;
+    let checked = v1::Unroll::decode(bytes)
+        .map_err(|e| TransportError::invalid("unroll", format!("{} bytes", bytes.len()), e))
+        .and_then(|msg| {
+            target.admission.check(&msg, target.policy.head().version)?;
+            let lost = seqs.gap(&msg)?;
+            Ok((codec::decode(&msg, &target.shape)?, lost))
+        });
+    match checked {
+        Ok(((unroll, origin), lost)) => {
+            if lost > 0 {
+                queue.count_dropped_oldest(lost);
+            }
+            queue.push(unroll, origin.position, WhenFull::DropOldest)
+        }
+        Err(e) => {
+            queue.reject();
+            tracing::warn!(error = %e, "shared-memory unroll rejected");
+            true
+        }
+    }
+}
+
+/// An actor's end: publishes each unroll and wakes the ingress.
+pub struct ShmUnrollSink {
+    service: String,
+    publisher: Publisher<ipc_threadsafe::Service, [u8], ()>,
+    notifier: Notifier<ipc_threadsafe::Service>,
+    // Dropped last: the ports above belong to it.
+    _node: Node<ipc_threadsafe::Service>,
+    actor_id: u64,
+    incarnation: u64,
+    seq: u64,
+    buf: Vec<u8>,
+    undelivered: u64,
+}
+
+impl ShmUnrollSink {
+    /// Opens the ingress the learner named in `join` (`shm_service`).
+    pub fn open(join: &v1::JoinReply) -> Result<Self, TransportError> {
+        if join.shm_service.is_empty() {
+            return Err(TransportError::invalid(
+                "shm_service",
+                "\"\"",
+                "the learner has no shared-memory ingress (start it with --shm)",
+            ));
+        }
+        let service = join.shm_service.clone();
+        let node = node::<ipc_threadsafe::Service>(&format!("maskrl-actor-{}", join.actor_id))?;
+        let publisher = unroll_service(&node, &service)?
+            .publisher_builder()
+            .initial_max_slice_len(64 << 10)
+            // Unrolls are all one size; the first one grows the slots to it.
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| shm_err("publisher")(format!("{e:?}")))?;
+        let notifier = wake_service(&node, &service)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| shm_err("notifier")(format!("{e:?}")))?;
+        Ok(Self {
+            service,
+            publisher,
+            notifier,
+            _node: node,
+            actor_id: join.actor_id,
+            incarnation: join.incarnation,
+            seq: 0,
+            buf: Vec::new(),
+            undelivered: 0,
+        })
+    }
+}
+
+impl UnrollSink for ShmUnrollSink {
+    fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
+        let origin = Origin {
+            actor_id: self.actor_id,
+            incarnation: self.incarnation,
+            seq: self.seq,
+            position,
+        };
+        let msg = codec::encode(&unroll, origin);
+        self.buf.clear();
+        msg.encode(&mut self.buf)
+            .map_err(|e| shm_err("encoding")(e.to_string()))?;
+        let sample = self
+            .publisher
+            .loan_slice_uninit(self.buf.len())
+            .map_err(|e| shm_err("loan")(format!("{} bytes: {e:?}", self.buf.len())))?;
+        let delivered = sample
+            .write_from_slice(&self.buf)
+            .send()
+            .map_err(|e| shm_err("send")(format!("{e:?}")))?;
+        self.seq += 1;
+        if delivered == 0 {
+            // No subscriber: the learner is gone (the policy link notices and rejoins).
+            self.undelivered += 1;
+            if self.undelivered.is_power_of_two() {
+                tracing::warn!(
+                    service = self.service,
+                    undelivered = self.undelivered,
+                    "no learner subscribed to the shared-memory ingress"
+                );
+            }
+        } else if let Err(e) = self.notifier.notify() {
+            tracing::debug!(error = ?e, "waking the ingress failed");
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn msg(actor_id: u64, incarnation: u64, seq: u64) -> v1::Unroll {
+        v1::Unroll {
+            actor_id,
+            incarnation,
+            seq,
+            ..v1::Unroll::default()
+        }
+    }
+
+    #[test]
+    fn sequence_gaps_count_losses_and_replays_are_refused() {
+        let mut s = SeqCheck::default();
+        assert_eq!(s.gap(&msg(1, 10, 0)).unwrap(), 0);
+        assert_eq!(s.gap(&msg(1, 10, 1)).unwrap(), 0);
+        assert_eq!(s.gap(&msg(1, 10, 5)).unwrap(), 3);
+        assert!(s.gap(&msg(1, 10, 5)).is_err());
+        // Another actor, and a new incarnation, start their own count.
+        assert_eq!(s.gap(&msg(2, 20, 0)).unwrap(), 0);
+        assert_eq!(s.gap(&msg(1, 11, 0)).unwrap(), 0);
+    }
+
+    #[test]
+    fn garbage_and_misshapen_messages_are_refused_and_counted() {
+        use crate::admission::Admission;
+        let target = IngressTarget {
+            queue: Arc::new(UnrollQueue::new(4)),
+            policy: Arc::new(PolicyBoard::default()),
+            admission: Arc::new(Admission::new()),
+            shape: UnrollShape {
+                unroll_len: 2,
+                n_envs: 1,
+                obs_len: 3,
+                n_tasks: 2,
+                n_actions: 3,
+            },
+        };
+        let (actor_id, incarnation) = target.admission.join();
+        let mut seqs = SeqCheck::default();
+        assert!(admit(b"\xff\xff\xff not protobuf", &target, &mut seqs));
+        let empty = v1::Unroll {
+            actor_id,
+            incarnation,
+            ..v1::Unroll::default()
+        };
+        assert!(admit(&empty.encode_to_vec(), &target, &mut seqs));
+        let c = &target.queue.counters;
+        assert_eq!(c.rejected.load(Ordering::Relaxed), 2);
+        assert_eq!(c.accepted.load(Ordering::Relaxed), 0);
+    }
+}

@@ -1,0 +1,82 @@
+//! What the transport tests share: a learner endpoint with a published policy (version 5,
+//! task 1 at position 1) and unrolls of its shape.
+#![allow(dead_code)] // each test binary uses its own part
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use envs::Unroll;
+use transport::admission::Admission;
+use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
+use transport::codec::UnrollShape;
+use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges};
+use transport::queue::UnrollQueue;
+
+pub const SHAPE: UnrollShape = UnrollShape {
+    unroll_len: 2,
+    n_envs: 2,
+    obs_len: 3,
+    n_tasks: 4,
+    n_actions: 3,
+};
+
+pub fn endpoint(capacity: usize, token: Option<&str>) -> LearnerEndpoint {
+    let policy = Arc::new(PolicyBoard::default());
+    policy.publish(
+        Head {
+            version: 5,
+            state: RunState::Training,
+            task: 1,
+            position: 1,
+            ..Head::default()
+        },
+        None,
+        bytes::Bytes::from_static(b"weights"),
+    );
+    LearnerEndpoint {
+        queue: Arc::new(UnrollQueue::new(capacity)),
+        policy,
+        evals: Arc::new(EvalBoard::new(4)),
+        gauges: Arc::new(LearnerGauges::default()),
+        admission: Arc::new(Admission::new()),
+        shape: SHAPE,
+        join: JoinInfo {
+            config_toml: "curriculum = 'ct8'".into(),
+            envs_per_actor: SHAPE.n_envs,
+            unroll_len: SHAPE.unroll_len,
+            run_id: "test-run".into(),
+            shm_service: None,
+        },
+        token: token.map(str::to_owned),
+        checkpoint: Arc::new(Mutex::new(None)),
+    }
+}
+
+pub fn unroll(version: u64) -> Unroll {
+    let (t, n, d) = (SHAPE.unroll_len, SHAPE.n_envs, SHAPE.obs_len);
+    Unroll {
+        task: 1,
+        policy_version: version,
+        unroll_len: t,
+        n_envs: n,
+        obs_len: d,
+        obs: vec![0.5; (t + 1) * n * d],
+        actions: vec![0, 1, 2, 1],
+        log_probs: vec![-1.0; t * n],
+        values: vec![0.0; (t + 1) * n],
+        rewards: vec![0.0, 1.0, 0.0, 0.0],
+        dones: vec![false, true, false, false],
+        episode_returns: vec![1.0],
+        episode_envs: vec![1],
+    }
+}
+
+pub fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
+    for _ in 0..200 {
+        if f() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    panic!("timed out waiting for {what}");
+}

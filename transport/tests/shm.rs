@@ -1,0 +1,106 @@
+//! The shared-memory ingress through iceoryx2 between real ports (one process, several
+//! nodes): unrolls arrive bit for bit beside the gRPC ones, under the same admission, and an
+//! actor whose learner is gone neither blocks nor fails.
+
+mod common;
+
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use transport::grpc::client::LearnerLink;
+use transport::grpc::server::serve;
+use transport::link::UnrollSink;
+use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
+
+use common::{endpoint, unroll, wait_until};
+
+fn ingress(ep: &transport::grpc::server::LearnerEndpoint) -> Ingress {
+    Ingress::start(
+        "test-run",
+        IngressTarget {
+            queue: ep.queue.clone(),
+            policy: ep.policy.clone(),
+            admission: ep.admission.clone(),
+            shape: ep.shape,
+        },
+    )
+    .unwrap()
+}
+
+#[test]
+fn shm_and_grpc_actors_feed_one_queue_under_one_admission() {
+    let mut ep = endpoint(64, None);
+    let shm = ingress(&ep);
+    ep.join.shm_service = Some(shm.service().to_owned());
+    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let link =
+        LearnerLink::connect(&server.addr().to_string(), None, Duration::from_secs(5)).unwrap();
+
+    let join = link.join("shm-actor", "shm").unwrap();
+    assert_eq!(join.shm_service, shm.service());
+    let mut sink = ShmUnrollSink::open(&join).unwrap();
+    for version in [5, 4, 3] {
+        sink.send(unroll(version), 1).unwrap();
+    }
+    let grpc_join = link.join("grpc-actor", "grpc").unwrap();
+    let mut grpc = link.unroll_sink(&grpc_join);
+    grpc.send(unroll(2), 1).unwrap();
+    assert_eq!(grpc.finish().unwrap().accepted, 1);
+
+    wait_until("four unrolls", || ep.queue.len() == 4);
+    let c = &ep.queue.counters;
+    assert_eq!(c.accepted.load(Ordering::Relaxed), 4);
+    assert_eq!(c.rejected.load(Ordering::Relaxed), 0);
+    let mut versions: Vec<u64> = (0..4)
+        .map(|_| {
+            let got = ep.queue.pop(1, 5, 10, Duration::ZERO).unwrap();
+            assert_eq!(got, unroll(got.policy_version), "bit for bit");
+            got.policy_version
+        })
+        .collect();
+    versions.sort();
+    assert_eq!(versions, [2, 3, 4, 5]);
+    wait_until("the publisher counted", || ep.admission.connected() == 1);
+
+    // A version the learner never published is refused and counted; the ingress goes on.
+    sink.send(unroll(9), 1).unwrap();
+    sink.send(unroll(5), 1).unwrap();
+    wait_until("the refusal", || c.rejected.load(Ordering::Relaxed) == 1);
+    wait_until("the next unroll", || ep.queue.len() == 1);
+
+    // An actor that never joined (another learner's incarnation, say) is refused.
+    let mut stranger = join.clone();
+    stranger.actor_id = 999;
+    let mut forged = ShmUnrollSink::open(&stranger).unwrap();
+    forged.send(unroll(5), 1).unwrap();
+    wait_until("the stranger's refusal", || {
+        c.rejected.load(Ordering::Relaxed) == 2
+    });
+    sink.send(unroll(5), 1).unwrap();
+    wait_until("the joined actor's next", || ep.queue.len() == 2);
+}
+
+#[test]
+fn a_learner_without_shm_is_named_and_a_gone_learner_does_not_block_the_actor() {
+    let ep = endpoint(64, None);
+    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let link =
+        LearnerLink::connect(&server.addr().to_string(), None, Duration::from_secs(5)).unwrap();
+    let join = link.join("shm-actor", "shm").unwrap();
+    let err = ShmUnrollSink::open(&join).err().unwrap();
+    assert!(err.to_string().contains("shm_service"), "{err}");
+
+    let shm = ingress(&ep);
+    let mut join = join;
+    join.shm_service = shm.service().to_owned();
+    let mut sink = ShmUnrollSink::open(&join).unwrap();
+    sink.send(unroll(5), 1).unwrap();
+    wait_until("the unroll", || ep.queue.len() == 1);
+    drop(shm);
+    let t0 = std::time::Instant::now();
+    for _ in 0..100 {
+        sink.send(unroll(5), 1).unwrap();
+    }
+    assert!(t0.elapsed() < Duration::from_secs(5), "sends blocked");
+    assert_eq!(ep.queue.len(), 1);
+}
