@@ -26,6 +26,7 @@ use learner::vtrace::VtraceClip;
 use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
 use transport::codec::UnrollShape;
+use transport::grpc::security::ServerTls;
 use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges};
 use transport::queue::{PopError, UnrollQueue};
 use transport::shm::{self, IngressTarget};
@@ -49,6 +50,8 @@ pub(crate) struct ServiceOpts {
     pub(crate) max_policy_lag: Option<u64>,
     /// Also take unrolls from same-host actors over iceoryx2 shared memory.
     pub(crate) shm: bool,
+    /// Serve TLS.
+    pub(crate) tls: Option<ServerTls>,
 }
 
 /// The file in the run folder that holds the learner's bound address.
@@ -112,6 +115,7 @@ pub(crate) fn train_impala(
                     shm_service: shm.as_ref().map(|i| i.service().to_owned()),
                 },
                 token: opts.token.clone(),
+                tls: opts.tls.clone(),
                 checkpoint: Arc::new(Mutex::new(Some(
                     ctx.dir.join(CHECKPOINT_DIR).display().to_string(),
                 ))),

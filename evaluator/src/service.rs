@@ -13,6 +13,7 @@ use tonic::{Request, Response, Status};
 
 use proto::v1::{self, evaluator_server};
 use transport::TransportError;
+use transport::grpc::security::ServerTls;
 use transport::grpc::{BearerCheck, MAX_MESSAGE, Server, tuned_server};
 
 use crate::store::{RunStatus, Store, StoreError};
@@ -33,14 +34,17 @@ pub fn serve(
     target: QueryTarget,
     addr: SocketAddr,
     token: Option<String>,
+    tls: Option<&ServerTls>,
 ) -> Result<Server, TransportError> {
     let check = BearerCheck::new(token);
+    let server = tuned_server(tls)?;
     let svc = evaluator_server::EvaluatorServer::new(Queries { target })
         .max_encoding_message_size(MAX_MESSAGE);
     let svc = tonic::service::interceptor::InterceptedService::new(svc, move |r| check.check(r));
     Server::start("evaluator", addr, move |incoming, shutdown| {
         Box::pin(async move {
-            tuned_server()
+            let mut server = server;
+            server
                 .add_service(svc)
                 .serve_with_incoming_shutdown(incoming, shutdown)
                 .await

@@ -10,6 +10,7 @@ use proto::v1;
 use transport::TransportError;
 use transport::codec::{self, Origin};
 use transport::grpc::client::LearnerLink;
+use transport::grpc::security::{ClientSecurity, ClientTls, ServerTls};
 use transport::grpc::server::serve;
 use transport::link::UnrollSink;
 
@@ -19,8 +20,12 @@ use common::{endpoint, unroll, wait_until};
 fn a_joined_actor_streams_and_malformed_unrolls_are_refused_and_counted() {
     let ep = endpoint(64, None);
     let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link =
-        LearnerLink::connect(&server.addr().to_string(), None, Duration::from_secs(5)).unwrap();
+    let link = LearnerLink::connect(
+        &server.addr().to_string(),
+        &Default::default(),
+        Duration::from_secs(5),
+    )
+    .unwrap();
     let join = link.join("test", "grpc").unwrap();
     assert_eq!(join.run_id, "test-run");
     assert_eq!(join.unroll_len, 2);
@@ -125,7 +130,9 @@ fn a_wrong_or_missing_token_is_refused() {
     let server = serve(endpoint(4, Some("s3cret")), "127.0.0.1:0".parse().unwrap()).unwrap();
     let addr = server.addr().to_string();
     for token in [None, Some("wrong")] {
-        let link = LearnerLink::connect(&addr, token, Duration::from_secs(5)).unwrap();
+        let link =
+            LearnerLink::connect(&addr, &ClientSecurity::token(token), Duration::from_secs(5))
+                .unwrap();
         match link.join("intruder", "grpc") {
             Err(TransportError::Rpc { status, .. }) => {
                 assert_eq!(status.code(), tonic::Code::Unauthenticated, "{status}")
@@ -133,7 +140,12 @@ fn a_wrong_or_missing_token_is_refused() {
             other => panic!("token {token:?} was let in: {other:?}"),
         }
     }
-    let link = LearnerLink::connect(&addr, Some("s3cret"), Duration::from_secs(5)).unwrap();
+    let link = LearnerLink::connect(
+        &addr,
+        &ClientSecurity::token(Some("s3cret")),
+        Duration::from_secs(5),
+    )
+    .unwrap();
     assert!(link.join("friend", "grpc").is_ok());
 }
 
@@ -141,8 +153,12 @@ fn a_wrong_or_missing_token_is_refused() {
 fn a_flooding_actor_drops_the_oldest_and_memory_stays_bounded() {
     let ep = endpoint(3, None);
     let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link =
-        LearnerLink::connect(&server.addr().to_string(), None, Duration::from_secs(5)).unwrap();
+    let link = LearnerLink::connect(
+        &server.addr().to_string(),
+        &Default::default(),
+        Duration::from_secs(5),
+    )
+    .unwrap();
     let join = link.join("flood", "grpc").unwrap();
     let mut sink = link.unroll_sink(&join);
     for _ in 0..200 {
@@ -160,4 +176,35 @@ fn a_flooding_actor_drops_the_oldest_and_memory_stays_bounded() {
         197
     );
     assert_eq!(link.status().unwrap().dropped_oldest, 197);
+}
+
+#[test]
+fn tls_serves_who_trusts_the_certificate_and_refuses_plain_and_untrusting_clients() {
+    let server_cert = rcgen::generate_simple_self_signed(vec!["localhost".into()]).unwrap();
+    let other = rcgen::generate_simple_self_signed(vec!["localhost".into()]).unwrap();
+    let mut ep = endpoint(4, Some("s3cret"));
+    ep.tls = Some(ServerTls::from_pem(
+        server_cert.cert.pem(),
+        server_cert.signing_key.serialize_pem(),
+    ));
+    let server = serve(ep, "127.0.0.1:0".parse().unwrap()).unwrap();
+    let addr = format!("localhost:{}", server.addr().port());
+    let patience = Duration::from_millis(300);
+    let trusting = |ca: &rcgen::Certificate| ClientSecurity {
+        token: Some("s3cret".into()),
+        tls: Some(ClientTls::from_pem(ca.pem(), None)),
+    };
+
+    let link = LearnerLink::connect(&addr, &trusting(&server_cert.cert), patience).unwrap();
+    assert_eq!(link.join("tls", "grpc").unwrap().run_id, "test-run");
+
+    let plain = LearnerLink::connect(&addr, &ClientSecurity::token(Some("s3cret")), patience)
+        .and_then(|l| l.join("plain", "grpc"));
+    assert!(plain.is_err(), "a plain-text client was served");
+    let untrusting =
+        LearnerLink::connect(&addr, &trusting(&other.cert), patience).and_then(|l| l.status());
+    assert!(
+        untrusting.is_err(),
+        "a client trusting another CA connected"
+    );
 }

@@ -33,8 +33,12 @@ fn shm_and_grpc_actors_feed_one_queue_under_one_admission() {
     let shm = ingress(&ep);
     ep.join.shm_service = Some(shm.service().to_owned());
     let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link =
-        LearnerLink::connect(&server.addr().to_string(), None, Duration::from_secs(5)).unwrap();
+    let link = LearnerLink::connect(
+        &server.addr().to_string(),
+        &Default::default(),
+        Duration::from_secs(5),
+    )
+    .unwrap();
 
     let join = link.join("shm-actor", "shm").unwrap();
     assert_eq!(join.shm_service, shm.service());
@@ -84,8 +88,12 @@ fn shm_and_grpc_actors_feed_one_queue_under_one_admission() {
 fn a_learner_without_shm_is_named_and_a_gone_learner_does_not_block_the_actor() {
     let ep = endpoint(64, None);
     let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link =
-        LearnerLink::connect(&server.addr().to_string(), None, Duration::from_secs(5)).unwrap();
+    let link = LearnerLink::connect(
+        &server.addr().to_string(),
+        &Default::default(),
+        Duration::from_secs(5),
+    )
+    .unwrap();
     let join = link.join("shm-actor", "shm").unwrap();
     let err = ShmUnrollSink::open(&join).err().unwrap();
     assert!(err.to_string().contains("shm_service"), "{err}");

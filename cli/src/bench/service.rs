@@ -238,6 +238,7 @@ fn feed(
             shm_service: ingress.as_ref().map(|i| i.service().to_owned()),
         },
         token: None,
+        tls: None,
         checkpoint: Default::default(),
     };
     let server = serve(endpoint, "127.0.0.1:0".parse()?)?;
@@ -259,7 +260,8 @@ fn feed(
                         }
                         Ok(())
                     };
-                    let link = LearnerLink::connect(addr, None, Duration::from_secs(5))?;
+                    let link =
+                        LearnerLink::connect(addr, &Default::default(), Duration::from_secs(5))?;
                     match transport {
                         Transport::Grpc => {
                             let join = link.join("bench", "grpc")?;

@@ -9,15 +9,15 @@ use ::actor::act::{ActorError, ActorSpec};
 use transport::grpc::client::LearnerLink;
 use transport::shm::ShmUnrollSink;
 
-use crate::service::{Template, interrupted, joined_config};
+use crate::service::{Connect, Template, interrupted, joined_config};
 
 #[derive(clap::Args)]
 pub struct ActorArgs {
     /// The learner's address (host:port).
     #[arg(long)]
     pub(crate) learner: String,
-    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
-    pub(crate) token: Option<String>,
+    #[command(flatten)]
+    pub(crate) connect: Connect,
     /// A name for the learner's logs (default host:pid).
     #[arg(long)]
     pub(crate) name: Option<String>,
@@ -37,9 +37,10 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| format!("actor-{}", std::process::id()));
     let patience = Duration::from_secs(args.patience_s);
+    let security = args.connect.security()?;
     let mut backoff = Duration::from_millis(200);
     loop {
-        let link = LearnerLink::connect(&args.learner, args.token.as_deref(), patience)?;
+        let link = LearnerLink::connect(&args.learner, &security, patience)?;
         let join = link.join(&name, if args.shm { "shm" } else { "grpc" })?;
         let cfg = joined_config(&join.config_toml)?;
         let template = Template::new(&cfg)?;

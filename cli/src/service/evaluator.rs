@@ -20,7 +20,7 @@ use transport::board::NextEval;
 use transport::grpc::client::LearnerLink;
 
 use crate::run::{method_name, rfc3339_now, store_outcome};
-use crate::service::{Template, interrupted, joined_config};
+use crate::service::{Connect, ServeTls, Template, interrupted, joined_config};
 
 #[derive(clap::Args)]
 pub struct EvaluatorArgs {
@@ -35,8 +35,12 @@ pub struct EvaluatorArgs {
     /// written beside the store as `evaluator.addr`).
     #[arg(long, default_value = "127.0.0.1:0")]
     pub(crate) listen: SocketAddr,
-    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
-    pub(crate) token: Option<String>,
+    /// The token (also required of the query service's clients) and TLS to the learner.
+    #[command(flatten)]
+    pub(crate) connect: Connect,
+    /// TLS of the query service.
+    #[command(flatten)]
+    pub(crate) tls: ServeTls,
     #[arg(long, default_value_t = 60)]
     pub(crate) patience_s: u64,
 }
@@ -48,7 +52,7 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
     let stop = interrupted();
     let link = LearnerLink::connect(
         &args.learner,
-        args.token.as_deref(),
+        &args.connect.security()?,
         Duration::from_secs(args.patience_s),
     )?;
     let join = link.join(&format!("evaluator-{}", std::process::id()), "evaluator")?;
@@ -74,7 +78,8 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
             task_names: (0..template.n_tasks).map(|k| env.task_name(k)).collect(),
         },
         args.listen,
-        args.token.clone(),
+        args.connect.token.clone(),
+        args.tls.load()?.as_ref(),
     )?;
     if let Some(dir) = args.store.parent() {
         std::fs::write(dir.join(EVALUATOR_ADDR_FILE), server.addr().to_string())

@@ -6,6 +6,7 @@ use std::net::SocketAddr;
 
 use crate::run::{self, RunArgs};
 use crate::run_impala::ServiceOpts;
+use crate::service::ServeTls;
 
 #[derive(clap::Args)]
 pub struct LearnerArgs {
@@ -18,6 +19,8 @@ pub struct LearnerArgs {
     /// Shared bearer token every RPC must carry (`authorization: Bearer <token>`).
     #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
     pub(crate) token: Option<String>,
+    #[command(flatten)]
+    pub(crate) tls: ServeTls,
     /// Leave evaluation to a `maskrl evaluator` process (the learner keeps each eval
     /// boundary's snapshot until the evaluator acknowledges it).
     #[arg(long)]
@@ -42,6 +45,7 @@ pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
         local_actors: args.local_actors,
         max_policy_lag: args.max_policy_lag,
         shm: args.shm,
+        tls: args.tls.load()?,
     };
     run::execute(args.run, Some(&opts))
 }

@@ -8,11 +8,13 @@ pub mod launch;
 pub mod learner;
 pub mod query;
 
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use ::learner::config::RunConfig;
 use nn::wire::PolicyWeights;
 use transport::grpc::client::DecodePolicy;
+use transport::grpc::security::{ClientSecurity, ClientTls, ServerTls};
 
 use crate::run::{build_trainer, curriculum_sizes};
 
@@ -34,6 +36,54 @@ impl Template {
                 .map_err(|e| e.to_string())
         });
         Ok(Self { n_tasks, decode })
+    }
+}
+
+/// TLS for the service this process serves (off: plain HTTP/2, for loopback).
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct ServeTls {
+    /// Serve TLS with this certificate chain (PEM).
+    #[arg(long, env = "MASKRL_TLS_CERT", requires = "tls_key")]
+    pub(crate) tls_cert: Option<PathBuf>,
+    /// The certificate's private key (PEM).
+    #[arg(long, env = "MASKRL_TLS_KEY", requires = "tls_cert")]
+    pub(crate) tls_key: Option<PathBuf>,
+}
+
+impl ServeTls {
+    pub(crate) fn load(&self) -> anyhow::Result<Option<ServerTls>> {
+        Ok(match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(ServerTls::from_pem_files(cert, key)?),
+            _ => None,
+        })
+    }
+}
+
+/// How this process dials the services: the shared token and, across hosts, TLS.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct Connect {
+    /// Shared bearer token every RPC carries (`authorization: Bearer <token>`).
+    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
+    pub(crate) token: Option<String>,
+    /// Dial over TLS, trusting this certificate authority (PEM).
+    #[arg(long, env = "MASKRL_TLS_CA")]
+    pub(crate) tls_ca: Option<PathBuf>,
+    /// The name the servers' certificates carry (default: the host dialled).
+    #[arg(long, env = "MASKRL_TLS_DOMAIN", requires = "tls_ca")]
+    pub(crate) tls_domain: Option<String>,
+}
+
+impl Connect {
+    pub(crate) fn security(&self) -> anyhow::Result<ClientSecurity> {
+        let tls = self
+            .tls_ca
+            .as_deref()
+            .map(|ca| ClientTls::from_pem_file(ca, self.tls_domain.clone()))
+            .transpose()?;
+        Ok(ClientSecurity {
+            token: self.token.clone(),
+            tls,
+        })
     }
 }
 

@@ -5,20 +5,21 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
-use tonic::transport::Endpoint;
 
 use proto::v1::{self, evaluator_client::EvaluatorClient};
 use transport::grpc::client::{Bearer, LearnerLink};
+use transport::grpc::security::ClientSecurity;
 
 use crate::run_impala::LEARNER_ADDR_FILE;
+use crate::service::Connect;
 use crate::service::evaluator::EVALUATOR_ADDR_FILE;
 
 #[derive(clap::Args)]
 pub struct StatusArgs {
     /// The run folder (`maskrl launch` writes the learner's and evaluator's addresses there).
     run: PathBuf,
-    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    #[command(flatten)]
+    connect: Connect,
 }
 
 #[derive(clap::Args)]
@@ -27,8 +28,8 @@ pub struct QueryArgs {
     addr: String,
     #[command(subcommand)]
     what: Query,
-    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    #[command(flatten)]
+    connect: Connect,
 }
 
 #[derive(clap::Subcommand)]
@@ -53,9 +54,9 @@ enum Query {
 }
 
 pub fn status(args: StatusArgs) -> anyhow::Result<()> {
-    let token = args.token.as_deref();
+    let security = args.connect.security()?;
     match read_addr(&args.run, LEARNER_ADDR_FILE) {
-        Ok(addr) => match LearnerLink::connect(&addr, token, Duration::from_secs(2))
+        Ok(addr) => match LearnerLink::connect(&addr, &security, Duration::from_secs(2))
             .and_then(|l| l.status())
         {
             Ok(s) => {
@@ -92,7 +93,7 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     match read_addr(&args.run, EVALUATOR_ADDR_FILE) {
         Ok(addr) => {
             let s = block_on(async {
-                let mut c = evaluator_client(&addr, token).await?;
+                let mut c = evaluator_client(&addr, &security).await?;
                 Ok(c.status(v1::StatusRequest {}).await?.into_inner())
             });
             match s {
@@ -118,9 +119,9 @@ pub fn query(args: QueryArgs) -> anyhow::Result<()> {
     } else {
         args.addr.clone()
     };
-    let token = args.token.as_deref();
+    let security = args.connect.security()?;
     block_on(async {
-        let mut c = evaluator_client(&addr, token).await?;
+        let mut c = evaluator_client(&addr, &security).await?;
         match args.what {
             Query::Tasks => {
                 for t in c
@@ -187,15 +188,16 @@ type Client = EvaluatorClient<
     tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Bearer>,
 >;
 
-async fn evaluator_client(addr: &str, token: Option<&str>) -> anyhow::Result<Client> {
-    let channel = Endpoint::from_shared(format!("http://{addr}"))?
+async fn evaluator_client(addr: &str, security: &ClientSecurity) -> anyhow::Result<Client> {
+    let channel = security
+        .endpoint(addr)?
         .connect_timeout(Duration::from_secs(2))
         .connect()
         .await
         .with_context(|| format!("connecting to the evaluator at {addr}"))?;
     Ok(EvaluatorClient::with_interceptor(
         channel,
-        Bearer::new(token)?,
+        Bearer::new(security.token.as_deref())?,
     ))
 }
 

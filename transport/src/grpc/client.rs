@@ -11,7 +11,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 use tonic::{Request, Status};
 
 use envs::Unroll;
@@ -21,6 +21,7 @@ use proto::v1::{self, learner_client::LearnerClient};
 use crate::TransportError;
 use crate::board::{EvalJob, NextEval};
 use crate::codec::{self, Origin};
+use crate::grpc::security::ClientSecurity;
 use crate::grpc::{MAX_MESSAGE, head_from_wire};
 use crate::link::{PolicySource, PolicyUpdate, UnrollSink};
 
@@ -69,21 +70,16 @@ impl LearnerLink {
     /// `patience` while the learner is not up yet.
     pub fn connect(
         addr: &str,
-        token: Option<&str>,
+        security: &ClientSecurity,
         patience: Duration,
     ) -> Result<Self, TransportError> {
-        let uri = if addr.contains("://") {
-            addr.to_owned()
-        } else {
-            format!("http://{addr}")
-        };
         let connect_err = |reason: String| TransportError::Connect {
             addr: addr.to_owned(),
             reason,
         };
-        let bearer = Bearer::new(token)?;
-        let endpoint = Endpoint::from_shared(uri)
-            .map_err(|e| connect_err(e.to_string()))?
+        let bearer = Bearer::new(security.token.as_deref())?;
+        let endpoint = security
+            .endpoint(addr)?
             .initial_stream_window_size(16 << 20)
             .initial_connection_window_size(64 << 20)
             .tcp_nodelay(true)

@@ -4,6 +4,7 @@
 //! their own so that a saturated unroll stream does not delay them.
 
 pub mod client;
+pub mod security;
 pub mod server;
 
 use std::future::Future;
@@ -20,17 +21,24 @@ use proto::v1;
 
 use crate::TransportError;
 use crate::board::{Head, RunState};
+use security::ServerTls;
 
 /// Largest message either side accepts (a batch of ProcGen unrolls as f32 is ~8 MB).
 pub const MAX_MESSAGE: usize = 64 << 20;
 
-/// A server builder with the raised HTTP/2 windows.
-pub fn tuned_server() -> tonic::transport::Server {
-    tonic::transport::Server::builder()
+/// A server builder with the raised HTTP/2 windows, serving TLS when `tls` is set.
+pub fn tuned_server(tls: Option<&ServerTls>) -> Result<tonic::transport::Server, TransportError> {
+    let server = tonic::transport::Server::builder()
         .initial_stream_window_size(16 << 20)
         .initial_connection_window_size(64 << 20)
         .max_frame_size(1 << 20)
-        .tcp_nodelay(true)
+        .tcp_nodelay(true);
+    match tls {
+        None => Ok(server),
+        Some(tls) => server
+            .tls_config(tls.config())
+            .map_err(|e| TransportError::invalid("tls_cert", "<pem>", e)),
+    }
 }
 
 /// The `authorization: Bearer <token>` check of every RPC (none when no token is set).

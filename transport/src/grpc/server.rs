@@ -17,6 +17,7 @@ use crate::TransportError;
 use crate::admission::{Admission, Live};
 use crate::board::{EvalBoard, NextEval, PolicyBoard};
 use crate::codec::{self, UnrollShape};
+use crate::grpc::security::ServerTls;
 use crate::grpc::{BearerCheck, Server, head_to_wire, tuned_server};
 use crate::queue::{UnrollQueue, WhenFull};
 
@@ -66,6 +67,8 @@ pub struct LearnerEndpoint {
     pub join: JoinInfo,
     /// Clients must send `authorization: Bearer <token>` when set.
     pub token: Option<String>,
+    /// Serve TLS with this certificate when set.
+    pub tls: Option<ServerTls>,
     /// The latest checkpoint directory (for the `Checkpoint` RPC).
     pub checkpoint: Arc<Mutex<Option<String>>>,
 }
@@ -78,6 +81,7 @@ struct Service {
 /// Starts the endpoint on `addr` (port 0 picks a free one; see [`Server::addr`]).
 pub fn serve(endpoint: LearnerEndpoint, addr: SocketAddr) -> Result<Server, TransportError> {
     let check = BearerCheck::new(endpoint.token.clone());
+    let server = tuned_server(endpoint.tls.as_ref())?;
     let service = Service { endpoint };
     let svc = learner_server::LearnerServer::new(service)
         .max_decoding_message_size(crate::grpc::MAX_MESSAGE)
@@ -85,7 +89,8 @@ pub fn serve(endpoint: LearnerEndpoint, addr: SocketAddr) -> Result<Server, Tran
     let svc = tonic::service::interceptor::InterceptedService::new(svc, move |r| check.check(r));
     Server::start("learner", addr, move |incoming, shutdown| {
         Box::pin(async move {
-            tuned_server()
+            let mut server = server;
+            server
                 .add_service(svc)
                 .serve_with_incoming_shutdown(incoming, shutdown)
                 .await

@@ -48,6 +48,7 @@ pub fn endpoint(capacity: usize, token: Option<&str>) -> LearnerEndpoint {
             shm_service: None,
         },
         token: token.map(str::to_owned),
+        tls: None,
         checkpoint: Arc::new(Mutex::new(None)),
     }
 }
