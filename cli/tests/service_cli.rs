@@ -1,6 +1,7 @@
 //! The multi-process run as a user launches it (`maskrl launch`): learner, evaluator and
 //! actors as separate processes on loopback, queried and scaled up while it runs, with an
-//! actor, the evaluator and the learner each SIGKILLed at a different moment of the run.
+//! actor, the evaluator and the learner each SIGKILLed at a different moment of the run; and
+//! a run fed over gRPC and shared memory at once learning what the in-process run learns.
 
 mod common;
 
@@ -36,9 +37,7 @@ fn pid_of(run_dir: &Path, name: &str) -> Option<u32> {
 }
 
 fn eval_points(run_dir: &Path) -> usize {
-    Store::open_read_only(run_dir.join("results.sqlite"))
-        .and_then(|s| s.eval_matrix(RUN))
-        .map_or(0, |m| m.eval_indices.len())
+    eval_points_of(run_dir, RUN)
 }
 
 fn sigkill(pid: u32) {
@@ -156,4 +155,109 @@ fn a_launched_run_finishes_with_every_eval_point_once_despite_kills() {
     // The same folder works with the single-process tools.
     let metrics = common::maskrl(&["metrics", run_dir.to_str().unwrap()]);
     assert!(metrics.status.success(), "{}", common::text(&metrics));
+}
+
+/// Two CT8 tasks long enough for IMPALA to solve both (204,800 frames each: six of six
+/// in-process runs, 3 seeds × mask-ri/mask-lc, ended at 1.0 on both).
+const LEARNABLE: &str = "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impala'\n\
+     steps_per_task = 204800\ntrain_tasks = [0, 1]\n\
+     [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 20480\n";
+
+/// The final eval point's means of the two trained tasks.
+fn final_means(run_dir: &Path, run: &str) -> Vec<f64> {
+    let store = Store::open_read_only(run_dir.join("results.sqlite")).unwrap();
+    assert_eq!(store.run(run).unwrap().status, RunStatus::Completed);
+    let matrix = store.eval_matrix(run).unwrap();
+    matrix.means.last().unwrap()[..2].to_vec()
+}
+
+#[test]
+fn grpc_and_shared_memory_actors_reach_the_in_process_runs_criterion() {
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("ct8-learnable.toml");
+    std::fs::write(&config, LEARNABLE).unwrap();
+    let (config, base) = (config.to_str().unwrap(), out.path());
+    let run = "ct8-mask-ri-s1";
+
+    let inproc = base.join("in-process");
+    let done = common::maskrl(&[
+        "run",
+        config,
+        "--seed",
+        "1",
+        "--out",
+        inproc.to_str().unwrap(),
+    ]);
+    assert!(done.status.success(), "{}", common::text(&done));
+    assert_eq!(final_means(&inproc.join(run), run), [1.0, 1.0]);
+
+    let launched = base.join("launched");
+    let log_path = base.join("launch.log");
+    let mut launch = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args([
+            "launch",
+            config,
+            "--seed",
+            "1",
+            "--actors",
+            "4",
+            "--shm-actors",
+            "2",
+            "--out",
+            launched.to_str().unwrap(),
+        ])
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let run_dir = launched.join(run);
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let mut scaled = false;
+    let status = loop {
+        if let Some(status) = launch.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "the launched run did not finish");
+        // One more same-host actor while it runs.
+        if !scaled && eval_points_of(&run_dir, run) >= 2 {
+            let scale = common::maskrl(&["scale", run_dir.to_str().unwrap(), "--shm-actors", "3"]);
+            assert!(scale.status.success(), "{}", common::text(&scale));
+            scaled = true;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(status.success(), "launch failed:\n{log}");
+    assert!(!log.contains("panicked"), "a process panicked:\n{log}");
+    assert!(
+        !log.contains("unroll rejected"),
+        "unrolls were refused:\n{log}"
+    );
+    assert_eq!(final_means(&run_dir, run), [1.0, 1.0], "{log}");
+
+    // Every same-host actor streamed over shared memory, the added one included.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("run.json")).unwrap()).unwrap();
+    let shm: Vec<&str> = manifest["children"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["transport"] == "shm")
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(shm.len(), 3, "{manifest}\n{log}");
+    for name in shm {
+        let done = log
+            .lines()
+            .find(|l| l.starts_with(&format!("[{name}]")) && l.contains("actor done"))
+            .unwrap_or_else(|| panic!("{name} did not finish:\n{log}"));
+        assert!(!done.contains("unrolls=0 "), "{name} sent nothing: {done}");
+    }
+}
+
+fn eval_points_of(run_dir: &Path, run: &str) -> usize {
+    Store::open_read_only(run_dir.join("results.sqlite"))
+        .and_then(|s| s.eval_matrix(run))
+        .map_or(0, |m| m.eval_indices.len())
 }

@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::node::{Node, NodeBuilder};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::prelude::{AllocationStrategy, ServiceName, SignalHandlingMode};
+use iceoryx2::prelude::{AllocationStrategy, LogLevel, ServiceName, SignalHandlingMode};
 use iceoryx2::prelude::{NodeName, PortFactory as _};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2::service::{Service, ipc, ipc_threadsafe};
@@ -50,7 +50,31 @@ fn shm_err(what: &'static str) -> impl Fn(String) -> TransportError {
     move |reason| TransportError::Shm { what, reason }
 }
 
+/// iceoryx2's own messages, in this process's `tracing` logs (its default logger prints
+/// to stderr, and warns about a missing config file the defaults stand in for).
+struct ToTracing;
+
+impl iceoryx2_log::Log for ToTracing {
+    fn log(&self, level: LogLevel, origin: std::fmt::Arguments, message: std::fmt::Arguments) {
+        match level {
+            LogLevel::Trace | LogLevel::Debug => {
+                tracing::trace!(target: "iceoryx2", %origin, "{message}")
+            }
+            LogLevel::Info => tracing::debug!(target: "iceoryx2", %origin, "{message}"),
+            LogLevel::Warn => tracing::info!(target: "iceoryx2", %origin, "{message}"),
+            LogLevel::Error | LogLevel::Fatal => {
+                tracing::warn!(target: "iceoryx2", %origin, "{message}")
+            }
+        }
+    }
+}
+
 fn node<S: Service>(name: &str) -> Result<Node<S>, TransportError> {
+    static LOGGER: std::sync::Once = std::sync::Once::new();
+    LOGGER.call_once(|| {
+        iceoryx2::prelude::set_logger(&ToTracing);
+        iceoryx2::prelude::set_log_level(LogLevel::Info);
+    });
     let name = NodeName::new(name).map_err(|e| shm_err("node name")(format!("{name:?}: {e:?}")))?;
     NodeBuilder::new()
         .name(&name)

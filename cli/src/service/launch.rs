@@ -338,10 +338,13 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The actor counts `maskrl scale` asked for, if any. A file that does not parse is
-/// ignored with a warning (the launcher keeps running).
+/// The actor counts `maskrl scale` asked for, if any; taken once (actors that finish or die
+/// later are the restart logic's, not a reason to start more). A file that does not parse
+/// is ignored with a warning (the launcher keeps running).
 fn wanted_actors(dir: &Path) -> Option<Wanted> {
-    let text = std::fs::read_to_string(dir.join(SCALE_FILE)).ok()?;
+    let path = dir.join(SCALE_FILE);
+    let text = std::fs::read_to_string(&path).ok()?;
+    let _ = std::fs::remove_file(&path);
     match serde_json::from_str(&text) {
         Ok(w) => Some(w),
         Err(e) => {
