@@ -1,0 +1,143 @@
+//! What `deploy/` ships works with this binary: every flag the systemd units pass is one
+//! the subcommand takes, and the TLS recipe (deploy/tls/make-certs.sh, then `--tls-cert`
+//! on the learner and `--tls-ca` on the actor) carries a whole run.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use evaluator::store::{RunStatus, Store};
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap()
+}
+
+/// `maskrl SUB --flag ...` of a unit's ExecStart (each branch of a `sh -c` once).
+fn invocations(exec: &str) -> Vec<(String, Vec<String>)> {
+    exec.split("/usr/local/bin/maskrl ")
+        .skip(1)
+        .map(|call| {
+            let mut words = call.split_whitespace();
+            let sub = words.next().unwrap().to_owned();
+            let flags = words
+                .filter(|w| w.starts_with("--"))
+                .map(|w| w.trim_end_matches(';').to_owned())
+                .collect();
+            (sub, flags)
+        })
+        .collect()
+}
+
+#[test]
+fn every_flag_the_systemd_units_pass_is_accepted() {
+    let dir = repo().join("deploy/systemd");
+    let mut checked = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "service") {
+            continue;
+        }
+        let unit = std::fs::read_to_string(&path).unwrap();
+        let exec = unit
+            .lines()
+            .find_map(|l| l.strip_prefix("ExecStart="))
+            .unwrap_or_else(|| panic!("{} has no ExecStart", path.display()));
+        let calls = invocations(exec);
+        assert!(!calls.is_empty(), "{}: no maskrl call", path.display());
+        for (sub, flags) in calls {
+            let help = common::text(&common::maskrl(&[&sub, "--help"]));
+            for flag in flags {
+                assert!(
+                    help.contains(&format!("{flag} ")) || help.contains(&format!("{flag}\n")),
+                    "{}: `maskrl {sub}` has no {flag}:\n{help}",
+                    path.display()
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 10, "only {checked} flags found");
+}
+
+#[test]
+fn a_run_over_tls_completes_and_a_client_without_the_ca_is_refused() {
+    if Command::new("openssl").arg("version").output().is_err() {
+        eprintln!("SKIP: no openssl for deploy/tls/make-certs.sh");
+        return;
+    }
+    let out = tempfile::tempdir().unwrap();
+    let tls = out.path().join("tls");
+    let made = Command::new(repo().join("deploy/tls/make-certs.sh"))
+        .args([tls.to_str().unwrap(), "localhost", "127.0.0.1"])
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{}", common::text(&made));
+    let config = out.path().join("ct8-impala.toml");
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
+         train_tasks = [0, 1]\n[impala]\nn_actors = 1\nenvs_per_actor = 8\nbatch_size = 32\n\
+         eval_interval_steps = 10240\n",
+    )
+    .unwrap();
+    let pem = |name: &str| tls.join(name).display().to_string();
+    // No actor threads of its own: the run moves only if the TLS actor streams.
+    let mut learner = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args([
+            "learner",
+            config.to_str().unwrap(),
+            "--scale",
+            "0.05",
+            "--out",
+            out.path().to_str().unwrap(),
+            "--listen",
+            "127.0.0.1:0",
+            "--tls-cert",
+            &pem("server.pem"),
+            "--tls-key",
+            &pem("server.key"),
+            "--token",
+            "s3cret",
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run_dir = out.path().join("ct8-mask-ri-s86");
+    let addr_file = run_dir.join("learner.addr");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !addr_file.exists() {
+        assert!(Instant::now() < deadline, "the learner did not start serving");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let port = std::fs::read_to_string(&addr_file).unwrap();
+    let port = port.trim().rsplit(':').next().unwrap().to_owned();
+    let addr = format!("localhost:{port}");
+
+    let plain = common::maskrl(&[
+        "actor", "--learner", &addr, "--token", "s3cret", "--patience-s", "1",
+    ]);
+    assert!(!plain.status.success(), "an actor without TLS joined");
+
+    let actor = common::maskrl(&[
+        "actor",
+        "--learner",
+        &addr,
+        "--token",
+        "s3cret",
+        "--tls-ca",
+        &pem("ca.pem"),
+    ]);
+    assert!(actor.status.success(), "{}", common::text(&actor));
+    let learned = learner.wait_with_output().unwrap();
+    assert!(learned.status.success(), "{}", common::text(&learned));
+    let store = Store::open_read_only(run_dir.join("results.sqlite")).unwrap();
+    assert_eq!(
+        store.run("ct8-mask-ri-s86").unwrap().status,
+        RunStatus::Completed
+    );
+    assert!(!store.eval_matrix("ct8-mask-ri-s86").unwrap().means.is_empty());
+}
