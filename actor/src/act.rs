@@ -32,6 +32,16 @@ pub struct ActorSpec {
     pub seed: u64,
     /// The actor's index among the run's actors (its env and sampling streams).
     pub index: u64,
+    /// PPO: act once per published version, as this shard of the workers. `None`: IMPALA,
+    /// act continuously with the newest policy.
+    pub sync: Option<Shard>,
+}
+
+/// One slice of PPO's workers: shard `index` of `count`, each `envs_per_actor` wide.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub index: u32,
+    pub count: u32,
 }
 
 /// Why the actor stopped early.
@@ -73,8 +83,14 @@ pub fn run(
     let mut policy: Option<Arc<dyn Policy>> = None;
     let mut visit: Option<Visit> = None;
     let mut report = ActorReport::default();
+    // PPO: the (position, version) last acted on; the next rollout waits for a newer one.
+    let mut acted: Option<(u32, u64)> = None;
+    let done_with = |head: &Head, acted: Option<(u32, u64)>| {
+        spec.sync.is_some() && acted == Some((head.position, head.version))
+    };
     while !stop.load(Ordering::Relaxed) {
-        let acting = head.state == RunState::Training && policy.is_some();
+        let acting =
+            head.state == RunState::Training && policy.is_some() && !done_with(&head, acted);
         // Once acting, take whatever is newer without waiting (the learner publishes after
         // every step); otherwise wait for the learner to move.
         let wait = if acting { Duration::ZERO } else { IDLE_WAIT };
@@ -88,6 +104,9 @@ pub fn run(
             RunState::Finished => break,
             RunState::Training => {}
             RunState::Starting | RunState::Switching => continue,
+        }
+        if done_with(&head, acted) {
+            continue;
         }
         let Some(p) = policy.as_ref() else { continue };
         if visit.as_ref().map(|v| v.position) != Some(head.position) {
@@ -106,6 +125,7 @@ pub fn run(
         .map_err(|source| ActorError::Policy { index, source })?;
         report.frames += (unroll.unroll_len * unroll.n_envs) as u64;
         sink.send(unroll, head.position).map_err(link)?;
+        acted = Some((head.position, head.version));
         report.unrolls += 1;
     }
     Ok(report)
@@ -114,7 +134,12 @@ pub fn run(
 /// Fresh environments for the visit at `head.position`, seeded as every process seeds them.
 fn open_visit(spec: &ActorSpec, head: &Head) -> Result<Visit, EnvError> {
     let visit_seed = derive_seed(spec.seed, u64::from(head.position));
-    let seed = derive_seed(visit_seed, 100 + spec.index);
+    let seed = match spec.sync {
+        // The embedded PPO loop's streams: one shard is `maskrl run`, number for number.
+        Some(Shard { count: 1, .. }) => visit_seed,
+        Some(shard) => derive_seed(visit_seed, 100 + u64::from(shard.index)),
+        None => derive_seed(visit_seed, 100 + spec.index),
+    };
     let envs = (0..spec.envs_per_actor)
         .map(|_| registry::make(&spec.curriculum))
         .collect::<Result<Vec<_>, _>>()?;

@@ -37,7 +37,10 @@ use learner::ppo::ppo_update;
 use learner::trainer::{OptimiserSpec, TrainablePolicy, for_method, for_procgen};
 use transport::board::{EvalBoard, EvalJob};
 
-use crate::run_impala::ServiceOpts;
+use crate::run_impala::{Links, ServiceOpts, serve_remote};
+use envs::Unroll;
+use transport::board::RunState;
+use transport::queue::PopError;
 
 /// Eval points that may queue before training waits for the evaluator.
 pub(crate) const EVAL_QUEUE: usize = 4;
@@ -124,10 +127,14 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
     };
     let (n_tasks, n_actions) = curriculum_sizes(&cfg)?;
     let tasks = task_schedule(&cfg, n_tasks)?;
-    if service.is_some() && cfg.algorithm != Algorithm::Impala {
+    if let Some(opts) = service
+        && cfg.algorithm == Algorithm::Ppo
+        && (opts.ppo_shards == 0 || !cfg.ppo.n_workers.is_multiple_of(opts.ppo_shards))
+    {
         bail!(
-            "config field `algorithm` = {:?}: the learner service trains IMPALA; run PPO curricula with `maskrl run`",
-            cfg.algorithm
+            "--ppo-shards {}: must divide the config's `ppo.n_workers` = {}",
+            opts.ppo_shards,
+            cfg.ppo.n_workers
         );
     }
     let mut trainer = build_trainer(&cfg, n_tasks, n_actions)?;
@@ -190,7 +197,7 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
             })
         });
         let outcome = match cfg.algorithm {
-            Algorithm::Ppo => train(&ctx, trainer.as_mut(), start, &mut store),
+            Algorithm::Ppo => train(&ctx, trainer.as_mut(), start, &mut store, service),
             Algorithm::Impala => {
                 crate::run_impala::train_impala(&ctx, trainer.as_mut(), start, &mut store, service)
             }
@@ -472,11 +479,47 @@ pub(crate) fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
 /// Each task starts from fresh environments and RNG streams derived from (seed, task
 /// position), so a run resumed from a task-end checkpoint continues exactly as the
 /// uninterrupted run does.
+/// The PPO lifelong loop (SPEC §3): collect one rollout of every worker with the current
+/// policy, update, repeat. The rollouts come from this thread's environments, or, as the
+/// learner service, synchronously from actor processes: each iteration publishes the policy
+/// and waits for one rollout of that version from each of `--ppo-shards` shards. One shard
+/// seeds its environments and sampling as this thread does, so its numbers are `maskrl
+/// run`'s.
 fn train(
     ctx: &RunContext<'_>,
     trainer: &mut dyn TrainablePolicy,
     start: Position,
     store: &mut Store,
+    service: Option<&ServiceOpts>,
+) -> anyhow::Result<()> {
+    let ppo = &ctx.cfg.ppo;
+    let Some(opts) = service else {
+        let evals = Continual::spawn(ctx.cfg)?;
+        return train_ppo(ctx, trainer, start, store, evals, None);
+    };
+    let shards = opts.ppo_shards;
+    // Stale rollouts are useless to a synchronous learner: no lag allowed.
+    let links = Links::new(4 * shards, true, 0);
+    let (remote, evals) = serve_remote(
+        ctx,
+        opts,
+        &links,
+        ppo.n_workers / shards,
+        ppo.rollout_len,
+        shards as u32,
+    )?;
+    let outcome = train_ppo(ctx, trainer, start, store, evals, Some((&links, shards)));
+    links.finish(Some(remote));
+    outcome
+}
+
+fn train_ppo(
+    ctx: &RunContext<'_>,
+    trainer: &mut dyn TrainablePolicy,
+    start: Position,
+    store: &mut Store,
+    mut evals: Continual,
+    remote: Option<(&Links, usize)>,
 ) -> anyhow::Result<()> {
     let RunContext {
         cfg,
@@ -486,7 +529,6 @@ fn train(
         ..
     } = *ctx;
     let ppo = &cfg.ppo;
-    let mut evals = Continual::spawn(cfg)?;
     let iterations = cfg.iterations_per_task();
     let steps_per_iteration = (ppo.rollout_len * ppo.n_workers) as u64;
     let bar = ProgressBar::new(iterations * tasks.len() as u64);
@@ -503,13 +545,18 @@ fn train(
     for (pos, &task) in tasks.iter().enumerate().skip(start.next_task) {
         let task_seed = derive_seed(cfg.seed, pos as u64);
         let cycle = cycle_of(ctx, pos);
-        let envs: Vec<Box<dyn envs::Env>> = (0..ppo.n_workers)
-            .map(|_| registry::make(&cfg.curriculum))
-            .collect::<Result<_, _>>()?;
-        let mut venv = VecEnv::new(envs, task_seed);
-        venv.set_task(task)?;
         // Separate streams for acting and minibatch shuffling.
-        let mut act_rng = Pcg64::seed_from_u64(derive_seed(task_seed, 1));
+        let mut local = match remote {
+            Some(_) => None,
+            None => {
+                let envs: Vec<Box<dyn envs::Env>> = (0..ppo.n_workers)
+                    .map(|_| registry::make(&cfg.curriculum))
+                    .collect::<Result<_, _>>()?;
+                let mut venv = VecEnv::new(envs, task_seed);
+                venv.set_task(task)?;
+                Some((venv, Pcg64::seed_from_u64(derive_seed(task_seed, 1))))
+            }
+        };
         let mut shuffle_rng = Pcg64::seed_from_u64(derive_seed(task_seed, 2));
         trainer.start_task(task)?;
         boundary(
@@ -522,19 +569,40 @@ fn train(
         )?;
         for _ in 0..iterations {
             let t0 = Instant::now();
-            let acting = trainer.snapshot(n_tasks)?;
-            let unroll = actor::collect_unroll(
-                acting.as_ref(),
-                &mut venv,
-                task,
-                at.global_iteration,
-                ppo.rollout_len,
-                &mut act_rng,
-            )?;
+            let unroll = match (&mut local, remote) {
+                (Some((venv, act_rng)), _) => {
+                    let acting = trainer.snapshot(n_tasks)?;
+                    actor::collect_unroll(
+                        acting.as_ref(),
+                        venv,
+                        task,
+                        at.global_iteration,
+                        ppo.rollout_len,
+                        act_rng,
+                    )?
+                }
+                (None, Some((links, shards))) => gather_rollouts(
+                    links,
+                    trainer,
+                    n_tasks,
+                    at.global_iteration,
+                    task,
+                    pos,
+                    shards,
+                )?,
+                (None, None) => unreachable!("local envs exist without a service"),
+            };
             let stats = ppo_update(trainer, &unroll, ppo, &mut shuffle_rng)?;
             at.global_iteration += 1;
             at.global_step += steps_per_iteration;
             let fps = steps_per_iteration as f64 / t0.elapsed().as_secs_f64();
+            if let Some((links, _)) = remote {
+                links
+                    .gauges
+                    .global_step
+                    .store(at.global_step, Ordering::Relaxed);
+                links.gauges.set_frames_per_s(fps);
+            }
             store.insert_train_points(&[train_point(
                 run_id,
                 task,
@@ -566,10 +634,59 @@ fn train(
             bar.inc(1);
             bar.set_message(format!("task {task}, loss {:.3}", stats.loss.total));
         }
+        if let Some((links, _)) = remote {
+            links.board.set_state(RunState::Switching);
+            links.queue.clear();
+        }
         finish_task(ctx, trainer, store, &mut evals, pos, &mut at)?;
     }
     bar.finish();
     evals.shutdown()
+}
+
+/// One synchronous PPO iteration's rollouts: publishes the policy as `version` and waits
+/// for that version's rollout from each shard, then joins them in shard order.
+fn gather_rollouts(
+    links: &Links,
+    trainer: &dyn TrainablePolicy,
+    n_tasks: usize,
+    version: u64,
+    task: usize,
+    pos: usize,
+    shards: usize,
+) -> anyhow::Result<Unroll> {
+    links.publish(trainer, n_tasks, version, task, pos)?;
+    let mut got: Vec<Option<Unroll>> = vec![None; shards];
+    let mut waiting_since = Instant::now();
+    while got.iter().any(Option::is_none) {
+        match links
+            .queue
+            .pop_from(pos as u32, version, 0, Duration::from_secs(1))
+        {
+            Ok((unroll, shard)) => match got.get_mut(shard as usize) {
+                Some(slot @ None) => *slot = Some(unroll),
+                // Two actors on one shard: the first rollout counts.
+                Some(Some(_)) => links.queue.count_dropped_oldest(1),
+                None => {
+                    links.queue.reject();
+                    tracing::warn!(shard, shards, "a rollout from a shard outside 0..shards");
+                }
+            },
+            Err(PopError::Timeout) => {
+                if waiting_since.elapsed() > Duration::from_secs(10) {
+                    let missing: Vec<usize> = (0..shards).filter(|&s| got[s].is_none()).collect();
+                    tracing::info!(task, version, ?missing, "waiting for PPO shards");
+                    waiting_since = Instant::now();
+                }
+            }
+            Err(PopError::Closed) => bail!("the unroll queue closed"),
+        }
+    }
+    let rollouts: Vec<Unroll> = got.into_iter().flatten().collect();
+    if rollouts.len() == 1 {
+        return Ok(rollouts.into_iter().next().expect("one rollout"));
+    }
+    Unroll::concat_envs(&rollouts).map_err(anyhow::Error::msg)
 }
 
 pub(crate) use envs::derive_seed;

@@ -52,6 +52,8 @@ pub(crate) struct ServiceOpts {
     pub(crate) shm: bool,
     /// Serve TLS.
     pub(crate) tls: Option<ServerTls>,
+    /// PPO: the actor shards each iteration waits for (they split `ppo.n_workers`).
+    pub(crate) ppo_shards: usize,
 }
 
 /// The file in the run folder that holds the learner's bound address.
@@ -66,78 +68,24 @@ pub(crate) fn train_impala(
 ) -> anyhow::Result<()> {
     let cfg = ctx.cfg;
     let im = &cfg.impala;
-    let board = Arc::new(PolicyBoard::default());
-    let gauges = Arc::new(LearnerGauges::default());
     let unrolls_per_step = im.batch_size / im.envs_per_actor;
-    let (queue, evals, remote, local_actors) = match service {
+    let (links, evals, remote, local_actors) = match service {
         None => (
-            Arc::new(UnrollQueue::new(2 * im.n_actors)),
+            Links::new(2 * im.n_actors, false, u64::MAX),
             Continual::spawn(cfg)?,
             None,
             im.n_actors,
         ),
         Some(opts) => {
-            let queue = Arc::new(UnrollQueue::new(4 * unrolls_per_step.max(1)));
-            let eval_board = Arc::new(EvalBoard::new(EVAL_QUEUE));
-            let admission = Arc::new(Admission::new());
-            let shape = UnrollShape {
-                unroll_len: im.unroll_len,
-                n_envs: im.envs_per_actor,
-                obs_len: ctx.obs_len,
-                n_tasks: ctx.n_tasks,
-                n_actions: ctx.n_actions,
-            };
-            // Before the server: a joining shm actor must find the subscriber there.
-            let shm = opts
-                .shm
-                .then(|| {
-                    let target = IngressTarget {
-                        queue: queue.clone(),
-                        policy: board.clone(),
-                        admission: admission.clone(),
-                        shape,
-                    };
-                    shm::Ingress::start(ctx.run_id, target)
-                })
-                .transpose()?;
-            let endpoint = LearnerEndpoint {
-                queue: queue.clone(),
-                policy: board.clone(),
-                evals: eval_board.clone(),
-                gauges: gauges.clone(),
-                admission,
-                shape,
-                join: JoinInfo {
-                    config_toml: toml::to_string(cfg).context("serialising the run config")?,
-                    envs_per_actor: im.envs_per_actor,
-                    unroll_len: im.unroll_len,
-                    run_id: ctx.run_id.to_owned(),
-                    shm_service: shm.as_ref().map(|i| i.service().to_owned()),
-                },
-                token: opts.token.clone(),
-                tls: opts.tls.clone(),
-                checkpoint: Arc::new(Mutex::new(Some(
-                    ctx.dir.join(CHECKPOINT_DIR).display().to_string(),
-                ))),
-            };
-            let server = transport::grpc::server::serve(endpoint, opts.listen)?;
-            let addr_file = ctx.dir.join(LEARNER_ADDR_FILE);
-            std::fs::write(&addr_file, server.addr().to_string())
-                .with_context(|| format!("writing {}", addr_file.display()))?;
-            let evals = if opts.external_evaluator {
-                Continual::remote(eval_board, ctx.n_tasks)
-            } else {
-                Continual::spawn(cfg)?
-            };
-            (queue, evals, Some((server, shm)), opts.local_actors)
+            let links = Links::new(
+                4 * unrolls_per_step.max(1),
+                true,
+                opts.max_policy_lag.unwrap_or(u64::MAX),
+            );
+            let (remote, evals) =
+                serve_remote(ctx, opts, &links, im.envs_per_actor, im.unroll_len, 0)?;
+            (links, evals, Some(remote), opts.local_actors)
         }
-    };
-    let links = Links {
-        queue,
-        board,
-        gauges,
-        encode: remote.is_some(),
-        max_policy_lag: service.and_then(|s| s.max_policy_lag).unwrap_or(u64::MAX),
     };
     let stop = AtomicBool::new(false);
     let outcome = std::thread::scope(|scope| -> anyhow::Result<()> {
@@ -149,6 +97,7 @@ pub(crate) fn train_impala(
                     unroll_len: im.unroll_len,
                     seed: cfg.seed,
                     index: index as u64,
+                    sync: None,
                 };
                 let (mut source, mut sink) = (links.board.clone(), links.queue.clone());
                 let stop = &stop;
@@ -167,27 +116,124 @@ pub(crate) fn train_impala(
         }
         learned
     });
-    // Remote actors and evaluators see `Finished` before the server goes away.
-    if let Some(remote) = remote {
-        std::thread::sleep(Duration::from_millis(500));
-        drop(remote);
-    }
+    links.finish(remote);
     outcome
 }
 
 /// The learner's side of the links.
-struct Links {
-    queue: Arc<UnrollQueue>,
-    board: Arc<PolicyBoard>,
-    gauges: Arc<LearnerGauges>,
+pub(crate) struct Links {
+    pub(crate) queue: Arc<UnrollQueue>,
+    pub(crate) board: Arc<PolicyBoard>,
+    pub(crate) gauges: Arc<LearnerGauges>,
     /// Remote actors need every publication encoded.
     encode: bool,
     max_policy_lag: u64,
 }
 
+/// The learner's endpoint for other processes: the gRPC server and the shared-memory
+/// ingress. Dropping it stops both.
+pub(crate) struct Remote {
+    _server: transport::grpc::Server,
+    _ingress: Option<shm::Ingress>,
+}
+
+/// Serves `links` to actor and evaluator processes as `opts` says, writes the bound
+/// address to RUN_DIR/learner.addr, and returns who evaluates: the evaluator process
+/// (`--external-evaluator`) or a thread of this one.
+pub(crate) fn serve_remote(
+    ctx: &RunContext<'_>,
+    opts: &ServiceOpts,
+    links: &Links,
+    envs_per_actor: usize,
+    unroll_len: usize,
+    ppo_shards: u32,
+) -> anyhow::Result<(Remote, Continual)> {
+    let cfg = ctx.cfg;
+    let eval_board = Arc::new(EvalBoard::new(EVAL_QUEUE));
+    let admission = Arc::new(Admission::new());
+    let shape = UnrollShape {
+        unroll_len,
+        n_envs: envs_per_actor,
+        obs_len: ctx.obs_len,
+        n_tasks: ctx.n_tasks,
+        n_actions: ctx.n_actions,
+    };
+    // Before the server: a joining shm actor must find the subscriber there.
+    let ingress = opts
+        .shm
+        .then(|| {
+            let target = IngressTarget {
+                queue: links.queue.clone(),
+                policy: links.board.clone(),
+                admission: admission.clone(),
+                shape,
+            };
+            shm::Ingress::start(ctx.run_id, target)
+        })
+        .transpose()?;
+    let endpoint = LearnerEndpoint {
+        queue: links.queue.clone(),
+        policy: links.board.clone(),
+        evals: eval_board.clone(),
+        gauges: links.gauges.clone(),
+        admission,
+        shape,
+        join: JoinInfo {
+            config_toml: toml::to_string(cfg).context("serialising the run config")?,
+            envs_per_actor,
+            unroll_len,
+            run_id: ctx.run_id.to_owned(),
+            shm_service: ingress.as_ref().map(|i| i.service().to_owned()),
+            ppo_shards,
+        },
+        token: opts.token.clone(),
+        tls: opts.tls.clone(),
+        checkpoint: Arc::new(Mutex::new(Some(
+            ctx.dir.join(CHECKPOINT_DIR).display().to_string(),
+        ))),
+    };
+    let server = transport::grpc::server::serve(endpoint, opts.listen)?;
+    let addr_file = ctx.dir.join(LEARNER_ADDR_FILE);
+    std::fs::write(&addr_file, server.addr().to_string())
+        .with_context(|| format!("writing {}", addr_file.display()))?;
+    let evals = if opts.external_evaluator {
+        Continual::remote(eval_board, ctx.n_tasks)
+    } else {
+        Continual::spawn(cfg)?
+    };
+    Ok((
+        Remote {
+            _server: server,
+            _ingress: ingress,
+        },
+        evals,
+    ))
+}
+
 impl Links {
+    pub(crate) fn new(queue_capacity: usize, encode: bool, max_policy_lag: u64) -> Self {
+        Self {
+            queue: Arc::new(UnrollQueue::new(queue_capacity)),
+            board: Arc::new(PolicyBoard::default()),
+            gauges: Arc::new(LearnerGauges::default()),
+            encode,
+            max_policy_lag,
+        }
+    }
+
+    /// Tells remote actors and evaluators the run is over, then stops serving them.
+    pub(crate) fn finish(&self, remote: Option<Remote>) {
+        self.board.set_state(RunState::Finished);
+        self.queue.close();
+        // Remote actors and evaluators see `Finished` before the server goes away.
+        if let Some(remote) = remote {
+            std::thread::sleep(Duration::from_millis(500));
+            drop(remote);
+        }
+    }
+
     /// Publishes the trainer's current policy for `task` at curriculum `position`.
-    fn publish(
+    pub(crate) fn publish(
         &self,
         trainer: &dyn TrainablePolicy,
         n_tasks: usize,

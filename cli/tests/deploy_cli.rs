@@ -110,7 +110,10 @@ fn a_run_over_tls_completes_and_a_client_without_the_ca_is_refused() {
     let addr_file = run_dir.join("learner.addr");
     let deadline = Instant::now() + Duration::from_secs(120);
     while !addr_file.exists() {
-        assert!(Instant::now() < deadline, "the learner did not start serving");
+        assert!(
+            Instant::now() < deadline,
+            "the learner did not start serving"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let port = std::fs::read_to_string(&addr_file).unwrap();
@@ -118,7 +121,13 @@ fn a_run_over_tls_completes_and_a_client_without_the_ca_is_refused() {
     let addr = format!("localhost:{port}");
 
     let plain = common::maskrl(&[
-        "actor", "--learner", &addr, "--token", "s3cret", "--patience-s", "1",
+        "actor",
+        "--learner",
+        &addr,
+        "--token",
+        "s3cret",
+        "--patience-s",
+        "1",
     ]);
     assert!(!plain.status.success(), "an actor without TLS joined");
 
@@ -139,5 +148,11 @@ fn a_run_over_tls_completes_and_a_client_without_the_ca_is_refused() {
         store.run("ct8-mask-ri-s86").unwrap().status,
         RunStatus::Completed
     );
-    assert!(!store.eval_matrix("ct8-mask-ri-s86").unwrap().means.is_empty());
+    assert!(
+        !store
+            .eval_matrix("ct8-mask-ri-s86")
+            .unwrap()
+            .means
+            .is_empty()
+    );
 }

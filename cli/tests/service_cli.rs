@@ -261,3 +261,86 @@ fn eval_points_of(run_dir: &Path, run: &str) -> usize {
         .and_then(|s| s.eval_matrix(run))
         .map_or(0, |m| m.eval_indices.len())
 }
+
+/// A training point without its timing: step, task, return, losses.
+type TrainRow = (u64, u32, Option<f64>, String);
+
+/// What a PPO run computed: its training points and its eval matrix.
+fn ppo_numbers(run_dir: &Path, run: &str) -> (Vec<TrainRow>, Vec<Vec<f64>>) {
+    let store = Store::open_read_only(run_dir.join("results.sqlite")).unwrap();
+    assert_eq!(store.run(run).unwrap().status, RunStatus::Completed);
+    let train = store
+        .train_points(run)
+        .unwrap()
+        .into_iter()
+        .map(|p| {
+            let losses = format!("{:?}", p.losses);
+            (p.global_step, p.task_k, p.episode_return_mean, losses)
+        })
+        .collect();
+    (train, store.eval_matrix(run).unwrap().means)
+}
+
+#[test]
+fn ppo_over_the_service_is_the_embedded_run_number_for_number() {
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("ct8-two.toml");
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'mask-lc'\nsteps_per_task = 102400\ntrain_tasks = [0, 1]\n\
+         [eval]\ninterval_iterations = 2\n",
+    )
+    .unwrap();
+    let config = config.to_str().unwrap();
+    let run = "ct8-mask-lc-s86";
+    let dir = |name: &str| out.path().join(name).to_str().unwrap().to_owned();
+    let common_args = ["--scale", "0.02"];
+
+    let embedded = common::maskrl(
+        &[
+            &["run", config, "--out", &dir("embedded")],
+            &common_args[..],
+        ]
+        .concat(),
+    );
+    assert!(embedded.status.success(), "{}", common::text(&embedded));
+    // One actor over gRPC: the learner waits for its rollout of each version.
+    let one =
+        common::maskrl(&[&["launch", config, "--out", &dir("one")], &common_args[..]].concat());
+    assert!(one.status.success(), "{}", common::text(&one));
+    let (want_train, want_evals) = ppo_numbers(&out.path().join("embedded").join(run), run);
+    let (train, evals) = ppo_numbers(&out.path().join("one").join(run), run);
+    // 2 tasks × 4 iterations; an eval point every 2 iterations.
+    assert_eq!(want_train.len(), 8);
+    assert_eq!(want_evals.len(), 4);
+    assert_eq!(train, want_train, "training diverged from the embedded run");
+    assert_eq!(
+        evals, want_evals,
+        "evaluation diverged from the embedded run"
+    );
+
+    // Two shards, one per transport: same structure, its own numbers.
+    let two = common::maskrl(
+        &[
+            &[
+                "launch",
+                config,
+                "--out",
+                &dir("two"),
+                "--actors",
+                "1",
+                "--shm-actors",
+                "1",
+            ],
+            &common_args[..],
+        ]
+        .concat(),
+    );
+    let log = common::text(&two);
+    assert!(two.status.success(), "{log}");
+    let (train, evals) = ppo_numbers(&out.path().join("two").join(run), run);
+    assert_eq!(train.len(), 8, "{log}");
+    assert_eq!(evals.len(), 4, "{log}");
+    // Its own streams: the comparison above would have seen a difference.
+    assert_ne!(train, want_train);
+}

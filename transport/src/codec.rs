@@ -16,6 +16,8 @@ pub struct Origin {
     pub seq: u64,
     /// The curriculum position (task visit) the unroll was collected in.
     pub position: u32,
+    /// The PPO shard that collected it (0 for IMPALA).
+    pub shard: u32,
 }
 
 /// What the learner accepts: the run's shapes.
@@ -35,6 +37,7 @@ pub fn encode(unroll: &Unroll, origin: Origin) -> v1::Unroll {
         seq: origin.seq,
         task: unroll.task as u32,
         position: origin.position,
+        shard: origin.shard,
         policy_version: unroll.policy_version,
         unroll_len: unroll.unroll_len as u32,
         n_envs: unroll.n_envs as u32,
@@ -173,6 +176,7 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
         incarnation: msg.incarnation,
         seq: msg.seq,
         position: msg.position,
+        shard: msg.shard,
     };
     Ok((unroll, origin))
 }
@@ -286,6 +290,7 @@ mod tests {
         incarnation: 9,
         seq: 41,
         position: 5,
+        shard: 2,
     };
 
     #[test]

@@ -49,6 +49,7 @@ impl IngressCounters {
 struct Queued {
     unroll: Unroll,
     position: u32,
+    shard: u32,
 }
 
 /// The bounded unroll queue; consumers take the oldest first.
@@ -100,6 +101,17 @@ impl UnrollQueue {
     /// Adds an unroll collected in curriculum `position`. Returns false when the queue is
     /// closed (the learner is gone) and the unroll was not taken.
     pub fn push(&self, unroll: Unroll, position: u32, when_full: WhenFull) -> bool {
+        self.push_from(unroll, position, 0, when_full)
+    }
+
+    /// [`UnrollQueue::push`] of an unroll from PPO shard `shard`.
+    pub fn push_from(
+        &self,
+        unroll: Unroll,
+        position: u32,
+        shard: u32,
+        when_full: WhenFull,
+    ) -> bool {
         let mut state = self.lock();
         while state.queue.len() >= self.capacity && !state.closed {
             match when_full {
@@ -115,7 +127,11 @@ impl UnrollQueue {
         if state.closed {
             return false;
         }
-        state.queue.push_back(Queued { unroll, position });
+        state.queue.push_back(Queued {
+            unroll,
+            position,
+            shard,
+        });
         IngressCounters::count(&self.counters.accepted);
         drop(state);
         self.changed.notify_all();
@@ -132,6 +148,18 @@ impl UnrollQueue {
         max_lag: u64,
         timeout: Duration,
     ) -> Result<Unroll, PopError> {
+        self.pop_from(position, current_version, max_lag, timeout)
+            .map(|(unroll, _)| unroll)
+    }
+
+    /// [`UnrollQueue::pop`], with the PPO shard the unroll came from.
+    pub fn pop_from(
+        &self,
+        position: u32,
+        current_version: u64,
+        max_lag: u64,
+        timeout: Duration,
+    ) -> Result<(Unroll, u32), PopError> {
         let deadline = Instant::now() + timeout;
         let mut state = self.lock();
         loop {
@@ -145,7 +173,7 @@ impl UnrollQueue {
                 self.changed.notify_all();
                 self.counters.lag_sum.fetch_add(lag, Ordering::Relaxed);
                 IngressCounters::count(&self.counters.consumed);
-                return Ok(q.unroll);
+                return Ok((q.unroll, q.shard));
             }
             self.changed.notify_all();
             if state.closed {

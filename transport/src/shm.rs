@@ -295,7 +295,7 @@ fn admit(bytes: &[u8], target: &IngressTarget, seqs: &mut SeqCheck) -> bool {
             if lost > 0 {
                 queue.count_dropped_oldest(lost);
             }
-            queue.push(unroll, origin.position, WhenFull::DropOldest)
+            queue.push_from(unroll, origin.position, origin.shard, WhenFull::DropOldest)
         }
         Err(e) => {
             queue.reject();
@@ -317,9 +317,16 @@ pub struct ShmUnrollSink {
     seq: u64,
     buf: Vec<u8>,
     undelivered: u64,
+    shard: u32,
 }
 
 impl ShmUnrollSink {
+    /// Tags every unroll with PPO shard `shard`.
+    pub fn with_shard(mut self, shard: u32) -> Self {
+        self.shard = shard;
+        self
+    }
+
     /// Opens the ingress the learner named in `join` (`shm_service`).
     pub fn open(join: &v1::JoinReply) -> Result<Self, TransportError> {
         if join.shm_service.is_empty() {
@@ -353,6 +360,7 @@ impl ShmUnrollSink {
             seq: 0,
             buf: Vec::new(),
             undelivered: 0,
+            shard: 0,
         })
     }
 }
@@ -364,6 +372,7 @@ impl UnrollSink for ShmUnrollSink {
             incarnation: self.incarnation,
             seq: self.seq,
             position,
+            shard: self.shard,
         };
         let msg = codec::encode(&unroll, origin);
         self.buf.clear();

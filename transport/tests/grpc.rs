@@ -48,6 +48,7 @@ fn a_joined_actor_streams_and_malformed_unrolls_are_refused_and_counted() {
                 incarnation: join.incarnation,
                 seq,
                 position: 1,
+                shard: 0,
             },
         )
     };

@@ -236,6 +236,7 @@ fn feed(
             unroll_len: shape.unroll_len,
             run_id: "bench".into(),
             shm_service: ingress.as_ref().map(|i| i.service().to_owned()),
+            ppo_shards: 0,
         },
         token: None,
         tls: None,

@@ -5,7 +5,7 @@
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use ::actor::act::{ActorError, ActorSpec};
+use ::actor::act::{ActorError, ActorSpec, Shard};
 use transport::grpc::client::LearnerLink;
 use transport::shm::ShmUnrollSink;
 
@@ -28,6 +28,10 @@ pub struct ActorArgs {
     /// `--shm`); joining and the policy still go over gRPC.
     #[arg(long)]
     pub(crate) shm: bool,
+    /// PPO runs: which slice of the workers this actor steps (0 ≤ shard < the learner's
+    /// `--ppo-shards`). Ignored by IMPALA learners.
+    #[arg(long, default_value_t = 0)]
+    pub(crate) shard: u32,
 }
 
 pub fn run(args: ActorArgs) -> anyhow::Result<()> {
@@ -44,12 +48,24 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
         let join = link.join(&name, if args.shm { "shm" } else { "grpc" })?;
         let cfg = joined_config(&join.config_toml)?;
         let template = Template::new(&cfg)?;
+        let sync = match join.ppo_shards {
+            0 => None,
+            count if args.shard < count => Some(Shard {
+                index: args.shard,
+                count,
+            }),
+            count => anyhow::bail!(
+                "--shard {}: the learner runs PPO with {count} shard(s), 0..{count}",
+                args.shard
+            ),
+        };
         let spec = ActorSpec {
             curriculum: cfg.curriculum.clone(),
             envs_per_actor: join.envs_per_actor as usize,
             unroll_len: join.unroll_len as usize,
             seed: cfg.seed,
             index: join.actor_id,
+            sync,
         };
         tracing::info!(
             actor_id = join.actor_id,
@@ -59,10 +75,10 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
         );
         let mut source = link.policy_source(template.decode);
         let acted = if args.shm {
-            let mut sink = ShmUnrollSink::open(&join)?;
+            let mut sink = ShmUnrollSink::open(&join)?.with_shard(args.shard);
             ::actor::act::run(&spec, &mut source, &mut sink, &stop).map(|report| (report, None))
         } else {
-            let mut sink = link.unroll_sink(&join);
+            let mut sink = link.unroll_sink(&join).with_shard(args.shard);
             ::actor::act::run(&spec, &mut source, &mut sink, &stop).and_then(|report| {
                 let summary = sink.finish().map_err(|source| ActorError::Link {
                     index: join.actor_id,

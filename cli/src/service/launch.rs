@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use serde::Serialize;
 
+use learner::config::Algorithm;
+
 use crate::run::RunArgs;
 use crate::run_impala::LEARNER_ADDR_FILE;
 use crate::service::interrupted;
@@ -115,12 +117,20 @@ struct ManifestEntry<'a> {
 pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
     let stop = interrupted();
     let dir = args.run.run_dir()?;
-    let n_actors = match args.actors {
-        Some(n) => n,
-        None => crate::run::resolve_config(&args.run)
-            .map(|c| c.impala.n_actors.saturating_sub(args.shm_actors))
-            .unwrap_or(1),
+    let cfg = crate::run::resolve_config(&args.run).ok();
+    // PPO is synchronous: every actor is one shard of the workers, fixed for the run
+    // (default one, which is `maskrl run`'s numbers exactly).
+    let ppo = cfg.as_ref().is_some_and(|c| c.algorithm == Algorithm::Ppo);
+    let n_actors = match (args.actors, &cfg) {
+        (Some(n), _) => n,
+        (None, Some(_)) if ppo => usize::from(args.shm_actors == 0),
+        (None, Some(c)) => c.impala.n_actors.saturating_sub(args.shm_actors),
+        (None, None) => 1,
     };
+    let shards = n_actors + args.shm_actors;
+    if ppo && shards == 0 {
+        bail!("--actors 0 --shm-actors 0: a PPO run needs at least one actor");
+    }
     let port = match args.port {
         Some(p) => p,
         None => free_port()?,
@@ -139,6 +149,9 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
             // Always: `maskrl scale --shm-actors` may add same-host actors later.
             "--shm".into(),
         ]);
+        if ppo {
+            a.extend(["--ppo-shards".into(), shards.to_string()]);
+        }
         a
     };
     let mut procs = vec![Proc::new(Role::Learner, "learner", learner_args(&args.run))];
@@ -208,6 +221,10 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         if transport == Transport::Shm {
             args.push("--shm".into());
         }
+        if ppo {
+            // Actors are numbered 0.. across both transports: their index is the shard.
+            args.extend(["--shard".into(), i.to_string()]);
+        }
         let mut p = Proc::new(Role::Actor, &name, args);
         p.transport = Some(transport);
         p
@@ -234,6 +251,7 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         let mut changed = false;
         if learner_done_at.is_none()
             && let Some(wanted) = wanted_actors(&dir)
+            && !ppo_refuses_scaling(ppo)
         {
             for transport in Transport::ALL {
                 let Some(wanted) = wanted.of(transport) else {
@@ -336,6 +354,14 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
     }
     tracing::info!(dir = %dir.display(), "run finished");
     Ok(())
+}
+
+/// A synchronous PPO run has a fixed set of shards: scaling is refused (logged).
+fn ppo_refuses_scaling(ppo: bool) -> bool {
+    if ppo {
+        tracing::warn!("a PPO run's actors are its fixed shards: `maskrl scale` ignored");
+    }
+    ppo
 }
 
 /// The actor counts `maskrl scale` asked for, if any; taken once (actors that finish or die

@@ -35,6 +35,11 @@ pub struct LearnerArgs {
     /// memory; the service's name reaches them in their `JoinReply`.
     #[arg(long)]
     pub(crate) shm: bool,
+    /// PPO configs: how many actors (`maskrl actor --shard 0..N`) split the config's
+    /// `ppo.n_workers`; each iteration waits for one rollout from each. One shard gives
+    /// `maskrl run`'s numbers exactly.
+    #[arg(long, default_value_t = 1)]
+    pub(crate) ppo_shards: usize,
 }
 
 pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
@@ -46,6 +51,7 @@ pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
         max_policy_lag: args.max_policy_lag,
         shm: args.shm,
         tls: args.tls.load()?,
+        ppo_shards: args.ppo_shards,
     };
     run::execute(args.run, Some(&opts))
 }

@@ -161,6 +161,7 @@ impl LearnerLink {
             actor_id: join.actor_id,
             incarnation: join.incarnation,
             seq: 0,
+            shard: 0,
         }
     }
 
@@ -223,9 +224,16 @@ pub struct GrpcUnrollSink {
     actor_id: u64,
     incarnation: u64,
     seq: u64,
+    shard: u32,
 }
 
 impl GrpcUnrollSink {
+    /// Tags every unroll with PPO shard `shard`.
+    pub fn with_shard(mut self, shard: u32) -> Self {
+        self.shard = shard;
+        self
+    }
+
     /// Ends the stream and returns the learner's summary of it.
     pub fn finish(mut self) -> Result<v1::UnrollSummary, TransportError> {
         self.tx.take();
@@ -252,6 +260,7 @@ impl UnrollSink for GrpcUnrollSink {
             incarnation: self.incarnation,
             seq: self.seq,
             position,
+            shard: self.shard,
         };
         let msg = codec::encode(&unroll, origin);
         let tx = self

@@ -34,6 +34,8 @@ pub struct JoinInfo {
     /// The shared-memory ingress actors on this host may publish to
     /// ([`crate::shm::Ingress::service`]).
     pub shm_service: Option<String>,
+    /// PPO's shards (0: IMPALA); see `JoinReply.ppo_shards`.
+    pub ppo_shards: u32,
 }
 
 /// Numbers the learner loop updates for `Status`.
@@ -128,6 +130,7 @@ impl learner_server::Learner for Service {
             unroll_len: join.unroll_len as u32,
             run_id: join.run_id.clone(),
             shm_service: join.shm_service.clone().unwrap_or_default(),
+            ppo_shards: join.ppo_shards,
         }))
     }
 
@@ -147,7 +150,8 @@ impl learner_server::Learner for Service {
                 .and_then(|()| codec::decode(&msg, &self.endpoint.shape));
             match checked {
                 Ok((unroll, origin)) => {
-                    if !queue.push(unroll, origin.position, WhenFull::DropOldest) {
+                    if !queue.push_from(unroll, origin.position, origin.shard, WhenFull::DropOldest)
+                    {
                         return Err(Status::unavailable("the learner is shutting down"));
                     }
                     summary.accepted += 1;

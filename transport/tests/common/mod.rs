@@ -46,6 +46,7 @@ pub fn endpoint(capacity: usize, token: Option<&str>) -> LearnerEndpoint {
             unroll_len: SHAPE.unroll_len,
             run_id: "test-run".into(),
             shm_service: None,
+            ppo_shards: 0,
         },
         token: token.map(str::to_owned),
         tls: None,
