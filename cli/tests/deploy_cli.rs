@@ -84,7 +84,7 @@ fn a_run_over_tls_completes_and_a_client_without_the_ca_is_refused() {
     .unwrap();
     let pem = |name: &str| tls.join(name).display().to_string();
     // No actor threads of its own: the run moves only if the TLS actor streams.
-    let mut learner = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+    let learner = Command::new(env!("CARGO_BIN_EXE_maskrl"))
         .args([
             "learner",
             config.to_str().unwrap(),
