@@ -83,7 +83,8 @@ pub struct RunArgs {
     /// Replace an existing run folder of the same name.
     #[arg(long)]
     force: bool,
-    /// Continue the run in this folder from its last checkpoint (written at every task end).
+    /// Continue the run in this folder from its last checkpoint (written at every task end,
+    /// and by IMPALA every `impala.checkpoint_interval_steps` frames within a task).
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "force")]
     resume: Option<PathBuf>,
     /// Write TensorBoard event files to RUN_DIR/tensorboard while the run goes on (eval per
@@ -102,6 +103,12 @@ pub(crate) struct Position {
     pub(crate) global_step: u64,
     /// The next eval point's index.
     pub(crate) eval_index: u64,
+    /// IMPALA, checkpointed within a task: the frames of task `next_task` trained so far
+    /// (0: the task starts afresh) and the global step of its last eval point.
+    #[serde(default)]
+    pub(crate) task_frames: u64,
+    #[serde(default)]
+    pub(crate) last_eval_step: u64,
 }
 
 const RUN_STATE_FILE: &str = "run_state.json";
@@ -146,6 +153,7 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
         tracing::info!(
             run = %run_id,
             next_task = start.next_task,
+            task_frames = start.task_frames,
             global_step = start.global_step,
             dropped_eval_points = cut.eval_points,
             dropped_train_points = cut.train_points,
@@ -691,7 +699,11 @@ fn gather_rollouts(
 
 pub(crate) use envs::derive_seed;
 
-fn checkpoint(dir: &Path, trainer: &dyn TrainablePolicy, at: &Position) -> anyhow::Result<()> {
+pub(crate) fn checkpoint(
+    dir: &Path,
+    trainer: &dyn TrainablePolicy,
+    at: &Position,
+) -> anyhow::Result<()> {
     let extra = BTreeMap::from([(
         RUN_STATE_FILE.to_owned(),
         serde_json::to_vec_pretty(at).expect("plain data serialises"),
@@ -866,6 +878,18 @@ impl Continual {
         Ok(())
     }
 
+    /// Whether every submitted eval point is stored (storing those that are ready), so that
+    /// a checkpoint now would not run ahead of the store.
+    pub(crate) fn all_stored(&mut self, store: &mut Store, run_id: &str) -> anyhow::Result<bool> {
+        self.poll(store, run_id)?;
+        if let EvalKind::Remote { board, .. } = &self.kind
+            && board.pending() == 0
+        {
+            self.pending = 0;
+        }
+        Ok(self.pending == 0)
+    }
+
     /// Waits until every submitted eval point is stored, so that a checkpoint never runs
     /// ahead of the store.
     pub(crate) fn drain(&mut self, store: &mut Store, run_id: &str) -> anyhow::Result<()> {
@@ -964,6 +988,8 @@ pub(crate) fn finish_task(
     )?;
     evals.drain(store, ctx.run_id)?;
     at.next_task = pos + 1;
+    at.task_frames = 0;
+    at.last_eval_step = 0;
     checkpoint(ctx.dir, trainer, at)?;
     tracing::info!(
         task,

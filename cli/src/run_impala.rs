@@ -32,8 +32,8 @@ use transport::queue::{PopError, UnrollQueue};
 use transport::shm::{self, IngressTarget};
 
 use crate::run::{
-    CHECKPOINT_DIR, Continual, EVAL_QUEUE, Position, RunContext, boundary, cycle_of, finish_task,
-    train_point,
+    CHECKPOINT_DIR, Continual, EVAL_QUEUE, Position, RunContext, boundary, checkpoint, cycle_of,
+    finish_task, train_point,
 };
 
 /// The learner as a service: where it listens and who evaluates.
@@ -281,26 +281,35 @@ fn learn(
     let step_cfg = step_config(im);
     let frames_per_task = ((cfg.scale * cfg.steps_per_task as f64).ceil() as u64).max(1);
     let eval_every = ((cfg.scale * im.eval_interval_steps as f64).ceil() as u64).max(1);
+    let checkpoint_every = (cfg.scale * im.checkpoint_interval_steps as f64).ceil() as u64;
     let unrolls_per_step = im.batch_size / im.envs_per_actor;
     let frames_per_step = (im.unroll_len * im.batch_size) as u64;
     let started = Instant::now();
     let mut at = start;
     for (pos, &task) in tasks.iter().enumerate().skip(start.next_task) {
         let cycle = cycle_of(ctx, pos);
-        trainer.start_task(task)?;
-        boundary(
-            store,
-            run_id,
-            task,
-            cycle,
-            BoundaryKind::Start,
-            at.global_step,
-        )?;
+        // A checkpoint within this task: its visit is open in the restored bank already.
+        let resumed = pos == start.next_task && start.task_frames > 0;
+        if !resumed {
+            trainer.start_task(task)?;
+            boundary(
+                store,
+                run_id,
+                task,
+                cycle,
+                BoundaryKind::Start,
+                at.global_step,
+            )?;
+        }
         // The learner's parameters are published before the first action (SPEC §4.1
         // `sync_before_first_step`).
         links.publish(trainer, n_tasks, at.global_iteration, task, pos)?;
-        let mut last_eval_step = at.global_step;
-        let mut task_frames = 0u64;
+        let (mut task_frames, mut last_eval_step) = if resumed {
+            (start.task_frames, start.last_eval_step)
+        } else {
+            (0, at.global_step)
+        };
+        let mut last_checkpoint = task_frames;
         let mut waiting_since = Instant::now();
         while task_frames < frames_per_task {
             let t0 = Instant::now();
@@ -373,6 +382,22 @@ fn learn(
                 );
             }
             evals.poll(store, run_id)?;
+            if checkpoint_every > 0
+                && task_frames < frames_per_task
+                && task_frames >= last_checkpoint + checkpoint_every
+                && evals.all_stored(store, run_id)?
+            {
+                at.task_frames = task_frames;
+                at.last_eval_step = last_eval_step;
+                checkpoint(ctx.dir, trainer, &at)?;
+                last_checkpoint = task_frames;
+                tracing::info!(
+                    task,
+                    task_frames,
+                    global_step = at.global_step,
+                    "checkpoint written"
+                );
+            }
         }
         links.board.set_state(RunState::Switching);
         links.queue.clear();

@@ -192,6 +192,75 @@ fn a_run_killed_half_way_resumes_to_the_uninterrupted_result() {
 }
 
 #[test]
+fn an_impala_run_killed_within_a_task_resumes_from_its_mid_task_checkpoint() {
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("ct8-impala.toml");
+    // 20,480 frames (32 learner steps) per task, a checkpoint every 4,096 frames within it.
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
+         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n\
+         checkpoint_interval_steps = 20480\n",
+    )
+    .unwrap();
+    let run = "ct8-mask-ri-s86";
+    let mut child = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args(["run", config.to_str().unwrap(), "--scale", "0.2", "--out"])
+        .arg(out.path())
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    let dir = out.path().join(run);
+    let state = dir.join("checkpoint/run_state.json");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(600);
+    let mid_task = loop {
+        let at = std::fs::read_to_string(&state)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .filter(|v| v["next_task"].as_u64() >= Some(2) && v["task_frames"].as_u64() > Some(0));
+        if let Some(at) = at {
+            break at;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no mid-task checkpoint appeared"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    };
+    child.kill().unwrap();
+    assert!(
+        !child.wait().unwrap().success(),
+        "the run finished before it could be killed"
+    );
+
+    let resumed = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args(["run", "--resume", dir.to_str().unwrap()])
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let log = text(&resumed);
+    assert!(resumed.status.success(), "{log}");
+    assert!(log.contains("task_frames="), "{log}");
+    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    assert_eq!(store.run(run).unwrap().status, RunStatus::Completed);
+    // The resumed task keeps its one start boundary; every learner step and eval point is
+    // there once.
+    let boundaries = store.task_boundaries(run).unwrap();
+    assert_eq!(boundaries.len(), 16, "{mid_task}: {boundaries:?}");
+    let steps: Vec<u64> = store
+        .train_points(run)
+        .unwrap()
+        .iter()
+        .map(|p| p.global_step)
+        .collect();
+    assert_eq!(steps, (1..=8 * 32).map(|i| i * 640).collect::<Vec<u64>>());
+    let matrix = store.eval_matrix(run).unwrap();
+    let n = matrix.eval_indices.len() as u64;
+    assert_eq!(matrix.eval_indices, (0..n).collect::<Vec<u64>>());
+    assert!(matrix.global_steps.windows(2).all(|w| w[0] < w[1]));
+}
+
+#[test]
 fn resume_rejects_another_config_and_a_corrupt_checkpoint() {
     let out = tempfile::tempdir().unwrap();
     let dir = short_run(out.path());

@@ -18,7 +18,8 @@ fn write_config(dir: &Path) -> std::path::PathBuf {
     std::fs::write(
         &config,
         "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
-         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n",
+         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n\
+         checkpoint_interval_steps = 20480\n",
     )
     .unwrap();
     config

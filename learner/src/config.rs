@@ -160,6 +160,11 @@ pub struct ImpalaRunConfig {
     pub reward_clip: f32,
     /// Evaluate whenever this many more frames were consumed (scaled by `scale`).
     pub eval_interval_steps: u64,
+    /// Write a learner checkpoint every this many frames within a task as well as at its end
+    /// (scaled by `--scale` like the task length), at the first learner step after which
+    /// every eval point so far is stored; 0 = at task ends only. Not a paper setting: it
+    /// bounds what a crash loses (a ProcGen task is 5M frames).
+    pub checkpoint_interval_steps: u64,
 }
 
 impl Default for ImpalaRunConfig {
@@ -178,6 +183,7 @@ impl Default for ImpalaRunConfig {
             grad_clip: 40.0,
             reward_clip: 1.0,
             eval_interval_steps: 250_000,
+            checkpoint_interval_steps: 1_000_000,
         }
     }
 }

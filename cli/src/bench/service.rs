@@ -59,9 +59,14 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let mut figures = Vec::new();
     // The ceiling: learner steps on a batch already in memory.
     let batch = Unroll::concat_envs(&vec![unroll.clone(); per_step]).map_err(anyhow::Error::msg)?;
+    // Warm caches and allocations first: the first steps run ~40% slower and the fed cases
+    // below all run warm.
+    for _ in 0..5 {
+        impala_step(trainer.as_mut(), &batch, &step_cfg)?;
+    }
     let start = Instant::now();
     let mut steps = 0u64;
-    while steps < 3 || start.elapsed().as_secs_f64() < opts.seconds {
+    while steps < 3 || start.elapsed().as_secs_f64() < 2.0 * opts.seconds {
         impala_step(trainer.as_mut(), &batch, &step_cfg)?;
         steps += 1;
     }
