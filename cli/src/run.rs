@@ -566,15 +566,7 @@ fn train_ppo(
             }
         };
         let mut shuffle_rng = Pcg64::seed_from_u64(derive_seed(task_seed, 2));
-        trainer.start_task(task)?;
-        boundary(
-            store,
-            run_id,
-            task,
-            cycle,
-            BoundaryKind::Start,
-            at.global_step,
-        )?;
+        start_task(ctx, trainer, store, pos, at.global_step)?;
         for _ in 0..iterations {
             let t0 = Instant::now();
             let unroll = match (&mut local, remote) {
@@ -968,6 +960,26 @@ pub(crate) fn cycle_of(ctx: &RunContext<'_>, pos: usize) -> u32 {
 
 /// Task-end event: mask consolidation, the End boundary, every eval point of the task
 /// stored, then the checkpoint (which resumes at position `pos + 1`).
+/// Opens the task visit at `pos`: the trainer's task-start event and the start boundary.
+pub(crate) fn start_task(
+    ctx: &RunContext<'_>,
+    trainer: &mut dyn TrainablePolicy,
+    store: &mut Store,
+    pos: usize,
+    global_step: u64,
+) -> anyhow::Result<()> {
+    let task = ctx.tasks[pos];
+    trainer.start_task(task)?;
+    boundary(
+        store,
+        ctx.run_id,
+        task,
+        cycle_of(ctx, pos),
+        BoundaryKind::Start,
+        global_step,
+    )
+}
+
 pub(crate) fn finish_task(
     ctx: &RunContext<'_>,
     trainer: &mut dyn TrainablePolicy,

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 
 use envs::Unroll;
-use evaluator::store::{BoundaryKind, Store};
+use evaluator::store::Store;
 use learner::config::ImpalaRunConfig;
 use learner::impala::{ImpalaConfig, ImpalaStepStats, impala_step, linear_decay_lr};
 use learner::trainer::TrainablePolicy;
@@ -32,8 +32,8 @@ use transport::queue::{PopError, UnrollQueue};
 use transport::shm::{self, IngressTarget};
 
 use crate::run::{
-    CHECKPOINT_DIR, Continual, EVAL_QUEUE, Position, RunContext, boundary, checkpoint, cycle_of,
-    finish_task, train_point,
+    CHECKPOINT_DIR, Continual, EVAL_QUEUE, Position, RunContext, checkpoint, cycle_of, finish_task,
+    start_task, train_point,
 };
 
 /// The learner as a service: where it listens and who evaluates.
@@ -291,15 +291,7 @@ fn learn(
         // A checkpoint within this task: its visit is open in the restored bank already.
         let resumed = pos == start.next_task && start.task_frames > 0;
         if !resumed {
-            trainer.start_task(task)?;
-            boundary(
-                store,
-                run_id,
-                task,
-                cycle,
-                BoundaryKind::Start,
-                at.global_step,
-            )?;
+            start_task(ctx, trainer, store, pos, at.global_step)?;
         }
         // The learner's parameters are published before the first action (SPEC §4.1
         // `sync_before_first_step`).

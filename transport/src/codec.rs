@@ -20,6 +20,45 @@ pub struct Origin {
     pub shard: u32,
 }
 
+/// An actor's identity on the wire, from its `JoinReply`: stamps each of its unrolls with
+/// the next sequence number.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Stamp {
+    actor_id: u64,
+    incarnation: u64,
+    next_seq: u64,
+    shard: u32,
+}
+
+impl Stamp {
+    pub fn new(join: &v1::JoinReply) -> Self {
+        Self {
+            actor_id: join.actor_id,
+            incarnation: join.incarnation,
+            next_seq: 0,
+            shard: 0,
+        }
+    }
+
+    /// Tags every unroll with PPO shard `shard`.
+    pub fn with_shard(self, shard: u32) -> Self {
+        Self { shard, ..self }
+    }
+
+    /// The origin of the next unroll, collected in curriculum `position`.
+    pub fn next(&mut self, position: u32) -> Origin {
+        let origin = Origin {
+            actor_id: self.actor_id,
+            incarnation: self.incarnation,
+            seq: self.next_seq,
+            position,
+            shard: self.shard,
+        };
+        self.next_seq += 1;
+        origin
+    }
+}
+
 /// What the learner accepts: the run's shapes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct UnrollShape {

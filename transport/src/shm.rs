@@ -33,7 +33,7 @@ use proto::v1;
 use crate::TransportError;
 use crate::admission::Admission;
 use crate::board::PolicyBoard;
-use crate::codec::{self, Origin, UnrollShape};
+use crate::codec::{self, Stamp, UnrollShape};
 use crate::link::UnrollSink;
 use crate::queue::{UnrollQueue, WhenFull};
 
@@ -312,18 +312,15 @@ pub struct ShmUnrollSink {
     notifier: Notifier<ipc_threadsafe::Service>,
     // Dropped last: the ports above belong to it.
     _node: Node<ipc_threadsafe::Service>,
-    actor_id: u64,
-    incarnation: u64,
-    seq: u64,
+    stamp: Stamp,
     buf: Vec<u8>,
     undelivered: u64,
-    shard: u32,
 }
 
 impl ShmUnrollSink {
     /// Tags every unroll with PPO shard `shard`.
     pub fn with_shard(mut self, shard: u32) -> Self {
-        self.shard = shard;
+        self.stamp = self.stamp.with_shard(shard);
         self
     }
 
@@ -355,26 +352,16 @@ impl ShmUnrollSink {
             publisher,
             notifier,
             _node: node,
-            actor_id: join.actor_id,
-            incarnation: join.incarnation,
-            seq: 0,
+            stamp: Stamp::new(join),
             buf: Vec::new(),
             undelivered: 0,
-            shard: 0,
         })
     }
 }
 
 impl UnrollSink for ShmUnrollSink {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
-        let origin = Origin {
-            actor_id: self.actor_id,
-            incarnation: self.incarnation,
-            seq: self.seq,
-            position,
-            shard: self.shard,
-        };
-        let msg = codec::encode(&unroll, origin);
+        let msg = codec::encode(&unroll, self.stamp.next(position));
         self.buf.clear();
         msg.encode(&mut self.buf)
             .map_err(|e| shm_err("encoding")(e.to_string()))?;
@@ -386,7 +373,6 @@ impl UnrollSink for ShmUnrollSink {
             .write_from_slice(&self.buf)
             .send()
             .map_err(|e| shm_err("send")(format!("{e:?}")))?;
-        self.seq += 1;
         if delivered == 0 {
             // No subscriber: the learner is gone (the policy link notices and rejoins).
             self.undelivered += 1;

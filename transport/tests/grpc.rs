@@ -14,18 +14,12 @@ use transport::grpc::security::{ClientSecurity, ClientTls, ServerTls};
 use transport::grpc::server::serve;
 use transport::link::UnrollSink;
 
-use common::{endpoint, unroll, wait_until};
+use common::{endpoint, serve_and_connect, unroll, wait_until};
 
 #[test]
 fn a_joined_actor_streams_and_malformed_unrolls_are_refused_and_counted() {
     let ep = endpoint(64, None);
-    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link = LearnerLink::connect(
-        &server.addr().to_string(),
-        &Default::default(),
-        Duration::from_secs(5),
-    )
-    .unwrap();
+    let (server, link) = serve_and_connect(&ep);
     let join = link.join("test", "grpc").unwrap();
     assert_eq!(join.run_id, "test-run");
     assert_eq!(join.unroll_len, 2);
@@ -153,13 +147,7 @@ fn a_wrong_or_missing_token_is_refused() {
 #[test]
 fn a_flooding_actor_drops_the_oldest_and_memory_stays_bounded() {
     let ep = endpoint(3, None);
-    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link = LearnerLink::connect(
-        &server.addr().to_string(),
-        &Default::default(),
-        Duration::from_secs(5),
-    )
-    .unwrap();
+    let (_server, link) = serve_and_connect(&ep);
     let join = link.join("flood", "grpc").unwrap();
     let mut sink = link.unroll_sink(&join);
     for _ in 0..200 {

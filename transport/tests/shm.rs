@@ -7,14 +7,13 @@ mod common;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use transport::grpc::client::LearnerLink;
-use transport::grpc::server::serve;
+use transport::grpc::server::LearnerEndpoint;
 use transport::link::UnrollSink;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
 
-use common::{endpoint, unroll, wait_until};
+use common::{endpoint, serve_and_connect, unroll, wait_until};
 
-fn ingress(ep: &transport::grpc::server::LearnerEndpoint) -> Ingress {
+fn ingress(ep: &LearnerEndpoint) -> Ingress {
     Ingress::start(
         "test-run",
         IngressTarget {
@@ -32,13 +31,7 @@ fn shm_and_grpc_actors_feed_one_queue_under_one_admission() {
     let mut ep = endpoint(64, None);
     let shm = ingress(&ep);
     ep.join.shm_service = Some(shm.service().to_owned());
-    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link = LearnerLink::connect(
-        &server.addr().to_string(),
-        &Default::default(),
-        Duration::from_secs(5),
-    )
-    .unwrap();
+    let (_server, link) = serve_and_connect(&ep);
 
     let join = link.join("shm-actor", "shm").unwrap();
     assert_eq!(join.shm_service, shm.service());
@@ -87,13 +80,7 @@ fn shm_and_grpc_actors_feed_one_queue_under_one_admission() {
 #[test]
 fn a_learner_without_shm_is_named_and_a_gone_learner_does_not_block_the_actor() {
     let ep = endpoint(64, None);
-    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link = LearnerLink::connect(
-        &server.addr().to_string(),
-        &Default::default(),
-        Duration::from_secs(5),
-    )
-    .unwrap();
+    let (_server, link) = serve_and_connect(&ep);
     let join = link.join("shm-actor", "shm").unwrap();
     let err = ShmUnrollSink::open(&join).err().unwrap();
     assert!(err.to_string().contains("shm_service"), "{err}");

@@ -20,7 +20,7 @@ use proto::v1::{self, learner_client::LearnerClient};
 
 use crate::TransportError;
 use crate::board::{EvalJob, NextEval};
-use crate::codec::{self, Origin};
+use crate::codec::{self, Stamp};
 use crate::grpc::security::ClientSecurity;
 use crate::grpc::{MAX_MESSAGE, head_from_wire};
 use crate::link::{PolicySource, PolicyUpdate, UnrollSink};
@@ -158,10 +158,7 @@ impl LearnerLink {
         GrpcUnrollSink {
             tx: Some(tx),
             done: Some(done_rx),
-            actor_id: join.actor_id,
-            incarnation: join.incarnation,
-            seq: 0,
-            shard: 0,
+            stamp: Stamp::new(join),
         }
     }
 
@@ -221,16 +218,13 @@ impl LearnerLink {
 pub struct GrpcUnrollSink {
     tx: Option<mpsc::Sender<v1::Unroll>>,
     done: Option<oneshot::Receiver<Result<v1::UnrollSummary, Status>>>,
-    actor_id: u64,
-    incarnation: u64,
-    seq: u64,
-    shard: u32,
+    stamp: Stamp,
 }
 
 impl GrpcUnrollSink {
     /// Tags every unroll with PPO shard `shard`.
     pub fn with_shard(mut self, shard: u32) -> Self {
-        self.shard = shard;
+        self.stamp = self.stamp.with_shard(shard);
         self
     }
 
@@ -255,14 +249,7 @@ impl GrpcUnrollSink {
 
 impl UnrollSink for GrpcUnrollSink {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
-        let origin = Origin {
-            actor_id: self.actor_id,
-            incarnation: self.incarnation,
-            seq: self.seq,
-            position,
-            shard: self.shard,
-        };
-        let msg = codec::encode(&unroll, origin);
+        let msg = codec::encode(&unroll, self.stamp.next(position));
         let tx = self
             .tx
             .as_ref()
@@ -279,7 +266,6 @@ impl UnrollSink for GrpcUnrollSink {
                 Err(e) => e,
             });
         }
-        self.seq += 1;
         Ok(())
     }
 }

@@ -9,7 +9,8 @@ use envs::Unroll;
 use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
 use transport::codec::UnrollShape;
-use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges};
+use transport::grpc::client::LearnerLink;
+use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges, serve};
 use transport::queue::UnrollQueue;
 
 pub const SHAPE: UnrollShape = UnrollShape {
@@ -81,4 +82,16 @@ pub fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
         std::thread::sleep(Duration::from_millis(10));
     }
     panic!("timed out waiting for {what}");
+}
+
+/// Serves `ep` on a free loopback port and connects a client without credentials.
+pub fn serve_and_connect(ep: &LearnerEndpoint) -> (transport::grpc::Server, LearnerLink) {
+    let server = serve(ep.clone(), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let link = LearnerLink::connect(
+        &server.addr().to_string(),
+        &Default::default(),
+        Duration::from_secs(5),
+    )
+    .unwrap();
+    (server, link)
 }
