@@ -28,8 +28,8 @@ pub enum BenchCommand {
         opts: BenchOpts,
     },
     /// The transport's cost: the IMPALA learner's frames/s on unrolls in memory and fed by
-    /// 1, 2, 4, 8 actors over gRPC (loopback) and iceoryx2 shared memory, and raw delivery
-    /// rates of CT-graph and ProcGen-sized unrolls.
+    /// 1, 2, 4, 8 actors over gRPC (loopback) and iceoryx2 shared memory (CT8 MLP and ProcGen
+    /// CNN learners), and raw delivery rates of CT-graph and ProcGen-sized unrolls.
     Service {
         #[command(flatten)]
         opts: BenchOpts,

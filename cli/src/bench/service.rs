@@ -1,6 +1,7 @@
 //! `maskrl bench service`: what the transport costs the learner. The IMPALA learner's
 //! frames/s on unrolls already in memory (its ceiling), then fed by 1, 2, 4, 8 actors over
-//! gRPC on loopback and over iceoryx2 shared memory (the overhead is the gap), and the raw
+//! gRPC on loopback and over iceoryx2 shared memory (the overhead is the gap), for the CT8
+//! MLP and for the ProcGen Nature CNN (1 and 2 actors, ProcGen-sized unrolls); and the raw
 //! delivery rate of CT-graph and ProcGen-sized (64×64×3 frames) unrolls with no learner.
 //!
 //! The actors here resend a pre-collected unroll (encoding it each time, as a real actor
@@ -15,7 +16,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
 use envs::{Unroll, VecEnv, registry};
-use learner::config::{Algorithm, Method, RunConfig};
+use learner::config::{Algorithm, ImpalaRunConfig, Method, RunConfig};
 use learner::impala::impala_step;
 use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
@@ -31,6 +32,7 @@ use crate::run::build_trainer;
 use crate::run_impala::step_config;
 
 const CT8: &str = include_str!("../../../configs/ct8.toml");
+const PROCGEN: &str = include_str!("../../../configs/procgen.toml");
 /// The bound on the transport's cost, as a fraction of the learner ceiling.
 const MAX_OVERHEAD: f64 = 0.05;
 
@@ -52,34 +54,7 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let mut rng = Pcg64::seed_from_u64(cfg.seed);
     let acting = trainer.snapshot(n_tasks)?;
     let unroll = actor::collect_unroll(acting.as_ref(), &mut venv, 0, 0, im.unroll_len, &mut rng)?;
-    let per_step = im.batch_size / im.envs_per_actor;
-    let frames_per_step = (im.unroll_len * im.batch_size) as f64;
-    let step_cfg = step_config(&im);
-
     let mut figures = Vec::new();
-    // The ceiling: learner steps on a batch already in memory.
-    let batch = Unroll::concat_envs(&vec![unroll.clone(); per_step]).map_err(anyhow::Error::msg)?;
-    // Warm caches and allocations first: the first steps run ~40% slower and the fed cases
-    // below all run warm.
-    for _ in 0..5 {
-        impala_step(trainer.as_mut(), &batch, &step_cfg)?;
-    }
-    let start = Instant::now();
-    let mut steps = 0u64;
-    while steps < 3 || start.elapsed().as_secs_f64() < 2.0 * opts.seconds {
-        impala_step(trainer.as_mut(), &batch, &step_cfg)?;
-        steps += 1;
-    }
-    let ceiling = steps as f64 * frames_per_step / start.elapsed().as_secs_f64();
-    figures.push(Figure {
-        bench: "service",
-        case: "ct8 learner ceiling (unrolls in memory)".into(),
-        value: ceiling,
-        unit: "frames/s",
-        target: None,
-        anchor: None,
-    });
-
     let shape = UnrollShape {
         unroll_len: im.unroll_len,
         n_envs: im.envs_per_actor,
@@ -87,59 +62,41 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         n_tasks,
         n_actions: 3,
     };
-    for (transport, actors) in Transport::ALL
-        .into_iter()
-        .flat_map(|t| [1, 2, 4, 8].map(|n| (t, n)))
-    {
-        let fed = feed(
-            transport,
-            shape,
-            &unroll,
-            actors,
-            opts.seconds,
-            |queue, stop| {
-                let (t0, mut steps) = (Instant::now(), 0u64);
-                while !stop.load(Ordering::Relaxed) && t0.elapsed().as_secs_f64() < opts.seconds {
-                    let mut got = Vec::with_capacity(per_step);
-                    while got.len() < per_step {
-                        if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
-                            got.push(u);
-                        }
-                    }
-                    let b = Unroll::concat_envs(&got).map_err(anyhow::Error::msg)?;
-                    impala_step(trainer.as_mut(), &b, &step_cfg)?;
-                    steps += 1;
-                }
-                Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
-            },
-        )?;
-        figures.push(Figure {
-            bench: "service",
-            case: format!("ct8 learner fed by {actors} {} actor(s)", transport.name()),
-            value: fed,
-            unit: "frames/s",
-            target: Some(Target::AtLeast(ceiling * (1.0 - MAX_OVERHEAD))),
-            anchor: None,
-        });
-        figures.push(Figure {
-            bench: "service",
-            case: format!(
-                "ct8 {} transport overhead, {actors} actor(s)",
-                transport.name()
-            ),
-            value: 100.0 * (1.0 - fed / ceiling),
-            unit: "%",
-            target: Some(Target::AtMost(100.0 * MAX_OVERHEAD)),
-            anchor: None,
-        });
-    }
+    let ct8 = Learner {
+        name: "ct8",
+        trainer: trainer.as_mut(),
+        unroll: &unroll,
+        shape,
+        im: &im,
+    };
+    learner_cases(ct8, &[1, 2, 4, 8], opts, &mut figures)?;
+
+    // The ProcGen learner (Nature CNN, masks on every layer) on ProcGen-sized unrolls.
+    let mut pg = RunConfig::from_toml(PROCGEN).map_err(anyhow::Error::msg)?;
+    pg.method = Method::MaskLc;
+    let procgen_obs = 64 * 64 * 3 + 1 + 15;
+    let mut pg_trainer = build_trainer(&pg, 12, 15)?;
+    pg_trainer.start_task(0)?;
+    let pg_unroll = synthetic(pg.impala.unroll_len, pg.impala.envs_per_actor, procgen_obs);
+    let procgen = Learner {
+        name: "procgen",
+        trainer: pg_trainer.as_mut(),
+        unroll: &pg_unroll,
+        shape: UnrollShape {
+            unroll_len: pg.impala.unroll_len,
+            n_envs: pg.impala.envs_per_actor,
+            obs_len: procgen_obs,
+            n_tasks: 12,
+            n_actions: 15,
+        },
+        im: &pg.impala,
+    };
+    learner_cases(procgen, &[1, 2], opts, &mut figures)?;
 
     // Raw delivery, no learner: CT-graph unrolls and ProcGen-sized ones.
-    let procgen_obs = 64 * 64 * 3 + 1 + 15;
-    let procgen = synthetic(im.unroll_len, im.envs_per_actor, procgen_obs);
     for (name, u, obs) in [
         ("ct8", &unroll, obs_len),
-        ("procgen-sized", &procgen, procgen_obs),
+        ("procgen-sized", &pg_unroll, procgen_obs),
     ] {
         let shape = UnrollShape {
             obs_len: obs,
@@ -175,6 +132,98 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         }
     }
     Ok(figures)
+}
+
+/// A learner to measure: its trainer, a representative unroll and the run's shapes.
+struct Learner<'a> {
+    name: &'static str,
+    trainer: &'a mut (dyn learner::trainer::TrainablePolicy + Send),
+    unroll: &'a Unroll,
+    shape: UnrollShape,
+    im: &'a ImpalaRunConfig,
+}
+
+/// The learner's ceiling on unrolls already in memory, then its frames/s fed by each count
+/// of `actors` over each transport, and the overhead against the ceiling.
+fn learner_cases(
+    l: Learner<'_>,
+    actors: &[usize],
+    opts: BenchOpts,
+    figures: &mut Vec<Figure>,
+) -> anyhow::Result<()> {
+    let Learner {
+        name,
+        trainer,
+        unroll,
+        shape,
+        im,
+    } = l;
+    let per_step = im.batch_size / im.envs_per_actor;
+    let frames_per_step = (im.unroll_len * im.batch_size) as f64;
+    let step_cfg = step_config(im);
+    let batch = Unroll::concat_envs(&vec![unroll.clone(); per_step]).map_err(anyhow::Error::msg)?;
+    // Warm caches and allocations first: the first steps run ~40% slower and the fed cases
+    // below all run warm.
+    for _ in 0..3 {
+        impala_step(trainer, &batch, &step_cfg)?;
+    }
+    let start = Instant::now();
+    let mut steps = 0u64;
+    while steps < 3 || start.elapsed().as_secs_f64() < 2.0 * opts.seconds {
+        impala_step(trainer, &batch, &step_cfg)?;
+        steps += 1;
+    }
+    let ceiling = steps as f64 * frames_per_step / start.elapsed().as_secs_f64();
+    figures.push(Figure {
+        bench: "service",
+        case: format!("{name} learner ceiling (unrolls in memory)"),
+        value: ceiling,
+        unit: "frames/s",
+        target: None,
+        anchor: None,
+    });
+    for (transport, n) in Transport::ALL
+        .into_iter()
+        .flat_map(|t| actors.iter().map(move |&n| (t, n)))
+    {
+        let fed = feed(transport, shape, unroll, n, opts.seconds, |queue, stop| {
+            let (t0, mut steps) = (Instant::now(), 0u64);
+            while !stop.load(Ordering::Relaxed)
+                && (steps < 3 || t0.elapsed().as_secs_f64() < opts.seconds)
+            {
+                let mut got = Vec::with_capacity(per_step);
+                while got.len() < per_step {
+                    if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
+                        got.push(u);
+                    }
+                }
+                let b = Unroll::concat_envs(&got).map_err(anyhow::Error::msg)?;
+                impala_step(trainer, &b, &step_cfg)?;
+                steps += 1;
+            }
+            Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
+        })?;
+        figures.push(Figure {
+            bench: "service",
+            case: format!("{name} learner fed by {n} {} actor(s)", transport.name()),
+            value: fed,
+            unit: "frames/s",
+            target: Some(Target::AtLeast(ceiling * (1.0 - MAX_OVERHEAD))),
+            anchor: None,
+        });
+        figures.push(Figure {
+            bench: "service",
+            case: format!(
+                "{name} {} transport overhead, {n} actor(s)",
+                transport.name()
+            ),
+            value: 100.0 * (1.0 - fed / ceiling),
+            unit: "%",
+            target: Some(Target::AtMost(100.0 * MAX_OVERHEAD)),
+            anchor: None,
+        });
+    }
+    Ok(())
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
