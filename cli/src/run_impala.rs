@@ -29,6 +29,7 @@ use transport::codec::UnrollShape;
 use transport::grpc::security::ServerTls;
 use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges};
 use transport::queue::{PopError, UnrollQueue};
+use transport::report::Reporter;
 use transport::shm::{self, IngressTarget};
 
 use crate::run::{
@@ -133,9 +134,13 @@ pub(crate) struct Links {
 /// The learner's endpoint for other processes: the gRPC server and the shared-memory
 /// ingress. Dropping it stops both.
 pub(crate) struct Remote {
+    _report: Reporter,
     _server: transport::grpc::Server,
     _ingress: Option<shm::Ingress>,
 }
+
+/// How often the learner service logs its rates.
+const REPORT_EVERY: Duration = Duration::from_secs(10);
 
 /// Serves `links` to actor and evaluator processes as `opts` says, writes the bound
 /// address to RUN_DIR/learner.addr, and returns who evaluates: the evaluator process
@@ -171,6 +176,12 @@ pub(crate) fn serve_remote(
             shm::Ingress::start(ctx.run_id, target)
         })
         .transpose()?;
+    let report = Reporter::start(
+        links.queue.clone(),
+        links.gauges.clone(),
+        admission.clone(),
+        REPORT_EVERY,
+    )?;
     let endpoint = LearnerEndpoint {
         queue: links.queue.clone(),
         policy: links.board.clone(),
@@ -203,6 +214,7 @@ pub(crate) fn serve_remote(
     };
     Ok((
         Remote {
+            _report: report,
             _server: server,
             _ingress: ingress,
         },

@@ -214,7 +214,7 @@ fn grpc_and_shared_memory_actors_reach_the_in_process_runs_criterion() {
         .unwrap();
     let run_dir = launched.join(run);
     let deadline = Instant::now() + Duration::from_secs(600);
-    let mut scaled = false;
+    let (mut scaled, mut killed) = (false, false);
     let status = loop {
         if let Some(status) = launch.try_wait().unwrap() {
             break status;
@@ -226,10 +226,19 @@ fn grpc_and_shared_memory_actors_reach_the_in_process_runs_criterion() {
             assert!(scale.status.success(), "{}", common::text(&scale));
             scaled = true;
         }
+        // A same-host actor dies mid-run: its shared-memory files are a dead node's.
+        if !killed
+            && eval_points_of(&run_dir, run) >= 4
+            && let Some(pid) = pid_of(&run_dir, "shm-actor-4")
+        {
+            sigkill(pid);
+            killed = true;
+        }
         std::thread::sleep(Duration::from_millis(50));
     };
     let log = std::fs::read_to_string(&log_path).unwrap();
     assert!(status.success(), "launch failed:\n{log}");
+    assert!(killed, "the run ended before shm-actor-4 could be killed");
     assert!(!log.contains("panicked"), "a process panicked:\n{log}");
     assert!(
         !log.contains("unroll rejected"),
@@ -248,6 +257,13 @@ fn grpc_and_shared_memory_actors_reach_the_in_process_runs_criterion() {
         .map(|c| c["name"].as_str().unwrap())
         .collect();
     assert_eq!(shm.len(), 3, "{manifest}\n{log}");
+    let restarted = manifest["children"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == "shm-actor-4")
+        .unwrap();
+    assert!(restarted["restarts"].as_u64() >= Some(1), "{restarted}");
     for name in shm {
         let done = log
             .lines()

@@ -16,6 +16,7 @@ pub mod codec;
 pub mod grpc;
 pub mod link;
 pub mod queue;
+pub mod report;
 pub mod shm;
 
 use std::fmt::Display;
