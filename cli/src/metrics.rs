@@ -90,13 +90,16 @@ fn print_table(m: &RunMetrics, fraction: f64) {
     );
     for t in &m.tasks {
         println!(
-            "  {:<4} {:<40} {:>7.3} {:>7.3} {:>12} {:>7} {:>8}",
+            "  {:<4} {:<40} {:>7} {:>7.3} {:>12} {:>7} {:>8}",
             t.task,
             t.name,
-            t.optimal,
+            opt(t.optimal, 3),
             t.final_eval,
-            t.time_to_target
-                .map_or("Fail".to_owned(), |s| s.to_string()),
+            match (t.optimal, t.time_to_target) {
+                (None, _) => "-".to_owned(),
+                (Some(_), None) => "Fail".to_owned(),
+                (Some(_), Some(s)) => s.to_string(),
+            },
             opt(t.auc, 3),
             opt(t.forward_transfer, 3)
         );

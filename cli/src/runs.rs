@@ -22,8 +22,9 @@ use stats::{CurvePoint, TepRule, Threshold};
 pub(crate) struct TaskMetrics {
     pub(crate) task: usize,
     pub(crate) name: String,
-    /// The optimal return (the expert policy's), the 100% of time-to-X%.
-    pub(crate) optimal: f64,
+    /// The optimal return (the expert policy's), the 100% of time-to-X%; `None` where the
+    /// environment has no expert (ProcGen), and then there is no time-to-X% either.
+    pub(crate) optimal: Option<f64>,
     /// The task's eval mean at the last eval point.
     #[serde(rename = "final")]
     pub(crate) final_eval: f64,
@@ -123,7 +124,7 @@ pub(crate) fn metrics_of_all(
     ft_curve: FtCurve,
 ) -> anyhow::Result<Vec<RunMetrics>> {
     let references = references(loaded, ft_curve);
-    let mut optimal_cache: BTreeMap<String, Vec<(String, f64)>> = BTreeMap::new();
+    let mut optimal_cache: BTreeMap<String, Vec<(String, Option<f64>)>> = BTreeMap::new();
     let mut all = Vec::new();
     for r in loaded {
         let curriculum = &r.config.curriculum;
@@ -168,8 +169,9 @@ fn task_windows(boundaries: &[TaskBoundary]) -> BTreeMap<usize, (u64, u64)> {
     windows
 }
 
-/// Each task's name and optimal return: one episode of the environment's expert policy.
-fn optimal_returns(curriculum: &str) -> anyhow::Result<Vec<(String, f64)>> {
+/// Each task's name and optimal return: one episode of the environment's expert policy
+/// (`None` without one).
+fn optimal_returns(curriculum: &str) -> anyhow::Result<Vec<(String, Option<f64>)>> {
     let mut env =
         registry::make(curriculum).with_context(|| format!("curriculum `{curriculum}`"))?;
     let mut obs = vec![0.0f32; env.obs_spec().len()];
@@ -181,17 +183,17 @@ fn optimal_returns(curriculum: &str) -> anyhow::Result<Vec<(String, f64)>> {
         .collect()
 }
 
-fn expert_return(env: &mut dyn Env, obs: &mut [f32]) -> anyhow::Result<f64> {
+fn expert_return(env: &mut dyn Env, obs: &mut [f32]) -> anyhow::Result<Option<f64>> {
     env.reset(obs);
     let mut ret = 0.0f64;
     for _ in 0..100_000 {
         let Some(a) = env.expert_action() else {
-            bail!("the environment has no expert policy, so its optimal return is unknown");
+            return Ok(None);
         };
         let s = env.step(Action::Discrete(a), obs);
         ret += f64::from(s.reward);
         if s.done {
-            return Ok(ret);
+            return Ok(Some(ret));
         }
     }
     bail!("the expert episode did not end")
@@ -231,7 +233,7 @@ fn window_auc(matrix: &EvalMatrix, task: usize, (start, end): (u64, u64)) -> Opt
 
 fn metrics_of(
     r: &LoadedRun,
-    tasks: &[(String, f64)],
+    tasks: &[(String, Option<f64>)],
     references: &References,
     rule: TepRule,
     fraction: f64,
@@ -254,8 +256,8 @@ fn metrics_of(
             .copied()
             .unwrap_or(0.0);
         let window = r.windows.get(&k).copied();
-        let time_to_target_steps = match window {
-            Some((start, end)) => {
+        let time_to_target_steps = match (window, *optimal) {
+            (Some((start, end)), Some(optimal)) => {
                 let curve: Vec<CurvePoint> = r
                     .train
                     .iter()
@@ -265,16 +267,9 @@ fn metrics_of(
                         value: p.episode_return_mean.unwrap_or(0.0),
                     })
                     .collect();
-                stats::time_to_threshold(
-                    &curve,
-                    start..=end,
-                    Threshold {
-                        fraction,
-                        optimal: *optimal,
-                    },
-                )?
+                stats::time_to_threshold(&curve, start..=end, Threshold { fraction, optimal })?
             }
-            None => None,
+            _ => None,
         };
         let time_to_target = time_to_target_steps
             .map(|s| stats::round_steps(s, 1000))

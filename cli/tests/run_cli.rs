@@ -373,6 +373,22 @@ fn a_procgen_smoke_run_evaluates_all_twelve_tasks() {
     let trained: Vec<u32> = boundaries.iter().map(|b| b.task_k).collect();
     assert_eq!(trained, vec![0, 0, 2, 2]);
     assert_eq!(store.train_points("procgen-mask-lc-s86").unwrap().len(), 4);
+    // ProcGen has no expert: the metrics leave time-to-X% out instead of failing.
+    let dir = out.path().join("procgen-mask-lc-s86");
+    let metrics = maskrl(&["metrics", dir.to_str().unwrap()]);
+    assert!(metrics.status.success(), "{}", text(&metrics));
+    assert!(
+        text(&metrics).contains("fruitbot (0 levels from 0, easy)"),
+        "{}",
+        text(&metrics)
+    );
+    let tables = maskrl(&["report", "tables", dir.to_str().unwrap()]);
+    assert!(tables.status.success(), "{}", text(&tables));
+    assert!(
+        !text(&tables).contains("Training steps to reach"),
+        "{}",
+        text(&tables)
+    );
 }
 
 #[test]

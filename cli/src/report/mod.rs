@@ -428,7 +428,7 @@ pub(super) mod fixture {
             .map(|(k, &ft)| TaskMetrics {
                 task: k,
                 name: format!("t{k}"),
-                optimal: 1.0,
+                optimal: Some(1.0),
                 final_eval: 1.0,
                 time_to_target: time,
                 time_to_target_steps: time,

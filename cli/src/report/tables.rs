@@ -49,11 +49,20 @@ pub(super) fn run(args: TablesArgs) -> anyhow::Result<usize> {
             c.summary(),
             super::task_legend(&c.task_names)
         ));
+        // Without an expert (ProcGen) there is no optimal return to reach a fraction of.
+        let has_optimal = c
+            .methods
+            .iter()
+            .flat_map(|m| &m.runs)
+            .all(|r| r.metrics.tasks.iter().all(|t| t.optimal.is_some()));
         for table in [
-            tpot(c),
-            final_performance(c),
-            time_to_target(c, args.threshold),
-        ] {
+            Some(tpot(c)),
+            Some(final_performance(c)),
+            has_optimal.then(|| time_to_target(c, args.threshold)),
+        ]
+        .into_iter()
+        .flatten()
+        {
             out.push('\n');
             out.push_str(&table.render(format));
         }
