@@ -74,10 +74,15 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     // The ProcGen learner (Nature CNN, masks on every layer) on ProcGen-sized unrolls.
     let mut pg = RunConfig::from_toml(PROCGEN).map_err(anyhow::Error::msg)?;
     pg.method = Method::MaskLc;
-    let procgen_obs = 64 * 64 * 3 + 1 + 15;
+    // A 64×64×3 frame, then the previous reward and action (`procgen::curriculum`).
+    let procgen_obs = 64 * 64 * 3 + 2;
     let mut pg_trainer = build_trainer(&pg, 12, 15)?;
     pg_trainer.start_task(0)?;
-    let pg_unroll = synthetic(pg.impala.unroll_len, pg.impala.envs_per_actor, procgen_obs);
+    let mut pg_unroll = synthetic(pg.impala.unroll_len, pg.impala.envs_per_actor, procgen_obs);
+    for (i, row) in pg_unroll.obs.chunks_mut(procgen_obs).enumerate() {
+        row[procgen_obs - 2] = 0.0;
+        row[procgen_obs - 1] = (i % 15) as f32;
+    }
     let procgen = Learner {
         name: "procgen",
         trainer: pg_trainer.as_mut(),
