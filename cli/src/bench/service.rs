@@ -167,30 +167,30 @@ fn learner_cases(
     let frames_per_step = (im.unroll_len * im.batch_size) as f64;
     let step_cfg = step_config(im);
     let batch = Unroll::concat_envs(&vec![unroll.clone(); per_step]).map_err(anyhow::Error::msg)?;
-    // Warm caches and allocations first: the first steps run ~40% slower and the fed cases
-    // below all run warm.
+    // Warm caches and allocations first: the first steps run ~40% slower.
     for _ in 0..3 {
         impala_step(trainer, &batch, &step_cfg)?;
     }
-    let start = Instant::now();
-    let mut steps = 0u64;
-    while steps < 3 || start.elapsed().as_secs_f64() < 2.0 * opts.seconds {
-        impala_step(trainer, &batch, &step_cfg)?;
-        steps += 1;
-    }
-    let ceiling = steps as f64 * frames_per_step / start.elapsed().as_secs_f64();
-    figures.push(Figure {
-        bench: "service",
-        case: format!("{name} learner ceiling (unrolls in memory)"),
-        value: ceiling,
-        unit: "frames/s",
-        target: None,
-        anchor: None,
-    });
+    // The ceiling is measured again right before each fed case, and each overhead is
+    // against its own: this VM's speed drifts by tens of percent over a minute, far more
+    // than the transport costs.
+    let ceiling_of = |trainer: &mut (dyn learner::trainer::TrainablePolicy + Send)| {
+        let start = Instant::now();
+        let mut steps = 0u64;
+        while steps < 3 || start.elapsed().as_secs_f64() < opts.seconds {
+            impala_step(trainer, &batch, &step_cfg)?;
+            steps += 1;
+        }
+        anyhow::Ok(steps as f64 * frames_per_step / start.elapsed().as_secs_f64())
+    };
+    let mut ceilings = Vec::new();
+    let mut fed_cases = Vec::new();
     for (transport, n) in Transport::ALL
         .into_iter()
         .flat_map(|t| actors.iter().map(move |&n| (t, n)))
     {
+        let ceiling = ceiling_of(trainer)?;
+        ceilings.push(ceiling);
         let fed = feed(transport, shape, unroll, n, opts.seconds, |queue, stop| {
             let (t0, mut steps) = (Instant::now(), 0u64);
             while !stop.load(Ordering::Relaxed)
@@ -208,7 +208,7 @@ fn learner_cases(
             }
             Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
         })?;
-        figures.push(Figure {
+        fed_cases.push(Figure {
             bench: "service",
             case: format!("{name} learner fed by {n} {} actor(s)", transport.name()),
             value: fed,
@@ -216,7 +216,7 @@ fn learner_cases(
             target: Some(Target::AtLeast(ceiling * (1.0 - MAX_OVERHEAD))),
             anchor: None,
         });
-        figures.push(Figure {
+        fed_cases.push(Figure {
             bench: "service",
             case: format!(
                 "{name} {} transport overhead, {n} actor(s)",
@@ -228,6 +228,16 @@ fn learner_cases(
             anchor: None,
         });
     }
+    ceilings.sort_by(f64::total_cmp);
+    figures.push(Figure {
+        bench: "service",
+        case: format!("{name} learner ceiling (unrolls in memory), median"),
+        value: ceilings[ceilings.len() / 2],
+        unit: "frames/s",
+        target: None,
+        anchor: None,
+    });
+    figures.extend(fed_cases);
     Ok(())
 }
 
