@@ -98,6 +98,30 @@ impl UnrollQueue {
         self.len() == 0
     }
 
+    /// Waits until fewer than `n` unrolls are queued, without polling; false when `timeout`
+    /// passed first or the queue closed.
+    pub fn wait_below(&self, n: usize, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        let mut state = self.lock();
+        loop {
+            if state.closed {
+                return false;
+            }
+            if state.queue.len() < n {
+                return true;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return false;
+            }
+            state = self
+                .changed
+                .wait_timeout(state, deadline - now)
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+    }
+
     /// Adds an unroll collected in curriculum `position`. Returns false when the queue is
     /// closed (the learner is gone) and the unroll was not taken.
     pub fn push(&self, unroll: Unroll, position: u32, when_full: WhenFull) -> bool {
@@ -276,5 +300,26 @@ mod tests {
         assert_eq!(q.pop(0, 1, 5, NOW).unwrap().policy_version, 1);
         assert_eq!(q.pop(0, 1, 5, NOW), Err(PopError::Closed));
         assert!(!q.push(unroll(2), 0, WhenFull::Block));
+    }
+
+    #[test]
+    fn wait_below_wakes_on_a_pop_and_times_out_otherwise() {
+        let q = std::sync::Arc::new(UnrollQueue::new(4));
+        q.push(unroll(0), 0, WhenFull::Block);
+        q.push(unroll(1), 0, WhenFull::Block);
+        assert!(q.wait_below(3, NOW));
+        assert!(
+            !q.wait_below(2, Duration::from_millis(10)),
+            "two are queued"
+        );
+        let waiter = {
+            let q = q.clone();
+            std::thread::spawn(move || q.wait_below(2, Duration::from_secs(10)))
+        };
+        std::thread::sleep(Duration::from_millis(20));
+        q.pop(0, 1, 5, NOW).unwrap();
+        assert!(waiter.join().unwrap(), "the pop made room");
+        q.close();
+        assert!(!q.wait_below(4, NOW), "closed");
     }
 }

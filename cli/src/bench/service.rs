@@ -322,8 +322,9 @@ fn feed(
                 scope.spawn(move || -> anyhow::Result<()> {
                     let pump = |sink: &mut dyn UnrollSink| -> anyhow::Result<()> {
                         while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
-                            if queue.len() >= queue.capacity() / 2 {
-                                std::thread::sleep(Duration::from_micros(200));
+                            // Woken by the learner's pops, not polling: a polling sender
+                            // steals the cores the learner is measured on.
+                            if !queue.wait_below(queue.capacity() / 2, Duration::from_millis(50)) {
                                 continue;
                             }
                             sink.send(unroll.clone(), 0)?;
