@@ -101,25 +101,11 @@ impl UnrollQueue {
     /// Waits until fewer than `n` unrolls are queued, without polling; false when `timeout`
     /// passed first or the queue closed.
     pub fn wait_below(&self, n: usize, timeout: Duration) -> bool {
-        let deadline = Instant::now() + timeout;
-        let mut state = self.lock();
-        loop {
-            if state.closed {
-                return false;
-            }
-            if state.queue.len() < n {
-                return true;
-            }
-            let now = Instant::now();
-            if now >= deadline {
-                return false;
-            }
-            state = self
-                .changed
-                .wait_timeout(state, deadline - now)
-                .unwrap_or_else(|e| e.into_inner())
-                .0;
-        }
+        let (state, _) = self
+            .changed
+            .wait_timeout_while(self.lock(), timeout, |s| !s.closed && s.queue.len() >= n)
+            .unwrap_or_else(|e| e.into_inner());
+        !state.closed && state.queue.len() < n
     }
 
     /// Adds an unroll collected in curriculum `position`. Returns false when the queue is
