@@ -1,6 +1,7 @@
 //! `maskrl`: lifelong RL with modulating masks.
 
 mod bench;
+mod cora;
 mod envs_cmd;
 mod metrics;
 mod report;

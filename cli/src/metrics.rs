@@ -12,6 +12,8 @@ use anyhow::bail;
 
 use stats::TepRule;
 
+use crate::cora::{self, CoraGroup};
+use crate::report::table::Format;
 use crate::runs::{self, LoadedRun, RunMetrics};
 
 #[derive(clap::Args)]
@@ -31,6 +33,10 @@ pub struct MetricsArgs {
     /// The curve forward transfer's AUCs come from: `eval` (continual evaluation) or `train`.
     #[arg(long, value_enum, default_value_t)]
     ft_curve: runs::FtCurve,
+    /// CORA's zero-shot transfer and forgetting matrices for every curriculum, not only those
+    /// with untrained test tasks (ProcGen), where they are always given.
+    #[arg(long)]
+    cora: bool,
 }
 
 pub fn run(args: MetricsArgs) -> anyhow::Result<()> {
@@ -50,7 +56,8 @@ pub fn run(args: MetricsArgs) -> anyhow::Result<()> {
         .iter()
         .map(|d| runs::load(d))
         .collect::<anyhow::Result<_>>()?;
-    let all = runs::metrics_of_all(&loaded, rule, args.threshold, args.ft_curve)?;
+    let mut all = runs::metrics_of_all(&loaded, rule, args.threshold, args.ft_curve)?;
+    let groups = cora_groups(&loaded, &mut all, args.cora)?;
     if args.json {
         for m in &all {
             println!("{}", serde_json::to_string(m)?);
@@ -59,8 +66,60 @@ pub fn run(args: MetricsArgs) -> anyhow::Result<()> {
         for m in &all {
             print_table(m, args.threshold);
         }
+        for g in &groups {
+            for table in g.tables() {
+                println!("\n{}", table.render(Format::Text).trim_end());
+            }
+        }
     }
     Ok(())
+}
+
+/// CORA's matrices per curriculum and method (the normalisation is over a method's runs),
+/// each run's cells attached to its metrics. Curricula without test tasks only when `all`.
+fn cora_groups(
+    loaded: &[LoadedRun],
+    metrics: &mut [RunMetrics],
+    all: bool,
+) -> anyhow::Result<Vec<CoraGroup>> {
+    let mut members: Vec<((String, String), Vec<usize>)> = Vec::new();
+    for (i, r) in loaded.iter().enumerate() {
+        let key = (r.config.curriculum.clone(), runs::method_label(&r.config));
+        match members.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => v.push(i),
+            None => members.push((key, vec![i])),
+        }
+    }
+    let mut groups = Vec::new();
+    for (_, indices) in members {
+        // Single-task runs are references, not part of a method's lifelong runs.
+        let lifelong: Vec<usize> = indices
+            .into_iter()
+            .filter(|&i| loaded[i].config.single_task.is_none())
+            .collect();
+        let Some(&first) = lifelong.first() else {
+            continue;
+        };
+        let names: Vec<String> = metrics[first]
+            .tasks
+            .iter()
+            .map(|t| t.name.clone())
+            .collect();
+        let wanted = cora::Layout::of(&loaded[first].config, names.len())
+            .is_some_and(|l| all || l.has_test_tasks());
+        if !wanted {
+            continue;
+        }
+        let runs: Vec<&LoadedRun> = lifelong.iter().map(|&i| &loaded[i]).collect();
+        let Some(group) = cora::of_runs(&runs, &names)? else {
+            continue;
+        };
+        for (k, &i) in lifelong.iter().enumerate() {
+            metrics[i].cora = Some(group.run(k));
+        }
+        groups.push(group);
+    }
+    Ok(groups)
 }
 
 fn print_table(m: &RunMetrics, fraction: f64) {

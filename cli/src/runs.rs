@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use envs::{Action, Env, registry};
 use evaluator::store::{BoundaryKind, EvalMatrix, Store, StoredRun, TaskBoundary, TrainPoint};
-use learner::config::RunConfig;
+use learner::config::{MaskKindConfig, Method, RunConfig};
 use stats::{CurvePoint, TepRule, Threshold};
 
 /// One task's metrics in one run.
@@ -55,6 +55,9 @@ pub(crate) struct RunMetrics {
     pub(crate) tpot: Option<f64>,
     pub(crate) tasks: Vec<TaskMetrics>,
     pub(crate) forward_transfer_mean: Option<f64>,
+    /// This run's CORA cells (SPEC §8.6), normalised over the runs of its method given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) cora: Option<crate::cora::RunCora>,
 }
 
 /// What is read from one run folder.
@@ -66,6 +69,10 @@ pub(crate) struct LoadedRun {
     pub(crate) train: Vec<TrainPoint>,
     /// Task k → its training window `(start, end]` in global steps.
     pub(crate) windows: BTreeMap<usize, (u64, u64)>,
+    /// Every training stint in the order trained: `(task, start, end)` in global steps, a
+    /// stint still going ending at `u64::MAX` (revisits in later cycles are stints of their
+    /// own, unlike `windows`).
+    pub(crate) stints: Vec<(usize, u64, u64)>,
 }
 
 /// (curriculum, task) → the reference AUC of that task: the mean over the single-task runs of
@@ -94,15 +101,30 @@ pub(crate) fn load(dir: &Path) -> anyhow::Result<LoadedRun> {
     let run_id = stored.info.run_id.clone();
     let matrix = store.eval_matrix(&run_id)?;
     let train = store.train_points(&run_id)?;
-    let windows = task_windows(&store.task_boundaries(&run_id)?);
+    let boundaries = store.task_boundaries(&run_id)?;
     Ok(LoadedRun {
         dir: dir.to_path_buf(),
         stored,
         config,
         matrix,
         train,
-        windows,
+        windows: task_windows(&boundaries),
+        stints: stints(&boundaries),
     })
+}
+
+/// A method as `--method` spells it, with `-continuous` for continuous masks.
+pub(crate) fn method_label(config: &RunConfig) -> String {
+    let name = match config.method {
+        Method::Ppo => "ppo",
+        Method::MaskRi => "mask-ri",
+        Method::MaskLc => "mask-lc",
+        Method::MaskBlc => "mask-blc",
+    };
+    match (config.method, config.mask_kind) {
+        (Method::Ppo, _) | (_, MaskKindConfig::Binary) => name.to_owned(),
+        (_, MaskKindConfig::Continuous) => format!("{name}-continuous"),
+    }
 }
 
 /// The curve forward transfer takes its AUCs from (SPEC §8.4 leaves it unconfirmed).
@@ -167,6 +189,27 @@ fn task_windows(boundaries: &[TaskBoundary]) -> BTreeMap<usize, (u64, u64)> {
         }
     }
     windows
+}
+
+/// The stints of `boundaries` (sorted by step, an end before a start at the same step).
+fn stints(boundaries: &[TaskBoundary]) -> Vec<(usize, u64, u64)> {
+    let mut stints: Vec<(usize, u64, u64)> = Vec::new();
+    for b in boundaries {
+        let task = b.task_k as usize;
+        match b.kind {
+            BoundaryKind::Start => stints.push((task, b.global_step, u64::MAX)),
+            BoundaryKind::End => {
+                if let Some(open) = stints
+                    .iter_mut()
+                    .rev()
+                    .find(|s| s.0 == task && s.2 == u64::MAX)
+                {
+                    open.2 = b.global_step;
+                }
+            }
+        }
+    }
+    stints
 }
 
 /// Each task's name and optimal return: one episode of the environment's expert policy
@@ -306,5 +349,6 @@ fn metrics_of(
         forward_transfer_mean: (!fts.is_empty())
             .then(|| fts.iter().sum::<f64>() / fts.len() as f64),
         tasks: out,
+        cora: None,
     })
 }

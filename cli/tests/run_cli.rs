@@ -382,10 +382,34 @@ fn a_procgen_smoke_run_evaluates_all_twelve_tasks() {
         "{}",
         text(&metrics)
     );
+    assert!(
+        text(&metrics).contains("CORA isolated forgetting, cycle 1"),
+        "{}",
+        text(&metrics)
+    );
+    // CORA's cells on the test tasks: stints (0, 20) and (20, 40), eval points 10 and 30.
+    // Z(dodgeball ← climber) reads the point at 10 both during climber and as the first
+    // point: exactly 0. F(climber ← dodgeball) = point 10 − point 30: a number.
+    let json = maskrl(&["metrics", dir.to_str().unwrap(), "--json"]);
+    assert!(json.status.success(), "{}", text(&json));
+    let m: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
+    let cora = &m["cora"];
+    assert_eq!(cora["rows"], serde_json::json!(["climber", "dodgeball"]));
+    assert_eq!(
+        cora["zero_shot_transfer"],
+        serde_json::json!([[null, null], [0.0, null]])
+    );
+    let f = &cora["forgetting"];
+    assert!(f[0][1].is_f64() && f[0][0].is_null() && f[1] == serde_json::json!([null, null]));
     let tables = maskrl(&["report", "tables", dir.to_str().unwrap()]);
     assert!(tables.status.success(), "{}", text(&tables));
     assert!(
         !text(&tables).contains("Training steps to reach"),
+        "{}",
+        text(&tables)
+    );
+    assert!(
+        text(&tables).contains("CORA isolated zero-shot forward transfer"),
         "{}",
         text(&tables)
     );

@@ -8,6 +8,8 @@
 //! - [`metrics`]: total evaluation performance ([`total_eval_performance`],
 //!   [`TepRule`]), forward transfer ([`window_auc`], [`forward_transfer`]),
 //!   time to X % of optimal ([`time_to_threshold`]) and [`final_performance`].
+//! - [`cora`]: CORA's isolated zero-shot forward transfer and forgetting matrices for
+//!   ProcGen ([`cora::cora`], SPEC §8.6).
 //! - [`masks`]: what a trained mask bank shows (appendix E): the combination weights of a β
 //!   row ([`masks::softmax`]) and pairwise mask distances ([`masks::pairwise_l2`]).
 //! - [`tensorboard`]: TensorBoard event files as bytes (scalars; tfrecord framing with
@@ -30,6 +32,7 @@
 //! ```
 
 pub mod bootstrap;
+pub mod cora;
 pub mod masks;
 pub mod metrics;
 pub mod tensorboard;

@@ -158,7 +158,7 @@ fn check_eval(field: &'static str, eval: ArrayView2<f64>) -> Result<(), Error> {
 }
 
 /// A curve must be finite and sorted by step.
-fn check_curve(field: &'static str, curve: &[CurvePoint]) -> Result<(), Error> {
+pub(crate) fn check_curve(field: &'static str, curve: &[CurvePoint]) -> Result<(), Error> {
     check_finite(field, curve.iter().map(|p| &p.value))?;
     for (index, pair) in curve.windows(2).enumerate() {
         if pair[1].step < pair[0].step {

@@ -22,7 +22,7 @@ mod csv;
 mod masks;
 mod plots;
 mod significance;
-mod table;
+pub(crate) mod table;
 mod tables;
 pub(crate) mod tensorboard;
 
@@ -32,10 +32,10 @@ use std::path::PathBuf;
 use anyhow::bail;
 
 use evaluator::store::RunStatus;
-use learner::config::{MaskKindConfig, Method, RunConfig};
+use learner::config::RunConfig;
 use stats::TepRule;
 
-use crate::runs::{self, LoadedRun, RunMetrics};
+use crate::runs::{self, LoadedRun, RunMetrics, method_label};
 
 #[derive(clap::Subcommand)]
 pub enum ReportCommand {
@@ -148,20 +148,6 @@ impl CurriculumRuns {
 
     fn method(&self, method: &str) -> Option<&MethodRuns> {
         self.methods.iter().find(|m| m.method == method)
-    }
-}
-
-/// A method as `--method` spells it, with `-continuous` for continuous masks.
-fn method_label(config: &RunConfig) -> String {
-    let name = match config.method {
-        Method::Ppo => "ppo",
-        Method::MaskRi => "mask-ri",
-        Method::MaskLc => "mask-lc",
-        Method::MaskBlc => "mask-blc",
-    };
-    match (config.method, config.mask_kind) {
-        (Method::Ppo, _) | (_, MaskKindConfig::Binary) => name.to_owned(),
-        (_, MaskKindConfig::Continuous) => format!("{name}-continuous"),
     }
 }
 
@@ -459,6 +445,7 @@ pub(super) mod fixture {
             },
             train: Vec::new(),
             windows: BTreeMap::new(),
+            stints: Vec::new(),
         };
         let metrics = RunMetrics {
             run: run_id,
@@ -472,6 +459,7 @@ pub(super) mod fixture {
             tpot: Some(tpot),
             tasks,
             forward_transfer_mean: None,
+            cora: None,
         };
         Run { loaded, metrics }
     }

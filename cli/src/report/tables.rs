@@ -1,6 +1,7 @@
 //! `maskrl report tables`: per curriculum, the appendix's per-task tables over seeds: forward
 //! transfer (Tables 19–23), time to X% of optimal (Tables 25–29), final performance, and
-//! TPOT mean ± std.
+//! TPOT mean ± std; for ProcGen, CORA's zero-shot transfer and forgetting matrices per method
+//! (appendix Table 24).
 
 use anyhow::bail;
 
@@ -71,9 +72,31 @@ pub(super) fn run(args: TablesArgs) -> anyhow::Result<usize> {
             Some(table) => out.push_str(&table.render(format)),
             None => out.push_str(&super::no_forward_transfer(c.n_references)),
         }
+        for table in cora_tables(c)? {
+            out.push('\n');
+            out.push_str(&table.render(format));
+        }
     }
     print!("{out}");
     Ok(collection.n_skipped)
+}
+
+/// CORA's matrices of each method, where the curriculum has test tasks (ProcGen).
+fn cora_tables(c: &CurriculumRuns) -> anyhow::Result<Vec<Table>> {
+    let mut tables = Vec::new();
+    for m in &c.methods {
+        let first = &m.runs[0].loaded;
+        let has_test_tasks = crate::cora::Layout::of(&first.config, c.task_names.len())
+            .is_some_and(|l| l.has_test_tasks());
+        if !has_test_tasks {
+            continue;
+        }
+        let runs: Vec<_> = m.runs.iter().map(|r| &r.loaded).collect();
+        if let Some(group) = crate::cora::of_runs(&runs, &c.task_names)? {
+            tables.extend(group.tables());
+        }
+    }
+    Ok(tables)
 }
 
 /// Columns `method`, `1`..`K`, `Avg`.
