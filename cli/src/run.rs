@@ -571,7 +571,7 @@ fn train_ppo(
             let t0 = Instant::now();
             let unroll = match (&mut local, remote) {
                 (Some((venv, act_rng)), _) => {
-                    let acting = trainer.snapshot(n_tasks)?;
+                    let acting = trainer.snapshot(n_tasks, &[task])?;
                     actor::collect_unroll(
                         acting.as_ref(),
                         venv,
@@ -615,7 +615,14 @@ fn train_ppo(
                 .global_iteration
                 .is_multiple_of(cfg.eval.interval_iterations)
             {
-                evals.submit_at(&mut at, task, cycle, trainer.snapshot(n_tasks)?, trainer)?;
+                let all: Vec<usize> = (0..n_tasks).collect();
+                evals.submit_at(
+                    &mut at,
+                    task,
+                    cycle,
+                    trainer.snapshot(n_tasks, &all)?,
+                    trainer,
+                )?;
                 // The bar is hidden when stderr is not a terminal; logs carry the progress then.
                 tracing::info!(
                     task,
@@ -655,7 +662,7 @@ fn gather_rollouts(
     pos: usize,
     shards: usize,
 ) -> anyhow::Result<Unroll> {
-    links.publish(trainer, n_tasks, version, task, pos)?;
+    links.publish(trainer, n_tasks, version, (task, pos), false)?;
     let mut got: Vec<Option<Unroll>> = vec![None; shards];
     let mut waiting_since = Instant::now();
     while got.iter().any(Option::is_none) {

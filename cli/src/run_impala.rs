@@ -244,16 +244,24 @@ impl Links {
         }
     }
 
-    /// Publishes the trainer's current policy for `task` at curriculum `position`.
+    /// Publishes the trainer's current policy for `task` at curriculum `position`. The
+    /// snapshot acts for `task` alone, or for every task where `for_eval` (an eval point pins
+    /// it): computing all twelve ProcGen masks after every learner step cost more than the
+    /// learner's GEMMs on the fc layer.
     pub(crate) fn publish(
         &self,
         trainer: &dyn TrainablePolicy,
         n_tasks: usize,
         version: u64,
-        task: usize,
-        position: usize,
+        (task, position): (usize, usize),
+        for_eval: bool,
     ) -> anyhow::Result<Arc<dyn nn::Policy>> {
-        let snapshot = trainer.snapshot(n_tasks)?;
+        let tasks: Vec<usize> = if for_eval {
+            (0..n_tasks).collect()
+        } else {
+            vec![task]
+        };
+        let snapshot = trainer.snapshot(n_tasks, &tasks)?;
         let weights = if self.encode {
             trainer.publish(&[task])?.to_bytes()?.into()
         } else {
@@ -307,7 +315,7 @@ fn learn(
         }
         // The learner's parameters are published before the first action (SPEC §4.1
         // `sync_before_first_step`).
-        links.publish(trainer, n_tasks, at.global_iteration, task, pos)?;
+        links.publish(trainer, n_tasks, at.global_iteration, (task, pos), false)?;
         let (mut task_frames, mut last_eval_step) = if resumed {
             (start.task_frames, start.last_eval_step)
         } else {
@@ -347,7 +355,12 @@ fn learn(
             task_frames += frames_per_step;
             at.global_step += frames_per_step;
             at.global_iteration += 1;
-            let snapshot = links.publish(trainer, n_tasks, at.global_iteration, task, pos)?;
+            // ProcGen's rule (SPEC §8.1): the first check of a visit, then whenever
+            // more than the interval has passed since the last eval.
+            let first = task_frames == frames_per_step;
+            let eval_due = first || at.global_step > last_eval_step + eval_every;
+            let snapshot =
+                links.publish(trainer, n_tasks, at.global_iteration, (task, pos), eval_due)?;
             let fps = frames_per_step as f64 / t0.elapsed().as_secs_f64();
             links
                 .gauges
@@ -363,10 +376,7 @@ fn learn(
                 impala_losses(&stats, lag),
                 fps,
             )])?;
-            // ProcGen's rule (SPEC §8.1): the first check of a visit, then whenever
-            // more than the interval has passed since the last eval.
-            let first = task_frames == frames_per_step;
-            if first || at.global_step > last_eval_step + eval_every {
+            if eval_due {
                 last_eval_step = at.global_step;
                 evals.submit_at(&mut at, task, cycle, snapshot, trainer)?;
                 tracing::info!(

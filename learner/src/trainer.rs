@@ -3,9 +3,11 @@
 //!
 //! One optimiser lives for the whole run (SPEC §3.4), as in mask-lrl.
 
+use std::collections::BTreeMap;
+use std::collections::btree_map::Entry;
 use std::sync::Arc;
 
-use ndarray::{Array1, Array2, ArrayView2, ArrayViewMutD};
+use ndarray::{Array1, Array2, ArrayD, ArrayView2, ArrayViewMutD};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
@@ -39,8 +41,11 @@ pub trait TrainablePolicy {
     fn start_task(&mut self, task: usize) -> Result<(), Error>;
     /// Task-end event (mask consolidation, SPEC §1.7).
     fn end_task(&mut self) -> Result<(), Error>;
-    /// An immutable copy for acting and evaluating tasks `0..n_tasks`.
-    fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error>;
+    /// An immutable copy for acting and evaluating curriculum `tasks` (of `0..n_tasks`; the
+    /// others answer with an error). Mask methods compute each mask slot's effective weights
+    /// once: actors need the trained task's after every learner step, the evaluator every
+    /// task's at eval points only.
+    fn snapshot(&self, n_tasks: usize, tasks: &[usize]) -> Result<Arc<dyn Policy>, Error>;
     /// The weights of curriculum `tasks` for another process (`nn::wire`): bit-packed
     /// binary masks, float effective weights, or the plain network's parameters.
     fn publish(&self, tasks: &[usize]) -> Result<PolicyWeights, Error>;
@@ -381,11 +386,27 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
         Ok(())
     }
 
-    fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
-        let slots: Vec<usize> = (0..n_tasks).map(|k| self.slot(k)).collect();
-        let snap = NetSnapshot::masked_slots(self.policy.bank(), self.policy.net(), &slots)
-            .map_err(|e| policy_error(e.into()))?;
-        Ok(Arc::new(snap))
+    fn snapshot(&self, n_tasks: usize, tasks: &[usize]) -> Result<Arc<dyn Policy>, Error> {
+        let mut by_slot: BTreeMap<usize, Vec<ArrayD<f32>>> = BTreeMap::new();
+        let mut weights = Vec::with_capacity(tasks.len());
+        for &k in tasks {
+            let slot = self.slot(k);
+            let w = match by_slot.entry(slot) {
+                Entry::Occupied(e) => e.into_mut(),
+                Entry::Vacant(e) => e.insert(
+                    self.policy
+                        .bank()
+                        .compute_effective_weights(slot)
+                        .map_err(|e| policy_error(e.into()))?,
+                ),
+            };
+            weights.push((k, w.clone()));
+        }
+        Ok(Arc::new(NetSnapshot::for_tasks(
+            self.policy.net(),
+            n_tasks,
+            weights,
+        )?))
     }
 
     fn publish(&self, tasks: &[usize]) -> Result<PolicyWeights, Error> {
@@ -513,7 +534,7 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Plain<N> {
         Ok(())
     }
 
-    fn snapshot(&self, n_tasks: usize) -> Result<Arc<dyn Policy>, Error> {
+    fn snapshot(&self, n_tasks: usize, _tasks: &[usize]) -> Result<Arc<dyn Policy>, Error> {
         Ok(Arc::new(NetSnapshot::plain(&self.net, n_tasks)))
     }
 

@@ -21,7 +21,7 @@ fn obs_row(n: usize) -> Vec<f32> {
 /// Action 2 pays 1, the others 0; episodes last one step. `uniform` acts uniformly at random
 /// (off-policy data), else with the policy itself.
 fn unroll(policy: &dyn TrainablePolicy, uniform: bool, rng: &mut Pcg64) -> Unroll {
-    let snap = policy.snapshot(1).unwrap();
+    let snap = policy.snapshot(1, &[0]).unwrap();
     let mut u = Unroll::with_capacity(0, 0, T, N, OBS);
     let obs = Array2::from_shape_fn((N, OBS), |(n, i)| obs_row(n)[i]);
     for t in 0..=T {
@@ -60,7 +60,11 @@ fn unroll(policy: &dyn TrainablePolicy, uniform: bool, rng: &mut Pcg64) -> Unrol
 
 fn p_rewarded(policy: &dyn TrainablePolicy) -> f32 {
     let obs = Array2::from_shape_fn((N, OBS), |(n, i)| obs_row(n)[i]);
-    let (logits, _) = policy.snapshot(1).unwrap().infer(0, obs.view()).unwrap();
+    let (logits, _) = policy
+        .snapshot(1, &[0])
+        .unwrap()
+        .infer(0, obs.view())
+        .unwrap();
     logits
         .rows()
         .into_iter()

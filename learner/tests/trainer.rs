@@ -23,7 +23,7 @@ fn bandit_unroll(
     use rand::Rng;
     let n_envs = 4;
     let mut u = Unroll::with_capacity(task, 0, steps, n_envs, OBS);
-    let snapshot = policy.snapshot(task + 1).unwrap();
+    let snapshot = policy.snapshot(task + 1, &[task]).unwrap();
     for _ in 0..=steps {
         let obs = Array2::from_shape_fn((n_envs, OBS), |(n, i)| ((n * 7 + i) % 5) as f32 / 5.0);
         let (logits, values) = snapshot.infer(task, obs.view()).unwrap();
@@ -56,7 +56,7 @@ fn bandit_unroll(
 }
 
 fn prob_of_action_1(policy: &dyn TrainablePolicy, task: usize) -> f32 {
-    let snap = policy.snapshot(task + 1).unwrap();
+    let snap = policy.snapshot(task + 1, &[task]).unwrap();
     let obs = Array2::from_shape_fn((4, OBS), |(n, i)| ((n * 7 + i) % 5) as f32 / 5.0);
     let (logits, _) = snap.infer(task, obs.view()).unwrap();
     let mut total = 0.0;
@@ -103,13 +103,34 @@ fn ppo_raises_the_rewarded_action_for_every_method() {
     }
 }
 
+/// A snapshot for some tasks acts exactly as the full one for them, and refuses the others.
+#[test]
+fn a_snapshot_of_some_tasks_matches_the_full_one_and_refuses_the_rest() {
+    let cfg = small_ppo();
+    let mut policy = for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 9, &cfg).unwrap();
+    let mut rng = Pcg64::seed_from_u64(5);
+    policy.start_task(0).unwrap();
+    let u = bandit_unroll(policy.as_mut(), 0, cfg.rollout_len, &mut rng);
+    ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
+    let obs = Array2::from_shape_fn((2, OBS), |(n, i)| (n * 3 + i) as f32 / 11.0);
+    let full = policy.snapshot(3, &[0, 1, 2]).unwrap();
+    let some = policy.snapshot(3, &[2, 0]).unwrap();
+    for k in [0, 2] {
+        assert_eq!(
+            some.infer(k, obs.view()).unwrap(),
+            full.infer(k, obs.view()).unwrap()
+        );
+    }
+    assert!(some.infer(1, obs.view()).is_err());
+}
+
 #[test]
 fn snapshots_stay_pinned_while_training_goes_on() {
     let cfg = small_ppo();
     let mut policy = for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 9, &cfg).unwrap();
     let mut rng = Pcg64::seed_from_u64(4);
     policy.start_task(0).unwrap();
-    let pinned = policy.snapshot(3).unwrap();
+    let pinned = policy.snapshot(3, &[0, 1, 2]).unwrap();
     let obs = Array2::from_shape_fn((2, OBS), |(n, i)| (n + i) as f32 / 10.0);
     let before: Vec<_> = (0..3)
         .map(|k| pinned.infer(k, obs.view()).unwrap())
@@ -122,7 +143,11 @@ fn snapshots_stay_pinned_while_training_goes_on() {
         .map(|k| pinned.infer(k, obs.view()).unwrap())
         .collect();
     assert_eq!(before, after, "a snapshot changed under training");
-    let fresh = policy.snapshot(3).unwrap().infer(0, obs.view()).unwrap();
+    let fresh = policy
+        .snapshot(3, &[0, 1, 2])
+        .unwrap()
+        .infer(0, obs.view())
+        .unwrap();
     assert_ne!(fresh, before[0], "training did not change the live policy");
 }
 
@@ -137,13 +162,21 @@ fn earlier_tasks_are_untouched_by_later_training() {
         let u = bandit_unroll(policy.as_mut(), 0, cfg.rollout_len, &mut rng);
         ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
         policy.end_task().unwrap();
-        let task0 = policy.snapshot(2).unwrap().infer(0, obs.view()).unwrap();
+        let task0 = policy
+            .snapshot(2, &[0, 1])
+            .unwrap()
+            .infer(0, obs.view())
+            .unwrap();
         policy.start_task(1).unwrap();
         for _ in 0..3 {
             let u = bandit_unroll(policy.as_mut(), 1, cfg.rollout_len, &mut rng);
             ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
         }
-        let later = policy.snapshot(2).unwrap().infer(0, obs.view()).unwrap();
+        let later = policy
+            .snapshot(2, &[0, 1])
+            .unwrap()
+            .infer(0, obs.view())
+            .unwrap();
         assert_eq!(
             task0, later,
             "{method:?}: task 0 changed while task 1 trained"
@@ -193,7 +226,7 @@ fn published_weights_rebuild_the_learners_snapshot_bit_for_bit() {
         let bytes = learner.publish(&[0, 1, 2]).unwrap().to_bytes().unwrap();
         let weights = PolicyWeights::from_bytes(&bytes).unwrap();
         let rebuilt = remote.snapshot_from(weights, n_tasks).unwrap();
-        let local = learner.snapshot(n_tasks).unwrap();
+        let local = learner.snapshot(n_tasks, &[0, 1, 2]).unwrap();
         let obs = Array2::from_shape_fn((3, OBS), |(n, i)| ((n + 2 * i) % 7) as f32 / 7.0);
         for k in 0..n_tasks {
             assert_eq!(
@@ -247,7 +280,7 @@ fn procgen_weights_with_shared_mask_slots_travel_once_per_slot() {
     let rebuilt = make()
         .snapshot_from(PolicyWeights::from_bytes(&bytes).unwrap(), 4)
         .unwrap();
-    let local = learner.snapshot(4).unwrap();
+    let local = learner.snapshot(4, &[0, 1, 2, 3]).unwrap();
     let obs = Array2::from_shape_fn((1, local.obs_dim()), |(_, i)| (i % 256) as f32);
     for k in 0..4 {
         assert_eq!(

@@ -1,13 +1,25 @@
 //! [`Buffer`]: a reusable f32 tensor whose storage only ever grows, so that the steady state
 //! of a training or acting loop (same batch sizes over and over) allocates nothing.
+//!
+//! A buffer is scratch space, not state: cloning one gives an empty buffer. Networks are
+//! cloned into every published snapshot, and the learner's buffers (sized for a 672-row
+//! ProcGen batch, ~0.3 GB of im2col matrices and activations) would otherwise be copied with
+//! them on every learner step.
 
 use ndarray::{ArrayView1, ArrayView2, ArrayView4, ArrayViewMut1, ArrayViewMut2, ArrayViewMut4};
 
 /// A growable f32 tensor with a current shape.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Default)]
 pub struct Buffer {
     data: Vec<f32>,
     shape: Vec<usize>,
+}
+
+impl Clone for Buffer {
+    /// An empty buffer: the contents of scratch space are never carried over.
+    fn clone(&self) -> Self {
+        Self::default()
+    }
 }
 
 impl Buffer {
@@ -85,5 +97,20 @@ impl Buffer {
             [a, b, c, d] => (a, b, c, d),
             _ => panic!("buffer of shape {:?} viewed as 4-D", self.shape),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_clone_is_empty_scratch() {
+        let mut b = Buffer::new();
+        b.reshape(&[2, 3]);
+        b.as_mut_slice().fill(1.0);
+        let c = b.clone();
+        assert!(c.as_slice().is_empty() && c.shape().is_empty());
+        assert_eq!(b.as_slice(), &[1.0; 6]);
     }
 }

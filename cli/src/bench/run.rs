@@ -140,7 +140,7 @@ fn measure(cfg: &RunConfig, task: usize, seconds: f64) -> anyhow::Result<Split> 
     let start = Instant::now();
     while snapshot.len() < 3 || start.elapsed().as_secs_f64() < seconds {
         let t = Instant::now();
-        let acting = trainer.snapshot(n_tasks)?;
+        let acting = trainer.snapshot(n_tasks, &[task])?;
         snapshot.push(ms(t));
         let t = Instant::now();
         let unroll = actor::collect_unroll(
@@ -156,7 +156,8 @@ fn measure(cfg: &RunConfig, task: usize, seconds: f64) -> anyhow::Result<Split> 
         ppo_update(trainer.as_mut(), &unroll, ppo, &mut rng)?;
         update.push(ms(t));
     }
-    let snap = trainer.snapshot(n_tasks)?;
+    let all: Vec<usize> = (0..n_tasks).collect();
+    let snap = trainer.snapshot(n_tasks, &all)?;
     let mut eval_env = registry::make(&cfg.curriculum)?;
     let t = Instant::now();
     for k in 0..n_tasks {

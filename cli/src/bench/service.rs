@@ -52,7 +52,7 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let mut venv = VecEnv::new(envs, cfg.seed);
     venv.set_task(0)?;
     let mut rng = Pcg64::seed_from_u64(cfg.seed);
-    let acting = trainer.snapshot(n_tasks)?;
+    let acting = trainer.snapshot(n_tasks, &[0])?;
     let unroll = actor::collect_unroll(acting.as_ref(), &mut venv, 0, 0, im.unroll_len, &mut rng)?;
     let mut figures = Vec::new();
     let shape = UnrollShape {
