@@ -27,7 +27,7 @@ use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
 use transport::codec::UnrollShape;
 use transport::grpc::security::ServerTls;
-use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges};
+use transport::grpc::server::{DEFAULT_ROOM_PATIENCE, JoinInfo, LearnerEndpoint, LearnerGauges};
 use transport::queue::{PopError, UnrollQueue};
 use transport::report::Reporter;
 use transport::shm::{self, IngressTarget};
@@ -202,6 +202,7 @@ pub(crate) fn serve_remote(
         checkpoint: Arc::new(Mutex::new(Some(
             ctx.dir.join(CHECKPOINT_DIR).display().to_string(),
         ))),
+        room_patience: DEFAULT_ROOM_PATIENCE,
     };
     let server = transport::grpc::server::serve(endpoint, opts.listen)?;
     let addr_file = ctx.dir.join(LEARNER_ADDR_FILE);

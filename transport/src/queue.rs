@@ -57,6 +57,8 @@ struct Queued {
 pub struct UnrollQueue {
     items: Mutex<State>,
     changed: Condvar,
+    /// Wakes async producers ([`UnrollQueue::push_async`]) whenever something left.
+    room: tokio::sync::Notify,
     capacity: usize,
     pub counters: IngressCounters,
 }
@@ -81,6 +83,7 @@ impl UnrollQueue {
         Self {
             items: Mutex::new(State::default()),
             changed: Condvar::new(),
+            room: tokio::sync::Notify::new(),
             capacity,
             counters: IngressCounters::default(),
         }
@@ -134,6 +137,44 @@ impl UnrollQueue {
                 }
             }
         }
+        self.enqueue(state, unroll, position, shard)
+    }
+
+    /// [`UnrollQueue::push_from`] for a network stream: waits, without holding the
+    /// runtime's thread, up to `patience` for room, and only then drops the oldest. A remote
+    /// actor whose stream is not read is held back by HTTP/2 flow control, as torchbeast's
+    /// actors wait for a free buffer, instead of its unrolls being collected and thrown away.
+    pub async fn push_async(
+        &self,
+        unroll: Unroll,
+        position: u32,
+        shard: u32,
+        patience: Duration,
+    ) -> bool {
+        let deadline = tokio::time::Instant::now() + patience;
+        loop {
+            // Registered before the check, so a pop between the check and the wait wakes it.
+            let room = self.room.notified();
+            {
+                let state = self.lock();
+                if state.closed || state.queue.len() < self.capacity {
+                    return self.enqueue(state, unroll, position, shard);
+                }
+            }
+            if tokio::time::timeout_at(deadline, room).await.is_err() {
+                return self.push_from(unroll, position, shard, WhenFull::DropOldest);
+            }
+        }
+    }
+
+    /// Appends to a queue with room (or refuses when it is closed).
+    fn enqueue(
+        &self,
+        mut state: std::sync::MutexGuard<'_, State>,
+        unroll: Unroll,
+        position: u32,
+        shard: u32,
+    ) -> bool {
         if state.closed {
             return false;
         }
@@ -180,12 +221,13 @@ impl UnrollQueue {
                     continue;
                 }
                 drop(state);
-                self.changed.notify_all();
+                self.wake();
                 self.counters.lag_sum.fetch_add(lag, Ordering::Relaxed);
                 IngressCounters::count(&self.counters.consumed);
                 return Ok((q.unroll, q.shard));
             }
             self.changed.notify_all();
+            self.room.notify_waiters();
             if state.closed {
                 return Err(PopError::Closed);
             }
@@ -220,14 +262,20 @@ impl UnrollQueue {
             state.queue.clear();
             n
         };
-        self.changed.notify_all();
+        self.wake();
         n
     }
 
     /// Wakes every waiter; pushes fail from now on and pops fail once the queue is empty.
     pub fn close(&self) {
         self.lock().closed = true;
+        self.wake();
+    }
+
+    /// Wakes blocked producers and consumers, and async producers: something left.
+    fn wake(&self) {
         self.changed.notify_all();
+        self.room.notify_waiters();
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
@@ -286,6 +334,33 @@ mod tests {
         assert_eq!(q.pop(0, 1, 5, NOW).unwrap().policy_version, 1);
         assert_eq!(q.pop(0, 1, 5, NOW), Err(PopError::Closed));
         assert!(!q.push(unroll(2), 0, WhenFull::Block));
+    }
+
+    #[test]
+    fn push_async_waits_for_room_then_drops_the_oldest() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .build()
+            .unwrap();
+        let q = std::sync::Arc::new(UnrollQueue::new(1));
+        q.push(unroll(0), 0, WhenFull::Block);
+        let consumer = {
+            let q = q.clone();
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(30));
+                q.pop(0, 1, 5, NOW).unwrap().policy_version
+            })
+        };
+        // Room appears within the patience: nothing is dropped.
+        assert!(rt.block_on(q.push_async(unroll(1), 0, 0, Duration::from_secs(10))));
+        assert_eq!(consumer.join().unwrap(), 0);
+        assert_eq!(q.counters.dropped_oldest.load(Ordering::Relaxed), 0);
+        // None appears: after the patience the oldest goes, counted.
+        assert!(rt.block_on(q.push_async(unroll(2), 0, 0, Duration::from_millis(10))));
+        assert_eq!(q.counters.dropped_oldest.load(Ordering::Relaxed), 1);
+        assert_eq!(q.pop(0, 2, 5, NOW).unwrap().policy_version, 2);
+        q.close();
+        assert!(!rt.block_on(q.push_async(unroll(3), 0, 0, Duration::from_secs(10))));
     }
 
     #[test]

@@ -11,7 +11,7 @@ use transport::TransportError;
 use transport::codec::{self, Origin};
 use transport::grpc::client::LearnerLink;
 use transport::grpc::security::{ClientSecurity, ClientTls, ServerTls};
-use transport::grpc::server::serve;
+use transport::grpc::server::{LearnerEndpoint, serve};
 use transport::link::UnrollSink;
 
 use common::{endpoint, serve_and_connect, unroll, wait_until};
@@ -146,7 +146,11 @@ fn a_wrong_or_missing_token_is_refused() {
 
 #[test]
 fn a_flooding_actor_drops_the_oldest_and_memory_stays_bounded() {
-    let ep = endpoint(3, None);
+    // No patience: a full queue drops its oldest at once.
+    let ep = LearnerEndpoint {
+        room_patience: Duration::ZERO,
+        ..endpoint(3, None)
+    };
     let (_server, link) = serve_and_connect(&ep);
     let join = link.join("flood", "grpc").unwrap();
     let mut sink = link.unroll_sink(&join);
@@ -165,6 +169,40 @@ fn a_flooding_actor_drops_the_oldest_and_memory_stays_bounded() {
         197
     );
     assert_eq!(link.status().unwrap().dropped_oldest, 197);
+}
+
+/// With patience, a full queue holds the stream back instead: an actor faster than its
+/// learner loses nothing, and the queue never grows past its capacity.
+#[test]
+fn a_full_queue_holds_a_fast_actor_back_and_drops_nothing() {
+    let ep = endpoint(2, None);
+    let (_server, link) = serve_and_connect(&ep);
+    let join = link.join("fast", "grpc").unwrap();
+    let consumer = {
+        let queue = ep.queue.clone();
+        std::thread::spawn(move || {
+            let mut got = Vec::new();
+            while got.len() < 30 {
+                std::thread::sleep(Duration::from_millis(5));
+                match queue.pop(1, 5, u64::MAX, Duration::from_secs(3)) {
+                    Ok(u) => got.push(u.policy_version),
+                    Err(_) => break, // what was dropped never comes
+                }
+                assert!(queue.len() <= 2);
+            }
+            got
+        })
+    };
+    let mut sink = link.unroll_sink(&join);
+    // Versions up to the published 5, so that the order can be checked too.
+    for v in 0..30 {
+        sink.send(unroll(v % 6), 1).unwrap();
+    }
+    let summary = sink.finish().unwrap();
+    assert_eq!(summary.accepted, 30, "{summary:?}");
+    let expected: Vec<u64> = (0..30).map(|v| v % 6).collect();
+    assert_eq!(consumer.join().unwrap(), expected);
+    assert_eq!(ep.queue.counters.dropped_oldest.load(Ordering::Relaxed), 0);
 }
 
 #[test]

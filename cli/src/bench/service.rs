@@ -22,7 +22,9 @@ use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
 use transport::codec::UnrollShape;
 use transport::grpc::client::LearnerLink;
-use transport::grpc::server::{JoinInfo, LearnerEndpoint, LearnerGauges, serve};
+use transport::grpc::server::{
+    DEFAULT_ROOM_PATIENCE, JoinInfo, LearnerEndpoint, LearnerGauges, serve,
+};
 use transport::link::UnrollSink;
 use transport::queue::UnrollQueue;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
@@ -310,6 +312,7 @@ fn feed(
         token: None,
         tls: None,
         checkpoint: Default::default(),
+        room_patience: DEFAULT_ROOM_PATIENCE,
     };
     let server = serve(endpoint, "127.0.0.1:0".parse()?)?;
     let addr = server.addr().to_string();

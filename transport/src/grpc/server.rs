@@ -19,10 +19,15 @@ use crate::board::{EvalBoard, NextEval, PolicyBoard};
 use crate::codec::{self, UnrollShape};
 use crate::grpc::security::ServerTls;
 use crate::grpc::{BearerCheck, Server, head_to_wire, tuned_server};
-use crate::queue::{UnrollQueue, WhenFull};
+use crate::queue::UnrollQueue;
 
 /// The longest a long-poll RPC waits before answering "nothing new".
 const MAX_WAIT: Duration = Duration::from_secs(30);
+
+/// How long an unroll stream waits for room in a full queue (holding its actor back through
+/// HTTP/2 flow control) before the queue's oldest unroll is dropped for it: a learner that
+/// pauses (checkpoint, eval hand-off) for longer gets fresh unrolls when it comes back.
+pub const DEFAULT_ROOM_PATIENCE: Duration = Duration::from_secs(1);
 
 /// What the learner tells a joining actor.
 #[derive(Clone, Debug)]
@@ -73,6 +78,9 @@ pub struct LearnerEndpoint {
     pub tls: Option<ServerTls>,
     /// The latest checkpoint directory (for the `Checkpoint` RPC).
     pub checkpoint: Arc<Mutex<Option<String>>>,
+    /// How long a stream waits for room in a full queue before the oldest unroll is dropped
+    /// ([`DEFAULT_ROOM_PATIENCE`]; zero drops at once).
+    pub room_patience: Duration,
 }
 
 /// The service state behind the endpoint.
@@ -150,7 +158,14 @@ impl learner_server::Learner for Service {
                 .and_then(|()| codec::decode(&msg, &self.endpoint.shape));
             match checked {
                 Ok((unroll, origin)) => {
-                    if !queue.push_from(unroll, origin.position, origin.shard, WhenFull::DropOldest)
+                    if !queue
+                        .push_async(
+                            unroll,
+                            origin.position,
+                            origin.shard,
+                            self.endpoint.room_patience,
+                        )
+                        .await
                     {
                         return Err(Status::unavailable("the learner is shutting down"));
                     }

@@ -52,6 +52,7 @@ pub fn endpoint(capacity: usize, token: Option<&str>) -> LearnerEndpoint {
         token: token.map(str::to_owned),
         tls: None,
         checkpoint: Arc::new(Mutex::new(None)),
+        room_patience: transport::grpc::server::DEFAULT_ROOM_PATIENCE,
     }
 }
 
