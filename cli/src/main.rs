@@ -72,6 +72,7 @@ fn main() -> anyhow::Result<()> {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -94,5 +95,20 @@ fn main() -> anyhow::Result<()> {
         Command::Scale(args) => service::launch::scale(args),
         Command::Status(args) => service::query::status(args),
         Command::Query(args) => service::query::query(args),
+    }
+}
+
+/// glibc hands freed blocks above 128 KiB back to the kernel (as mmap'd chunks or by trimming
+/// the heap), so the activations and gradients a train step allocates and frees (one 200×200
+/// weight is 160 KB) fault their pages in afresh on every step: that was half the time of a
+/// batch-8 MLP train step here (883 → 420 µs with these settings, MASK LC). Freed memory
+/// stays in the heap instead; only blocks of 32 MiB and more are mapped on their own.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: called at the start of main, before any thread exists; mallopt only sets
+    // allocator parameters.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
 }
