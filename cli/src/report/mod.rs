@@ -32,7 +32,7 @@ use std::path::PathBuf;
 use anyhow::bail;
 
 use evaluator::store::RunStatus;
-use learner::config::RunConfig;
+use learner::config::{Algorithm, RunConfig};
 use stats::TepRule;
 
 use crate::runs::{self, LoadedRun, RunMetrics, method_label};
@@ -165,17 +165,28 @@ fn method_rank(method: &str) -> (usize, String) {
 }
 
 /// What makes the eval points and TPOT of two runs of one curriculum comparable: the steps per
-/// task, the iteration size and the eval cadence.
+/// task and cycles, the iteration (PPO) or batch (IMPALA) size and the eval cadence.
 fn schedule(config: &RunConfig) -> String {
-    format!(
-        "steps_per_task {} × scale {}, {} workers × rollout {}, eval every {} iterations × {} episodes",
-        config.steps_per_task,
-        config.scale,
-        config.ppo.n_workers,
-        config.ppo.rollout_len,
-        config.eval.interval_iterations,
-        config.eval.episodes
-    )
+    let steps = format!(
+        "steps_per_task {} × scale {}, {} cycle(s)",
+        config.steps_per_task, config.scale, config.cycles
+    );
+    match config.algorithm {
+        Algorithm::Ppo => format!(
+            "{steps}, {} workers × rollout {}, eval every {} iterations × {} episodes",
+            config.ppo.n_workers,
+            config.ppo.rollout_len,
+            config.eval.interval_iterations,
+            config.eval.episodes
+        ),
+        Algorithm::Impala => {
+            let im = &config.impala;
+            format!(
+                "{steps}, IMPALA batch {} × unroll {}, eval every {} frames × {} episodes",
+                im.batch_size, im.unroll_len, im.eval_interval_steps, config.eval.episodes
+            )
+        }
+    }
 }
 
 /// Reads, filters, checks and groups the run folders (see the module doc).
@@ -373,6 +384,18 @@ mod tests {
         let mut ct12 = run("ct12", "ppo").loaded;
         ct12.config.scale = 0.5;
         check_schedules(&[run("ct8", "mask-lc").loaded, ct12]).unwrap();
+        // IMPALA runs are told apart by their own cadence, not by the unused PPO fields.
+        let impala = |interval| {
+            let mut r = run("procgen", "mask-lc").loaded;
+            r.config.algorithm = Algorithm::Impala;
+            r.config.impala.eval_interval_steps = interval;
+            r
+        };
+        check_schedules(&[impala(250_000), impala(250_000)]).unwrap();
+        let err = check_schedules(&[impala(250_000), impala(500_000)])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("eval every 500000 frames"), "{err}");
     }
 
     #[test]
