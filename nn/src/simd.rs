@@ -37,34 +37,56 @@ pub(crate) use with_avx2;
 const LANES: usize = 8;
 const BLOCK: usize = 1024;
 
-/// `Σ a ⊙ b`: eight f32 lanes (so the loop vectorises) over blocks of 1024 entries, each
-/// block's sum added into an f64 total, so the rounding error does not grow with the length.
+/// `Σ a ⊙ b` alone: the reference [`dots`] must match bit for bit.
+#[cfg(test)]
 pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     debug_assert_eq!(a.len(), b.len());
     with_avx2!(blocked_sum(a, b, |x, y| x * y) as f32)
 }
 
-/// `Σ a²`, accumulated as [`dot`] does, returned in f64.
+/// `Σ a²`, accumulated as [`dots`] does, returned in f64.
 pub(crate) fn sum_sq(a: &[f32]) -> f64 {
     with_avx2!(blocked_sum(a, a, |x, _| x * x))
 }
 
-#[inline(always)]
-fn blocked_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f64 {
-    let mut total = 0.0f64;
-    for (a, b) in a.chunks(BLOCK).zip(b.chunks(BLOCK)) {
-        let mut acc = [0.0f32; LANES];
-        let (a_main, a_tail) = a.split_at(a.len() / LANES * LANES);
-        let (b_main, b_tail) = b.split_at(a_main.len());
-        for (x, y) in a_main.chunks_exact(LANES).zip(b_main.chunks_exact(LANES)) {
-            for lane in 0..LANES {
-                acc[lane] += term(x[lane], y[lane]);
+/// `Σ a ⊙ b_j` for every `b_j` (eight f32 lanes per block of 1024 entries, the block sums
+/// added in f64, so the rounding error does not grow with the length), in one pass over `a`:
+/// each 4 KB block of `a` is read once for all `b_j` while it sits in L1 (MASK LC's β
+/// gradients take one such sum per earlier mask, over every weight of a layer).
+pub(crate) fn dots(a: &[f32], bs: &[&[f32]]) -> Vec<f32> {
+    debug_assert!(bs.iter().all(|b| b.len() == a.len()));
+    with_avx2!({
+        let mut totals = vec![0.0f64; bs.len()];
+        for start in (0..a.len()).step_by(BLOCK) {
+            let end = (start + BLOCK).min(a.len());
+            for (total, b) in totals.iter_mut().zip(bs) {
+                *total += block_sum(&a[start..end], &b[start..end], |x, y| x * y);
             }
         }
-        let tail: f32 = a_tail.iter().zip(b_tail).map(|(&x, &y)| term(x, y)).sum();
-        total += acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64;
+        totals.into_iter().map(|t| t as f32).collect()
+    })
+}
+
+#[inline(always)]
+fn blocked_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f64 {
+    a.chunks(BLOCK)
+        .zip(b.chunks(BLOCK))
+        .fold(0.0f64, |total, (a, b)| total + block_sum(a, b, term))
+}
+
+/// One block's sum: eight f32 lanes, then the lanes and the tail added in f64.
+#[inline(always)]
+fn block_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f64 {
+    let mut acc = [0.0f32; LANES];
+    let (a_main, a_tail) = a.split_at(a.len() / LANES * LANES);
+    let (b_main, b_tail) = b.split_at(a_main.len());
+    for (x, y) in a_main.chunks_exact(LANES).zip(b_main.chunks_exact(LANES)) {
+        for lane in 0..LANES {
+            acc[lane] += term(x[lane], y[lane]);
+        }
     }
-    total
+    let tail: f32 = a_tail.iter().zip(b_tail).map(|(&x, &y)| term(x, y)).sum();
+    acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64
 }
 
 #[cfg(test)]
@@ -108,5 +130,25 @@ mod tests {
             .collect();
         let plain = blocked_sum(&a, &b, |x, y| x * y) as f32;
         assert_eq!(dot(&a, &b).to_bits(), plain.to_bits());
+    }
+
+    #[test]
+    fn dots_are_each_dot_bit_for_bit() {
+        for n in [0, 5, 1024, 2500] {
+            let a: Vec<f32> = (0..n)
+                .map(|i| ((i * 31 % 97) as f32 - 48.0) / 9.0)
+                .collect();
+            let bs: Vec<Vec<f32>> = (0..3)
+                .map(|j| {
+                    (0..n)
+                        .map(|i| ((i * (j + 5)) % 53) as f32 / 17.0 - 1.5)
+                        .collect()
+                })
+                .collect();
+            let refs: Vec<&[f32]> = bs.iter().map(Vec::as_slice).collect();
+            let each: Vec<u32> = refs.iter().map(|b| dot(&a, b).to_bits()).collect();
+            let all: Vec<u32> = dots(&a, &refs).iter().map(|v| v.to_bits()).collect();
+            assert_eq!(all, each, "n={n}");
+        }
     }
 }

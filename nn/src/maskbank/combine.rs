@@ -10,7 +10,7 @@
 //! ```
 
 use super::MaskKind;
-use crate::simd::{dot, with_avx2};
+use crate::simd::{dots, with_avx2};
 
 /// `torch.softmax` over one row, in f32: subtract the maximum, exponentiate, normalise.
 pub(crate) fn softmax(logits: &[f32]) -> Vec<f32> {
@@ -105,9 +105,9 @@ pub(crate) fn scaled(mut v: Vec<f32>, c: f32) -> Vec<f32> {
     v
 }
 
-/// `∂L/∂b_j = Σ G ⊙ S_j` for every slot.
+/// `∂L/∂b_j = Σ G ⊙ S_j` for every slot, in one pass over G.
 pub(crate) fn coefficient_grads(g: &[f32], slots: &[&[f32]]) -> Vec<f32> {
-    slots.iter().map(|s| dot(g, s)).collect()
+    dots(g, slots)
 }
 
 /// The softmax Jacobian applied to `∂L/∂b`: `∂L/∂β_i = b_i (∂L/∂b_i − Σ_j b_j ∂L/∂b_j)`.
