@@ -247,8 +247,8 @@ impl Links {
 
     /// Publishes the trainer's current policy for `task` at curriculum `position`. The
     /// snapshot acts for `task` alone, or for every task where `for_eval` (an eval point pins
-    /// it): computing all twelve ProcGen masks after every learner step cost more than the
-    /// learner's GEMMs on the fc layer.
+    /// it): computing all twelve ProcGen masks after every learner step took about a quarter
+    /// of the ProcGen learner's time.
     pub(crate) fn publish(
         &self,
         trainer: &dyn TrainablePolicy,
