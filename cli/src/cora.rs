@@ -105,31 +105,29 @@ impl CoraGroup {
             self.method,
             if n == 1 { "" } else { "s" }
         );
-        let notes = |positive: &str| {
-            let mut notes = vec![format!(
+        let table = |title: &str, m: &CoraMatrix, positive: &str| {
+            let mut t = matrix_table(format!("{title} ({over})"), &self.rows, &self.columns, m);
+            t.notes.push(format!(
                 "rows: the affected task's curve; columns: the impactor's training stint; \
                  positive = {positive}; `--` undefined or not reached"
-            )];
+            ));
             if n == 1 {
-                notes.push("one run: no SEM".to_owned());
+                t.notes.push("one run: no SEM".to_owned());
             }
-            notes
+            t
         };
-        let mut transfer = matrix_table(
-            format!("CORA isolated zero-shot forward transfer ({over})"),
-            &self.rows,
-            &self.columns,
-            &self.tables.transfer,
-        );
-        transfer.notes = notes("transfer");
-        let mut forgetting = matrix_table(
-            format!("CORA isolated forgetting, cycle 1 ({over})"),
-            &self.rows,
-            &self.columns,
-            &self.tables.forgetting,
-        );
-        forgetting.notes = notes("forgetting");
-        [transfer, forgetting]
+        [
+            table(
+                "CORA isolated zero-shot forward transfer",
+                &self.tables.transfer,
+                "transfer",
+            ),
+            table(
+                "CORA isolated forgetting, cycle 1",
+                &self.tables.forgetting,
+                "forgetting",
+            ),
+        ]
     }
 }
 

@@ -3,11 +3,9 @@
 //!
 //! One optimiser lives for the whole run (SPEC §3.4), as in mask-lrl.
 
-use std::collections::BTreeMap;
-use std::collections::btree_map::Entry;
 use std::sync::Arc;
 
-use ndarray::{Array1, Array2, ArrayD, ArrayView2, ArrayViewMutD};
+use ndarray::{Array1, Array2, ArrayView2, ArrayViewMutD};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
@@ -387,26 +385,11 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
     }
 
     fn snapshot(&self, n_tasks: usize, tasks: &[usize]) -> Result<Arc<dyn Policy>, Error> {
-        let mut by_slot: BTreeMap<usize, Vec<ArrayD<f32>>> = BTreeMap::new();
-        let mut weights = Vec::with_capacity(tasks.len());
-        for &k in tasks {
-            let slot = self.slot(k);
-            let w = match by_slot.entry(slot) {
-                Entry::Occupied(e) => e.into_mut(),
-                Entry::Vacant(e) => e.insert(
-                    self.policy
-                        .bank()
-                        .compute_effective_weights(slot)
-                        .map_err(|e| policy_error(e.into()))?,
-                ),
-            };
-            weights.push((k, w.clone()));
-        }
-        Ok(Arc::new(NetSnapshot::for_tasks(
-            self.policy.net(),
-            n_tasks,
-            weights,
-        )?))
+        let slots: Vec<(usize, usize)> = tasks.iter().map(|&k| (k, self.slot(k))).collect();
+        let snap =
+            NetSnapshot::masked_slots(self.policy.bank(), self.policy.net(), n_tasks, &slots)
+                .map_err(|e| policy_error(e.into()))?;
+        Ok(Arc::new(snap))
     }
 
     fn publish(&self, tasks: &[usize]) -> Result<PolicyWeights, Error> {

@@ -164,22 +164,30 @@ impl<N: RowNet> NetSnapshot<N> {
         net: &N,
         n_tasks: usize,
     ) -> std::result::Result<Self, MaskBankError> {
-        let slots: Vec<usize> = (0..n_tasks).collect();
-        Self::masked_slots(bank, net, &slots)
+        let tasks: Vec<(usize, usize)> = (0..n_tasks).map(|k| (k, k)).collect();
+        Self::masked_slots(bank, net, n_tasks, &tasks)
     }
 
-    /// As [`NetSnapshot::masked`], curriculum task k using the bank's task `slots[k]`
-    /// (ProcGen: a game's train and test task share one mask).
+    /// As [`NetSnapshot::masked`], for the curriculum tasks of `tasks` only, given as
+    /// `(task, bank slot)` (ProcGen: a game's train and test task share one slot); the other
+    /// tasks of `0..n_tasks` answer with an error. Each slot's effective weights are computed
+    /// once: an actor needs only the trained task's, after every learner step.
     pub fn masked_slots(
         bank: &MaskBank,
         net: &N,
-        slots: &[usize],
+        n_tasks: usize,
+        tasks: &[(usize, usize)],
     ) -> std::result::Result<Self, MaskBankError> {
-        let effective = slots
-            .iter()
-            .map(|&slot| bank.compute_effective_weights(slot).map(Some))
-            .collect::<std::result::Result<_, _>>()?;
-        Ok(Self::new(effective, slots.len(), net))
+        let mut effective: Vec<Option<Vec<ArrayD<f32>>>> = vec![None; n_tasks];
+        for (i, &(task, slot)) in tasks.iter().enumerate() {
+            assert!(task < n_tasks, "task {task} of a {n_tasks}-task snapshot");
+            let weights = match tasks[..i].iter().find(|&&(_, s)| s == slot) {
+                Some(&(twin, _)) => effective[twin].clone().expect("filled at its turn"),
+                None => bank.compute_effective_weights(slot)?,
+            };
+            effective[task] = Some(weights);
+        }
+        Ok(Self::new(effective, n_tasks, net))
     }
 
     /// Snapshot of a mask-form `net` from effective weights received for some of the tasks

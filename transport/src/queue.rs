@@ -226,8 +226,7 @@ impl UnrollQueue {
                 IngressCounters::count(&self.counters.consumed);
                 return Ok((q.unroll, q.shard));
             }
-            self.changed.notify_all();
-            self.room.notify_waiters();
+            self.wake();
             if state.closed {
                 return Err(PopError::Closed);
             }
