@@ -172,6 +172,7 @@ pub(crate) fn serve_remote(
                 policy: links.board.clone(),
                 admission: admission.clone(),
                 shape,
+                room_patience: DEFAULT_ROOM_PATIENCE,
             };
             shm::Ingress::start(ctx.run_id, target)
         })

@@ -16,6 +16,10 @@ pub enum WhenFull {
     /// The oldest queued unroll is dropped and counted (remote actors must never stall
     /// the learner's network threads).
     DropOldest,
+    /// The producer waits up to this long for room, then drops the oldest (the
+    /// shared-memory ingress: its actors wait behind it, but a learner that stopped
+    /// consuming must not hold them forever).
+    Wait(Duration),
 }
 
 /// Counters of everything the ingress saw, for `Status` and the logs.
@@ -126,12 +130,21 @@ impl UnrollQueue {
         when_full: WhenFull,
     ) -> bool {
         let mut state = self.lock();
+        if let WhenFull::Wait(patience) = when_full {
+            state = self
+                .changed
+                .wait_timeout_while(state, patience, |s| {
+                    !s.closed && s.queue.len() >= self.capacity
+                })
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
         while state.queue.len() >= self.capacity && !state.closed {
             match when_full {
                 WhenFull::Block => {
                     state = self.changed.wait(state).unwrap_or_else(|e| e.into_inner());
                 }
-                WhenFull::DropOldest => {
+                WhenFull::DropOldest | WhenFull::Wait(_) => {
                     state.queue.pop_front();
                     IngressCounters::count(&self.counters.dropped_oldest);
                 }
@@ -360,6 +373,33 @@ mod tests {
         assert_eq!(q.pop(0, 2, 5, NOW).unwrap().policy_version, 2);
         q.close();
         assert!(!rt.block_on(q.push_async(unroll(3), 0, 0, Duration::from_secs(10))));
+    }
+
+    #[test]
+    fn wait_waits_for_room_then_drops_the_oldest() {
+        let q = std::sync::Arc::new(UnrollQueue::new(1));
+        q.push(unroll(0), 0, WhenFull::Block);
+        let consumer = {
+            let q = q.clone();
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(30));
+                q.pop(0, 1, 5, NOW).unwrap().policy_version
+            })
+        };
+        let patient = WhenFull::Wait(Duration::from_secs(10));
+        assert!(
+            q.push(unroll(1), 0, patient),
+            "room appears within the patience"
+        );
+        assert_eq!(consumer.join().unwrap(), 0);
+        assert_eq!(q.counters.dropped_oldest.load(Ordering::Relaxed), 0);
+        let t0 = Instant::now();
+        assert!(q.push(unroll(2), 0, WhenFull::Wait(Duration::from_millis(20))));
+        assert!(t0.elapsed() >= Duration::from_millis(20), "it waited first");
+        assert_eq!(q.counters.dropped_oldest.load(Ordering::Relaxed), 1);
+        assert_eq!(q.pop(0, 2, 5, NOW).unwrap().policy_version, 2);
+        q.close();
+        assert!(!q.push(unroll(3), 0, patient), "closed: refused at once");
     }
 
     #[test]

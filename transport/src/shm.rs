@@ -4,9 +4,15 @@
 //! them there means one admission and one policy path for both transports.
 //!
 //! The learner's [`Ingress`] owns the only subscriber. It is created before the learner
-//! accepts joins, so an actor's publisher always finds it connected. The service overflows
-//! safely (a full subscriber buffer drops its oldest sample, the publisher never blocks: a
-//! dead learner must not hang an actor), and the ingress counts what overflow lost from the
+//! accepts joins, so an actor's publisher always finds it connected.
+//!
+//! Backpressure works as over gRPC. When the learner's queue is full the ingress waits up
+//! to its patience for room before it takes the next sample, and only then drops the
+//! oldest. Meanwhile each publisher's few buffer slots fill and its `send` waits: sleeping,
+//! so that actors on a learner-bound host leave the cores to the learner instead of
+//! collecting unrolls that would be thrown away. A publisher waits at most
+//! [`SEND_PATIENCE`] for one sample (a SIGKILLed learner still looks subscribed until its
+//! files are cleaned up) and then discards it; the ingress counts what was lost from the
 //! gaps in each actor's sequence numbers.
 //!
 //! Dead nodes' files (a SIGKILLed actor's) are removed when any node is created and every
@@ -21,6 +27,8 @@ use std::time::{Duration, Instant};
 use iceoryx2::node::{Node, NodeBuilder};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::BackpressureStrategy;
 use iceoryx2::prelude::{AllocationStrategy, LogLevel, ServiceName, SignalHandlingMode};
 use iceoryx2::prelude::{NodeName, PortFactory as _};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
@@ -39,9 +47,18 @@ use crate::queue::{UnrollQueue, WhenFull};
 
 /// Same-host actors the service admits at once.
 const MAX_PUBLISHERS: usize = 256;
-/// Samples waiting in the ingress's buffer per publisher before the oldest is overwritten.
-/// The ingress drains into the learner's queue as they arrive, so this only absorbs bursts.
-const BUFFER: usize = 8;
+/// Samples waiting in the ingress's buffer per publisher before its `send` waits. The
+/// ingress drains into the learner's queue as they arrive, so this only absorbs bursts;
+/// what waits here while the queue is full adds to the policy lag.
+const BUFFER: usize = 2;
+/// The longest a publisher waits for a slot before it discards its sample. Longer than
+/// the learner's room patience (1 s), so a live ingress always makes room first.
+pub const SEND_PATIENCE: Duration = Duration::from_secs(2);
+/// How long a waiting publisher sleeps between its first looks at its buffer; the sleeps
+/// double up to [`SEND_POLL_MAX`], so that many actors waiting out a long learner step wake
+/// a few hundred times a second, not tens of thousands.
+const SEND_POLL: Duration = Duration::from_micros(50);
+const SEND_POLL_MAX: Duration = Duration::from_millis(2);
 /// The longest the ingress sleeps between looks at its buffer, woken or not.
 const WAKE_TIMEOUT: Duration = Duration::from_millis(20);
 const CLEANUP_EVERY: Duration = Duration::from_secs(5);
@@ -102,7 +119,8 @@ fn unroll_service<S: Service>(
         .subscriber_max_buffer_size(BUFFER)
         .subscriber_max_borrowed_samples(1)
         .history_size(0)
-        .enable_safe_overflow(true)
+        // A full buffer makes the publisher wait (see the module's documentation).
+        .enable_safe_overflow(false)
         .open_or_create()
         .map_err(|e| shm_err("unroll service")(format!("{service}: {e:?}")))
 }
@@ -127,6 +145,9 @@ pub struct IngressTarget {
     pub policy: Arc<PolicyBoard>,
     pub admission: Arc<Admission>,
     pub shape: UnrollShape,
+    /// How long the ingress waits for room in a full queue before it drops the oldest
+    /// (the gRPC ingress's `room_patience`).
+    pub room_patience: Duration,
 }
 
 /// The learner's shared-memory ingress: a thread that moves published unrolls into the
@@ -228,7 +249,7 @@ impl IngressPorts {
                 tracing::warn!(error = ?e, "shared-memory wake-up failed");
                 std::thread::sleep(WAKE_TIMEOUT);
             }
-            loop {
+            while !stop.load(Ordering::Relaxed) {
                 match self.subscriber.receive() {
                     Ok(Some(sample)) => {
                         if !admit(sample.payload(), target, &mut check) {
@@ -295,7 +316,8 @@ fn admit(bytes: &[u8], target: &IngressTarget, seqs: &mut SeqCheck) -> bool {
             if lost > 0 {
                 queue.count_dropped_oldest(lost);
             }
-            queue.push_from(unroll, origin.position, origin.shard, WhenFull::DropOldest)
+            let when_full = WhenFull::Wait(target.room_patience);
+            queue.push_from(unroll, origin.position, origin.shard, when_full)
         }
         Err(e) => {
             queue.reject();
@@ -308,6 +330,7 @@ fn admit(bytes: &[u8], target: &IngressTarget, seqs: &mut SeqCheck) -> bool {
 /// An actor's end: publishes each unroll and wakes the ingress.
 pub struct ShmUnrollSink {
     service: String,
+    unrolls: publish_subscribe::PortFactory<ipc_threadsafe::Service, [u8], ()>,
     publisher: Publisher<ipc_threadsafe::Service, [u8], ()>,
     notifier: Notifier<ipc_threadsafe::Service>,
     // Dropped last: the ports above belong to it.
@@ -335,12 +358,15 @@ impl ShmUnrollSink {
         }
         let service = join.shm_service.clone();
         let node = node::<ipc_threadsafe::Service>(&format!("maskrl-actor-{}", join.actor_id))?;
-        let publisher = unroll_service(&node, &service)?
+        let unrolls = unroll_service(&node, &service)?;
+        let publisher = unrolls
             .publisher_builder()
             .initial_max_slice_len(64 << 10)
             // Unrolls are all one size; the first one grows the slots to it.
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(wait_for_a_slot)
             .create()
             .map_err(|e| shm_err("publisher")(format!("{e:?}")))?;
         let notifier = wake_service(&node, &service)?
@@ -349,6 +375,7 @@ impl ShmUnrollSink {
             .map_err(|e| shm_err("notifier")(format!("{e:?}")))?;
         Ok(Self {
             service,
+            unrolls,
             publisher,
             notifier,
             _node: node,
@@ -359,32 +386,74 @@ impl ShmUnrollSink {
     }
 }
 
+/// A publisher's wait for a slot in the ingress's buffer. iceoryx2 asks after every failed
+/// try; sleeping here keeps its wait from spinning, or yielding in a loop, on the cores
+/// the learner needs.
+fn wait_for_a_slot(info: &BackpressureInfo) -> BackpressureAction {
+    if info.elapsed_time >= SEND_PATIENCE {
+        return BackpressureAction::DiscardData;
+    }
+    std::thread::sleep(poll_sleep(info.retries));
+    BackpressureAction::Retry
+}
+
+/// The sleep before look `retries` + 1 at a full buffer.
+fn poll_sleep(retries: u64) -> Duration {
+    SEND_POLL
+        .saturating_mul(1 << retries.min(16))
+        .min(SEND_POLL_MAX)
+}
+
+impl ShmUnrollSink {
+    /// Publishes `self.buf` once; how many subscribers took it.
+    fn publish(&self) -> Result<usize, TransportError> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(self.buf.len())
+            .map_err(|e| shm_err("loan")(format!("{} bytes: {e:?}", self.buf.len())))?;
+        sample
+            .write_from_slice(&self.buf)
+            .send()
+            .map_err(|e| shm_err("send")(format!("{e:?}")))
+    }
+
+    fn wake_ingress(&self) {
+        if let Err(e) = self.notifier.notify() {
+            tracing::debug!(error = ?e, "waking the ingress failed");
+        }
+    }
+}
+
 impl UnrollSink for ShmUnrollSink {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
         let msg = codec::encode(&unroll, self.stamp.next(position));
         self.buf.clear();
         msg.encode(&mut self.buf)
             .map_err(|e| shm_err("encoding")(e.to_string()))?;
-        let sample = self
-            .publisher
-            .loan_slice_uninit(self.buf.len())
-            .map_err(|e| shm_err("loan")(format!("{} bytes: {e:?}", self.buf.len())))?;
-        let delivered = sample
-            .write_from_slice(&self.buf)
-            .send()
-            .map_err(|e| shm_err("send")(format!("{e:?}")))?;
-        if delivered == 0 {
-            // No subscriber: the learner is gone (the policy link notices and rejoins).
-            self.undelivered += 1;
-            if self.undelivered.is_power_of_two() {
-                tracing::warn!(
-                    service = self.service,
-                    undelivered = self.undelivered,
-                    "no learner subscribed to the shared-memory ingress"
-                );
+        let start = Instant::now();
+        loop {
+            if self.publish()? > 0 {
+                self.wake_ingress();
+                return Ok(());
             }
-        } else if let Err(e) = self.notifier.notify() {
-            tracing::debug!(error = ?e, "waking the ingress failed");
+            // Nobody took it. A full buffer whose subscriber has not yet connected to this
+            // (new) publisher refuses at once instead of waiting: the ingress connects on its
+            // next look, so wake it and try again. With no subscriber the learner is gone
+            // (the policy link notices and rejoins); after the patience it is stuck.
+            let subscribed = self.unrolls.dynamic_config().number_of_subscribers() > 0;
+            if !subscribed || start.elapsed() >= SEND_PATIENCE {
+                break;
+            }
+            self.wake_ingress();
+            std::thread::sleep(SEND_POLL_MAX);
+        }
+        self.undelivered += 1;
+        if self.undelivered.is_power_of_two() {
+            tracing::warn!(
+                service = self.service,
+                undelivered = self.undelivered,
+                "the shared-memory ingress took no unroll"
+            );
         }
         Ok(())
     }
@@ -401,6 +470,14 @@ mod tests {
             seq,
             ..v1::Unroll::default()
         }
+    }
+
+    #[test]
+    fn a_waiting_publisher_sleeps_longer_and_longer_up_to_the_cap() {
+        assert_eq!(poll_sleep(0), SEND_POLL);
+        assert_eq!(poll_sleep(1), SEND_POLL * 2);
+        assert_eq!(poll_sleep(5), SEND_POLL_MAX.min(SEND_POLL * 32));
+        assert_eq!(poll_sleep(u64::MAX), SEND_POLL_MAX);
     }
 
     #[test]
@@ -429,6 +506,7 @@ mod tests {
                 n_tasks: 2,
                 n_actions: 3,
             },
+            room_patience: Duration::ZERO,
         };
         let (actor_id, incarnation) = target.admission.join();
         let mut seqs = SeqCheck::default();

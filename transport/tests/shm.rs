@@ -1,6 +1,7 @@
 //! The shared-memory ingress through iceoryx2 between real ports (one process, several
-//! nodes): unrolls arrive bit for bit beside the gRPC ones, under the same admission, and an
-//! actor whose learner is gone neither blocks nor fails.
+//! nodes): unrolls arrive bit for bit beside the gRPC ones, under the same admission; a full
+//! queue holds a fast actor back, and an actor whose learner is gone or stuck neither
+//! blocks for long nor fails.
 
 mod common;
 
@@ -21,6 +22,7 @@ fn ingress(ep: &LearnerEndpoint) -> Ingress {
             policy: ep.policy.clone(),
             admission: ep.admission.clone(),
             shape: ep.shape,
+            room_patience: ep.room_patience,
         },
     )
     .unwrap()
@@ -98,4 +100,75 @@ fn a_learner_without_shm_is_named_and_a_gone_learner_does_not_block_the_actor() 
     }
     assert!(t0.elapsed() < Duration::from_secs(5), "sends blocked");
     assert_eq!(ep.queue.len(), 1);
+}
+
+#[test]
+fn a_full_queue_holds_a_fast_shm_actor_back_and_drops_nothing() {
+    let mut ep = endpoint(2, None);
+    let shm = ingress(&ep);
+    ep.join.shm_service = Some(shm.service().to_owned());
+    let (_server, link) = serve_and_connect(&ep);
+    let join = link.join("fast", "shm").unwrap();
+    let consumer = {
+        let queue = ep.queue.clone();
+        std::thread::spawn(move || {
+            let mut got = Vec::new();
+            while got.len() < 30 {
+                std::thread::sleep(Duration::from_millis(5));
+                match queue.pop(1, 5, u64::MAX, Duration::from_secs(3)) {
+                    Ok(u) => got.push(u.policy_version),
+                    Err(_) => break, // what was dropped never comes
+                }
+                assert!(queue.len() <= 2);
+            }
+            got
+        })
+    };
+    let mut sink = ShmUnrollSink::open(&join).unwrap();
+    let t0 = std::time::Instant::now();
+    // Versions up to the published 5, so that the order can be checked too.
+    for v in 0..30 {
+        sink.send(unroll(v % 6), 1).unwrap();
+    }
+    // Queue, the ingress's hand and the buffer hold five: the rest waited for the consumer.
+    assert!(
+        t0.elapsed() >= Duration::from_millis(100),
+        "{:?}",
+        t0.elapsed()
+    );
+    let expected: Vec<u64> = (0..30).map(|v| v % 6).collect();
+    assert_eq!(consumer.join().unwrap(), expected);
+    assert_eq!(ep.queue.counters.dropped_oldest.load(Ordering::Relaxed), 0);
+}
+
+#[test]
+fn a_learner_that_stops_consuming_costs_a_send_only_its_patience() {
+    let mut ep = endpoint(1, None);
+    // The ingress waits (as good as) forever: the learner takes nothing more.
+    ep.room_patience = Duration::from_secs(60);
+    let shm = ingress(&ep);
+    ep.join.shm_service = Some(shm.service().to_owned());
+    let (_server, link) = serve_and_connect(&ep);
+    let join = link.join("stuck", "shm").unwrap();
+    let mut sink = ShmUnrollSink::open(&join).unwrap();
+    sink.send(unroll(5), 1).unwrap();
+    wait_until("the first unroll", || ep.queue.len() == 1);
+    sink.send(unroll(4), 1).unwrap();
+    std::thread::sleep(Duration::from_millis(200)); // the ingress holds it, waiting
+    let t0 = std::time::Instant::now();
+    sink.send(unroll(3), 1).unwrap();
+    sink.send(unroll(2), 1).unwrap();
+    assert!(t0.elapsed() < Duration::from_secs(1), "the buffer had room");
+    let t0 = std::time::Instant::now();
+    sink.send(unroll(1), 1).unwrap();
+    let waited = t0.elapsed();
+    assert!(
+        waited >= transport::shm::SEND_PATIENCE
+            && waited < transport::shm::SEND_PATIENCE + Duration::from_secs(1),
+        "{waited:?}"
+    );
+    // Closing the queue releases the ingress, which stops.
+    ep.queue.close();
+    drop(shm);
+    assert_eq!(ep.queue.counters.accepted.load(Ordering::Relaxed), 1);
 }

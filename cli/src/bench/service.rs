@@ -5,8 +5,13 @@
 //! delivery rate of CT-graph and ProcGen-sized (64×64×3 frames) unrolls with no learner.
 //!
 //! The actors here resend a pre-collected unroll (encoding it each time, as a real actor
-//! does) and keep the learner's queue half full, standing in for HTTP/2 flow control; they
-//! share the machine's cores with the learner, as `maskrl launch` actors do.
+//! does) as fast as the transport takes it: what holds them back is the transport's own
+//! backpressure, HTTP/2 flow control or the shared-memory slots, behind the learner's
+//! queue. They share the machine's cores with the learner, as `maskrl launch` actors do.
+//!
+//! Each fed case is measured in [`ROUNDS`] rounds, each against a ceiling measured right
+//! before it, and the round of median overhead is reported: this VM's speed drifts by more
+//! than the transport costs.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -37,6 +42,8 @@ const CT8: &str = include_str!("../../../configs/ct8.toml");
 const PROCGEN: &str = include_str!("../../../configs/procgen.toml");
 /// The bound on the transport's cost, as a fraction of the learner ceiling.
 const MAX_OVERHEAD: f64 = 0.05;
+/// Ceiling-then-fed rounds per fed case.
+const ROUNDS: usize = 3;
 
 pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let mut cfg = RunConfig::from_toml(CT8).map_err(anyhow::Error::msg)?;
@@ -173,7 +180,7 @@ fn learner_cases(
     for _ in 0..3 {
         impala_step(trainer, &batch, &step_cfg)?;
     }
-    // The ceiling is measured again right before each fed case, and each overhead is
+    // The ceiling is measured again right before each fed round, and each overhead is
     // against its own: this VM's speed drifts by tens of percent over a minute, far more
     // than the transport costs.
     let ceiling_of = |trainer: &mut (dyn learner::trainer::TrainablePolicy + Send)| {
@@ -191,25 +198,31 @@ fn learner_cases(
         .into_iter()
         .flat_map(|t| actors.iter().map(move |&n| (t, n)))
     {
-        let ceiling = ceiling_of(trainer)?;
-        ceilings.push(ceiling);
-        let fed = feed(transport, shape, unroll, n, opts.seconds, |queue, stop| {
-            let (t0, mut steps) = (Instant::now(), 0u64);
-            while !stop.load(Ordering::Relaxed)
-                && (steps < 3 || t0.elapsed().as_secs_f64() < opts.seconds)
-            {
-                let mut got = Vec::with_capacity(per_step);
-                while got.len() < per_step {
-                    if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
-                        got.push(u);
+        let mut rounds = Vec::with_capacity(ROUNDS);
+        for _ in 0..ROUNDS {
+            let ceiling = ceiling_of(trainer)?;
+            ceilings.push(ceiling);
+            let fed = feed(transport, shape, unroll, n, opts.seconds, |queue, stop| {
+                let (t0, mut steps) = (Instant::now(), 0u64);
+                while !stop.load(Ordering::Relaxed)
+                    && (steps < 3 || t0.elapsed().as_secs_f64() < opts.seconds)
+                {
+                    let mut got = Vec::with_capacity(per_step);
+                    while got.len() < per_step {
+                        if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
+                            got.push(u);
+                        }
                     }
+                    let b = Unroll::concat_envs(&got).map_err(anyhow::Error::msg)?;
+                    impala_step(trainer, &b, &step_cfg)?;
+                    steps += 1;
                 }
-                let b = Unroll::concat_envs(&got).map_err(anyhow::Error::msg)?;
-                impala_step(trainer, &b, &step_cfg)?;
-                steps += 1;
-            }
-            Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
-        })?;
+                Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
+            })?;
+            rounds.push((1.0 - fed / ceiling, fed, ceiling));
+        }
+        rounds.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (overhead, fed, ceiling) = rounds[ROUNDS / 2];
         fed_cases.push(Figure {
             bench: "service",
             case: format!("{name} learner fed by {n} {} actor(s)", transport.name()),
@@ -224,7 +237,7 @@ fn learner_cases(
                 "{name} {} transport overhead, {n} actor(s)",
                 transport.name()
             ),
-            value: 100.0 * (1.0 - fed / ceiling),
+            value: 100.0 * overhead,
             unit: "%",
             target: Some(Target::AtMost(100.0 * MAX_OVERHEAD)),
             anchor: None,
@@ -291,6 +304,7 @@ fn feed(
                 policy: policy.clone(),
                 admission: admission.clone(),
                 shape,
+                room_patience: DEFAULT_ROOM_PATIENCE,
             },
         )?),
     };
@@ -321,15 +335,10 @@ fn feed(
     std::thread::scope(|scope| -> anyhow::Result<f64> {
         let senders: Vec<_> = (0..actors)
             .map(|_| {
-                let (addr, queue, stop) = (&addr, &queue, &stop);
+                let (addr, stop) = (&addr, &stop);
                 scope.spawn(move || -> anyhow::Result<()> {
                     let pump = |sink: &mut dyn UnrollSink| -> anyhow::Result<()> {
                         while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
-                            // Woken by the learner's pops, not polling: a polling sender
-                            // steals the cores the learner is measured on.
-                            if !queue.wait_below(queue.capacity() / 2, Duration::from_millis(50)) {
-                                continue;
-                            }
                             sink.send(unroll.clone(), 0)?;
                         }
                         Ok(())
