@@ -9,6 +9,7 @@ mod run;
 mod run_impala;
 mod runs;
 mod service;
+mod task_tape;
 
 use clap::{Parser, Subcommand};
 

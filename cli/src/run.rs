@@ -19,7 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, bail};
+use anyhow::{Context, bail, ensure};
 use indicatif::{ProgressBar, ProgressStyle};
 use ndarray::Array2;
 use rand::SeedableRng;
@@ -38,6 +38,7 @@ use learner::trainer::{OptimiserSpec, TrainablePolicy, for_method, for_procgen};
 use transport::board::{EvalBoard, EvalJob};
 
 use crate::run_impala::{Links, ServiceOpts, serve_remote};
+use crate::task_tape::{SavedTape, TaskTape};
 use envs::Unroll;
 use transport::board::RunState;
 use transport::queue::PopError;
@@ -103,8 +104,9 @@ pub(crate) struct Position {
     pub(crate) global_step: u64,
     /// The next eval point's index.
     pub(crate) eval_index: u64,
-    /// IMPALA, checkpointed within a task: the frames of task `next_task` trained so far
-    /// (0: the task starts afresh) and the global step of its last eval point.
+    /// Checkpointed within a task: the frames of task `next_task` trained so far (0: the
+    /// task starts afresh), and (IMPALA) the global step of its last eval point. A PPO
+    /// checkpoint within a task holds the task's tape as well (`task_tape`).
     #[serde(default)]
     pub(crate) task_frames: u64,
     #[serde(default)]
@@ -145,9 +147,9 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
         );
     }
     let mut trainer = build_trainer(&cfg, n_tasks, n_actions)?;
-    let (mut store, start) = if resume {
+    let (mut store, start, tape) = if resume {
         let mut store = Store::open(dir.join("results.sqlite"))?;
-        let start = restore_checkpoint(&dir, trainer.as_mut())?;
+        let (start, tape) = restore_checkpoint(&dir, &cfg, trainer.as_mut())?;
         let cut = store.truncate_after(&run_id, start.global_step)?;
         store.finish_run(&run_id, RunStatus::Running)?;
         tracing::info!(
@@ -159,7 +161,7 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
             dropped_train_points = cut.train_points,
             "resuming"
         );
-        (store, start)
+        (store, start, tape)
     } else {
         prepare_dir(&dir, args.force)?;
         let config_toml = toml::to_string(&cfg).context("serialising the resolved config")?;
@@ -176,7 +178,7 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
             maskrl_version: env!("CARGO_PKG_VERSION").into(),
         })?;
         tracing::info!(run = %run_id, dir = %dir.display(), tasks = tasks.len(), "run started");
-        (store, Position::default())
+        (store, Position::default(), None)
     };
 
     let ctx = RunContext {
@@ -205,7 +207,7 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
             })
         });
         let outcome = match cfg.algorithm {
-            Algorithm::Ppo => train(&ctx, trainer.as_mut(), start, &mut store, service),
+            Algorithm::Ppo => train(&ctx, trainer.as_mut(), (start, tape), &mut store, service),
             Algorithm::Impala => {
                 crate::run_impala::train_impala(&ctx, trainer.as_mut(), start, &mut store, service)
             }
@@ -408,19 +410,27 @@ fn resumed_config(args: &RunArgs, dir: &Path) -> anyhow::Result<(RunConfig, Stri
     Ok((stored, run_id))
 }
 
-/// Loads the checkpoint of `dir` into `trainer`; without one (killed during the first task),
-/// the run starts over.
-fn restore_checkpoint(dir: &Path, trainer: &mut dyn TrainablePolicy) -> anyhow::Result<Position> {
+/// Loads the checkpoint of `dir` into `trainer`, with the task's tape where a PPO run was
+/// checkpointed within a task; without a checkpoint (killed during the first task), the run
+/// starts over. Everything is read and checked before the trainer changes.
+fn restore_checkpoint(
+    dir: &Path,
+    cfg: &RunConfig,
+    trainer: &mut dyn TrainablePolicy,
+) -> anyhow::Result<(Position, Option<SavedTape>)> {
     let ckpt = dir.join(CHECKPOINT_DIR);
     if !ckpt.is_dir() {
         tracing::warn!(dir = %dir.display(), "no checkpoint yet; the run starts over");
-        return Ok(Position::default());
+        return Ok((Position::default(), None));
     }
     let (state, files) = learner::checkpoint::load(&ckpt, &[RUN_STATE_FILE])?;
     let position: Position = serde_json::from_slice(&files[RUN_STATE_FILE])
         .with_context(|| format!("checkpoint {}: {RUN_STATE_FILE} is corrupt", ckpt.display()))?;
+    let tape = (cfg.algorithm == Algorithm::Ppo && position.task_frames > 0)
+        .then(|| SavedTape::load(&ckpt, position.next_task))
+        .transpose()?;
     trainer.restore(state)?;
-    Ok(position)
+    Ok((position, tape))
 }
 
 /// The observation width of the curriculum's environments.
@@ -482,11 +492,12 @@ pub(crate) fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
 }
 
 /// The curriculum's lifelong loop from `start`: each task in order, PPO iterations, eval
-/// points on pinned snapshots, everything written to `store`, a checkpoint at every task end.
+/// points on pinned snapshots, everything written to `store`, a checkpoint at every task end
+/// and every `ppo.checkpoint_interval_iterations` within a task.
 ///
 /// Each task starts from fresh environments and RNG streams derived from (seed, task
 /// position), so a run resumed from a task-end checkpoint continues exactly as the
-/// uninterrupted run does.
+/// uninterrupted run does; within a task, the checkpoint's tape brings them back.
 /// The PPO lifelong loop (SPEC §3): collect one rollout of every worker with the current
 /// policy, update, repeat. The rollouts come from this thread's environments, or, as the
 /// learner service, synchronously from actor processes: each iteration publishes the policy
@@ -496,7 +507,7 @@ pub(crate) fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
 fn train(
     ctx: &RunContext<'_>,
     trainer: &mut dyn TrainablePolicy,
-    start: Position,
+    start: (Position, Option<SavedTape>),
     store: &mut Store,
     service: Option<&ServiceOpts>,
 ) -> anyhow::Result<()> {
@@ -505,6 +516,12 @@ fn train(
         let evals = Continual::spawn(ctx.cfg)?;
         return train_ppo(ctx, trainer, start, store, evals, None);
     };
+    if start.1.is_some() {
+        bail!(
+            "the checkpoint is within a task of an embedded run (`maskrl run`), whose \
+             environments a PPO learner service does not hold: resume it with `maskrl run --resume`"
+        );
+    }
     let shards = opts.ppo_shards;
     // Stale rollouts are useless to a synchronous learner: no lag allowed.
     let links = Links::new(4 * shards, true, 0);
@@ -524,7 +541,7 @@ fn train(
 fn train_ppo(
     ctx: &RunContext<'_>,
     trainer: &mut dyn TrainablePolicy,
-    start: Position,
+    (start, mut tape): (Position, Option<SavedTape>),
     store: &mut Store,
     mut evals: Continual,
     remote: Option<(&Links, usize)>,
@@ -539,6 +556,11 @@ fn train_ppo(
     let ppo = &cfg.ppo;
     let iterations = cfg.iterations_per_task();
     let steps_per_iteration = (ppo.rollout_len * ppo.n_workers) as u64;
+    // Within-task checkpoints need the environments here (see `task_tape`).
+    let checkpoint_every = match remote {
+        None => (cfg.scale * ppo.checkpoint_interval_iterations as f64).ceil() as u64,
+        Some(_) => 0,
+    };
     let bar = ProgressBar::new(iterations * tasks.len() as u64);
     bar.set_style(
         ProgressStyle::with_template(
@@ -547,7 +569,7 @@ fn train_ppo(
         .expect("valid template")
         .progress_chars("=> "),
     );
-    bar.set_position(iterations * start.next_task as u64);
+    bar.set_position(iterations * start.next_task as u64 + start.task_frames / steps_per_iteration);
     let started = Instant::now();
     let mut at = start;
     for (pos, &task) in tasks.iter().enumerate().skip(start.next_task) {
@@ -566,8 +588,27 @@ fn train_ppo(
             }
         };
         let mut shuffle_rng = Pcg64::seed_from_u64(derive_seed(task_seed, 2));
-        start_task(ctx, trainer, store, pos, at.global_step)?;
-        for _ in 0..iterations {
+        let mut task_tape = TaskTape::default();
+        let mut done = 0;
+        match (tape.take(), &mut local) {
+            // A checkpoint within this task: its visit is open in the restored bank already.
+            (Some(saved), Some((venv, act_rng))) if pos == start.next_task => {
+                ensure!(
+                    saved.iterations() * steps_per_iteration == start.task_frames,
+                    "checkpoint: the tape holds {} iterations, the run state {} frames",
+                    saved.iterations(),
+                    start.task_frames
+                );
+                let replayed = saved.replay(venv)?;
+                (task_tape, done) = (replayed.tape, replayed.iterations);
+                (*act_rng, shuffle_rng) = (replayed.act_rng, replayed.shuffle_rng);
+                tracing::info!(task, iterations = done, "resumed within the task");
+            }
+            (Some(_), _) => bail!("checkpoint: a task tape outside its task"),
+            (None, _) => start_task(ctx, trainer, store, pos, at.global_step)?,
+        }
+        let mut last_checkpoint = done;
+        while done < iterations {
             let t0 = Instant::now();
             let unroll = match (&mut local, remote) {
                 (Some((venv, act_rng)), _) => {
@@ -592,7 +633,11 @@ fn train_ppo(
                 )?,
                 (None, None) => unreachable!("local envs exist without a service"),
             };
+            if local.is_some() {
+                task_tape.record(&unroll.actions)?;
+            }
             let stats = ppo_update(trainer, &unroll, ppo, &mut shuffle_rng)?;
+            done += 1;
             at.global_iteration += 1;
             at.global_step += steps_per_iteration;
             let fps = steps_per_iteration as f64 / t0.elapsed().as_secs_f64();
@@ -640,6 +685,18 @@ fn train_ppo(
             evals.poll(store, run_id)?;
             bar.inc(1);
             bar.set_message(format!("task {task}, loss {:.3}", stats.loss.total));
+            if let Some((venv, act_rng)) = &local
+                && checkpoint_every > 0
+                && done < iterations
+                && done >= last_checkpoint + checkpoint_every
+                && evals.all_stored(store, run_id)?
+            {
+                at.task_frames = done * steps_per_iteration;
+                let files = task_tape.files(pos, done, venv, act_rng, &shuffle_rng);
+                checkpoint(ctx.dir, trainer, &at, files)?;
+                last_checkpoint = done;
+                tracing::info!(task, iterations = done, "checkpoint written");
+            }
         }
         if let Some((links, _)) = remote {
             links.board.set_state(RunState::Switching);
@@ -698,16 +755,20 @@ fn gather_rollouts(
 
 pub(crate) use envs::derive_seed;
 
+/// Writes the checkpoint of `dir`: the learner's state, the run's position and `extra`
+/// files (name, bytes).
 pub(crate) fn checkpoint(
     dir: &Path,
     trainer: &dyn TrainablePolicy,
     at: &Position,
+    extra: Vec<(String, Vec<u8>)>,
 ) -> anyhow::Result<()> {
-    let extra = BTreeMap::from([(
+    let mut files = BTreeMap::from_iter(extra);
+    files.insert(
         RUN_STATE_FILE.to_owned(),
         serde_json::to_vec_pretty(at).expect("plain data serialises"),
-    )]);
-    learner::checkpoint::save(&dir.join(CHECKPOINT_DIR), &trainer.state(), &extra)?;
+    );
+    learner::checkpoint::save(&dir.join(CHECKPOINT_DIR), &trainer.state(), &files)?;
     Ok(())
 }
 
@@ -1009,7 +1070,7 @@ pub(crate) fn finish_task(
     at.next_task = pos + 1;
     at.task_frames = 0;
     at.last_eval_step = 0;
-    checkpoint(ctx.dir, trainer, at)?;
+    checkpoint(ctx.dir, trainer, at, Vec::new())?;
     tracing::info!(
         task,
         global_step = at.global_step,

@@ -405,7 +405,7 @@ fn learn(
             {
                 at.task_frames = task_frames;
                 at.last_eval_step = last_eval_step;
-                checkpoint(ctx.dir, trainer, &at)?;
+                checkpoint(ctx.dir, trainer, &at, Vec::new())?;
                 last_checkpoint = task_frames;
                 tracing::info!(
                     task,

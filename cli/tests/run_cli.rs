@@ -141,54 +141,104 @@ fn eval_rows(dir: &std::path::Path) -> Vec<(u64, Vec<f64>)> {
     m.global_steps.into_iter().zip(m.means).collect()
 }
 
-#[test]
-fn a_run_killed_half_way_resumes_to_the_uninterrupted_result() {
-    let reference = tempfile::tempdir().unwrap();
-    let whole = short_run(reference.path());
-
-    let killed = tempfile::tempdir().unwrap();
+/// Starts the short CT8 run of `short_run` with `config` into `out`, SIGKILLs it once its
+/// checkpoint's run state satisfies `kill_at`, and resumes it to the end. Returns the run
+/// folder.
+fn kill_and_resume(
+    config: &str,
+    out: &std::path::Path,
+    kill_at: impl Fn(&serde_json::Value) -> bool,
+) -> std::path::PathBuf {
     let mut child = Command::new(env!("CARGO_BIN_EXE_maskrl"))
-        .args(["run", "ct8", "--scale", "0.02", "--seed", "5", "--out"])
-        .arg(killed.path())
+        .args(["run", config, "--scale", "0.02", "--seed", "5", "--out"])
+        .arg(out)
         .env("RUST_LOG", "warn")
         .spawn()
         .unwrap();
-    let dir = killed.path().join("ct8-mask-lc-s5");
+    let dir = out.join("ct8-mask-lc-s5");
     let state = dir.join("checkpoint/run_state.json");
-    // SIGKILL once the checkpoint of task 2 or later is there, mid-run.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(600);
-    loop {
-        let done = std::fs::read_to_string(&state)
+    let at = loop {
+        let at = std::fs::read_to_string(&state)
             .ok()
             .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .and_then(|v| v["next_task"].as_u64())
-            .is_some_and(|k| k >= 3);
-        if done || std::time::Instant::now() > deadline {
-            break;
+            .filter(&kill_at);
+        if let Some(at) = at {
+            break at;
         }
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no such checkpoint appeared"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    };
     child.kill().unwrap();
     let status = child.wait().unwrap();
     assert!(
         !status.success(),
-        "the run finished before it could be killed"
+        "the run finished before it could be killed (at {at})"
     );
-
-    let resumed = maskrl(&["run", "--resume", dir.to_str().unwrap()]);
-    assert!(resumed.status.success(), "{}", text(&resumed));
-    assert_eq!(eval_rows(&dir), eval_rows(&whole));
-    for file in ["bank.safetensors", "trainer.safetensors", "run_state.json"] {
-        let a = std::fs::read(whole.join("checkpoint").join(file)).unwrap();
-        let b = std::fs::read(dir.join("checkpoint").join(file)).unwrap();
-        assert!(a == b, "{file} differs after the resume");
+    let resumed = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args(["run", "--resume", dir.to_str().unwrap()])
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let log = text(&resumed);
+    assert!(resumed.status.success(), "{log}");
+    if at["task_frames"].as_u64() > Some(0) {
+        assert!(log.contains("resumed within the task"), "{at}: {log}");
     }
-    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
-    assert_eq!(
-        store.run("ct8-mask-lc-s5").unwrap().status,
-        RunStatus::Completed
-    );
-    assert_eq!(store.train_points("ct8-mask-lc-s5").unwrap().len(), 32);
+    dir
+}
+
+#[test]
+fn a_run_killed_at_a_task_end_or_within_a_task_resumes_to_the_uninterrupted_result() {
+    // Checkpoints within tasks (the default, every iteration at this scale) do not change
+    // the numbers: the reference has them, the first killed run not.
+    let reference = tempfile::tempdir().unwrap();
+    let whole = short_run(reference.path());
+    let task_ends_only = reference.path().join("ct8-task-ends.toml");
+    let shipped =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/ct8.toml"))
+            .unwrap();
+    assert!(shipped.contains("[ppo]\n"));
+    std::fs::write(
+        &task_ends_only,
+        shipped.replace("[ppo]\n", "[ppo]\ncheckpoint_interval_iterations = 0\n"),
+    )
+    .unwrap();
+
+    let at_task_end = tempfile::tempdir().unwrap();
+    let within_task = tempfile::tempdir().unwrap();
+    let resumed = [
+        kill_and_resume(task_ends_only.to_str().unwrap(), at_task_end.path(), |v| {
+            v["next_task"].as_u64() >= Some(3)
+        }),
+        kill_and_resume("ct8", within_task.path(), |v| {
+            v["next_task"].as_u64() >= Some(2) && v["task_frames"].as_u64() > Some(0)
+        }),
+    ];
+    for dir in resumed {
+        assert_eq!(eval_rows(&dir), eval_rows(&whole));
+        for file in ["bank.safetensors", "trainer.safetensors", "run_state.json"] {
+            let a = std::fs::read(whole.join("checkpoint").join(file)).unwrap();
+            let b = std::fs::read(dir.join("checkpoint").join(file)).unwrap();
+            assert!(a == b, "{file} differs after the resume");
+        }
+        let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+        assert_eq!(
+            store.run("ct8-mask-lc-s5").unwrap().status,
+            RunStatus::Completed
+        );
+        let steps: Vec<u64> = store
+            .train_points("ct8-mask-lc-s5")
+            .unwrap()
+            .iter()
+            .map(|p| p.global_step)
+            .collect();
+        assert_eq!(steps, (1..=32).map(|i| i * 512).collect::<Vec<u64>>());
+        assert_eq!(store.task_boundaries("ct8-mask-lc-s5").unwrap().len(), 16);
+    }
 }
 
 #[test]

@@ -131,6 +131,12 @@ pub struct PpoConfig {
     pub epochs: usize,
     /// Number of minibatches per epoch (Table 14's "mini batch" is this count, SPEC §11 #1).
     pub n_minibatches: usize,
+    /// Write a checkpoint every this many iterations within a task as well as at its end
+    /// (scaled by `--scale` like the task length), at the first iteration after which every
+    /// eval point so far is stored; 0 = at task ends only. Not a paper setting: it bounds
+    /// what a crash loses. Embedded runs only (`maskrl run`): with PPO actor processes the
+    /// environments live there, and checkpoints stay at task ends.
+    pub checkpoint_interval_iterations: u64,
 }
 
 /// IMPALA hyper-parameters (SPEC §4, appendix Table 15; used when `algorithm = "impala"`).
@@ -236,6 +242,7 @@ impl Default for PpoConfig {
             n_workers: 4,
             epochs: 8,
             n_minibatches: 64,
+            checkpoint_interval_iterations: 50,
         }
     }
 }
