@@ -70,6 +70,7 @@ pub struct UnrollShape {
 }
 
 pub fn encode(unroll: &Unroll, origin: Origin) -> v1::Unroll {
+    let obs_bytes = as_bytes(&unroll.obs);
     v1::Unroll {
         actor_id: origin.actor_id,
         incarnation: origin.incarnation,
@@ -81,16 +82,10 @@ pub fn encode(unroll: &Unroll, origin: Origin) -> v1::Unroll {
         unroll_len: unroll.unroll_len as u32,
         n_envs: unroll.n_envs as u32,
         obs_len: unroll.obs_len as u32,
-        obs_encoding: u32::from(bytes_fit(&unroll.obs)),
-        obs: if bytes_fit(&unroll.obs) {
-            unroll
-                .obs
-                .iter()
-                .map(|&x| x as u8)
-                .collect::<Vec<u8>>()
-                .into()
-        } else {
-            f32_bytes(&unroll.obs)
+        obs_encoding: u32::from(obs_bytes.is_some()),
+        obs: match obs_bytes {
+            Some(bytes) => bytes.into(),
+            None => f32_bytes(&unroll.obs),
         },
         actions: u32_bytes(unroll.actions.iter().map(|&a| a as u32)),
         log_probs: f32_bytes(&unroll.log_probs),
@@ -221,9 +216,24 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
 }
 
 /// Whether one byte each carries every value bit for bit (integers 0..=255; not -0.0).
-fn bytes_fit(xs: &[f32]) -> bool {
-    xs.iter()
-        .all(|&x| f32::from(x as u8).to_bits() == x.to_bits())
+/// `xs` as bytes, where every value is an integer in 0..=255 (ProcGen's frames), else None.
+/// The check rides along the conversion, branch-free within a block so that both
+/// vectorise: a short-circuiting check took twice as long as the conversion.
+fn as_bytes(xs: &[f32]) -> Option<Vec<u8>> {
+    const BLOCK: usize = 1024;
+    let mut out = vec![0u8; xs.len()];
+    for (o, x) in out.chunks_mut(BLOCK).zip(xs.chunks(BLOCK)) {
+        let mut exact = true;
+        for (o, &x) in o.iter_mut().zip(x) {
+            let b = x as u8;
+            exact &= f32::from(b).to_bits() == x.to_bits();
+            *o = b;
+        }
+        if !exact {
+            return None;
+        }
+    }
+    Some(out)
 }
 
 /// f32 little-endian bytes of `xs`.
@@ -355,6 +365,20 @@ mod tests {
     }
 
     #[test]
+    fn bytes_hold_integers_0_to_255_only_in_every_block() {
+        let frames: Vec<f32> = (0..3000).map(|i| (i % 256) as f32).collect();
+        assert_eq!(
+            as_bytes(&frames).unwrap(),
+            (0..3000).map(|i| (i % 256) as u8).collect::<Vec<_>>()
+        );
+        for bad in [256.0, 0.5, -1.0, -0.0, f32::NAN, f32::INFINITY] {
+            let mut xs = frames.clone();
+            xs[2999] = bad; // in the last, partial block
+            assert_eq!(as_bytes(&xs), None, "{bad}");
+        }
+    }
+
+    #[test]
     fn each_malformed_field_is_named() {
         let good = encode(&unroll(), ORIGIN);
         type Breaker = Box<dyn Fn(&mut v1::Unroll)>;
@@ -388,3 +412,4 @@ mod tests {
         }
     }
 }
+

@@ -175,10 +175,13 @@ fn learner_cases(
     let per_step = im.batch_size / im.envs_per_actor;
     let frames_per_step = (im.unroll_len * im.batch_size) as f64;
     let step_cfg = step_config(im);
-    let batch = Unroll::concat_envs(&vec![unroll.clone(); per_step]).map_err(anyhow::Error::msg)?;
+    // The ceiling batches separate unrolls as the fed learner does (and `maskrl run`), so
+    // that the gap between them is the transport alone.
+    let in_memory = vec![unroll.clone(); per_step];
+    let batch_of = |unrolls: &[Unroll]| Unroll::concat_envs(unrolls).map_err(anyhow::Error::msg);
     // Warm caches and allocations first: the first steps run ~40% slower.
     for _ in 0..3 {
-        impala_step(trainer, &batch, &step_cfg)?;
+        impala_step(trainer, &batch_of(&in_memory)?, &step_cfg)?;
     }
     // The ceiling is measured again right before each fed round, and each overhead is
     // against its own: this VM's speed drifts by tens of percent over a minute, far more
@@ -187,7 +190,7 @@ fn learner_cases(
         let start = Instant::now();
         let mut steps = 0u64;
         while steps < 3 || start.elapsed().as_secs_f64() < opts.seconds {
-            impala_step(trainer, &batch, &step_cfg)?;
+            impala_step(trainer, &batch_of(&in_memory)?, &step_cfg)?;
             steps += 1;
         }
         anyhow::Ok(steps as f64 * frames_per_step / start.elapsed().as_secs_f64())
@@ -213,8 +216,7 @@ fn learner_cases(
                             got.push(u);
                         }
                     }
-                    let b = Unroll::concat_envs(&got).map_err(anyhow::Error::msg)?;
-                    impala_step(trainer, &b, &step_cfg)?;
+                    impala_step(trainer, &batch_of(&got)?, &step_cfg)?;
                     steps += 1;
                 }
                 Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
