@@ -85,7 +85,8 @@ pub struct RunArgs {
     #[arg(long)]
     force: bool,
     /// Continue the run in this folder from its last checkpoint (written at every task end,
-    /// and by IMPALA every `impala.checkpoint_interval_steps` frames within a task).
+    /// and within a task every `ppo.checkpoint_interval_iterations` PPO iterations or
+    /// `impala.checkpoint_interval_steps` IMPALA frames).
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "force")]
     resume: Option<PathBuf>,
     /// Write TensorBoard event files to RUN_DIR/tensorboard while the run goes on (eval per
