@@ -119,18 +119,17 @@ fn bad_input_names_the_field_and_the_value() {
     );
 }
 
-/// Runs a short CT8 config into `out` and returns its run folder.
+/// `maskrl run` of a short CT8 `config` (4 iterations per task) into `out`.
+fn short_args<'a>(config: &'a str, out: &'a std::path::Path) -> [&'a str; 8] {
+    let out = out.to_str().unwrap();
+    [
+        "run", config, "--scale", "0.02", "--seed", "5", "--out", out,
+    ]
+}
+
+/// Runs the short CT8 config into `out` and returns its run folder.
 fn short_run(out: &std::path::Path) -> std::path::PathBuf {
-    let run = maskrl(&[
-        "run",
-        "ct8",
-        "--scale",
-        "0.02",
-        "--seed",
-        "5",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let run = maskrl(&short_args("ct8", out));
     assert!(run.status.success(), "{}", text(&run));
     out.join("ct8-mask-lc-s5")
 }
@@ -141,21 +140,19 @@ fn eval_rows(dir: &std::path::Path) -> Vec<(u64, Vec<f64>)> {
     m.global_steps.into_iter().zip(m.means).collect()
 }
 
-/// Starts the short CT8 run of `short_run` with `config` into `out`, SIGKILLs it once its
-/// checkpoint's run state satisfies `kill_at`, and resumes it to the end. Returns the run
-/// folder.
+/// Starts `maskrl run ARGS` (which writes the run folder `dir`), SIGKILLs it once the run
+/// state of its checkpoint satisfies `kill_at`, and resumes `dir` to the end. Returns the run
+/// state it was killed at and the resume's log.
 fn kill_and_resume(
-    config: &str,
-    out: &std::path::Path,
+    args: &[&str],
+    dir: &std::path::Path,
     kill_at: impl Fn(&serde_json::Value) -> bool,
-) -> std::path::PathBuf {
+) -> (serde_json::Value, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_maskrl"))
-        .args(["run", config, "--scale", "0.02", "--seed", "5", "--out"])
-        .arg(out)
+        .args(args)
         .env("RUST_LOG", "warn")
         .spawn()
         .unwrap();
-    let dir = out.join("ct8-mask-lc-s5");
     let state = dir.join("checkpoint/run_state.json");
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(600);
     let at = loop {
@@ -173,9 +170,8 @@ fn kill_and_resume(
         std::thread::sleep(std::time::Duration::from_millis(5));
     };
     child.kill().unwrap();
-    let status = child.wait().unwrap();
     assert!(
-        !status.success(),
+        !child.wait().unwrap().success(),
         "the run finished before it could be killed (at {at})"
     );
     let resumed = Command::new(env!("CARGO_BIN_EXE_maskrl"))
@@ -185,10 +181,7 @@ fn kill_and_resume(
         .unwrap();
     let log = text(&resumed);
     assert!(resumed.status.success(), "{log}");
-    if at["task_frames"].as_u64() > Some(0) {
-        assert!(log.contains("resumed within the task"), "{at}: {log}");
-    }
-    dir
+    (at, log)
 }
 
 #[test]
@@ -208,17 +201,17 @@ fn a_run_killed_at_a_task_end_or_within_a_task_resumes_to_the_uninterrupted_resu
     )
     .unwrap();
 
-    let at_task_end = tempfile::tempdir().unwrap();
-    let within_task = tempfile::tempdir().unwrap();
-    let resumed = [
-        kill_and_resume(task_ends_only.to_str().unwrap(), at_task_end.path(), |v| {
-            v["next_task"].as_u64() >= Some(3)
-        }),
-        kill_and_resume("ct8", within_task.path(), |v| {
-            v["next_task"].as_u64() >= Some(2) && v["task_frames"].as_u64() > Some(0)
-        }),
-    ];
-    for dir in resumed {
+    let (at_task_end, within_task) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let dirs = [at_task_end.path(), within_task.path()].map(|p| p.join("ct8-mask-lc-s5"));
+    let config = task_ends_only.to_str().unwrap();
+    kill_and_resume(&short_args(config, at_task_end.path()), &dirs[0], |v| {
+        v["next_task"].as_u64() >= Some(3)
+    });
+    let (at, log) = kill_and_resume(&short_args("ct8", within_task.path()), &dirs[1], |v| {
+        v["next_task"].as_u64() >= Some(2) && v["task_frames"].as_u64() > Some(0)
+    });
+    assert!(log.contains("resumed within the task"), "{at}: {log}");
+    for dir in dirs {
         assert_eq!(eval_rows(&dir), eval_rows(&whole));
         for file in ["bank.safetensors", "trainer.safetensors", "run_state.json"] {
             let a = std::fs::read(whole.join("checkpoint").join(file)).unwrap();
@@ -254,42 +247,19 @@ fn an_impala_run_killed_within_a_task_resumes_from_its_mid_task_checkpoint() {
     )
     .unwrap();
     let run = "ct8-mask-ri-s86";
-    let mut child = Command::new(env!("CARGO_BIN_EXE_maskrl"))
-        .args(["run", config.to_str().unwrap(), "--scale", "0.2", "--out"])
-        .arg(out.path())
-        .env("RUST_LOG", "warn")
-        .spawn()
-        .unwrap();
     let dir = out.path().join(run);
-    let state = dir.join("checkpoint/run_state.json");
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(600);
-    let mid_task = loop {
-        let at = std::fs::read_to_string(&state)
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .filter(|v| v["next_task"].as_u64() >= Some(2) && v["task_frames"].as_u64() > Some(0));
-        if let Some(at) = at {
-            break at;
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "no mid-task checkpoint appeared"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    };
-    child.kill().unwrap();
-    assert!(
-        !child.wait().unwrap().success(),
-        "the run finished before it could be killed"
+    let (mid_task, log) = kill_and_resume(
+        &[
+            "run",
+            config.to_str().unwrap(),
+            "--scale",
+            "0.2",
+            "--out",
+            out.path().to_str().unwrap(),
+        ],
+        &dir,
+        |v| v["next_task"].as_u64() >= Some(2) && v["task_frames"].as_u64() > Some(0),
     );
-
-    let resumed = Command::new(env!("CARGO_BIN_EXE_maskrl"))
-        .args(["run", "--resume", dir.to_str().unwrap()])
-        .env("RUST_LOG", "info")
-        .output()
-        .unwrap();
-    let log = text(&resumed);
-    assert!(resumed.status.success(), "{log}");
     assert!(log.contains("task_frames="), "{log}");
     let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
     assert_eq!(store.run(run).unwrap().status, RunStatus::Completed);

@@ -14,7 +14,7 @@ use transport::grpc::security::{ClientSecurity, ClientTls, ServerTls};
 use transport::grpc::server::{LearnerEndpoint, serve};
 use transport::link::UnrollSink;
 
-use common::{endpoint, serve_and_connect, unroll, wait_until};
+use common::{endpoint, serve_and_connect, slow_consumer, unroll, wait_until};
 
 #[test]
 fn a_joined_actor_streams_and_malformed_unrolls_are_refused_and_counted() {
@@ -178,21 +178,7 @@ fn a_full_queue_holds_a_fast_actor_back_and_drops_nothing() {
     let ep = endpoint(2, None);
     let (_server, link) = serve_and_connect(&ep);
     let join = link.join("fast", "grpc").unwrap();
-    let consumer = {
-        let queue = ep.queue.clone();
-        std::thread::spawn(move || {
-            let mut got = Vec::new();
-            while got.len() < 30 {
-                std::thread::sleep(Duration::from_millis(5));
-                match queue.pop(1, 5, u64::MAX, Duration::from_secs(3)) {
-                    Ok(u) => got.push(u.policy_version),
-                    Err(_) => break, // what was dropped never comes
-                }
-                assert!(queue.len() <= 2);
-            }
-            got
-        })
-    };
+    let consumer = slow_consumer(&ep.queue, 30);
     let mut sink = link.unroll_sink(&join);
     // Versions up to the published 5, so that the order can be checked too.
     for v in 0..30 {

@@ -12,7 +12,7 @@ use transport::grpc::server::LearnerEndpoint;
 use transport::link::UnrollSink;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
 
-use common::{endpoint, serve_and_connect, unroll, wait_until};
+use common::{endpoint, serve_and_connect, slow_consumer, unroll, wait_until};
 
 fn ingress(ep: &LearnerEndpoint) -> Ingress {
     Ingress::start(
@@ -109,21 +109,7 @@ fn a_full_queue_holds_a_fast_shm_actor_back_and_drops_nothing() {
     ep.join.shm_service = Some(shm.service().to_owned());
     let (_server, link) = serve_and_connect(&ep);
     let join = link.join("fast", "shm").unwrap();
-    let consumer = {
-        let queue = ep.queue.clone();
-        std::thread::spawn(move || {
-            let mut got = Vec::new();
-            while got.len() < 30 {
-                std::thread::sleep(Duration::from_millis(5));
-                match queue.pop(1, 5, u64::MAX, Duration::from_secs(3)) {
-                    Ok(u) => got.push(u.policy_version),
-                    Err(_) => break, // what was dropped never comes
-                }
-                assert!(queue.len() <= 2);
-            }
-            got
-        })
-    };
+    let consumer = slow_consumer(&ep.queue, 30);
     let mut sink = ShmUnrollSink::open(&join).unwrap();
     let t0 = std::time::Instant::now();
     // Versions up to the published 5, so that the order can be checked too.

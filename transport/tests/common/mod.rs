@@ -96,3 +96,22 @@ pub fn serve_and_connect(ep: &LearnerEndpoint) -> (transport::grpc::Server, Lear
     .unwrap();
     (server, link)
 }
+
+/// A learner slower than its actors: pops `n` unrolls of position 1, one every 5 ms, and
+/// returns their versions (fewer if some never come), checking that the queue never holds
+/// more than its capacity.
+pub fn slow_consumer(queue: &Arc<UnrollQueue>, n: usize) -> std::thread::JoinHandle<Vec<u64>> {
+    let queue = queue.clone();
+    std::thread::spawn(move || {
+        let mut got = Vec::new();
+        while got.len() < n {
+            std::thread::sleep(Duration::from_millis(5));
+            match queue.pop(1, 5, u64::MAX, Duration::from_secs(3)) {
+                Ok(u) => got.push(u.policy_version),
+                Err(_) => break, // what was dropped never comes
+            }
+            assert!(queue.len() <= queue.capacity());
+        }
+        got
+    })
+}
