@@ -595,9 +595,12 @@ fn train_ppo(
             // A checkpoint within this task: its visit is open in the restored bank already.
             (Some(saved), Some((venv, act_rng))) if pos == start.next_task => {
                 ensure!(
-                    saved.iterations() * steps_per_iteration == start.task_frames,
-                    "checkpoint: the tape holds {} iterations, the run state {} frames",
+                    saved.iterations() * steps_per_iteration == start.task_frames
+                        && saved.steps() == start.task_frames,
+                    "checkpoint: the tape holds {} iterations and {} steps, the run state {} \
+                     frames of {steps_per_iteration} per iteration",
                     saved.iterations(),
+                    saved.steps(),
                     start.task_frames
                 );
                 let replayed = saved.replay(venv)?;

@@ -147,6 +147,11 @@ impl SavedTape {
         self.header.iterations
     }
 
+    /// The actions on the tape: one per environment step since the task began.
+    pub(crate) fn steps(&self) -> u64 {
+        self.tape.actions.len() as u64
+    }
+
     /// Steps `venv` (fresh, seeded as the task's) through the tape.
     pub(crate) fn replay(self, venv: &mut VecEnv) -> anyhow::Result<Replayed> {
         let Self { header, tape } = self;
@@ -198,11 +203,15 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     fn venv(seed: u64) -> VecEnv {
+        task_venv(seed, 2)
+    }
+
+    fn task_venv(seed: u64, task: usize) -> VecEnv {
         let envs: Vec<Box<dyn envs::Env>> = (0..3)
             .map(|_| envs::registry::make("mg10").unwrap())
             .collect();
         let mut v = VecEnv::new(envs, seed);
-        v.set_task(2).unwrap();
+        v.set_task(task).unwrap();
         v
     }
 
@@ -263,11 +272,11 @@ mod tests {
         let err = format!("{:#}", SavedTape::load(dir.path(), 4).unwrap_err());
         assert!(err.contains(HEADER_FILE), "{err}");
 
-        // Another seed's environments do not replay to the run's.
+        // Another task's environments do not replay to the run's.
         write(tape.files(4, 2, &run, &rng, &rng));
         let err = SavedTape::load(dir.path(), 4)
             .unwrap()
-            .replay(&mut venv(12))
+            .replay(&mut task_venv(11, 3))
             .err()
             .unwrap();
         assert!(err.to_string().contains("did not reach"), "{err}");
