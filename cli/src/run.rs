@@ -603,8 +603,9 @@ fn train_ppo(
                     saved.steps(),
                     start.task_frames
                 );
+                done = saved.iterations();
                 let replayed = saved.replay(venv)?;
-                (task_tape, done) = (replayed.tape, replayed.iterations);
+                task_tape = replayed.tape;
                 (*act_rng, shuffle_rng) = (replayed.act_rng, replayed.shuffle_rng);
                 tracing::info!(task, iterations = done, "resumed within the task");
             }

@@ -53,7 +53,6 @@ pub(crate) struct SavedTape {
 /// The task's state again after a replay.
 pub(crate) struct Replayed {
     pub(crate) tape: TaskTape,
-    pub(crate) iterations: u64,
     pub(crate) act_rng: Pcg64,
     pub(crate) shuffle_rng: Pcg64,
 }
@@ -123,13 +122,13 @@ impl SavedTape {
                 header.position
             )));
         }
-        if actions.len() != header.actions || fnv1a(actions.iter().copied()) != header.tape_checksum
-        {
+        let checksum_matches = fnv1a(actions.iter().copied()) == header.tape_checksum;
+        if actions.len() != header.actions || !checksum_matches {
             return Err(bad(format!(
                 "{TAPE_FILE} is corrupt: {} bytes, {} recorded, checksum {}",
                 actions.len(),
                 header.actions,
-                if fnv1a(actions.iter().copied()) == header.tape_checksum {
+                if checksum_matches {
                     "matches"
                 } else {
                     "differs"
@@ -178,7 +177,6 @@ impl SavedTape {
         }
         Ok(Replayed {
             tape,
-            iterations: header.iterations,
             act_rng: header.act_rng,
             shuffle_rng: header.shuffle_rng,
         })
@@ -215,6 +213,20 @@ mod tests {
         v
     }
 
+    /// A run of `steps` random actions on `venv(11)`: its environments, tape and stream.
+    fn recorded(steps: usize) -> (VecEnv, TaskTape, Pcg64) {
+        let (mut run, mut tape) = (venv(11), TaskTape::default());
+        let mut rng = Pcg64::seed_from_u64(3);
+        act(&mut run, &mut tape, &mut rng, steps);
+        (run, tape, rng)
+    }
+
+    fn write(dir: &Path, files: Vec<(String, Vec<u8>)>) {
+        for (name, bytes) in files {
+            std::fs::write(dir.join(name), bytes).unwrap();
+        }
+    }
+
     fn act(v: &mut VecEnv, tape: &mut TaskTape, rng: &mut Pcg64, steps: usize) {
         for _ in 0..steps {
             let a: Vec<usize> = (0..v.len()).map(|_| rng.random_range(0..3)).collect();
@@ -226,12 +238,11 @@ mod tests {
     #[test]
     fn a_replayed_tape_lands_where_the_run_was_and_continues_alike() {
         let dir = tempfile::tempdir().unwrap();
-        let (mut run, mut tape) = (venv(11), TaskTape::default());
-        let mut rng = Pcg64::seed_from_u64(3);
-        act(&mut run, &mut tape, &mut rng, 300);
-        for (name, bytes) in tape.files(4, 7, &run, &rng, &Pcg64::seed_from_u64(9)) {
-            std::fs::write(dir.path().join(name), bytes).unwrap();
-        }
+        let (mut run, mut tape, mut rng) = recorded(300);
+        write(
+            dir.path(),
+            tape.files(4, 7, &run, &rng, &Pcg64::seed_from_u64(9)),
+        );
         let saved = SavedTape::load(dir.path(), 4).unwrap();
         assert_eq!(saved.iterations(), 7);
         let mut resumed = venv(11);
@@ -249,15 +260,8 @@ mod tests {
     #[test]
     fn a_damaged_or_foreign_tape_is_refused_by_name() {
         let dir = tempfile::tempdir().unwrap();
-        let (mut run, mut tape) = (venv(11), TaskTape::default());
-        let mut rng = Pcg64::seed_from_u64(3);
-        act(&mut run, &mut tape, &mut rng, 40);
-        let write = |files: Vec<(String, Vec<u8>)>| {
-            for (name, bytes) in files {
-                std::fs::write(dir.path().join(name), bytes).unwrap();
-            }
-        };
-        write(tape.files(4, 2, &run, &rng, &rng));
+        let (run, tape, rng) = recorded(40);
+        write(dir.path(), tape.files(4, 2, &run, &rng, &rng));
         let err = SavedTape::load(dir.path(), 5).unwrap_err().to_string();
         assert!(err.contains("position 4"), "{err}");
 
@@ -273,7 +277,7 @@ mod tests {
         assert!(err.contains(HEADER_FILE), "{err}");
 
         // Another task's environments do not replay to the run's.
-        write(tape.files(4, 2, &run, &rng, &rng));
+        write(dir.path(), tape.files(4, 2, &run, &rng, &rng));
         let err = SavedTape::load(dir.path(), 4)
             .unwrap()
             .replay(&mut task_venv(11, 3))

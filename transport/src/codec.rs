@@ -215,8 +215,8 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
     Ok((unroll, origin))
 }
 
-/// Whether one byte each carries every value bit for bit (integers 0..=255; not -0.0).
-/// `xs` as bytes, where every value is an integer in 0..=255 (ProcGen's frames), else None.
+/// `xs` as bytes, where one byte each carries every value bit for bit (integers 0..=255,
+/// not -0.0: ProcGen's frames), else None.
 /// The check rides along the conversion, branch-free within a block so that both
 /// vectorise: a short-circuiting check took twice as long as the conversion.
 fn as_bytes(xs: &[f32]) -> Option<Vec<u8>> {

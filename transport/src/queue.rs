@@ -105,16 +105,6 @@ impl UnrollQueue {
         self.len() == 0
     }
 
-    /// Waits until fewer than `n` unrolls are queued, without polling; false when `timeout`
-    /// passed first or the queue closed.
-    pub fn wait_below(&self, n: usize, timeout: Duration) -> bool {
-        let (state, _) = self
-            .changed
-            .wait_timeout_while(self.lock(), timeout, |s| !s.closed && s.queue.len() >= n)
-            .unwrap_or_else(|e| e.into_inner());
-        !state.closed && state.queue.len() < n
-    }
-
     /// Adds an unroll collected in curriculum `position`. Returns false when the queue is
     /// closed (the learner is gone) and the unroll was not taken.
     pub fn push(&self, unroll: Unroll, position: u32, when_full: WhenFull) -> bool {
@@ -260,8 +250,8 @@ impl UnrollQueue {
         IngressCounters::count(&self.counters.rejected);
     }
 
-    /// Counts `n` unrolls a link lost to overflow before they reached the queue (the
-    /// shared-memory buffer overwrites its oldest, like the queue itself when full).
+    /// Counts `n` unrolls a link lost before they reached the queue (a shared-memory
+    /// publisher that waited out its patience), with those the queue itself dropped.
     pub fn count_dropped_oldest(&self, n: u64) {
         self.counters.dropped_oldest.fetch_add(n, Ordering::Relaxed);
     }
@@ -400,26 +390,5 @@ mod tests {
         assert_eq!(q.pop(0, 2, 5, NOW).unwrap().policy_version, 2);
         q.close();
         assert!(!q.push(unroll(3), 0, patient), "closed: refused at once");
-    }
-
-    #[test]
-    fn wait_below_wakes_on_a_pop_and_times_out_otherwise() {
-        let q = std::sync::Arc::new(UnrollQueue::new(4));
-        q.push(unroll(0), 0, WhenFull::Block);
-        q.push(unroll(1), 0, WhenFull::Block);
-        assert!(q.wait_below(3, NOW));
-        assert!(
-            !q.wait_below(2, Duration::from_millis(10)),
-            "two are queued"
-        );
-        let waiter = {
-            let q = q.clone();
-            std::thread::spawn(move || q.wait_below(2, Duration::from_secs(10)))
-        };
-        std::thread::sleep(Duration::from_millis(20));
-        q.pop(0, 1, 5, NOW).unwrap();
-        assert!(waiter.join().unwrap(), "the pop made room");
-        q.close();
-        assert!(!q.wait_below(4, NOW), "closed");
     }
 }

@@ -279,7 +279,7 @@ impl IngressPorts {
 struct SeqCheck(HashMap<u64, (u64, u64)>);
 
 impl SeqCheck {
-    /// How many unrolls overflow lost before `msg`, or an error for one already seen.
+    /// How many unrolls were lost before `msg`, or an error for one already seen.
     fn gap(&mut self, msg: &v1::Unroll) -> Result<u64, TransportError> {
         let next = self
             .0
@@ -384,6 +384,24 @@ impl ShmUnrollSink {
             undelivered: 0,
         })
     }
+
+    /// Publishes `self.buf` once; how many subscribers took it.
+    fn publish(&self) -> Result<usize, TransportError> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(self.buf.len())
+            .map_err(|e| shm_err("loan")(format!("{} bytes: {e:?}", self.buf.len())))?;
+        sample
+            .write_from_slice(&self.buf)
+            .send()
+            .map_err(|e| shm_err("send")(format!("{e:?}")))
+    }
+
+    fn wake_ingress(&self) {
+        if let Err(e) = self.notifier.notify() {
+            tracing::debug!(error = ?e, "waking the ingress failed");
+        }
+    }
 }
 
 /// A publisher's wait for a slot in the ingress's buffer. iceoryx2 asks after every failed
@@ -402,26 +420,6 @@ fn poll_sleep(retries: u64) -> Duration {
     SEND_POLL
         .saturating_mul(1 << retries.min(16))
         .min(SEND_POLL_MAX)
-}
-
-impl ShmUnrollSink {
-    /// Publishes `self.buf` once; how many subscribers took it.
-    fn publish(&self) -> Result<usize, TransportError> {
-        let sample = self
-            .publisher
-            .loan_slice_uninit(self.buf.len())
-            .map_err(|e| shm_err("loan")(format!("{} bytes: {e:?}", self.buf.len())))?;
-        sample
-            .write_from_slice(&self.buf)
-            .send()
-            .map_err(|e| shm_err("send")(format!("{e:?}")))
-    }
-
-    fn wake_ingress(&self) {
-        if let Err(e) = self.notifier.notify() {
-            tracing::debug!(error = ?e, "waking the ingress failed");
-        }
-    }
 }
 
 impl UnrollSink for ShmUnrollSink {
