@@ -180,13 +180,18 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
             format!("the unroll has envs 0..{n}"),
         ));
     }
-    for (field, xs) in [
-        ("obs", &obs),
+    // Frames sent as bytes are finite by construction.
+    let float_obs = (msg.obs_encoding == 0).then_some(("obs", &obs));
+    for (field, xs) in float_obs.into_iter().chain([
         ("log_probs", &log_probs),
         ("values", &values),
         ("rewards", &rewards),
-    ] {
-        if let Some(bad) = xs.iter().find(|x| !x.is_finite()) {
+    ]) {
+        if !all_finite(xs) {
+            let bad = xs
+                .iter()
+                .find(|x| !x.is_finite())
+                .expect("a value is not finite");
             return Err(TransportError::invalid(field, bad, "values must be finite"));
         }
     }
@@ -221,19 +226,37 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
 /// vectorise: a short-circuiting check took twice as long as the conversion.
 fn as_bytes(xs: &[f32]) -> Option<Vec<u8>> {
     const BLOCK: usize = 1024;
+    const TWO_POW_23: f32 = 8_388_608.0;
     let mut out = vec![0u8; xs.len()];
     for (o, x) in out.chunks_mut(BLOCK).zip(xs.chunks(BLOCK)) {
         let mut exact = true;
         for (o, &x) in o.iter_mut().zip(x) {
-            let b = x as u8;
-            exact &= f32::from(b).to_bits() == x.to_bits();
-            *o = b;
+            // Adding 2^23 puts an integer 0..=255 in the low mantissa byte of a float
+            // whose other bits are 2^23's; subtracting it back must give `x` bit for bit.
+            // Only float adds and integer compares: they vectorise, where a float-to-int
+            // cast (saturating, NaN to 0) is a branchy scalar loop.
+            let y = x + TWO_POW_23;
+            let bits = y.to_bits();
+            exact &=
+                bits >> 8 == TWO_POW_23.to_bits() >> 8 && (y - TWO_POW_23).to_bits() == x.to_bits();
+            *o = bits as u8;
         }
         if !exact {
             return None;
         }
     }
     Some(out)
+}
+
+/// Whether every value of `xs` is finite; branch-free within a block, so that it
+/// vectorises (a short-circuiting search over a ProcGen unroll's 2M floats did not).
+fn all_finite(xs: &[f32]) -> bool {
+    const EXPONENT: u32 = 0x7f80_0000;
+    xs.chunks(1024).all(|block| {
+        block
+            .iter()
+            .fold(true, |ok, x| ok & (x.to_bits() & EXPONENT != EXPONENT))
+    })
 }
 
 /// f32 little-endian bytes of `xs`.
@@ -371,10 +394,44 @@ mod tests {
             as_bytes(&frames).unwrap(),
             (0..3000).map(|i| (i % 256) as u8).collect::<Vec<_>>()
         );
-        for bad in [256.0, 0.5, -1.0, -0.0, f32::NAN, f32::INFINITY] {
+        let bad_values = [
+            256.0,
+            0.5,
+            255.5,
+            -1.0,
+            -256.0,
+            -0.0,
+            1e-45,
+            8_388_608.0,
+            8_388_863.0,
+            1e9,
+            f32::NAN,
+            f32::from_bits(0x7fc0_0001),
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ];
+        for bad in bad_values {
             let mut xs = frames.clone();
             xs[2999] = bad; // in the last, partial block
             assert_eq!(as_bytes(&xs), None, "{bad}");
+        }
+    }
+
+    use proptest::strategy::Strategy;
+
+    proptest::proptest! {
+        #[test]
+        fn any_float_travels_as_a_byte_exactly_when_the_byte_gives_it_back(
+            bits in proptest::prop_oneof![
+                proptest::prelude::any::<u32>(),
+                // Integers around the byte range and their float neighbours.
+                (-300i32..600, -2i32..=2)
+                    .prop_map(|(i, ulp)| (i as f32).to_bits().wrapping_add_signed(ulp)),
+            ]
+        ) {
+            let x = f32::from_bits(bits);
+            let byte = (0..=255u8).find(|&b| f32::from(b).to_bits() == bits);
+            proptest::prop_assert_eq!(as_bytes(&[1.0, x]), byte.map(|b| vec![1, b]));
         }
     }
 
