@@ -1,5 +1,6 @@
 //! Matrix products over ndarray views, computed by the `gemm` crate (AVX-512/AVX2 kernels
-//! picked at run time), with an explicit thread count.
+//! picked at run time), with an explicit thread count; products with a short side (a batch of
+//! up to 16 rows) by the register-blocked kernels of [`small`] instead.
 //!
 //! ```text
 //! C ← alpha·C + beta·A·B        A: [m, k], B: [k, n], C: [m, n]
@@ -9,6 +10,8 @@
 use ndarray::{ArrayView2, ArrayViewMut2};
 
 use crate::error::{Error, Result};
+
+mod small;
 
 /// How many threads a kernel may use.
 ///
@@ -90,9 +93,28 @@ pub fn gemm(
     let [c_rs, c_cs] = strides2(c.strides());
     let [a_rs, a_cs] = strides2(a.strides());
     let [b_rs, b_cs] = strides2(b.strides());
-    // SAFETY: the three pointers come from live ndarray views whose shapes were checked above
-    // ([m,k], [k,n], [m,n]), so every `ptr + i·rs + j·cs` that gemm touches lies inside its
-    // view. `c` is borrowed mutably, so it cannot alias `a` or `b` (both shared borrows).
+    // SAFETY (both kernels): the three pointers come from live ndarray views whose shapes
+    // were checked above ([m,k], [k,n], [m,n]), so every `ptr + i·rs + j·cs` a kernel touches
+    // lies inside its view. `c` is borrowed mutably, so it cannot alias `a` or `b` (both
+    // shared borrows).
+    if c_cs == 1 {
+        let operand = |ptr, [rs, cs]: [isize; 2]| small::Operand { ptr, rs, cs };
+        let done = unsafe {
+            small::try_gemm(
+                (m, n, k),
+                c.as_mut_ptr(),
+                c_rs,
+                alpha,
+                operand(a.as_ptr(), [a_rs, a_cs]),
+                operand(b.as_ptr(), [b_rs, b_cs]),
+                beta,
+            )
+        };
+        if done {
+            return Ok(());
+        }
+    }
+    // SAFETY: see above.
     unsafe {
         gemm::gemm(
             m,
@@ -205,6 +227,85 @@ mod tests {
                     check(0.0, 1.0, ta, tb, m, n, k, Threads::single());
                     check(1.0, -0.5, ta, tb, m, n, k, Threads::single());
                     check(0.5, 2.0, ta, tb, m, n, k, Threads::new(2));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn short_products_match_reference_at_every_edge() {
+        // Rows and inner lengths around the kernels' blocks (4 rows, 8 and 16 columns, 8
+        // lanes), both short sides, and a row-major destination so the kernels take them.
+        for m in [1, 2, 3, 4, 5, 8, 13, 16, 17] {
+            for (n, k) in [
+                (1, 1),
+                (3, 7),
+                (8, 8),
+                (17, 9),
+                (24, 157),
+                (33, 16),
+                (200, 5),
+            ] {
+                for ta in [false, true] {
+                    for tb in [false, true] {
+                        for (alpha, beta) in [(0.0, 1.0), (1.0, -0.5)] {
+                            check_row_major(alpha, beta, ta, tb, m, n, k);
+                            check_row_major(alpha, beta, ta, tb, n, m, k);
+                            check_row_major(alpha, beta, ta, tb, n, k, m);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn check_row_major(alpha: f32, beta: f32, ta: bool, tb: bool, m: usize, n: usize, k: usize) {
+        let mut rng = Pcg64::seed_from_u64((m * 1000 + n * 10 + k) as u64);
+        let a_store = random(&mut rng, if ta { (k, m) } else { (m, k) });
+        let b_store = random(&mut rng, if tb { (n, k) } else { (k, n) });
+        let a = if ta { a_store.t() } else { a_store.view() };
+        let b = if tb { b_store.t() } else { b_store.view() };
+        let mut c = random(&mut rng, (m, n));
+        let expected = gemm_reference(
+            f64::from(alpha),
+            &to64(&c.view()),
+            f64::from(beta),
+            &to64(&a),
+            &to64(&b),
+        );
+        gemm(alpha, &mut c.view_mut(), beta, a, b, Threads::single()).unwrap();
+        for ((i, j), &got) in c.indexed_iter() {
+            let want = expected[[i, j]];
+            assert!(
+                (f64::from(got) - want).abs() <= 1e-5 * (1.0 + want.abs()) * (k as f64).sqrt(),
+                "c[{i},{j}] = {got}, expected {want} (m={m} n={n} k={k} ta={ta} tb={tb})"
+            );
+        }
+    }
+
+    #[test]
+    fn a_row_gives_the_same_bits_alone_and_in_any_batch() {
+        // y = x·Wᵀ and dx = dy·W, as the linear layers compute them: an actor's row must
+        // not depend on which other rows share its batch.
+        let mut rng = Pcg64::seed_from_u64(11);
+        let w = random(&mut rng, (37, 157));
+        for (x, w) in [
+            (random(&mut rng, (13, 157)), w.t()),
+            (random(&mut rng, (13, 37)), w.view()),
+        ] {
+            let product = |rows: ArrayView2<'_, f32>| {
+                let mut y = Array2::<f32>::zeros((rows.nrows(), w.ncols()));
+                gemm(0.0, &mut y.view_mut(), 1.0, rows, w, Threads::single()).unwrap();
+                y
+            };
+            let all = product(x.view());
+            for batch in [1, 3, 4, 5] {
+                for start in (0..x.nrows()).step_by(batch) {
+                    let end = (start + batch).min(x.nrows());
+                    let part = product(x.slice(s![start..end, ..]));
+                    for (got, want) in part.iter().zip(all.slice(s![start..end, ..])) {
+                        assert_eq!(got.to_bits(), want.to_bits(), "rows {start}..{end}");
+                    }
                 }
             }
         }
