@@ -6,7 +6,8 @@
 //! back to scores (straight-through) and β coefficients.
 //!
 //! Numeric core:
-//! - [`matmul`]: `C ← αC + βAB` over ndarray views via the `gemm` crate, with [`Threads`].
+//! - [`matmul`]: `C ← αC + βAB` over ndarray views via the `gemm` crate, with [`Threads`];
+//!   products with a batch of at most 16 rows by its own AVX2/FMA kernels.
 //! - [`layers`]: [`layers::Linear`], [`layers::Conv2d`] (im2col + GEMM), ReLU, Tanh, flatten.
 //!
 //! Masks:

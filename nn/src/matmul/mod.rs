@@ -1,6 +1,7 @@
 //! Matrix products over ndarray views, computed by the `gemm` crate (AVX-512/AVX2 kernels
 //! picked at run time), with an explicit thread count; products with a short side (a batch of
-//! up to 16 rows) by the register-blocked kernels of [`small`] instead.
+//! up to 16 rows) by the register-blocked AVX2/FMA kernels of `small.rs` instead, on one
+//! thread (they take microseconds).
 //!
 //! ```text
 //! C ← alpha·C + beta·A·B        A: [m, k], B: [k, n], C: [m, n]
