@@ -43,7 +43,7 @@ const PROCGEN: &str = include_str!("../../../configs/procgen.toml");
 /// The bound on the transport's cost, as a fraction of the learner ceiling.
 const MAX_OVERHEAD: f64 = 0.05;
 /// Ceiling-then-fed rounds per fed case.
-const ROUNDS: usize = 3;
+const ROUNDS: usize = 5;
 
 pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let mut cfg = RunConfig::from_toml(CT8).map_err(anyhow::Error::msg)?;
