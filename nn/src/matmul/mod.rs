@@ -189,13 +189,38 @@ mod tests {
         k: usize,
         threads: Threads,
     ) {
+        check_into(Dst::ColumnMajor, alpha, beta, ta, tb, m, n, k, threads);
+    }
+
+    /// Where the product goes: a column-major destination exercises gemm's transposed path;
+    /// the short-product kernels take row-major ones only.
+    #[derive(Clone, Copy)]
+    enum Dst {
+        ColumnMajor,
+        RowMajor,
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn check_into(
+        dst: Dst,
+        alpha: f32,
+        beta: f32,
+        ta: bool,
+        tb: bool,
+        m: usize,
+        n: usize,
+        k: usize,
+        threads: Threads,
+    ) {
         let mut rng = Pcg64::seed_from_u64((m * 1000 + n * 10 + k) as u64);
         let a_store = random(&mut rng, if ta { (k, m) } else { (m, k) });
         let b_store = random(&mut rng, if tb { (n, k) } else { (k, n) });
         let a = if ta { a_store.t() } else { a_store.view() };
         let b = if tb { b_store.t() } else { b_store.view() };
-        // Column-major destination exercises gemm's transposed path.
-        let mut c = Array2::<f32>::zeros((m, n).f());
+        let mut c = match dst {
+            Dst::ColumnMajor => Array2::<f32>::zeros((m, n).f()),
+            Dst::RowMajor => Array2::<f32>::zeros((m, n)),
+        };
         c.assign(&random(&mut rng, (m, n)));
         let expected = gemm_reference(
             f64::from(alpha),
@@ -250,37 +275,14 @@ mod tests {
                 for ta in [false, true] {
                     for tb in [false, true] {
                         for (alpha, beta) in [(0.0, 1.0), (1.0, -0.5)] {
-                            check_row_major(alpha, beta, ta, tb, m, n, k);
-                            check_row_major(alpha, beta, ta, tb, n, m, k);
-                            check_row_major(alpha, beta, ta, tb, n, k, m);
+                            for (m, n, k) in [(m, n, k), (n, m, k), (n, k, m)] {
+                                let one = Threads::single();
+                                check_into(Dst::RowMajor, alpha, beta, ta, tb, m, n, k, one);
+                            }
                         }
                     }
                 }
             }
-        }
-    }
-
-    fn check_row_major(alpha: f32, beta: f32, ta: bool, tb: bool, m: usize, n: usize, k: usize) {
-        let mut rng = Pcg64::seed_from_u64((m * 1000 + n * 10 + k) as u64);
-        let a_store = random(&mut rng, if ta { (k, m) } else { (m, k) });
-        let b_store = random(&mut rng, if tb { (n, k) } else { (k, n) });
-        let a = if ta { a_store.t() } else { a_store.view() };
-        let b = if tb { b_store.t() } else { b_store.view() };
-        let mut c = random(&mut rng, (m, n));
-        let expected = gemm_reference(
-            f64::from(alpha),
-            &to64(&c.view()),
-            f64::from(beta),
-            &to64(&a),
-            &to64(&b),
-        );
-        gemm(alpha, &mut c.view_mut(), beta, a, b, Threads::single()).unwrap();
-        for ((i, j), &got) in c.indexed_iter() {
-            let want = expected[[i, j]];
-            assert!(
-                (f64::from(got) - want).abs() <= 1e-5 * (1.0 + want.abs()) * (k as f64).sqrt(),
-                "c[{i},{j}] = {got}, expected {want} (m={m} n={n} k={k} ta={ta} tb={tb})"
-            );
         }
     }
 
