@@ -220,12 +220,15 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
     Ok((unroll, origin))
 }
 
+/// Values per branch-free block of the frame checks: small enough that a bad value stops the
+/// work soon, large enough that the loop inside vectorises.
+const BLOCK: usize = 1024;
+
 /// `xs` as bytes, where one byte each carries every value bit for bit (integers 0..=255,
 /// not -0.0: ProcGen's frames), else None.
 /// The check rides along the conversion, branch-free within a block so that both
 /// vectorise: a short-circuiting check took twice as long as the conversion.
 fn as_bytes(xs: &[f32]) -> Option<Vec<u8>> {
-    const BLOCK: usize = 1024;
     const TWO_POW_23: f32 = 8_388_608.0;
     let mut out = vec![0u8; xs.len()];
     for (o, x) in out.chunks_mut(BLOCK).zip(xs.chunks(BLOCK)) {
@@ -252,7 +255,7 @@ fn as_bytes(xs: &[f32]) -> Option<Vec<u8>> {
 /// vectorises (a short-circuiting search over a ProcGen unroll's 2M floats did not).
 fn all_finite(xs: &[f32]) -> bool {
     const EXPONENT: u32 = 0x7f80_0000;
-    xs.chunks(1024).all(|block| {
+    xs.chunks(BLOCK).all(|block| {
         block
             .iter()
             .fold(true, |ok, x| ok & (x.to_bits() & EXPONENT != EXPONENT))
@@ -327,6 +330,7 @@ fn words<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::strategy::Strategy;
 
     fn shape() -> UnrollShape {
         UnrollShape {
@@ -416,8 +420,6 @@ mod tests {
             assert_eq!(as_bytes(&xs), None, "{bad}");
         }
     }
-
-    use proptest::strategy::Strategy;
 
     proptest::proptest! {
         #[test]

@@ -178,20 +178,6 @@ mod tests {
         a.mapv(f64::from)
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn check(
-        alpha: f32,
-        beta: f32,
-        ta: bool,
-        tb: bool,
-        m: usize,
-        n: usize,
-        k: usize,
-        threads: Threads,
-    ) {
-        check_into(Dst::ColumnMajor, alpha, beta, ta, tb, m, n, k, threads);
-    }
-
     /// Where the product goes: a column-major destination exercises gemm's transposed path;
     /// the short-product kernels take row-major ones only.
     #[derive(Clone, Copy)]
@@ -201,7 +187,7 @@ mod tests {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn check_into(
+    fn check(
         dst: Dst,
         alpha: f32,
         beta: f32,
@@ -250,9 +236,10 @@ mod tests {
         ] {
             for ta in [false, true] {
                 for tb in [false, true] {
-                    check(0.0, 1.0, ta, tb, m, n, k, Threads::single());
-                    check(1.0, -0.5, ta, tb, m, n, k, Threads::single());
-                    check(0.5, 2.0, ta, tb, m, n, k, Threads::new(2));
+                    let dst = Dst::ColumnMajor;
+                    check(dst, 0.0, 1.0, ta, tb, m, n, k, Threads::single());
+                    check(dst, 1.0, -0.5, ta, tb, m, n, k, Threads::single());
+                    check(dst, 0.5, 2.0, ta, tb, m, n, k, Threads::new(2));
                 }
             }
         }
@@ -277,7 +264,7 @@ mod tests {
                         for (alpha, beta) in [(0.0, 1.0), (1.0, -0.5)] {
                             for (m, n, k) in [(m, n, k), (n, m, k), (n, k, m)] {
                                 let one = Threads::single();
-                                check_into(Dst::RowMajor, alpha, beta, ta, tb, m, n, k, one);
+                                check(Dst::RowMajor, alpha, beta, ta, tb, m, n, k, one);
                             }
                         }
                     }

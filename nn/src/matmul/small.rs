@@ -34,7 +34,6 @@ pub(super) struct Operand {
 /// # Safety
 /// Every element `ptr + i·rs + j·cs` of the three operands within their shapes must be
 /// valid, `c`'s for writes, and `c` must not overlap `a` or `b`.
-#[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn try_gemm(
     (m, n, k): (usize, usize, usize),
     c: *mut f32,
