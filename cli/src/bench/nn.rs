@@ -327,6 +327,7 @@ fn mlp_inference(batch: usize) -> anyhow::Result<(MlpSnapshot, usize, Array2<f32
 
 /// ProcGen inputs: frames (already divided by 255), clipped previous rewards and actions.
 struct Frames {
+    /// Stored `[B, H, W, C]`.
     frames: Array4<f32>,
     prev_reward: Array1<f32>,
     prev_action: Vec<usize>,
@@ -336,7 +337,8 @@ impl Frames {
     fn new(batch: usize, config: &NatureCnnConfig, rng: &mut impl Rng) -> Self {
         let side = config.image_size;
         Self {
-            frames: Array4::from_shape_fn((batch, config.in_channels, side, side), |_| {
+            // HWC frames, as `RowNet::forward_rows` hands them to the conv layers.
+            frames: Array4::from_shape_fn((batch, side, side, config.in_channels), |_| {
                 f32::from(rng.random::<u8>()) / 255.0
             }),
             prev_reward: Array1::from_shape_fn(batch, |_| rng.random_range(-1.0..1.0)),
@@ -385,7 +387,7 @@ impl CnnTrainStep {
         let x = &self.inputs;
         let out = net.forward(
             &effective,
-            x.frames.view(),
+            x.frames.view().permuted_axes([0, 3, 1, 2]),
             x.prev_reward.view(),
             &x.prev_action,
         )?;
@@ -421,7 +423,7 @@ impl CnnInference {
         let x = &self.inputs;
         self.net.forward(
             &views(&self.effective),
-            x.frames.view(),
+            x.frames.view().permuted_axes([0, 3, 1, 2]),
             x.prev_reward.view(),
             &x.prev_action,
         )?;

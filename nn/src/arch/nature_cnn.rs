@@ -10,7 +10,7 @@
 //! ```
 //! Mask order: conv1, conv2, conv3, fc, policy, baseline (conv weights `[O, C, k, k]`).
 //! Plain form (IMPALA baseline, SPEC §2.4): PyTorch default init, weights and biases
-//! U(±1/√fan_in), heads not scaled. Conv activations are stored channel-major (CNHW);
+//! U(±1/√fan_in), heads not scaled. Conv activations are stored channels-last (NHWC);
 //! see [`crate::layers::conv`].
 
 use ndarray::{ArrayD, ArrayView1, ArrayView2, ArrayView4, ArrayViewD, ArrayViewMut2, Axis, s};
@@ -23,7 +23,7 @@ use super::store::{LayerSpec, ParamStore};
 use crate::buffer::Buffer;
 use crate::error::{Error, Result, check_shape};
 use crate::init::{default_bias, kaiming_uniform};
-use crate::layers::conv::{ConvInputGrad, cnhw_view, cnhw_view_mut};
+use crate::layers::conv::{ConvInputGrad, nhwc_view, nhwc_view_mut};
 use crate::layers::{Conv2d, flatten_nchw, relu_backward, relu_inplace, unflatten_nchw};
 use crate::matmul::Threads;
 
@@ -118,10 +118,14 @@ pub struct NatureCnn {
     store: ParamStore,
     threads: Threads,
     batch: usize,
-    /// u8 frames converted to f32 / 255, `[B, C, H, W]`.
+    /// u8 frames converted to f32 / 255, stored `[B, H, W, C]`.
     frames: Buffer,
-    /// Per conv layer: im2col matrix, output (CNHW) and output gradient.
+    /// Per conv layer: im2col matrix, output (NHWC) and output gradient.
     cols: [Buffer; 3],
+    /// Per conv layer: the weight in patch order (`Conv2d::weight_to_patch_order`) and its
+    /// gradient before it is turned back.
+    wp: [Buffer; 3],
+    d_wp: Buffer,
     y: [Buffer; 3],
     dy: [Buffer; 3],
     d_cols: Buffer,
@@ -175,6 +179,8 @@ impl NatureCnn {
             batch: 0,
             frames: Buffer::new(),
             cols: Default::default(),
+            wp: Default::default(),
+            d_wp: Buffer::new(),
             y: Default::default(),
             dy: Default::default(),
             d_cols: Buffer::new(),
@@ -200,10 +206,13 @@ impl NatureCnn {
         prev_reward: ArrayView1<'_, f32>,
         prev_action: &[usize],
     ) -> Result<PolicyValue<'_>> {
-        self.frames.reshape(frames.shape());
+        let [b, c, h, w] = [0, 1, 2, 3].map(|a| frames.shape()[a]);
+        self.frames.reshape(&[b, h, w, c]);
         self.frames
             .view4_mut()
-            .zip_mut_with(&frames, |o, &v| *o = f32::from(v) / 255.0);
+            .zip_mut_with(&frames.permuted_axes([0, 2, 3, 1]), |o, &v| {
+                *o = f32::from(v) / 255.0
+            });
         self.run_forward(effective, None, prev_reward, prev_action)
     }
 
@@ -228,7 +237,7 @@ impl NatureCnn {
         self.store.check_effective(effective)?;
         let x = match &frames {
             Some(f) => f.view(),
-            None => self.frames.view4(),
+            None => self.frames.view4().permuted_axes([0, 3, 1, 2]),
         };
         let b = x.shape()[0];
         let (c, side) = (self.config.in_channels, self.config.image_size);
@@ -250,21 +259,23 @@ impl NatureCnn {
             let conv = self.geom.convs[l];
             let (oh, ow) = self.geom.hw[l + 1];
             let n = b * oh * ow;
-            self.cols[l].reshape(&[conv.patch_len(), n]);
-            self.y[l].reshape(&[conv.out_channels, n]);
-            self.dy[l].reshape(&[conv.out_channels, n]);
+            self.cols[l].reshape(&[n, conv.patch_len()]);
+            self.y[l].reshape(&[n, conv.out_channels]);
+            self.dy[l].reshape(&[n, conv.out_channels]);
+            self.wp[l].reshape(&[conv.out_channels, conv.patch_len()]);
             let (done, rest) = self.y.split_at_mut(l);
             let input = match l {
                 0 => x.view(),
                 _ => {
                     let (ih, iw) = self.geom.hw[l];
-                    cnhw_view(done[l - 1].view2(), b, ih, iw)?
+                    nhwc_view(done[l - 1].view2(), b, ih, iw)?
                 }
             };
             let w = conv_weight(self.store.weight(effective, l))?;
+            conv.weight_to_patch_order(w, self.wp[l].view2_mut())?;
             conv.forward(
                 input,
-                w,
+                self.wp[l].view2(),
                 self.store.bias(l),
                 self.cols[l].view2_mut(),
                 rest[0].view2_mut(),
@@ -275,7 +286,7 @@ impl NatureCnn {
         let (h3, w3) = self.geom.hw[3];
         self.flat.reshape(&[b, self.geom.flat()]);
         flatten_nchw(
-            cnhw_view(self.y[2].view2(), b, h3, w3)?,
+            nhwc_view(self.y[2].view2(), b, h3, w3)?,
             self.flat.view2_mut(),
         )?;
         self.fc.forward(
@@ -380,7 +391,7 @@ impl NatureCnn {
         let (h3, w3) = self.geom.hw[3];
         unflatten_nchw(
             self.d_flat.view2(),
-            cnhw_view_mut(self.dy[2].view2_mut(), b, h3, w3)?,
+            nhwc_view_mut(self.dy[2].view2_mut(), b, h3, w3)?,
         )?;
 
         for l in (0..3).rev() {
@@ -394,24 +405,27 @@ impl NatureCnn {
                     self.d_cols.reshape(self.cols[l].shape());
                     Some(ConvInputGrad {
                         d_cols: self.d_cols.view2_mut(),
-                        dx: cnhw_view_mut(prev_dy.view2_mut(), b, ih, iw)?,
+                        dx: nhwc_view_mut(prev_dy.view2_mut(), b, ih, iw)?,
                     })
                 }
                 None => None,
             };
             let (w, dw, db) = self.store.backward_refs(effective, l);
-            let w = conv_weight(w)?;
-            let dw = conv_grad(dw)?;
+            // Made again rather than trusted from the forward pass: `effective` is this
+            // call's argument.
+            conv.weight_to_patch_order(conv_weight(w)?, self.wp[l].view2_mut())?;
+            self.d_wp.reshape(self.wp[l].shape());
             conv.backward(
                 x_shape,
                 self.cols[l].view2(),
-                w,
+                self.wp[l].view2(),
                 upper[0].view2(),
                 input_grad,
-                dw,
+                self.d_wp.view2_mut(),
                 db,
                 t,
             )?;
+            conv.grad_from_patch_order(self.d_wp.view2(), conv_grad(dw)?)?;
         }
         Ok(self.store.grads())
     }

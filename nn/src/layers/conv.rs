@@ -1,22 +1,29 @@
 //! 2-D convolution (square kernel, stride, zero padding, no dilation, one group) as im2col
-//! followed by one GEMM over the whole batch.
+//! followed by one GEMM over the whole batch, with activations stored channels-last (NHWC).
 //!
 //! ```text
-//! cols[(c,i,j), (b,oh,ow)] = x[b, c, oh·s + i − p, ow·s + j − p]   (0 outside the image)
-//! y[o, (b,oh,ow)]          = Σ_K W[o, K] · cols[K, (b,oh,ow)] + bias[o]
-//! backward: dW = dy·colsᵀ,  db = Σ dy,  dcols = Wᵀ·dy,  dx = col2im(dcols)  (scatter-add)
+//! cols[(b,oh,ow), (i,j,c)] = x[b, c, oh·s + i − p, ow·s + j − p]   (0 outside the image)
+//! y[(b,oh,ow), o]          = Σ_K cols[(b,oh,ow), K] · Wp[o, K] + bias[o]
+//! backward: dWp = dyᵀ·cols,  db = Σ dy,  dcols = dy·Wp,  dx = col2im(dcols)  (scatter-add)
 //! ```
-//! The output is laid out `[O, B·OH·OW]`, i.e. channel-major "CNHW" storage; [`cnhw_view`]
-//! gives it back as a logical NCHW view, which is what the next conv layer and
-//! [`crate::layers::flatten_nchw`] read. The input may be any logical NCHW view.
+//! Why channels-last: a patch row `(j, c)` of an NHWC image is `k·C` contiguous floats, so
+//! im2col and col2im are block copies and adds instead of strided gathers, and the products
+//! come out in the shapes `gemm` runs fastest (on the ProcGen batch of 640 frames the weight
+//! gradient `dyᵀ·cols` ran 2–3× faster than `dy·colsᵀ` in the channel-major layout).
 //!
-//! The weight is PyTorch's `[O, C, kh, kw]` flattened to `[O, C·kh·kw]` (row-major), which is
-//! the order of the `(c,i,j)` rows of `cols`.
+//! The output `[B·OH·OW, O]` is NHWC storage; [`nhwc_view`] gives it back as the logical NCHW
+//! view that the next conv layer and [`crate::layers::flatten_nchw`] read. The input may be any
+//! logical NCHW view; NHWC storage takes the fast path.
+//!
+//! Weights stay PyTorch's `[O, C, kh, kw]` everywhere outside this module (masks, scores,
+//! snapshots); [`Conv2d::weight_to_patch_order`] makes the `[O, (i,j,c)]` matrix `Wp` the
+//! products use, and [`Conv2d::grad_from_patch_order`] turns `dWp` back.
 
 use ndarray::{
     ArrayView1, ArrayView2, ArrayView3, ArrayView4, ArrayViewMut2, ArrayViewMut3, ArrayViewMut4,
-    Axis, Zip,
+    Axis,
 };
+use rayon::prelude::*;
 
 use crate::error::{Error, Result, check_shape};
 use crate::matmul::{Threads, gemm};
@@ -36,10 +43,10 @@ pub struct Conv2d {
     pub padding: usize,
 }
 
-/// The input-gradient outputs of [`Conv2d::backward`]: a `[C·k·k, B·OH·OW]` scratch matrix
+/// The input-gradient outputs of [`Conv2d::backward`]: a `[B·OH·OW, k·k·C]` scratch matrix
 /// (standard layout) and the logical NCHW `dx` it is scattered into (overwritten).
 pub struct ConvInputGrad<'a> {
-    /// Scratch for `Wᵀ·dy`.
+    /// Scratch for `dy·Wp`.
     pub d_cols: ArrayViewMut2<'a, f32>,
     /// The input gradient, logical `[B, C, H, W]`.
     pub dx: ArrayViewMut4<'a, f32>,
@@ -47,9 +54,9 @@ pub struct ConvInputGrad<'a> {
 
 #[derive(Debug, Clone, Copy)]
 struct Geom {
-    b: usize,
     h: usize,
     w: usize,
+    c: usize,
     oh: usize,
     ow: usize,
     k: usize,
@@ -85,7 +92,7 @@ impl Conv2d {
         ]
     }
 
-    /// The fan-in `C·k·k`, also the width of a flattened weight row.
+    /// The fan-in `C·k·k`, also the width of a flattened weight row and of a `cols` row.
     pub fn patch_len(&self) -> usize {
         self.in_channels * self.kernel * self.kernel
     }
@@ -115,142 +122,181 @@ impl Conv2d {
         ))
     }
 
-    /// `y ← W·im2col(x) + b`, keeping `cols` for the backward pass.
+    /// `wp[o, (i·k + j)·C + c] ← w[o, (c·k + i)·k + j]`: PyTorch's `[O, C·k·k]` weight in the
+    /// patch order of `cols`.
+    pub fn weight_to_patch_order(
+        &self,
+        w: ArrayView2<'_, f32>,
+        wp: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        let (o, c, k) = (self.out_channels, self.in_channels, self.kernel);
+        let w4 = w
+            .into_shape_with_order((o, c, k, k))
+            .map_err(|_| layout_error("conv weight", &[o, c * k * k]))?;
+        let wp4 = wp
+            .into_shape_with_order((o, k, k, c))
+            .map_err(|_| layout_error("conv patch-order weight", &[o, k * k * c]))?;
+        let mut wp4 = wp4.permuted_axes([0, 3, 1, 2]);
+        wp4.assign(&w4);
+        Ok(())
+    }
+
+    /// The inverse of [`Self::weight_to_patch_order`], for the weight gradient.
+    pub fn grad_from_patch_order(
+        &self,
+        dwp: ArrayView2<'_, f32>,
+        dw: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        let (o, c, k) = (self.out_channels, self.in_channels, self.kernel);
+        let dwp4 = dwp
+            .into_shape_with_order((o, k, k, c))
+            .map_err(|_| layout_error("conv patch-order gradient", &[o, k * k * c]))?;
+        let mut dw4 = dw
+            .into_shape_with_order((o, c, k, k))
+            .map_err(|_| layout_error("conv gradient", &[o, c * k * k]))?;
+        dw4.assign(&dwp4.permuted_axes([0, 3, 1, 2]));
+        Ok(())
+    }
+
+    /// `y ← im2col(x)·Wpᵀ + b`, keeping `cols` for the backward pass.
     ///
-    /// `x`: logical `[B, C, H, W]`; `weight`: `[O, C·k·k]`; `cols`: `[C·k·k, B·OH·OW]` in
-    /// standard layout; `y`: `[O, B·OH·OW]`.
+    /// `x`: logical `[B, C, H, W]`; `wp`: `[O, k·k·C]` ([`Self::weight_to_patch_order`]);
+    /// `cols`: `[B·OH·OW, k·k·C]` in standard layout; `y`: `[B·OH·OW, O]` (NHWC storage).
     pub fn forward(
         &self,
         x: ArrayView4<'_, f32>,
-        weight: ArrayView2<'_, f32>,
+        wp: ArrayView2<'_, f32>,
         bias: Option<ArrayView1<'_, f32>>,
         mut cols: ArrayViewMut2<'_, f32>,
         mut y: ArrayViewMut2<'_, f32>,
         threads: Threads,
     ) -> Result<()> {
         let g = self.geometry(x.shape())?;
-        let n = g.b * g.oh * g.ow;
+        let n = x.shape()[0] * g.oh * g.ow;
         check_shape(
             "conv weight",
-            weight.shape(),
+            wp.shape(),
             &[self.out_channels, self.patch_len()],
         )?;
-        check_shape("conv output", y.shape(), &[self.out_channels, n])?;
+        check_shape("conv output", y.shape(), &[n, self.out_channels])?;
         self.im2col(x, cols.view_mut(), threads)?;
         let alpha = match bias {
             Some(b) => {
                 check_shape("conv bias", b.shape(), &[self.out_channels])?;
-                for (mut row, &bo) in y.axis_iter_mut(Axis(0)).zip(b.iter()) {
-                    row.fill(bo);
+                for mut row in y.axis_iter_mut(Axis(0)) {
+                    row.assign(&b);
                 }
                 1.0
             }
             None => 0.0,
         };
-        gemm(alpha, &mut y, 1.0, weight, cols.view(), threads)
+        gemm(alpha, &mut y, 1.0, cols.view(), wp.t(), threads)
     }
 
-    /// `dW ← dy·colsᵀ`, `db ← Σ dy` (when asked for) and, when `input_grad` is given,
-    /// `dx ← col2im(Wᵀ·dy)`. `x_shape` is the forward input's `[B, C, H, W]`.
+    /// `dWp ← dyᵀ·cols`, `db ← Σ dy` (when asked for) and, when `input_grad` is given,
+    /// `dx ← col2im(dy·Wp)`. `x_shape` is the forward input's `[B, C, H, W]`.
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         x_shape: [usize; 4],
         cols: ArrayView2<'_, f32>,
-        weight: ArrayView2<'_, f32>,
+        wp: ArrayView2<'_, f32>,
         dy: ArrayView2<'_, f32>,
         input_grad: Option<ConvInputGrad<'_>>,
-        mut d_weight: ArrayViewMut2<'_, f32>,
+        mut d_wp: ArrayViewMut2<'_, f32>,
         d_bias: Option<ndarray::ArrayViewMut1<'_, f32>>,
         threads: Threads,
     ) -> Result<()> {
         let g = self.geometry(&x_shape)?;
-        let n = g.b * g.oh * g.ow;
+        let n = x_shape[0] * g.oh * g.ow;
         let kk = self.patch_len();
-        check_shape("conv cols", cols.shape(), &[kk, n])?;
-        check_shape("conv weight", weight.shape(), &[self.out_channels, kk])?;
-        check_shape("conv d_output", dy.shape(), &[self.out_channels, n])?;
-        check_shape("conv d_weight", d_weight.shape(), &[self.out_channels, kk])?;
-        gemm(0.0, &mut d_weight, 1.0, dy, cols.t(), threads)?;
+        check_shape("conv cols", cols.shape(), &[n, kk])?;
+        check_shape("conv weight", wp.shape(), &[self.out_channels, kk])?;
+        check_shape("conv d_output", dy.shape(), &[n, self.out_channels])?;
+        check_shape("conv d_weight", d_wp.shape(), &[self.out_channels, kk])?;
+        gemm(0.0, &mut d_wp, 1.0, dy.t(), cols, threads)?;
         if let Some(mut db) = d_bias {
             check_shape("conv d_bias", db.shape(), &[self.out_channels])?;
-            for (d, row) in db.iter_mut().zip(dy.axis_iter(Axis(0))) {
-                *d = row.sum();
-            }
+            db.assign(&dy.sum_axis(Axis(0)));
         }
         if let Some(ConvInputGrad { mut d_cols, dx }) = input_grad {
-            check_shape("conv d_cols", d_cols.shape(), &[kk, n])?;
+            check_shape("conv d_cols", d_cols.shape(), &[n, kk])?;
             check_shape("conv d_input", dx.shape(), &x_shape)?;
-            gemm(0.0, &mut d_cols, 1.0, weight.t(), dy, threads)?;
+            gemm(0.0, &mut d_cols, 1.0, dy, wp, threads)?;
             self.col2im(d_cols.view(), dx, threads)?;
         }
         Ok(())
     }
 
-    /// `cols ← im2col(x)`; `x` logical `[B, C, H, W]`, `cols` `[C·k·k, B·OH·OW]` standard layout.
+    /// `cols ← im2col(x)`; `x` logical `[B, C, H, W]`, `cols` `[B·OH·OW, k·k·C]` standard
+    /// layout.
     pub fn im2col(
         &self,
         x: ArrayView4<'_, f32>,
-        cols: ArrayViewMut2<'_, f32>,
+        mut cols: ArrayViewMut2<'_, f32>,
         threads: Threads,
     ) -> Result<()> {
         let g = self.geometry(x.shape())?;
+        let b = x.shape()[0];
         check_shape(
             "conv cols",
             cols.shape(),
-            &[self.patch_len(), g.b * g.oh * g.ow],
+            &[b * g.oh * g.ow, self.patch_len()],
         )?;
-        if !cols.is_standard_layout() {
-            return Err(Error::value(
-                "conv cols",
-                "non-contiguous view",
-                "must be in standard layout",
-            ));
+        let cols = cols
+            .as_slice_mut()
+            .ok_or_else(|| layout_error("conv cols", &[b * g.oh * g.ow, self.patch_len()]))?;
+        let x = x.permuted_axes([0, 2, 3, 1]);
+        let image_len = g.oh * g.ow * self.patch_len();
+        let fill = |(bi, image): (usize, &mut [f32])| {
+            im2col_image(&g, x.index_axis(Axis(0), bi), image);
+        };
+        if image_len == 0 {
+            return Ok(());
         }
-        let n = g.b * g.oh * g.ow;
-        let mut cols3 = cols
-            .into_shape_with_order((self.in_channels, g.k * g.k, n))
-            .expect("standard layout was checked");
-        let zip = Zip::from(cols3.axis_iter_mut(Axis(0))).and(x.axis_iter(Axis(1)));
+        // Images own disjoint blocks of rows, so they can be filled in parallel.
         if threads.is_parallel() {
-            zip.par_for_each(|rows, xc| im2col_channel(&g, xc, rows));
+            cols.par_chunks_exact_mut(image_len)
+                .enumerate()
+                .for_each(fill);
         } else {
-            zip.for_each(|rows, xc| im2col_channel(&g, xc, rows));
+            cols.chunks_exact_mut(image_len).enumerate().for_each(fill);
         }
         Ok(())
     }
 
-    /// `dx ← col2im(d_cols)`: each column entry is added back to the input pixel it was read
-    /// from (overwrites `dx`).
+    /// `dx ← col2im(d_cols)`: each entry of `d_cols` is added back to the input pixel it was
+    /// read from (overwrites `dx`).
     pub fn col2im(
         &self,
         d_cols: ArrayView2<'_, f32>,
-        mut dx: ArrayViewMut4<'_, f32>,
+        dx: ArrayViewMut4<'_, f32>,
         threads: Threads,
     ) -> Result<()> {
         let g = self.geometry(dx.shape())?;
-        check_shape(
-            "conv d_cols",
-            d_cols.shape(),
-            &[self.patch_len(), g.b * g.oh * g.ow],
-        )?;
-        if !d_cols.is_standard_layout() {
-            return Err(Error::value(
-                "conv d_cols",
-                "non-contiguous view",
-                "must be in standard layout",
-            ));
+        let b = dx.shape()[0];
+        let rows = b * g.oh * g.ow;
+        check_shape("conv d_cols", d_cols.shape(), &[rows, self.patch_len()])?;
+        let d_cols = d_cols
+            .to_slice()
+            .ok_or_else(|| layout_error("conv d_cols", &[rows, self.patch_len()]))?;
+        let mut dx = dx.permuted_axes([0, 2, 3, 1]);
+        let image_len = g.oh * g.ow * self.patch_len();
+        if image_len == 0 {
+            dx.fill(0.0);
+            return Ok(());
         }
-        // Channels own disjoint parts of dx, so they can be scattered in parallel.
-        let n = g.b * g.oh * g.ow;
-        let d_cols3 = d_cols
-            .into_shape_with_order((self.in_channels, g.k * g.k, n))
-            .expect("standard layout was checked");
-        let zip = Zip::from(d_cols3.axis_iter(Axis(0))).and(dx.axis_iter_mut(Axis(1)));
+        // Images own disjoint parts of dx, so they can be scattered in parallel.
+        let images = d_cols.chunks_exact(image_len);
         if threads.is_parallel() {
-            zip.par_for_each(|rows, dxc| col2im_channel(&g, rows, dxc));
+            dx.axis_iter_mut(Axis(0))
+                .into_par_iter()
+                .zip(images.collect::<Vec<_>>())
+                .for_each(|(dxi, src)| col2im_image(&g, src, dxi));
         } else {
-            zip.for_each(|rows, dxc| col2im_channel(&g, rows, dxc));
+            for (dxi, src) in dx.axis_iter_mut(Axis(0)).zip(images) {
+                col2im_image(&g, src, dxi);
+            }
         }
         Ok(())
     }
@@ -272,9 +318,9 @@ impl Conv2d {
         }
         let (oh, ow) = self.output_hw(h, w)?;
         Ok(Geom {
-            b,
             h,
             w,
+            c,
             oh,
             ow,
             k: self.kernel,
@@ -284,84 +330,95 @@ impl Conv2d {
     }
 }
 
-/// A `[C, B·H·W]` (CNHW) matrix seen as logical `[B, C, H, W]`.
-pub fn cnhw_view<'a>(
+fn layout_error(what: &'static str, shape: &[usize]) -> Error {
+    Error::value(
+        what,
+        format!("non-contiguous {shape:?} view"),
+        "must be in standard layout",
+    )
+}
+
+/// A `[B·H·W, C]` (NHWC) matrix seen as logical `[B, C, H, W]`.
+pub fn nhwc_view<'a>(
     y: ArrayView2<'a, f32>,
     b: usize,
     h: usize,
     w: usize,
 ) -> Result<ArrayView4<'a, f32>> {
-    let c = y.nrows();
-    let y4 = y.into_shape_with_order((c, b, h, w)).map_err(|_| {
-        Error::value(
-            "cnhw view",
-            format!("{c}x? for b={b} h={h} w={w}"),
-            "needs a contiguous [C, B·H·W] matrix",
-        )
-    })?;
-    Ok(y4.permuted_axes([1, 0, 2, 3]))
+    let c = y.ncols();
+    let y4 = y
+        .into_shape_with_order((b, h, w, c))
+        .map_err(|_| nhwc_error(c, b, h, w))?;
+    Ok(y4.permuted_axes([0, 3, 1, 2]))
 }
 
-/// Mutable form of [`cnhw_view`].
-pub fn cnhw_view_mut<'a>(
+/// Mutable form of [`nhwc_view`].
+pub fn nhwc_view_mut<'a>(
     y: ArrayViewMut2<'a, f32>,
     b: usize,
     h: usize,
     w: usize,
 ) -> Result<ArrayViewMut4<'a, f32>> {
-    let c = y.nrows();
-    let y4 = y.into_shape_with_order((c, b, h, w)).map_err(|_| {
-        Error::value(
-            "cnhw view",
-            format!("{c}x? for b={b} h={h} w={w}"),
-            "needs a contiguous [C, B·H·W] matrix",
-        )
-    })?;
-    Ok(y4.permuted_axes([1, 0, 2, 3]))
+    let c = y.ncols();
+    let y4 = y
+        .into_shape_with_order((b, h, w, c))
+        .map_err(|_| nhwc_error(c, b, h, w))?;
+    Ok(y4.permuted_axes([0, 3, 1, 2]))
 }
 
-/// The output columns `[lo, hi)` whose input column `ow·s + j − p` lies inside `[0, w)`.
-fn valid_range(g: &Geom, j: usize) -> (usize, usize) {
-    let lo = if g.p > j { (g.p - j).div_ceil(g.s) } else { 0 };
-    let hi = if g.w + g.p > j {
-        (g.w + g.p - j).div_ceil(g.s).min(g.ow)
-    } else {
-        0
-    };
-    (lo.min(hi), hi)
+fn nhwc_error(c: usize, b: usize, h: usize, w: usize) -> Error {
+    Error::value(
+        "nhwc view",
+        format!("?x{c} for b={b} h={h} w={w}"),
+        "needs a contiguous [B·H·W, C] matrix",
+    )
 }
 
-/// Fills the `k·k` rows of one input channel. `xc`: `[B, H, W]`, `rows`: `[k·k, B·OH·OW]`.
-fn im2col_channel(g: &Geom, xc: ArrayView3<'_, f32>, mut rows: ArrayViewMut2<'_, f32>) {
-    let [sb, sh, sw] = [xc.strides()[0], xc.strides()[1], xc.strides()[2]];
-    let xp = xc.as_ptr();
-    for i in 0..g.k {
-        for j in 0..g.k {
-            let (lo, hi) = valid_range(g, j);
-            let mut row = rows.row_mut(i * g.k + j);
-            let row = row
-                .as_slice_mut()
-                .expect("rows of a standard-layout matrix are contiguous");
-            // Nested chunks (image b, output row oh) rather than a div/mod per row chunk:
-            // the chunks are short (OW = 15, 6, 4 in the Nature CNN).
-            for (b, image) in row.chunks_exact_mut(g.oh * g.ow).enumerate() {
-                for (oh, dst) in image.chunks_exact_mut(g.ow).enumerate() {
-                    let ih = (oh * g.s + i) as isize - g.p as isize;
-                    if ih < 0 || ih >= g.h as isize {
-                        dst.fill(0.0);
-                        continue;
-                    }
-                    dst[..lo].fill(0.0);
-                    dst[hi..].fill(0.0);
-                    let iw0 = (lo * g.s + j) as isize - g.p as isize;
-                    // SAFETY: b < B and 0 ≤ ih < H, and for ow in [lo, hi) the column
-                    // iw = iw0 + (ow − lo)·s lies in [0, W) (valid_range), so every offset is
-                    // an element of the view `xc`.
-                    unsafe {
-                        let base = xp.offset(b as isize * sb + ih * sh + iw0 * sw);
-                        let step = g.s as isize * sw;
-                        for (t, d) in dst[lo..hi].iter_mut().enumerate() {
-                            *d = *base.offset(t as isize * step);
+/// The kernel columns `[lo, hi)` of output column `ow` that land inside the image (empty
+/// when none do), and the input column of `lo`.
+fn valid_cols(g: &Geom, ow: usize) -> (usize, usize, usize) {
+    let start = ow * g.s;
+    let lo = g.p.saturating_sub(start).min(g.k);
+    let hi = (g.w + g.p).saturating_sub(start).min(g.k).max(lo);
+    (lo, hi, (start + lo).saturating_sub(g.p))
+}
+
+/// The input row of kernel row `i` at output row `oh`, if inside the image.
+fn input_row(g: &Geom, oh: usize, i: usize) -> Option<usize> {
+    (oh * g.s + i).checked_sub(g.p).filter(|&ih| ih < g.h)
+}
+
+/// Fills one image's `OH·OW` rows of `cols` from `x` (logical `[H, W, C]`).
+fn im2col_image(g: &Geom, x: ArrayView3<'_, f32>, rows: &mut [f32]) {
+    let seg = g.k * g.c;
+    let [sh, sw, sc] = [x.strides()[0], x.strides()[1], x.strides()[2]];
+    let contiguous = sc == 1 && sw == g.c as isize;
+    let xp = x.as_ptr();
+    for (r, row) in rows.chunks_exact_mut(g.k * seg).enumerate() {
+        let (oh, ow) = (r / g.ow, r % g.ow);
+        let (lo, hi, iw) = valid_cols(g, ow);
+        for (i, dst) in row.chunks_exact_mut(seg).enumerate() {
+            let ih = match input_row(g, oh, i) {
+                Some(ih) if hi > lo => ih,
+                _ => {
+                    dst.fill(0.0);
+                    continue;
+                }
+            };
+            dst[..lo * g.c].fill(0.0);
+            dst[hi * g.c..].fill(0.0);
+            let dst = &mut dst[lo * g.c..hi * g.c];
+            // SAFETY: ih < H, and the columns iw..iw + (hi − lo) lie in [0, W) (valid_cols),
+            // so every offset below is an element of the view `x`; when `contiguous`, those
+            // (hi − lo)·C elements are consecutive in memory.
+            unsafe {
+                let src = xp.offset(ih as isize * sh + iw as isize * sw);
+                if contiguous {
+                    std::ptr::copy_nonoverlapping(src, dst.as_mut_ptr(), dst.len());
+                } else {
+                    for (t, d) in dst.chunks_exact_mut(g.c).enumerate() {
+                        for (c, d) in d.iter_mut().enumerate() {
+                            *d = *src.offset(t as isize * sw + c as isize * sc);
                         }
                     }
                 }
@@ -370,32 +427,36 @@ fn im2col_channel(g: &Geom, xc: ArrayView3<'_, f32>, mut rows: ArrayViewMut2<'_,
     }
 }
 
-/// Scatter-adds the `k·k` rows of one channel into `dxc` (`[B, H, W]`, overwritten).
-fn col2im_channel(g: &Geom, rows: ArrayView2<'_, f32>, mut dxc: ArrayViewMut3<'_, f32>) {
-    dxc.fill(0.0);
-    let [sb, sh, sw] = [dxc.strides()[0], dxc.strides()[1], dxc.strides()[2]];
-    let xp = dxc.as_mut_ptr();
-    for i in 0..g.k {
-        for j in 0..g.k {
-            let (lo, hi) = valid_range(g, j);
-            let row = rows.row(i * g.k + j);
-            let row = row
-                .to_slice()
-                .expect("rows of a standard-layout matrix are contiguous");
-            for (b, image) in row.chunks_exact(g.oh * g.ow).enumerate() {
-                for (oh, src) in image.chunks_exact(g.ow).enumerate() {
-                    let ih = (oh * g.s + i) as isize - g.p as isize;
-                    if ih < 0 || ih >= g.h as isize {
-                        continue;
+/// Scatter-adds one image's `OH·OW` rows of `d_cols` into `dx` (logical `[H, W, C]`,
+/// overwritten).
+fn col2im_image(g: &Geom, rows: &[f32], mut dx: ArrayViewMut3<'_, f32>) {
+    dx.fill(0.0);
+    let seg = g.k * g.c;
+    let [sh, sw, sc] = [dx.strides()[0], dx.strides()[1], dx.strides()[2]];
+    let contiguous = sc == 1 && sw == g.c as isize;
+    let xp = dx.as_mut_ptr();
+    for (r, row) in rows.chunks_exact(g.k * seg).enumerate() {
+        let (oh, ow) = (r / g.ow, r % g.ow);
+        let (lo, hi, iw) = valid_cols(g, ow);
+        for (i, src) in row.chunks_exact(seg).enumerate() {
+            let ih = match input_row(g, oh, i) {
+                Some(ih) if hi > lo => ih,
+                _ => continue,
+            };
+            let src = &src[lo * g.c..hi * g.c];
+            // SAFETY: the same offsets as in `im2col_image`, within the view `dx`, which is
+            // borrowed mutably and written only here.
+            unsafe {
+                let dst = xp.offset(ih as isize * sh + iw as isize * sw);
+                if contiguous {
+                    let dst = std::slice::from_raw_parts_mut(dst, src.len());
+                    for (d, &v) in dst.iter_mut().zip(src) {
+                        *d += v;
                     }
-                    let iw0 = (lo * g.s + j) as isize - g.p as isize;
-                    // SAFETY: same index bounds as in `im2col_channel`; `dxc` is borrowed
-                    // mutably and only this call writes to it.
-                    unsafe {
-                        let base = xp.offset(b as isize * sb + ih * sh + iw0 * sw);
-                        let step = g.s as isize * sw;
-                        for (t, s) in src[lo..hi].iter().enumerate() {
-                            *base.offset(t as isize * step) += *s;
+                } else {
+                    for (t, s) in src.chunks_exact(g.c).enumerate() {
+                        for (c, &v) in s.iter().enumerate() {
+                            *dst.offset(t as isize * sw + c as isize * sc) += v;
                         }
                     }
                 }
@@ -432,7 +493,35 @@ mod tests {
         })
     }
 
-    fn check_layer(layer: Conv2d, bn: usize, h: usize, wd: usize, threads: Threads) {
+    /// `a` (logical NCHW) copied into NHWC storage when `channels_last`, else NCHW storage;
+    /// returned as the logical NCHW view's owner and whether to permute.
+    fn stored(a: &Array4<f32>, channels_last: bool) -> Array4<f32> {
+        if channels_last {
+            a.view()
+                .permuted_axes([0, 2, 3, 1])
+                .as_standard_layout()
+                .into_owned()
+        } else {
+            a.clone()
+        }
+    }
+
+    fn logical(a: &mut Array4<f32>, channels_last: bool) -> ArrayViewMut4<'_, f32> {
+        if channels_last {
+            a.view_mut().permuted_axes([0, 3, 1, 2])
+        } else {
+            a.view_mut()
+        }
+    }
+
+    fn check_layer(
+        layer: Conv2d,
+        bn: usize,
+        h: usize,
+        wd: usize,
+        threads: Threads,
+        channels_last: bool,
+    ) {
         let x: Array4<f64> = random_array(&[bn, layer.in_channels, h, wd], 11)
             .into_dimensionality()
             .unwrap();
@@ -444,32 +533,34 @@ mod tests {
             .unwrap();
         let (oh, ow) = layer.output_hw(h, wd).unwrap();
         let n = bn * oh * ow;
-        let g: Array4<f64> = random_array(&[bn, layer.out_channels, oh, ow], 14)
+        let (o, kk) = (layer.out_channels, layer.patch_len());
+        let g: Array4<f64> = random_array(&[bn, o, oh, ow], 14)
             .into_dimensionality()
             .unwrap();
         let loss = |x: &Array4<f64>, w: &Array4<f64>, b: &Array1<f64>| {
             (conv_ref(&layer, x, w, b) * &g).sum()
         };
 
-        let x32 = x.mapv(|v| v as f32);
-        let w32 = w
-            .mapv(|v| v as f32)
-            .into_shape_with_order((layer.out_channels, layer.patch_len()))
+        let mut x32 = stored(&x.mapv(|v| v as f32), channels_last);
+        let w32 = w.mapv(|v| v as f32).into_shape_with_order((o, kk)).unwrap();
+        let mut wp = Array2::<f32>::from_elem((o, kk), f32::NAN);
+        layer
+            .weight_to_patch_order(w32.view(), wp.view_mut())
             .unwrap();
         let b32 = b.mapv(|v| v as f32);
-        let mut cols = Array2::<f32>::zeros((layer.patch_len(), n));
-        let mut y = Array2::<f32>::zeros((layer.out_channels, n));
+        let mut cols = Array2::<f32>::from_elem((n, kk), f32::NAN);
+        let mut y = Array2::<f32>::from_elem((n, o), f32::NAN);
         layer
             .forward(
-                x32.view(),
-                w32.view(),
+                logical(&mut x32, channels_last).view(),
+                wp.view(),
                 Some(b32.view()),
                 cols.view_mut(),
                 y.view_mut(),
                 threads,
             )
             .unwrap();
-        let y4 = cnhw_view(y.view(), bn, oh, ow).unwrap();
+        let y4 = nhwc_view(y.view(), bn, oh, ow).unwrap();
         assert_close(
             "y",
             &y4.mapv(f64::from).into_dyn(),
@@ -477,31 +568,36 @@ mod tests {
             1e-5,
         );
 
-        // dy in CNHW storage, from the NCHW upstream gradient g.
-        let mut dy = Array2::<f32>::zeros((layer.out_channels, n));
-        cnhw_view_mut(dy.view_mut(), bn, oh, ow)
+        // dy in NHWC storage, from the NCHW upstream gradient g.
+        let mut dy = Array2::<f32>::zeros((n, o));
+        nhwc_view_mut(dy.view_mut(), bn, oh, ow)
             .unwrap()
             .assign(&g.mapv(|v| v as f32));
-        let mut d_cols = Array2::<f32>::zeros((layer.patch_len(), n));
-        // dx stored NHWC to exercise a non-standard logical NCHW view.
-        let mut dx_store = Array4::<f32>::from_elem((bn, h, wd, layer.in_channels), f32::NAN);
-        let dx = dx_store.view_mut().permuted_axes([0, 3, 1, 2]);
-        let mut dw = Array2::<f32>::zeros((layer.out_channels, layer.patch_len()));
-        let mut db = Array1::<f32>::zeros(layer.out_channels);
+        let mut d_cols = Array2::<f32>::zeros((n, kk));
+        let mut dx_store = stored(
+            &Array4::<f32>::from_elem((bn, layer.in_channels, h, wd), f32::NAN),
+            channels_last,
+        );
+        let mut dwp = Array2::<f32>::from_elem((o, kk), f32::NAN);
+        let mut db = Array1::<f32>::from_elem(o, f32::NAN);
         layer
             .backward(
                 [bn, layer.in_channels, h, wd],
                 cols.view(),
-                w32.view(),
+                wp.view(),
                 dy.view(),
                 Some(ConvInputGrad {
                     d_cols: d_cols.view_mut(),
-                    dx,
+                    dx: logical(&mut dx_store, channels_last),
                 }),
-                dw.view_mut(),
+                dwp.view_mut(),
                 Some(db.view_mut()),
                 threads,
             )
+            .unwrap();
+        let mut dw = Array2::<f32>::from_elem((o, kk), f32::NAN);
+        layer
+            .grad_from_patch_order(dwp.view(), dw.view_mut())
             .unwrap();
 
         let num_dx = numeric_grad(&x.clone().into_dyn(), |xp: &ArrayD<f64>| {
@@ -513,7 +609,7 @@ mod tests {
         let num_db = numeric_grad(&b.clone().into_dyn(), |bp: &ArrayD<f64>| {
             loss(&x, &w, &bp.clone().into_dimensionality().unwrap())
         });
-        let dx_nchw = dx_store.view().permuted_axes([0, 3, 1, 2]).mapv(f64::from);
+        let dx_nchw = logical(&mut dx_store, channels_last).mapv(f64::from);
         assert_close("dx", &dx_nchw.into_dyn(), &num_dx, 1e-4);
         let dw4 = dw
             .mapv(f64::from)
@@ -525,11 +621,16 @@ mod tests {
 
     #[test]
     fn gradients_match_finite_differences() {
-        check_layer(Conv2d::new(2, 3, 3, 1, 0), 2, 6, 5, Threads::single());
-        check_layer(Conv2d::new(3, 2, 4, 2, 0), 2, 9, 10, Threads::single());
-        check_layer(Conv2d::new(2, 2, 3, 2, 1), 1, 7, 6, Threads::new(2));
-        check_layer(Conv2d::new(1, 2, 8, 4, 0), 1, 16, 16, Threads::new(2));
-        check_layer(Conv2d::new(2, 1, 3, 3, 2), 2, 5, 5, Threads::single());
+        for channels_last in [true, false] {
+            let check =
+                |layer, bn, h, w, threads| check_layer(layer, bn, h, w, threads, channels_last);
+            check(Conv2d::new(2, 3, 3, 1, 0), 2, 6, 5, Threads::single());
+            check(Conv2d::new(3, 2, 4, 2, 0), 2, 9, 10, Threads::single());
+            check(Conv2d::new(2, 2, 3, 2, 1), 1, 7, 6, Threads::new(2));
+            check(Conv2d::new(1, 2, 8, 4, 0), 1, 16, 16, Threads::new(2));
+            check(Conv2d::new(2, 1, 3, 3, 2), 2, 5, 5, Threads::single());
+            check(Conv2d::new(3, 2, 3, 2, 3), 3, 4, 5, Threads::new(2));
+        }
     }
 
     #[test]
