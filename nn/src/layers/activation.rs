@@ -20,11 +20,11 @@ pub fn relu_backward<D: Dimension>(
     dy: ArrayViewMut<'_, f32, D>,
 ) -> Result<()> {
     check_shape("relu d_output", dy.shape(), y.shape())?;
-    Zip::from(dy).and(y).for_each(|d, &v| {
-        if v <= 0.0 {
-            *d = 0.0;
-        }
-    });
+    // A select, not a conditional store, so that it vectorises (the conv activations have
+    // millions of elements, about half of them zero).
+    Zip::from(dy)
+        .and(y)
+        .for_each(|d, &v| *d = if v <= 0.0 { 0.0 } else { *d });
     Ok(())
 }
 
