@@ -21,7 +21,7 @@
 
 use ndarray::{
     ArrayView1, ArrayView2, ArrayView3, ArrayView4, ArrayViewMut2, ArrayViewMut3, ArrayViewMut4,
-    Axis,
+    Axis, s,
 };
 use rayon::prelude::*;
 
@@ -214,7 +214,7 @@ impl Conv2d {
         check_shape("conv weight", wp.shape(), &[self.out_channels, kk])?;
         check_shape("conv d_output", dy.shape(), &[n, self.out_channels])?;
         check_shape("conv d_weight", d_wp.shape(), &[self.out_channels, kk])?;
-        gemm(0.0, &mut d_wp, 1.0, dy.t(), cols, threads)?;
+        weight_grad(dy, cols, d_wp.view_mut(), threads)?;
         if let Some(mut db) = d_bias {
             check_shape("conv d_bias", db.shape(), &[self.out_channels])?;
             db.assign(&dy.sum_axis(Axis(0)));
@@ -328,6 +328,50 @@ impl Conv2d {
             p: self.padding,
         })
     }
+}
+
+/// Fewest `cols` rows per thread for [`weight_grad`] to split the sum over threads.
+const MIN_ROWS_PER_THREAD: usize = 256;
+
+/// `d_wp ← dyᵀ·cols`, a long sum over the `B·OH·OW` rows into a small `[O, k·k·C]` result.
+///
+/// `gemm` splits a product over threads along its output, which is too small here: on two
+/// threads it ran conv1's weight gradient at batch 640 slower than on one (25 ms). Instead each
+/// thread sums its own slice of rows on one thread and the partial results are added (10 ms).
+/// The summation order depends on the thread count, not on timing.
+fn weight_grad(
+    dy: ArrayView2<'_, f32>,
+    cols: ArrayView2<'_, f32>,
+    mut d_wp: ArrayViewMut2<'_, f32>,
+    threads: Threads,
+) -> Result<()> {
+    let rows = dy.nrows();
+    let parts = threads.count().min(rows / MIN_ROWS_PER_THREAD).max(1);
+    if parts == 1 {
+        return gemm(0.0, &mut d_wp, 1.0, dy.t(), cols, threads);
+    }
+    let chunk = rows.div_ceil(parts);
+    let mut partials = vec![ndarray::Array2::<f32>::zeros(d_wp.dim()); parts - 1];
+    let mut targets = vec![d_wp.view_mut()];
+    targets.extend(partials.iter_mut().map(|p| p.view_mut()));
+    targets
+        .into_par_iter()
+        .enumerate()
+        .try_for_each(|(p, mut dst)| {
+            let range = s![p * chunk..((p + 1) * chunk).min(rows), ..];
+            gemm(
+                0.0,
+                &mut dst,
+                1.0,
+                dy.slice(range).t(),
+                cols.slice(range),
+                Threads::single(),
+            )
+        })?;
+    for partial in &partials {
+        d_wp += partial;
+    }
+    Ok(())
 }
 
 fn layout_error(what: &'static str, shape: &[usize]) -> Error {
@@ -631,6 +675,35 @@ mod tests {
             check(Conv2d::new(2, 1, 3, 3, 2), 2, 5, 5, Threads::single());
             check(Conv2d::new(3, 2, 3, 2, 3), 3, 4, 5, Threads::new(2));
         }
+    }
+
+    #[test]
+    fn weight_gradient_split_over_threads_matches_one_thread() {
+        let layer = Conv2d::new(3, 4, 3, 1, 0);
+        let (bn, h) = (3, 20);
+        let (oh, ow) = layer.output_hw(h, h).unwrap();
+        let n = bn * oh * ow;
+        assert!(n >= 2 * MIN_ROWS_PER_THREAD, "the case must split");
+        let cols = random_array(&[n, layer.patch_len()], 21).mapv(|v| v as f32);
+        let dy = random_array(&[n, layer.out_channels], 22).mapv(|v| v as f32);
+        let dims = (layer.out_channels, layer.patch_len());
+        let grad = |threads| {
+            let mut d_wp = Array2::<f32>::from_elem(dims, f32::NAN);
+            weight_grad(
+                dy.view().into_dimensionality().unwrap(),
+                cols.view().into_dimensionality().unwrap(),
+                d_wp.view_mut(),
+                threads,
+            )
+            .unwrap();
+            d_wp.mapv(f64::from).into_dyn()
+        };
+        assert_close(
+            "split dW",
+            &grad(Threads::new(2)),
+            &grad(Threads::single()),
+            1e-5,
+        );
     }
 
     #[test]
