@@ -10,7 +10,7 @@
 use std::fmt;
 use std::sync::Mutex;
 
-use ndarray::{Array1, Array2, Array4, ArrayD, ArrayView1, ArrayView2, ArrayViewD};
+use ndarray::{Array1, Array2, ArrayD, ArrayView1, ArrayView2, ArrayViewD};
 
 use crate::arch::{MlpActorCritic, NatureCnn, Network};
 use crate::error::{Error, Result};
@@ -98,23 +98,9 @@ impl RowNet for NatureCnn {
         let (c, side) = (self.config().in_channels, self.config().image_size);
         let b = obs.nrows();
         let frame = c * side * side;
-        // Kept HWC: the conv layers run channels-last, so this is a straight copy.
-        let mut frames = Array4::<f32>::zeros((b, side, side, c));
         let mut prev_reward = Array1::<f32>::zeros(b);
         let mut prev_action = vec![0usize; b];
-        for (i, (row, mut dst)) in obs
-            .rows()
-            .into_iter()
-            .zip(frames.outer_iter_mut())
-            .enumerate()
-        {
-            // ÷ 255 as torchbeast's `x.float() / 255.0`.
-            dst.zip_mut_with(
-                &row.slice(ndarray::s![..frame])
-                    .into_shape_with_order((side, side, c))
-                    .expect("a row slice is contiguous"),
-                |d, &v| *d = v / 255.0,
-            );
+        for (i, row) in obs.rows().into_iter().enumerate() {
             prev_reward[i] = row[frame];
             let a = row[frame + 1];
             if !(a >= 0.0 && a.fract() == 0.0) {
@@ -126,8 +112,7 @@ impl RowNet for NatureCnn {
             }
             prev_action[i] = a as usize;
         }
-        let frames = frames.view().permuted_axes([0, 3, 1, 2]);
-        let out = self.forward(effective, frames, prev_reward.view(), &prev_action)?;
+        let out = self.forward_hwc_rows(effective, obs, prev_reward.view(), &prev_action)?;
         Ok((out.logits.to_owned(), out.value.to_owned()))
     }
 

@@ -12,7 +12,17 @@ macro_rules! with_avx2 {
     ($body:expr) => {{
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                #[target_feature(enable = "avx512f,avx2")]
+                #[inline]
+                unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
+                    f()
+                }
+                // SAFETY: AVX-512F (and with it AVX2) is present; the body is safe code.
+                #[allow(unused_unsafe)]
+                let out = unsafe { avx512(|| $body) };
+                out
+            } else if std::arch::is_x86_feature_detected!("avx2") {
                 #[target_feature(enable = "avx2")]
                 #[inline]
                 unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {

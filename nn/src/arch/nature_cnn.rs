@@ -216,6 +216,37 @@ impl NatureCnn {
         self.run_forward(effective, None, prev_reward, prev_action)
     }
 
+    /// Logits and value from HWC frames with values 0..255 held as f32, each the first
+    /// `H·W·C` entries of a row of `rows` (the layout of `RowNet` observation rows), divided
+    /// by 255 here as torchbeast's `x.float() / 255.0`. The frames are copied straight into
+    /// the channels-last input buffer, which is reused from call to call.
+    pub fn forward_hwc_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        rows: ArrayView2<'_, f32>,
+        prev_reward: ArrayView1<'_, f32>,
+        prev_action: &[usize],
+    ) -> Result<PolicyValue<'_>> {
+        let (c, side) = (self.config.in_channels, self.config.image_size);
+        let frame = c * side * side;
+        if rows.ncols() < frame {
+            return Err(Error::shape(
+                "nature cnn frame rows",
+                rows.shape(),
+                &[rows.nrows(), frame],
+            ));
+        }
+        self.frames.reshape(&[rows.nrows(), side, side, c]);
+        let dst = self.frames.as_mut_slice().chunks_exact_mut(frame);
+        for (dst, row) in dst.zip(rows.rows()) {
+            let src = row.slice(s![..frame]);
+            for (d, &v) in dst.iter_mut().zip(src.iter()) {
+                *d = v / 255.0;
+            }
+        }
+        self.run_forward(effective, None, prev_reward, prev_action)
+    }
+
     /// Logits and value from f32 frames already divided by 255 (logical `[B, C, H, W]`).
     pub fn forward(
         &mut self,

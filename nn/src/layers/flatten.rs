@@ -1,5 +1,5 @@
 //! Flatten of a logical NCHW tensor to `[B, C·H·W]` with PyTorch's index `c·H·W + h·W + w`,
-//! whatever the storage order of the source (conv outputs are stored CNHW).
+//! whatever the storage order of the source (conv outputs are stored NHWC).
 
 use ndarray::{ArrayView2, ArrayView4, ArrayViewMut2, ArrayViewMut4};
 
@@ -41,12 +41,12 @@ mod tests {
     use ndarray::{Array2, Array4};
 
     #[test]
-    fn torch_index_order_from_cnhw_storage() {
-        // Storage [C, B, H, W]; logical NCHW view.
-        let store = Array4::from_shape_fn((3, 2, 2, 2), |(c, b, h, w)| {
+    fn torch_index_order_from_nhwc_storage() {
+        // Storage [B, H, W, C]; logical NCHW view.
+        let store = Array4::from_shape_fn((2, 2, 2, 3), |(b, h, w, c)| {
             (1000 * b + 100 * c + 10 * h + w) as f32
         });
-        let x = store.view().permuted_axes([1, 0, 2, 3]);
+        let x = store.view().permuted_axes([0, 3, 1, 2]);
         let mut out = Array2::<f32>::zeros((2, 12));
         flatten_nchw(x, out.view_mut()).unwrap();
         for b in 0..2 {
@@ -61,8 +61,8 @@ mod tests {
                 }
             }
         }
-        let mut back = Array4::<f32>::zeros((3, 2, 2, 2));
-        unflatten_nchw(out.view(), back.view_mut().permuted_axes([1, 0, 2, 3])).unwrap();
+        let mut back = Array4::<f32>::zeros((2, 2, 2, 3));
+        unflatten_nchw(out.view(), back.view_mut().permuted_axes([0, 3, 1, 2])).unwrap();
         assert_eq!(back, store);
     }
 }
