@@ -2,12 +2,13 @@
 //! gradients, optimiser updates, norms).
 //!
 //! The crate is built for baseline x86-64 (SSE2), so that one binary runs anywhere;
-//! [`with_avx2!`] re-compiles a loop for AVX2 and takes that path when the CPU has it. The
-//! loops do the same IEEE operations in the same order per element (no FMA contraction, and
-//! reductions keep their explicit lane layout), so both paths give bit-identical results.
+//! [`with_avx2!`] re-compiles a loop for AVX-512 and for AVX2 and takes the widest path the
+//! CPU has. The loops do the same IEEE operations in the same order per element (no FMA
+//! contraction, and reductions keep their explicit lane layout), so every path gives
+//! bit-identical results.
 
-/// Evaluates `$body` in a function compiled with AVX2 enabled when the CPU supports it, else
-/// as plain code. `$body` must be safe code; it is inlined into the AVX2 function.
+/// Evaluates `$body` in a function compiled with AVX-512F, else AVX2, enabled when the CPU
+/// supports it, else as plain code. `$body` must be safe code; it is inlined into each path.
 macro_rules! with_avx2 {
     ($body:expr) => {{
         #[cfg(target_arch = "x86_64")]
