@@ -45,6 +45,9 @@ pub trait RowNet: Network + Clone + Send + fmt::Debug {
         d_logits: ArrayView2<'_, f32>,
         d_values: ArrayView1<'_, f32>,
     ) -> Result<()>;
+    /// Readies a copy that will only run forward passes (snapshots), where an architecture
+    /// has a faster way to run them that keeps nothing for `backward_rows`.
+    fn set_inference_only(&mut self) {}
 }
 
 /// CT-graph / Minigrid rows: observation ++ one-hot task label (SPEC §2.1).
@@ -123,6 +126,10 @@ impl RowNet for NatureCnn {
         d_values: ArrayView1<'_, f32>,
     ) -> Result<()> {
         self.backward(effective, d_logits, d_values).map(|_| ())
+    }
+
+    fn set_inference_only(&mut self) {
+        NatureCnn::set_inference_only(self, true);
     }
 }
 
@@ -222,6 +229,7 @@ impl<N: RowNet> NetSnapshot<N> {
         let mut net = net.clone();
         // Inference batches are small (one row per env); threads would cost more than they save.
         net.set_threads(Threads::single());
+        net.set_inference_only();
         Self {
             effective,
             n_tasks,

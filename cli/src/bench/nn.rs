@@ -409,6 +409,8 @@ impl CnnInference {
         let config = NatureCnnConfig::procgen();
         let mut net = NatureCnn::masked(config.clone())?;
         net.set_threads(Threads::single());
+        // As `NetSnapshot` sets it up for actors and the evaluator.
+        net.set_inference_only(true);
         let (bank, task) = bank_at_task(procgen_bank(), &net.masked_shapes(), 0)?;
         let effective = bank.compute_effective_weights(task)?;
         let mut rng = Pcg64Mcg::seed_from_u64(SEED);

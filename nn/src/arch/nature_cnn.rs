@@ -106,6 +106,11 @@ impl Geometry {
     }
 }
 
+/// The im2col block of an inference-only forward: past L2 but well within a core's share
+/// of L3 (at batch 64 on the Zen 5 VM, 1 MB and 2 MB blocks ran the forward 6–9% faster
+/// than the whole-batch matrices; 512 KB, 4%).
+pub const INFERENCE_COLS_BYTES: usize = 2 * 1024 * 1024;
+
 const FC: usize = 3;
 const POLICY: usize = 4;
 const BASELINE: usize = 5;
@@ -118,6 +123,10 @@ pub struct NatureCnn {
     store: ParamStore,
     threads: Threads,
     batch: usize,
+    /// Forward passes keep nothing for a backward pass ([`Self::set_inference_only`]).
+    inference_only: bool,
+    /// Whether the last forward pass kept what `backward` needs.
+    kept_for_backward: bool,
     /// u8 frames converted to f32 / 255, stored `[B, H, W, C]`.
     frames: Buffer,
     /// Per conv layer: im2col matrix, output (NHWC) and output gradient.
@@ -177,6 +186,8 @@ impl NatureCnn {
             store,
             threads: Threads::all_cores(),
             batch: 0,
+            inference_only: false,
+            kept_for_backward: false,
             frames: Buffer::new(),
             cols: Default::default(),
             wp: Default::default(),
@@ -190,6 +201,14 @@ impl NatureCnn {
             d_concat: Buffer::new(),
             d_scratch: Buffer::new(),
         }
+    }
+
+    /// Whether forward passes are for inference only (actors, the evaluator): then the conv
+    /// layers run a few images at a time through one small im2col block that stays in cache
+    /// (~[`INFERENCE_COLS_BYTES`]), instead of keeping every layer's whole im2col matrix for
+    /// a backward pass, and `backward` is an error. Off by default.
+    pub fn set_inference_only(&mut self, inference_only: bool) {
+        self.inference_only = inference_only;
     }
 
     /// The sizes.
@@ -285,14 +304,22 @@ impl NatureCnn {
             ));
         }
         self.batch = b;
+        self.kept_for_backward = !self.inference_only;
         let t = self.threads;
         for l in 0..3 {
             let conv = self.geom.convs[l];
             let (oh, ow) = self.geom.hw[l + 1];
             let n = b * oh * ow;
-            self.cols[l].reshape(&[n, conv.patch_len()]);
+            let per_image = oh * ow;
+            let cols_rows = if self.inference_only {
+                let image_bytes = per_image * conv.patch_len() * std::mem::size_of::<f32>();
+                per_image * (INFERENCE_COLS_BYTES / image_bytes.max(1)).clamp(1, b.max(1))
+            } else {
+                self.dy[l].reshape(&[n, conv.out_channels]);
+                n
+            };
+            self.cols[l].reshape(&[cols_rows, conv.patch_len()]);
             self.y[l].reshape(&[n, conv.out_channels]);
-            self.dy[l].reshape(&[n, conv.out_channels]);
             self.wp[l].reshape(&[conv.out_channels, conv.patch_len()]);
             let (done, rest) = self.y.split_at_mut(l);
             let input = match l {
@@ -304,7 +331,13 @@ impl NatureCnn {
             };
             let w = conv_weight(self.store.weight(effective, l))?;
             conv.weight_to_patch_order(w, self.wp[l].view2_mut())?;
-            conv.forward(
+            let forward = if self.inference_only {
+                Conv2d::forward_blocked
+            } else {
+                Conv2d::forward
+            };
+            forward(
+                &conv,
                 input,
                 self.wp[l].view2(),
                 self.store.bias(l),
@@ -364,6 +397,13 @@ impl NatureCnn {
         d_value: ArrayView1<'_, f32>,
     ) -> Result<&[ArrayD<f32>]> {
         self.store.check_effective(effective)?;
+        if !self.kept_for_backward {
+            return Err(Error::value(
+                "nature cnn backward",
+                "after an inference-only forward",
+                "needs a forward with set_inference_only(false)",
+            ));
+        }
         let b = self.batch;
         check_shape(
             "nature cnn d_logits",

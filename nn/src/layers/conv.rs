@@ -193,6 +193,49 @@ impl Conv2d {
         gemm(alpha, &mut y, 1.0, cols.view(), wp.t(), threads)
     }
 
+    /// [`Self::forward`] a block of images at a time, all blocks through the one `cols`
+    /// block, which therefore stays in cache: for inference, which keeps nothing for a
+    /// backward pass. `cols`: `[n·OH·OW, k·k·C]` in standard layout for a block of `n ≥ 1`
+    /// images; `y`: `[B·OH·OW, O]`.
+    pub fn forward_blocked(
+        &self,
+        x: ArrayView4<'_, f32>,
+        wp: ArrayView2<'_, f32>,
+        bias: Option<ArrayView1<'_, f32>>,
+        mut cols: ArrayViewMut2<'_, f32>,
+        mut y: ArrayViewMut2<'_, f32>,
+        threads: Threads,
+    ) -> Result<()> {
+        let g = self.geometry(x.shape())?;
+        let (b, per_image) = (x.shape()[0], g.oh * g.ow);
+        check_shape(
+            "conv output",
+            y.shape(),
+            &[b * per_image, self.out_channels],
+        )?;
+        let block = cols.nrows() / per_image;
+        if block == 0 || !cols.nrows().is_multiple_of(per_image) {
+            return Err(Error::value(
+                "conv cols block rows",
+                cols.nrows(),
+                format!("must be a positive multiple of OH·OW = {per_image}"),
+            ));
+        }
+        for start in (0..b).step_by(block) {
+            let end = (start + block).min(b);
+            let rows = (end - start) * per_image;
+            self.forward(
+                x.slice(s![start..end, .., .., ..]),
+                wp,
+                bias,
+                cols.slice_mut(s![..rows, ..]),
+                y.slice_mut(s![start * per_image..end * per_image, ..]),
+                threads,
+            )?;
+        }
+        Ok(())
+    }
+
     /// `dWp ← dyᵀ·cols`, `db ← Σ dy` (when asked for) and, when `input_grad` is given,
     /// `dx ← col2im(dy·Wp)`. `x_shape` is the forward input's `[B, C, H, W]`.
     #[allow(clippy::too_many_arguments)]
@@ -675,6 +718,58 @@ mod tests {
             check(Conv2d::new(2, 1, 3, 3, 2), 2, 5, 5, Threads::single());
             check(Conv2d::new(3, 2, 3, 2, 3), 3, 4, 5, Threads::new(2));
         }
+    }
+
+    #[test]
+    fn blocked_forward_matches_the_whole_batch() {
+        let layer = Conv2d::new(3, 4, 4, 2, 1);
+        let (bn, h) = (5, 9);
+        let (oh, ow) = layer.output_hw(h, h).unwrap();
+        let per_image = oh * ow;
+        let x = random_array(&[bn, h, h, 3], 31).mapv(|v| v as f32);
+        let x = x.view().into_dimensionality::<ndarray::Ix4>().unwrap();
+        let x = x.permuted_axes([0, 3, 1, 2]);
+        let wp = random_array(&[4, layer.patch_len()], 32).mapv(|v| v as f32);
+        let wp = wp.view().into_dimensionality::<ndarray::Ix2>().unwrap();
+        let bias = Array1::from_vec(vec![0.5f32, -0.25, 0.0, 1.0]);
+        let mut whole = Array2::<f32>::from_elem((bn * per_image, 4), f32::NAN);
+        let mut cols = Array2::<f32>::zeros((bn * per_image, layer.patch_len()));
+        let t = Threads::single();
+        layer
+            .forward(
+                x,
+                wp,
+                Some(bias.view()),
+                cols.view_mut(),
+                whole.view_mut(),
+                t,
+            )
+            .unwrap();
+        // Blocks of 2 images: the last block holds one.
+        let mut blocked = Array2::<f32>::from_elem((bn * per_image, 4), f32::NAN);
+        let mut block = Array2::<f32>::zeros((2 * per_image, layer.patch_len()));
+        layer
+            .forward_blocked(
+                x,
+                wp,
+                Some(bias.view()),
+                block.view_mut(),
+                blocked.view_mut(),
+                t,
+            )
+            .unwrap();
+        // Not bit for bit: `gemm` may order a sum differently for a shorter product.
+        assert_close(
+            "blocked y",
+            &blocked.mapv(f64::from).into_dyn(),
+            &whole.mapv(f64::from).into_dyn(),
+            1e-6,
+        );
+        let mut bad = Array2::<f32>::zeros((per_image + 1, layer.patch_len()));
+        let err = layer
+            .forward_blocked(x, wp, None, bad.view_mut(), blocked.view_mut(), t)
+            .unwrap_err();
+        assert!(err.to_string().contains("conv cols block rows"), "{err}");
     }
 
     #[test]

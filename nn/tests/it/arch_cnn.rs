@@ -198,3 +198,48 @@ fn bad_previous_action_is_an_error() {
         .is_err()
     );
 }
+
+#[test]
+fn inference_only_forward_matches_the_training_forward() {
+    // The ProcGen size, so that conv1 runs in blocks of a few images with a short last block.
+    let config = NatureCnnConfig::procgen();
+    let mut net = NatureCnn::plain(config.clone(), 1, &mut Pcg64::seed_from_u64(3)).unwrap();
+    net.set_threads(nn::Threads::single());
+    let b = 7;
+    let side = config.image_size;
+    let x = random(&[b, side, side, 3], 0.5, 91)
+        .mapv(|v| (v + 0.5) as f32)
+        .into_dimensionality::<Ix4>()
+        .unwrap();
+    let x = x.view().permuted_axes([0, 3, 1, 2]);
+    let reward = Array1::from_elem(b, 0.5f32);
+    let actions: Vec<usize> = (0..b).map(|i| i % config.n_actions).collect();
+    let run = |net: &mut NatureCnn| {
+        let out = net.forward(&[], x, reward.view(), &actions).unwrap();
+        (out.logits.to_owned(), out.value.to_owned())
+    };
+    let trained = run(&mut net);
+    net.set_inference_only(true);
+    let inferred = run(&mut net);
+    assert_close(
+        "logits",
+        &to_f64(&inferred.0.into_dyn()),
+        &to_f64(&trained.0.into_dyn()),
+        1e-6,
+    );
+    assert_close(
+        "value",
+        &to_f64(&inferred.1.into_dyn()),
+        &to_f64(&trained.1.into_dyn()),
+        1e-6,
+    );
+    let d_logits = Array2::<f32>::zeros((b, config.n_actions));
+    let d_value = Array1::<f32>::zeros(b);
+    let err = net
+        .backward(&[], d_logits.view(), d_value.view())
+        .unwrap_err();
+    assert!(err.to_string().contains("inference-only"), "{err}");
+    net.set_inference_only(false);
+    run(&mut net);
+    net.backward(&[], d_logits.view(), d_value.view()).unwrap();
+}
