@@ -69,17 +69,21 @@ impl BitMasks {
         let mut backbone_signs = Vec::with_capacity(bank.n_layers());
         for layer in 0..bank.n_layers() {
             let w = bank.backbone(layer)?;
-            if let Some(index) = w.iter().position(|&x| x == 0.0) {
+            let zero = match w.as_slice() {
+                Some(values) => values.iter().position(|&x| x == 0.0),
+                None => w.iter().position(|&x| x == 0.0),
+            };
+            if let Some(index) = zero {
                 return Err(BitpackError::ZeroBackboneWeight { layer, index });
             }
-            backbone_signs.push(pack(w.iter().map(|&x| x > 0.0)));
+            backbone_signs.push(pack_where(w.as_slice(), w.iter(), |x| x > 0.0));
         }
         let masks = tasks
             .iter()
             .map(|&task| {
                 bank.masks(task)
                     .iter()
-                    .map(|m| pack(m.iter().map(|&v| v != 0.0)))
+                    .map(|m| pack_where(m.as_slice(), m.iter(), |v| v != 0.0))
                     .collect()
             })
             .collect();
@@ -297,6 +301,33 @@ pub fn pack(bits: impl Iterator<Item = bool>) -> Vec<u8> {
     out
 }
 
+/// Packs `keep(v)` of each value as [`pack`] does: from `contiguous`, the values in order,
+/// when there is such a slice (a whole byte from eight values at a time, with no branches:
+/// the learner exports the trained task's mask on every step, 1.6M bits for the ProcGen
+/// net), else from `values`.
+fn pack_where<'a>(
+    contiguous: Option<&[f32]>,
+    values: impl Iterator<Item = &'a f32>,
+    keep: impl Fn(f32) -> bool,
+) -> Vec<u8> {
+    let Some(values) = contiguous else {
+        return pack(values.map(|&v| keep(v)));
+    };
+    let byte = |chunk: &[f32]| {
+        chunk
+            .iter()
+            .enumerate()
+            .fold(0u8, |byte, (i, &v)| byte | (u8::from(keep(v)) << i))
+    };
+    let chunks = values.chunks_exact(8);
+    let tail = chunks.remainder();
+    let mut out: Vec<u8> = chunks.map(byte).collect();
+    if !tail.is_empty() {
+        out.push(byte(tail));
+    }
+    out
+}
+
 /// The first n bits of a packed buffer.
 pub fn unpack(bytes: &[u8], n: usize) -> impl Iterator<Item = bool> + '_ {
     (0..n).map(move |i| bytes[i / 8] >> (i % 8) & 1 == 1)
@@ -322,6 +353,16 @@ fn to_array(shape: &[usize], values: impl Iterator<Item = f32>) -> ArrayD<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn packing_a_slice_equals_packing_its_values_one_by_one() {
+        for n in [0, 1, 7, 8, 9, 16, 29] {
+            let values: Vec<f32> = (0..n).map(|i| ((i * 5 % 7) as f32) - 3.0).collect();
+            let want = pack(values.iter().map(|&v| v > 0.0));
+            assert_eq!(pack_where(Some(&values), values.iter(), |v| v > 0.0), want);
+            assert_eq!(pack_where(None, values.iter(), |v| v > 0.0), want);
+        }
+    }
 
     #[test]
     fn pack_unpack_round_trip_with_partial_last_byte() {

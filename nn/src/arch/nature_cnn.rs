@@ -258,9 +258,10 @@ impl NatureCnn {
         self.frames.reshape(&[rows.nrows(), side, side, c]);
         let dst = self.frames.as_mut_slice().chunks_exact_mut(frame);
         for (dst, row) in dst.zip(rows.rows()) {
-            let src = row.slice(s![..frame]);
-            for (d, &v) in dst.iter_mut().zip(src.iter()) {
-                *d = v / 255.0;
+            let src = row.slice_move(s![..frame]);
+            match src.as_slice() {
+                Some(src) => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v / 255.0),
+                None => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v / 255.0),
             }
         }
         self.run_forward(effective, None, prev_reward, prev_action)
