@@ -14,7 +14,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use ndarray::{ArrayD, IxDyn};
+use ndarray::{ArrayBase, ArrayD, Data, Dimension, IxDyn};
 use safetensors::SafeTensors;
 
 use crate::backbone;
@@ -69,21 +69,17 @@ impl BitMasks {
         let mut backbone_signs = Vec::with_capacity(bank.n_layers());
         for layer in 0..bank.n_layers() {
             let w = bank.backbone(layer)?;
-            let zero = match w.as_slice() {
-                Some(values) => values.iter().position(|&x| x == 0.0),
-                None => w.iter().position(|&x| x == 0.0),
-            };
-            if let Some(index) = zero {
+            if let Some(index) = w.iter().position(|&x| x == 0.0) {
                 return Err(BitpackError::ZeroBackboneWeight { layer, index });
             }
-            backbone_signs.push(pack_where(w.as_slice(), w.iter(), |x| x > 0.0));
+            backbone_signs.push(pack_where(w, |x| x > 0.0));
         }
         let masks = tasks
             .iter()
             .map(|&task| {
                 bank.masks(task)
                     .iter()
-                    .map(|m| pack_where(m.as_slice(), m.iter(), |v| v != 0.0))
+                    .map(|m| pack_where(m, |v| v != 0.0))
                     .collect()
             })
             .collect();
@@ -301,17 +297,16 @@ pub fn pack(bits: impl Iterator<Item = bool>) -> Vec<u8> {
     out
 }
 
-/// Packs `keep(v)` of each value as [`pack`] does: from `contiguous`, the values in order,
-/// when there is such a slice (a whole byte from eight values at a time, with no branches:
-/// the learner exports the trained task's mask on every step, 1.6M bits for the ProcGen
-/// net), else from `values`.
-fn pack_where<'a>(
-    contiguous: Option<&[f32]>,
-    values: impl Iterator<Item = &'a f32>,
-    keep: impl Fn(f32) -> bool,
-) -> Vec<u8> {
-    let Some(values) = contiguous else {
-        return pack(values.map(|&v| keep(v)));
+/// Packs `keep(v)` of each value of `a` in row-major order, as [`pack`] does; from a
+/// contiguous array a whole byte from eight values at a time, with no branches (the learner
+/// exports the trained task's mask on every step, 1.6M bits for the ProcGen net).
+fn pack_where<S, D>(a: &ArrayBase<S, D>, keep: impl Fn(f32) -> bool) -> Vec<u8>
+where
+    S: Data<Elem = f32>,
+    D: Dimension,
+{
+    let Some(values) = a.as_slice() else {
+        return pack(a.iter().map(|&v| keep(v)));
     };
     let byte = |chunk: &[f32]| {
         chunk
@@ -359,8 +354,13 @@ mod tests {
         for n in [0, 1, 7, 8, 9, 16, 29] {
             let values: Vec<f32> = (0..n).map(|i| ((i * 5 % 7) as f32) - 3.0).collect();
             let want = pack(values.iter().map(|&v| v > 0.0));
-            assert_eq!(pack_where(Some(&values), values.iter(), |v| v > 0.0), want);
-            assert_eq!(pack_where(None, values.iter(), |v| v > 0.0), want);
+            let contiguous = ndarray::Array1::from(values.clone());
+            assert_eq!(pack_where(&contiguous, |v| v > 0.0), want);
+            // Every other element of a doubled array: the same values, not contiguous.
+            let doubled = ndarray::Array1::from_iter(values.iter().flat_map(|&v| [v, f32::NAN]));
+            let strided = doubled.slice(ndarray::s![..;2]);
+            assert!(strided.as_slice().is_none() || n <= 1);
+            assert_eq!(pack_where(&strided, |v| v > 0.0), want);
         }
     }
 

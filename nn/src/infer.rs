@@ -47,7 +47,7 @@ pub trait RowNet: Network + Clone + Send + fmt::Debug {
     ) -> Result<()>;
     /// Readies a copy that will only run forward passes (snapshots), where an architecture
     /// has a faster way to run them that keeps nothing for `backward_rows`.
-    fn set_inference_only(&mut self) {}
+    fn prepare_for_inference(&mut self) {}
 }
 
 /// CT-graph / Minigrid rows: observation ++ one-hot task label (SPEC §2.1).
@@ -128,8 +128,8 @@ impl RowNet for NatureCnn {
         self.backward(effective, d_logits, d_values).map(|_| ())
     }
 
-    fn set_inference_only(&mut self) {
-        NatureCnn::set_inference_only(self, true);
+    fn prepare_for_inference(&mut self) {
+        self.set_inference_only(true);
     }
 }
 
@@ -229,7 +229,7 @@ impl<N: RowNet> NetSnapshot<N> {
         let mut net = net.clone();
         // Inference batches are small (one row per env); threads would cost more than they save.
         net.set_threads(Threads::single());
-        net.set_inference_only();
+        net.prepare_for_inference();
         Self {
             effective,
             n_tasks,

@@ -225,7 +225,7 @@ impl NatureCnn {
         prev_reward: ArrayView1<'_, f32>,
         prev_action: &[usize],
     ) -> Result<PolicyValue<'_>> {
-        let [b, c, h, w] = [0, 1, 2, 3].map(|a| frames.shape()[a]);
+        let (b, c, h, w) = frames.dim();
         self.frames.reshape(&[b, h, w, c]);
         self.frames
             .view4_mut()
@@ -259,9 +259,10 @@ impl NatureCnn {
         let dst = self.frames.as_mut_slice().chunks_exact_mut(frame);
         for (dst, row) in dst.zip(rows.rows()) {
             let src = row.slice_move(s![..frame]);
+            // From the slice where the row is contiguous, so that the division vectorises.
             match src.as_slice() {
-                Some(src) => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v / 255.0),
-                None => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v / 255.0),
+                Some(src) => divide_by_255(dst, src),
+                None => divide_by_255(dst, src),
             }
         }
         self.run_forward(effective, None, prev_reward, prev_action)
@@ -504,6 +505,11 @@ impl NatureCnn {
 }
 
 impl_network!(NatureCnn);
+
+/// `dst ← src / 255`, torchbeast's `x.float() / 255.0`.
+fn divide_by_255<'a>(dst: &mut [f32], src: impl IntoIterator<Item = &'a f32>) {
+    dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v / 255.0);
+}
 
 /// `[O, C, k, k]` (standard layout) as `[O, C·k·k]`.
 fn conv_weight(w: ArrayViewD<'_, f32>) -> Result<ArrayView2<'_, f32>> {
