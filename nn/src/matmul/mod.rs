@@ -302,6 +302,71 @@ mod tests {
     }
 
     #[test]
+    fn avx512_kernels_give_the_avx2_bits() {
+        // Every short-product shape the layers use and the edges around the blocks (2 and 8
+        // rows, 3 columns, 8 lanes; 8, 16 and 32 columns): the wide kernels must keep the
+        // AVX2 per-element order, so results do not depend on the CPU.
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            eprintln!("skipped: this CPU has no AVX-512F");
+            return;
+        }
+        let mut rng = Pcg64::seed_from_u64(5);
+        for m in [1, 2, 3, 7, 8, 9, 10, 16] {
+            for (n, k) in [
+                (1, 1),
+                (5, 7),
+                (200, 152),
+                (47, 200),
+                (3, 9),
+                (152, 8),
+                (31, 33),
+            ] {
+                for (ta, tb) in [(false, true), (false, false), (true, false)] {
+                    for (alpha, beta) in [(0.0, 1.0), (1.0, -0.5)] {
+                        let a_store = random(&mut rng, if ta { (k, m) } else { (m, k) });
+                        let b_store = random(&mut rng, if tb { (n, k) } else { (k, n) });
+                        let a = if ta { a_store.t() } else { a_store.view() };
+                        let b = if tb { b_store.t() } else { b_store.view() };
+                        let c0 = random(&mut rng, (m, n));
+                        let run = |isa| {
+                            let mut c = c0.clone();
+                            let [a_rs, a_cs] = strides2(a.strides());
+                            let [b_rs, b_cs] = strides2(b.strides());
+                            let op = |ptr, rs, cs| small::Operand { ptr, rs, cs };
+                            // SAFETY: the views' shapes are [m,k], [k,n] and [m,n]; `c` is
+                            // a separate array.
+                            let done = unsafe {
+                                small::try_gemm_on(
+                                    isa,
+                                    (m, n, k),
+                                    c.as_mut_ptr(),
+                                    n as isize,
+                                    alpha,
+                                    op(a.as_ptr(), a_rs, a_cs),
+                                    op(b.as_ptr(), b_rs, b_cs),
+                                    beta,
+                                )
+                            };
+                            done.then_some(c)
+                        };
+                        let (wide, narrow) = (run(small::Isa::Widest), run(small::Isa::Avx2));
+                        assert_eq!(wide.is_some(), narrow.is_some());
+                        if let (Some(wide), Some(narrow)) = (wide, narrow) {
+                            for (w, n2) in wide.iter().zip(&narrow) {
+                                assert_eq!(
+                                    w.to_bits(),
+                                    n2.to_bits(),
+                                    "m={m} n={n} k={k} ta={ta} tb={tb}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
     fn alpha_zero_ignores_nan_in_destination() {
         let a = Array2::<f32>::ones((2, 3));
         let b = Array2::<f32>::ones((3, 4));

@@ -35,6 +35,35 @@ pub(super) struct Operand {
 /// Every element `ptr + i·rs + j·cs` of the three operands within their shapes must be
 /// valid, `c`'s for writes, and `c` must not overlap `a` or `b`.
 pub(super) unsafe fn try_gemm(
+    shape: (usize, usize, usize),
+    c: *mut f32,
+    c_rs: isize,
+    alpha: f32,
+    a: Operand,
+    b: Operand,
+    beta: f32,
+) -> bool {
+    // SAFETY: passed through from the caller.
+    unsafe { try_gemm_on(Isa::Widest, shape, c, c_rs, alpha, a, b, beta) }
+}
+
+/// Which vector width [`try_gemm_on`] may use: the results are the same bits either way.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Isa {
+    /// AVX-512F where the CPU has it, else AVX2.
+    Widest,
+    /// AVX2 only (for tests comparing the two).
+    #[cfg_attr(not(test), allow(dead_code))]
+    Avx2,
+}
+
+/// [`try_gemm`] restricted to `isa`.
+///
+/// # Safety
+/// As [`try_gemm`].
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn try_gemm_on(
+    isa: Isa,
     (m, n, k): (usize, usize, usize),
     c: *mut f32,
     c_rs: isize,
@@ -50,6 +79,7 @@ pub(super) unsafe fn try_gemm(
         {
             return false;
         }
+        let avx512 = isa == Isa::Widest && std::arch::is_x86_feature_detected!("avx512f");
         let out = Out {
             c,
             c_rs,
@@ -57,20 +87,33 @@ pub(super) unsafe fn try_gemm(
             beta,
         };
         if m <= MAX_SHORT && a.cs == 1 && b.rs == 1 {
-            // SAFETY: AVX2 and FMA are present; the caller vouches for the operands.
-            unsafe { dot_form((m, n, k), out, a, b) };
+            // SAFETY: AVX2 and FMA (and AVX-512F where taken) are present; the caller
+            // vouches for the operands.
+            unsafe {
+                if avx512 {
+                    dot_form_avx512((m, n, k), out, a, b);
+                } else {
+                    dot_form((m, n, k), out, a, b);
+                }
+            }
             return true;
         }
         if (m <= MAX_SHORT || k <= MAX_SHORT) && b.cs == 1 {
             // SAFETY: as above.
-            unsafe { axpy_form((m, n, k), out, a, b) };
+            unsafe {
+                if avx512 {
+                    axpy_form_avx512((m, n, k), out, a, b);
+                } else {
+                    axpy_form((m, n, k), out, a, b);
+                }
+            }
             return true;
         }
         false
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = ((m, n, k), c, c_rs, alpha, a, b, beta);
+        let _ = (isa, (m, n, k), c, c_rs, alpha, a, b, beta);
         false
     }
 }
@@ -111,6 +154,22 @@ impl Out {
                 _mm256_fmadd_ps(_mm256_set1_ps(self.alpha), _mm256_loadu_ps(p), scaled)
             };
             _mm256_storeu_ps(p, v);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn store16(self, i: usize, j: usize, acc: __m512) {
+        // SAFETY: the 16 elements (i, j..j+16) lie in C; AVX-512F is present in the callers.
+        unsafe {
+            let p = self.c.offset(i as isize * self.c_rs + j as isize);
+            let scaled = _mm512_mul_ps(_mm512_set1_ps(self.beta), acc);
+            let v = if self.alpha == 0.0 {
+                scaled
+            } else {
+                _mm512_fmadd_ps(_mm512_set1_ps(self.alpha), _mm512_loadu_ps(p), scaled)
+            };
+            _mm512_storeu_ps(p, v);
         }
     }
 }
@@ -294,6 +353,203 @@ unsafe fn axpy_block<const R: usize, const V: usize>(
         for (r, acc) in acc.iter().enumerate() {
             for (v, &acc) in acc.iter().enumerate() {
                 out.store8(i + r, j + 8 * v, acc);
+            }
+        }
+    }
+}
+
+// AVX-512F versions of both forms. They keep the AVX2 kernels' per-element order, so that a
+// result is the same bits on either kind of CPU and in any batch: the dot form holds two rows
+// per register, eight lanes each (the AVX2 lane layout, reduced by the same [`hsum`]), and
+// the axpy form is the same FMA chain per element, sixteen columns wide.
+
+/// [`dot_form`] with pairs of `A` rows in one register: blocks of 8 rows × 3 columns
+/// (twelve accumulators), then 2 rows × 3 columns; a last odd row goes to the AVX2 kernel.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn dot_form_avx512((m, n, k): (usize, usize, usize), out: Out, a: Operand, b: Operand) {
+    let mut i = 0;
+    // SAFETY (all calls): the blocks stay within m × n; the caller vouches for the rest.
+    unsafe {
+        while i + 8 <= m {
+            dot_pairs::<4>(i, (n, k), out, a, b);
+            i += 8;
+        }
+        while i + 2 <= m {
+            dot_pairs::<1>(i, (n, k), out, a, b);
+            i += 2;
+        }
+        if i < m {
+            dot_rows::<1, 8>(i, (n, k), out, a, b);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn dot_pairs<const P: usize>(
+    i: usize,
+    (n, k): (usize, usize),
+    out: Out,
+    a: Operand,
+    b: Operand,
+) {
+    let mut j = 0;
+    // SAFETY: as in `dot_form_avx512`.
+    unsafe {
+        while j + 3 <= n {
+            dot_pair_block::<P, 3>(i, j, k, out, a, b);
+            j += 3;
+        }
+        while j < n {
+            dot_pair_block::<P, 1>(i, j, k, out, a, b);
+            j += 1;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn dot_pair_block<const P: usize, const J: usize>(
+    i: usize,
+    j: usize,
+    k: usize,
+    out: Out,
+    a: Operand,
+    b: Operand,
+) {
+    // SAFETY: rows i..i+2P of A and columns j..j+J of B exist, each `k` long and contiguous.
+    unsafe {
+        let row = |r: usize| a.ptr.offset((i + r) as isize * a.rs);
+        let col = |c: usize| b.ptr.offset((j + c) as isize * b.cs);
+        let mut acc = [[_mm512_setzero_ps(); J]; P];
+        let main = k / 8 * 8;
+        let mut l = 0;
+        while l < main {
+            let mut bv = [_mm512_setzero_ps(); J];
+            for (c, v) in bv.iter_mut().enumerate() {
+                let half = _mm256_castps_pd(_mm256_loadu_ps(col(c).add(l)));
+                *v = _mm512_castpd_ps(_mm512_broadcast_f64x4(half));
+            }
+            for (p, acc) in acc.iter_mut().enumerate() {
+                let lo = _mm256_castps_pd(_mm256_loadu_ps(row(2 * p).add(l)));
+                let hi = _mm256_castps_pd(_mm256_loadu_ps(row(2 * p + 1).add(l)));
+                let av = _mm512_castpd_ps(_mm512_insertf64x4(_mm512_castpd256_pd512(lo), hi, 1));
+                for (acc, &bv) in acc.iter_mut().zip(&bv) {
+                    *acc = _mm512_fmadd_ps(av, bv, *acc);
+                }
+            }
+            l += 8;
+        }
+        for (p, acc) in acc.iter().enumerate() {
+            for (c, &acc) in acc.iter().enumerate() {
+                let halves = [
+                    _mm512_castps512_ps256(acc),
+                    _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(acc), 1)),
+                ];
+                for (h, &half) in halves.iter().enumerate() {
+                    let r = 2 * p + h;
+                    let mut sum = hsum(half);
+                    for l in main..k {
+                        sum = (*row(r).add(l)).mul_add(*col(c).add(l), sum);
+                    }
+                    out.store(i + r, j + c, sum);
+                }
+            }
+        }
+    }
+}
+
+/// [`axpy_form`] sixteen columns per register: blocks of 8 rows × 32 columns (sixteen
+/// accumulators; each `l` costs two loads of B, eight broadcasts of A and sixteen FMAs),
+/// then 16-column blocks; the last columns go to the AVX2 kernel's edges.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn axpy_form_avx512((m, n, k): (usize, usize, usize), out: Out, a: Operand, b: Operand) {
+    let mut i = 0;
+    // SAFETY (all calls): the blocks stay within m × n; the caller vouches for the rest.
+    unsafe {
+        while i + 8 <= m {
+            axpy_rows_avx512::<8>(i, (n, k), out, a, b);
+            i += 8;
+        }
+        while i + 4 <= m {
+            axpy_rows_avx512::<4>(i, (n, k), out, a, b);
+            i += 4;
+        }
+        while i < m {
+            axpy_rows_avx512::<1>(i, (n, k), out, a, b);
+            i += 1;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn axpy_rows_avx512<const R: usize>(
+    i: usize,
+    (n, k): (usize, usize),
+    out: Out,
+    a: Operand,
+    b: Operand,
+) {
+    let mut j = 0;
+    // SAFETY: as in `axpy_form_avx512`.
+    unsafe {
+        while j + 32 <= n {
+            axpy_block_avx512::<R, 2>(i, j, k, out, a, b);
+            j += 32;
+        }
+        if j + 16 <= n {
+            axpy_block_avx512::<R, 1>(i, j, k, out, a, b);
+            j += 16;
+        }
+        if j + 8 <= n {
+            axpy_block::<R, 1>(i, j, k, out, a, b);
+            j += 8;
+        }
+        for j in j..n {
+            for r in 0..R {
+                let mut sum = 0.0f32;
+                for l in 0..k {
+                    let x = *a.ptr.offset((i + r) as isize * a.rs + l as isize * a.cs);
+                    sum = x.mul_add(*b.ptr.offset(l as isize * b.rs + j as isize), sum);
+                }
+                out.store(i + r, j, sum);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn axpy_block_avx512<const R: usize, const V: usize>(
+    i: usize,
+    j: usize,
+    k: usize,
+    out: Out,
+    a: Operand,
+    b: Operand,
+) {
+    // SAFETY: rows i..i+R of A (k long) and columns j..j+16V of B's k rows exist.
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        for l in 0..k {
+            let b_row = b.ptr.offset(l as isize * b.rs + j as isize);
+            let mut bv = [_mm512_setzero_ps(); V];
+            for (v, bv) in bv.iter_mut().enumerate() {
+                *bv = _mm512_loadu_ps(b_row.add(16 * v));
+            }
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm512_set1_ps(*a.ptr.offset((i + r) as isize * a.rs + l as isize * a.cs));
+                for (acc, &bv) in acc.iter_mut().zip(&bv) {
+                    *acc = _mm512_fmadd_ps(x, bv, *acc);
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            for (v, &acc) in acc.iter().enumerate() {
+                out.store16(i + r, j + 16 * v, acc);
             }
         }
     }
