@@ -10,7 +10,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
 use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig};
-use nn::maskbank::{MaskBankConfig, MaskGrads, MaskKind, MaskMethod, UnseenTaskPolicy};
+use nn::maskbank::{MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
 use nn::optim::{Adam, AdamConfig, ParamGrad, Rmsprop, RmspropConfig, all_params, clip_grad_norm};
 use nn::policy::{MaskedPolicy, ZeroGrad};
 use nn::wire::PolicyWeights;
@@ -261,7 +261,8 @@ fn mask_kind_of(kind: MaskKindConfig) -> MaskKind {
 pub struct Masked<N: RowNet> {
     policy: MaskedPolicy<N>,
     optimiser: Optimiser,
-    grads: Option<MaskGrads>,
+    /// The bank task of the last backward pass not yet stepped.
+    backward_of: Option<usize>,
     /// The bank task (mask slot) being trained.
     task: Option<usize>,
     /// Curriculum task → bank task; empty means the identity.
@@ -279,7 +280,7 @@ impl<N: RowNet> Masked<N> {
         Ok(Self {
             policy: MaskedPolicy::new(net, bank).map_err(policy_error)?,
             optimiser,
-            grads: None,
+            backward_of: None,
             task: None,
             slots,
         })
@@ -332,12 +333,12 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
         })?;
         let (effective, net) = self.policy.split(task).map_err(policy_error)?;
         net.backward_rows(&effective, grads.d_logits.view(), grads.d_values.view())?;
-        self.grads = Some(self.policy.mask_grads(task).map_err(policy_error)?);
+        self.backward_of = Some(task);
         Ok(())
     }
 
     fn step(&mut self, max_grad_norm: f32) -> Result<f32, Error> {
-        let Some(mut grads) = self.grads.take() else {
+        let Some(task) = self.backward_of.take() else {
             return Err(ErrorKind::Parameter {
                 field: "step",
                 value: f64::NAN,
@@ -345,6 +346,14 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
             }
             .into());
         };
+        if let Optimiser::Rmsprop(rmsprop, false) = &mut self.optimiser {
+            // Only this step's gradients are stepped: the fused path (same numbers).
+            return self
+                .policy
+                .rmsprop_step(task, rmsprop, max_grad_norm)
+                .map_err(policy_error);
+        }
+        let mut grads = self.policy.mask_grads(task).map_err(policy_error)?;
         let norm = {
             let mut views: Vec<ArrayViewMutD<'_, f32>> = grads
                 .iter_mut()
@@ -445,7 +454,7 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
         self.optimiser.restore(state.optimiser)?;
         self.task = policy.bank().current_visit().map(|v| v.task);
         self.policy = policy;
-        self.grads = None;
+        self.backward_of = None;
         Ok(())
     }
 }

@@ -24,6 +24,7 @@ use ndarray::{ArrayD, ArrayViewD, ArrayViewMutD, CowArray, IxDyn};
 
 use crate::arch::{Form, Network};
 use crate::maskbank::{MaskBank, MaskBankConfig, MaskBankError, MaskGrads, ParamKey};
+use crate::optim::{Rmsprop, clip_coefficient};
 
 /// Which parameters an optimiser step sees (SPEC §3.5, §4.6).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -82,6 +83,8 @@ pub struct MaskedPolicy<N: Network> {
     net: N,
     /// Parameters that have had a gradient, for [`ZeroGrad::Retain`].
     ever_had_grad: BTreeSet<ParamKey>,
+    /// The gradient buffers of [`MaskedPolicy::rmsprop_step`], reused step after step.
+    scratch: MaskGrads,
 }
 
 impl<N: Network> MaskedPolicy<N> {
@@ -95,6 +98,7 @@ impl<N: Network> MaskedPolicy<N> {
             bank,
             net,
             ever_had_grad: BTreeSet::new(),
+            scratch: MaskGrads::empty(),
         })
     }
 
@@ -113,6 +117,7 @@ impl<N: Network> MaskedPolicy<N> {
             bank,
             net,
             ever_had_grad: BTreeSet::new(),
+            scratch: MaskGrads::empty(),
         })
     }
 
@@ -177,6 +182,30 @@ impl<N: Network> MaskedPolicy<N> {
             });
         }
         Ok(steps)
+    }
+
+    /// One optimiser step from the network's last backward pass, fused: the mask grads of
+    /// `task`, global-norm clipping to `max_norm`, RMSprop on the parameters that have a
+    /// gradient ([`ZeroGrad::SetToNone`]) and the task's effective weights for the next
+    /// forward pass, in two passes over each layer and without allocating. The numbers are
+    /// those of [`MaskedPolicy::mask_grads`] → `clip_grad_norm` →
+    /// [`MaskedPolicy::optimiser_inputs`] → `Rmsprop::step` → [`MaskedPolicy::split`], bit
+    /// for bit. Returns the norm before clipping.
+    pub fn rmsprop_step(
+        &mut self,
+        task: usize,
+        optimiser: &mut Rmsprop,
+        max_norm: f32,
+    ) -> Result<f32, PolicyError> {
+        let squares = self
+            .bank
+            .backward_into(task, self.net.grads(), &mut self.scratch)?;
+        let (norm, coef) = clip_coefficient(&squares, max_norm)?;
+        self.ever_had_grad
+            .extend(self.scratch.iter().map(|(key, _)| key));
+        self.bank
+            .rmsprop_step_slot(&mut self.scratch, coef, optimiser)?;
+        Ok(norm)
     }
 
     /// Parameters that have had a gradient so far (checkpoint this with the optimiser state).

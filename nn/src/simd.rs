@@ -46,7 +46,9 @@ macro_rules! with_avx2 {
 pub(crate) use with_avx2;
 
 const LANES: usize = 8;
-const BLOCK: usize = 1024;
+/// The block length of every blocked sum here (and of the fused mask-bank passes that must
+/// reproduce them).
+pub(crate) const BLOCK: usize = 1024;
 
 /// `Σ a ⊙ b` alone: the reference [`dots`] must match bit for bit.
 #[cfg(test)]
@@ -55,15 +57,136 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     with_avx2!(blocked_sum(a, b, |x, y| x * y) as f32)
 }
 
-/// `Σ a²`, accumulated as [`dots`] does, returned in f64.
+/// `Σ a²`, accumulated as every blocked sum here, returned in f64.
 pub(crate) fn sum_sq(a: &[f32]) -> f64 {
-    with_avx2!(blocked_sum(a, a, |x, _| x * x))
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present.
+        return unsafe { fast::sum_sq(a) };
+    }
+    blocked_sum(a, a, |x, _| x * x)
+}
+
+/// `totals[j] += Σ a ⊙ bs[j]` over one block (at most [`BLOCK`] entries), each sum exactly
+/// as [`block_sum`] forms it, the `bs` in groups of four so that four accumulations are in
+/// flight instead of one (each is a chain of dependent adds).
+#[inline]
+pub(crate) fn block_dots(a: &[f32], bs: &[&[f32]], totals: &mut [f64]) {
+    debug_assert!(a.len() <= BLOCK && bs.iter().all(|b| b.len() == a.len()));
+    debug_assert_eq!(bs.len(), totals.len());
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present.
+        return unsafe { fast::block_dots(a, bs, totals) };
+    }
+    for (total, b) in totals.iter_mut().zip(bs) {
+        *total += block_sum(a, b, |x, y| x * y);
+    }
+}
+
+/// The lanes and the tail of one block added as [`block_sum`] adds them.
+#[inline(always)]
+fn finish(acc: [f32; LANES], a_tail: &[f32], b_tail: &[f32]) -> f64 {
+    let tail: f32 = a_tail.iter().zip(b_tail).map(|(&x, &y)| x * y).sum();
+    acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64
+}
+
+/// AVX2 forms of the blocked sums: one `__m256` per block's eight lanes, the same multiply
+/// and add per lane in the same order, so the same bits as the portable loops.
+#[cfg(target_arch = "x86_64")]
+mod fast {
+    use std::arch::x86_64::*;
+
+    use super::{BLOCK, LANES, finish};
+
+    /// Lanes of `acc` as an array.
+    #[inline(always)]
+    unsafe fn lanes(acc: __m256) -> [f32; LANES] {
+        let mut out = [0.0f32; LANES];
+        // SAFETY: `out` holds eight floats.
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), acc) };
+        out
+    }
+
+    /// Σ a ⊙ b over the first `main` entries of `N` pairs at once, one accumulator each.
+    #[inline(always)]
+    unsafe fn chains<const N: usize>(a: [*const f32; N], b: [*const f32; N], main: usize) -> [__m256; N] {
+        // SAFETY: AVX is present in every caller.
+        let mut acc = [unsafe { _mm256_setzero_ps() }; N];
+        let mut i = 0;
+        while i < main {
+            for q in 0..N {
+                // SAFETY: the caller's slices hold `main` entries.
+                unsafe {
+                    let x = _mm256_loadu_ps(a[q].add(i));
+                    let y = _mm256_loadu_ps(b[q].add(i));
+                    acc[q] = _mm256_add_ps(acc[q], _mm256_mul_ps(x, y));
+                }
+            }
+            i += LANES;
+        }
+        acc
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn block_dots(a: &[f32], bs: &[&[f32]], totals: &mut [f64]) {
+        let main = a.len() / LANES * LANES;
+        let group = |bs: &[&[f32]], totals: &mut [f64]| {
+            macro_rules! run {
+                ($n:literal) => {{
+                    let b: [*const f32; $n] = std::array::from_fn(|q| bs[q].as_ptr());
+                    // SAFETY: every slice holds `a.len() >= main` entries.
+                    let acc = unsafe { chains::<$n>([a.as_ptr(); $n], b, main) };
+                    for q in 0..$n {
+                        // SAFETY: AVX is present.
+                        let l = unsafe { lanes(acc[q]) };
+                        totals[q] += finish(l, &a[main..], &bs[q][main..]);
+                    }
+                }};
+            }
+            match bs.len() {
+                1 => run!(1),
+                2 => run!(2),
+                3 => run!(3),
+                _ => run!(4),
+            }
+        };
+        for (bs, totals) in bs.chunks(4).zip(totals.chunks_mut(4)) {
+            group(bs, totals);
+        }
+    }
+
+    /// Four full blocks at a time, the block sums added in block order.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn sum_sq(a: &[f32]) -> f64 {
+        let mut total = 0.0f64;
+        let mut quads = a.chunks_exact(4 * BLOCK);
+        for quad in &mut quads {
+            let p: [*const f32; 4] = std::array::from_fn(|q| quad[q * BLOCK..].as_ptr());
+            // SAFETY: each pointer starts a full block of `quad`.
+            let acc = unsafe { chains::<4>(p, p, BLOCK) };
+            for acc in acc {
+                // SAFETY: AVX is present.
+                total += finish(unsafe { lanes(acc) }, &[], &[]);
+            }
+        }
+        for block in quads.remainder().chunks(BLOCK) {
+            let main = block.len() / LANES * LANES;
+            // SAFETY: the block holds `main` entries.
+            let acc = unsafe { chains::<1>([block.as_ptr()], [block.as_ptr()], main) };
+            // SAFETY: AVX is present.
+            total += finish(unsafe { lanes(acc[0]) }, &block[main..], &block[main..]);
+        }
+        total
+    }
 }
 
 /// `Σ a ⊙ b_j` for every `b_j` (eight f32 lanes per block of 1024 entries, the block sums
 /// added in f64, so the rounding error does not grow with the length), in one pass over `a`:
 /// each 4 KB block of `a` is read once for all `b_j` while it sits in L1 (MASK LC's β
-/// gradients take one such sum per earlier mask, over every weight of a layer).
+/// gradients take one such sum per earlier mask, over every weight of a layer). The fused
+/// mask-bank backward must reproduce it; this is its reference.
+#[cfg(test)]
 pub(crate) fn dots(a: &[f32], bs: &[&[f32]]) -> Vec<f32> {
     debug_assert!(bs.iter().all(|b| b.len() == a.len()));
     with_avx2!({
@@ -87,7 +210,7 @@ fn blocked_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f
 
 /// One block's sum: eight f32 lanes, then the lanes and the tail added in f64.
 #[inline(always)]
-fn block_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f64 {
+pub(crate) fn block_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f64 {
     let mut acc = [0.0f32; LANES];
     let (a_main, a_tail) = a.split_at(a.len() / LANES * LANES);
     let (b_main, b_tail) = b.split_at(a_main.len());
@@ -141,6 +264,33 @@ mod tests {
             .collect();
         let plain = blocked_sum(&a, &b, |x, y| x * y) as f32;
         assert_eq!(dot(&a, &b).to_bits(), plain.to_bits());
+    }
+
+    #[test]
+    fn fast_sums_are_the_portable_ones_bit_for_bit() {
+        for n in [0, 3, 8, 1000, 1024, 4096, 4099, 5 * 1024 + 17, 111_200] {
+            let a: Vec<f32> = (0..n)
+                .map(|i| ((i * 7919 % 1013) as f32).sin() * 3.0)
+                .collect();
+            let want = blocked_sum(&a, &a, |x, _| x * x);
+            assert_eq!(sum_sq(&a).to_bits(), want.to_bits(), "n={n}");
+        }
+        for n in [0, 5, 8, 1023, 1024] {
+            for n_b in 1..=9 {
+                let a: Vec<f32> = (0..n).map(|i| ((i * 31 % 97) as f32 - 48.0) / 9.0).collect();
+                let bs: Vec<Vec<f32>> = (0..n_b)
+                    .map(|j| (0..n).map(|i| ((i * (j + 5)) % 53) as f32 / 17.0 - 1.5).collect())
+                    .collect();
+                let refs: Vec<&[f32]> = bs.iter().map(Vec::as_slice).collect();
+                let mut got = vec![0.25f64; n_b];
+                block_dots(&a, &refs, &mut got);
+                let want: Vec<u64> = refs
+                    .iter()
+                    .map(|b| (0.25 + block_sum(&a, b, |x, y| x * y)).to_bits())
+                    .collect();
+                assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want, "n={n} slots={n_b}");
+            }
+        }
     }
 
     #[test]

@@ -219,3 +219,110 @@ fn optimiser_inputs_follow_pytorch_zero_grad_semantics() {
     let ids: std::collections::BTreeSet<usize> = retained.iter().map(|k| k.id(4)).collect();
     assert_eq!(ids.len(), retained.len());
 }
+
+#[test]
+fn fused_rmsprop_step_is_the_unfused_sequence_bit_for_bit() {
+    use nn::arch::Network;
+    use nn::optim::{ParamGrad, Rmsprop, RmspropConfig, clip_grad_norm};
+    // Layers of several 1024-entry blocks with tails, so the blocked sums are exercised.
+    let net = || {
+        MlpActorCritic::masked(MlpConfig {
+            input_dim: 40,
+            hidden: vec![64, 48],
+            n_actions: 3,
+        })
+        .unwrap()
+    };
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for method in [MaskMethod::Ri, MaskMethod::Lc, MaskMethod::Blc] {
+        for kind in [MaskKind::Binary, MaskKind::Continuous] {
+            let mut reference = MaskedPolicy::new(net(), config(method, kind, 12)).unwrap();
+            let mut fused = reference.clone();
+            let mut opt_ref = Rmsprop::new(RmspropConfig::ppo()).unwrap();
+            let mut opt_fused = opt_ref.clone();
+            let mut r = rng(12);
+            for task in 0..3 {
+                reference.bank_mut().start_task(task).unwrap();
+                fused.bank_mut().start_task(task).unwrap();
+                for step in 0..4 {
+                    let x = Array2::from_shape_fn((8, 40), |_| r.random_range(-1.0f32..1.0));
+                    let c = Array2::from_shape_fn((8, 3), |_| r.random_range(-1.0f32..1.0));
+                    let d = Array1::from_shape_fn(8, |_| r.random_range(-1.0f32..1.0));
+                    // Alternately clipped and not.
+                    let max_norm = if step % 2 == 0 { 0.05 } else { 1e4 };
+                    for policy in [&mut reference, &mut fused] {
+                        let (effective, net) = policy.split(task).unwrap();
+                        net.forward(&effective, x.view()).unwrap();
+                        net.backward(&effective, c.view(), d.view()).unwrap();
+                    }
+                    let mut grads = reference.mask_grads(task).unwrap();
+                    let norm_ref = {
+                        let mut views: Vec<_> = grads
+                            .iter_mut()
+                            .map(|(_, g)| ndarray::ArrayViewMut1::from(g).into_dyn())
+                            .collect();
+                        clip_grad_norm(&mut views, max_norm).unwrap()
+                    };
+                    let mut steps = reference
+                        .optimiser_inputs(&grads, ZeroGrad::SetToNone)
+                        .unwrap();
+                    opt_ref
+                        .step(
+                            steps
+                                .iter_mut()
+                                .map(|s| ParamGrad::new(s.id, s.param.view_mut(), s.grad.view())),
+                        )
+                        .unwrap();
+                    let norm_fused = fused.rmsprop_step(task, &mut opt_fused, max_norm).unwrap();
+                    let at = format!("{method:?} {kind:?} task {task} step {step}");
+                    assert_eq!(norm_fused.to_bits(), norm_ref.to_bits(), "norm, {at}");
+                    for key in reference.bank().param_keys() {
+                        let (a, b) = (
+                            reference.bank().param(key).unwrap(),
+                            fused.bank().param(key).unwrap(),
+                        );
+                        assert_eq!(bits(a), bits(b), "{key:?}, {at}");
+                    }
+                    for (a, b) in opt_ref.state().iter().zip(opt_fused.state()) {
+                        let flat = |s: &Option<ArrayD<f32>>| {
+                            s.as_ref().map(|s| bits(s.as_slice().unwrap()))
+                        };
+                        assert_eq!(flat(a), flat(b), "optimiser state, {at}");
+                    }
+                    assert_eq!(opt_ref.state().len(), opt_fused.state().len());
+                    let eff_ref: Vec<ArrayD<f32>> = reference
+                        .split(task)
+                        .unwrap()
+                        .0
+                        .iter()
+                        .map(|v| v.to_owned())
+                        .collect();
+                    let eff_fused: Vec<ArrayD<f32>> = fused
+                        .split(task)
+                        .unwrap()
+                        .0
+                        .iter()
+                        .map(|v| v.to_owned())
+                        .collect();
+                    for (a, b) in eff_ref.iter().zip(&eff_fused) {
+                        assert_eq!(
+                            bits(a.as_slice().unwrap()),
+                            bits(b.as_slice().unwrap()),
+                            "W ⊙ M, {at}"
+                        );
+                    }
+                    assert_eq!(reference.ever_had_grad(), fused.ever_had_grad());
+                    assert!(
+                        fused
+                            .net()
+                            .grads()
+                            .iter()
+                            .all(|g| g.iter().all(|v| v.is_finite()))
+                    );
+                }
+                reference.bank_mut().task_train_end().unwrap();
+                fused.bank_mut().task_train_end().unwrap();
+            }
+        }
+    }
+}

@@ -10,7 +10,10 @@
 //! ```
 
 use super::MaskKind;
-use crate::simd::{dots, with_avx2};
+use crate::optim::RmspropConfig;
+#[cfg(test)]
+use crate::simd::dots;
+use crate::simd::{BLOCK, block_dots, with_avx2};
 
 /// `torch.softmax` over one row, in f32: subtract the maximum, exponentiate, normalise.
 pub(crate) fn softmax(logits: &[f32]) -> Vec<f32> {
@@ -56,7 +59,6 @@ pub(crate) fn effective_weight_combined(
     b: &[f32],
     slots: &[&[f32]],
 ) -> Vec<f32> {
-    const BLOCK: usize = 1024;
     debug_assert_eq!(b.len(), slots.len());
     with_avx2!({
         let mut out = vec![0.0f32; weight.len()];
@@ -84,6 +86,123 @@ pub(crate) fn effective_weight_combined(
     })
 }
 
+/// The combination in [`score_grads_into`]: the scores of slots `0..=k` and b_k.
+pub(crate) struct Combination<'a> {
+    pub slots: &'a [&'a [f32]],
+    pub b_k: f32,
+}
+
+/// The backward of one layer in one pass: `G = ∂L/∂W_eff ⊙ W`; when combined, the
+/// coefficient gradients `Σ G ⊙ S_j` (returned) and `out = b_k · G`, else `out = G`; and
+/// `Σ out²`. Block by block, the operations of [`straight_through`], [`coefficient_grads`],
+/// [`scaled`] and `simd::sum_sq` in their order, so the same bits as those four passes.
+pub(crate) fn score_grads_into(
+    grad_eff: &[f32],
+    weight: &[f32],
+    combination: Option<&Combination<'_>>,
+    out: &mut [f32],
+) -> (Vec<f32>, f64) {
+    debug_assert!(grad_eff.len() == weight.len() && out.len() == weight.len());
+    with_avx2!({
+        let mut grad_b = vec![0.0f64; combination.map_or(0, |c| c.slots.len())];
+        let mut blocks: Vec<&[f32]> = Vec::with_capacity(grad_b.len());
+        let mut g = [0.0f32; BLOCK];
+        for start in (0..weight.len()).step_by(BLOCK) {
+            let end = (start + BLOCK).min(weight.len());
+            let g = &mut g[..end - start];
+            for ((g, &d), &w) in g
+                .iter_mut()
+                .zip(&grad_eff[start..end])
+                .zip(&weight[start..end])
+            {
+                *g = d * w;
+            }
+            let out = &mut out[start..end];
+            match combination {
+                Some(c) => {
+                    blocks.clear();
+                    blocks.extend(c.slots.iter().map(|s| &s[start..end]));
+                    block_dots(g, &blocks, &mut grad_b);
+                    for (o, &g) in out.iter_mut().zip(g.iter()) {
+                        *o = g * c.b_k;
+                    }
+                }
+                None => out.copy_from_slice(g),
+            }
+        }
+        let grad_b = grad_b.into_iter().map(|t| t as f32).collect();
+        (grad_b, crate::simd::sum_sq(out))
+    })
+}
+
+/// The update of one layer in one pass: RMSprop on the trained slot's scores `S_k` with the
+/// gradient `g` (times the clipping coefficient, if any), then `W_eff = W ⊙ mask(S)` from
+/// the updated scores, `S = Σ_j b_j · S_j` over `old` = `S_0..S_{k−1}` and `S_k` when
+/// `b` is given (a combined slot: k ≥ 1, `b.len() = k + 1`), else `S_k`. Block by block, the
+/// operations of `clip_grad_norm`'s scaling, `Rmsprop::step` and
+/// [`effective_weight_combined`] / [`effective_weight`], so the same bits.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn rmsprop_then_effective(
+    kind: MaskKind,
+    rmsprop: RmspropConfig,
+    weight: &[f32],
+    scores: &mut [f32],
+    square_avg: &mut [f32],
+    g: &[f32],
+    coef: Option<f32>,
+    combination: Option<(&[f32], &[&[f32]])>,
+    out: &mut [f32],
+) {
+    let n = weight.len();
+    debug_assert!(scores.len() == n && square_avg.len() == n && g.len() == n && out.len() == n);
+    debug_assert!(combination.is_none_or(|(b, old)| !old.is_empty() && b.len() == old.len() + 1));
+    with_avx2!({
+        let mut block = [0.0f32; BLOCK];
+        for start in (0..n).step_by(BLOCK) {
+            let end = (start + BLOCK).min(n);
+            let s_k = &mut scores[start..end];
+            for ((theta, v), &g) in s_k
+                .iter_mut()
+                .zip(&mut square_avg[start..end])
+                .zip(&g[start..end])
+            {
+                let g = match coef {
+                    Some(c) => g * c,
+                    None => g,
+                };
+                rmsprop.update(theta, v, g);
+            }
+            let out = &mut out[start..end];
+            let w = &weight[start..end];
+            match combination {
+                Some((b, old)) => {
+                    let acc = &mut block[..end - start];
+                    for (a, &s) in acc.iter_mut().zip(&old[0][start..end]) {
+                        *a = b[0] * s;
+                    }
+                    for (&bj, sj) in b[1..].iter().zip(&old[1..]) {
+                        for (a, &s) in acc.iter_mut().zip(&sj[start..end]) {
+                            *a += bj * s;
+                        }
+                    }
+                    let b_k = b[old.len()];
+                    for (a, &s) in acc.iter_mut().zip(s_k.iter()) {
+                        *a += b_k * s;
+                    }
+                    for ((o, &w), &a) in out.iter_mut().zip(w).zip(acc.iter()) {
+                        *o = w * mask_value(kind, a);
+                    }
+                }
+                None => {
+                    for ((o, &w), &s) in out.iter_mut().zip(w).zip(s_k.iter()) {
+                        *o = w * mask_value(kind, s);
+                    }
+                }
+            }
+        }
+    })
+}
+
 /// One mask entry from one (combined) score.
 #[inline(always)]
 pub(crate) fn mask_value(kind: MaskKind, s: f32) -> f32 {
@@ -95,17 +214,20 @@ pub(crate) fn mask_value(kind: MaskKind, s: f32) -> f32 {
 }
 
 /// `G = ∂L/∂W_eff ⊙ W`, the straight-through gradient with respect to the (combined) scores.
+#[cfg(test)]
 pub(crate) fn straight_through(grad_eff: &[f32], weight: &[f32]) -> Vec<f32> {
     with_avx2!(grad_eff.iter().zip(weight).map(|(&g, &w)| g * w).collect())
 }
 
 /// `c · v`, in place.
+#[cfg(test)]
 pub(crate) fn scaled(mut v: Vec<f32>, c: f32) -> Vec<f32> {
     with_avx2!(v.iter_mut().for_each(|x| *x *= c));
     v
 }
 
 /// `∂L/∂b_j = Σ G ⊙ S_j` for every slot, in one pass over G.
+#[cfg(test)]
 pub(crate) fn coefficient_grads(g: &[f32], slots: &[&[f32]]) -> Vec<f32> {
     dots(g, slots)
 }
@@ -167,6 +289,35 @@ mod tests {
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&fused), bits(&two_step), "{kind:?}");
         }
+    }
+
+    #[test]
+    fn fused_backward_is_the_four_passes_bit_for_bit() {
+        let n = 3000;
+        let wave = |j: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| (((i * (2 * j + 7) * 13) % 101) as f32 - 50.0) / 101.0)
+                .collect()
+        };
+        let slots: Vec<Vec<f32>> = (0..3).map(wave).collect();
+        let refs: Vec<&[f32]> = slots.iter().map(Vec::as_slice).collect();
+        let weight: Vec<f32> = (0..n).map(|i| if i % 5 < 2 { -0.2 } else { 0.2 }).collect();
+        let grad_eff = wave(9);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let g = straight_through(&grad_eff, &weight);
+        let b_k = 0.37;
+        let want_b = coefficient_grads(&g, &refs);
+        let want = scaled(g.clone(), b_k);
+        let mut out = vec![0.0; n];
+        let combination = Combination { slots: &refs, b_k };
+        let (got_b, squares) = score_grads_into(&grad_eff, &weight, Some(&combination), &mut out);
+        assert_eq!(bits(&got_b), bits(&want_b));
+        assert_eq!(bits(&out), bits(&want));
+        assert_eq!(squares.to_bits(), crate::simd::sum_sq(&want).to_bits());
+        let (none, squares) = score_grads_into(&grad_eff, &weight, None, &mut out);
+        assert!(none.is_empty());
+        assert_eq!(bits(&out), bits(&g));
+        assert_eq!(squares.to_bits(), crate::simd::sum_sq(&g).to_bits());
     }
 
     #[test]

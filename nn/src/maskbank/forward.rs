@@ -98,47 +98,80 @@ impl MaskBank {
         task: usize,
         grads_wrt_effective: &[ArrayD<f32>],
     ) -> Result<MaskGrads, MaskBankError> {
+        let mut grads = MaskGrads::empty();
+        self.backward_into(task, grads_wrt_effective, &mut grads)?;
+        Ok(grads)
+    }
+
+    /// As [`MaskBank::backward`], into `grads` (its buffers reused where they fit), in one
+    /// pass over each layer. Returns `Σ g²` of every gradient tensor, in
+    /// [`MaskGrads::iter`] order, summed as `simd::sum_sq` sums them (for clipping).
+    pub fn backward_into(
+        &self,
+        task: usize,
+        grads_wrt_effective: &[ArrayD<f32>],
+        grads: &mut MaskGrads,
+    ) -> Result<Vec<f64>, MaskBankError> {
         let slot = self.eval_slot(task);
         self.check_slot(slot)?;
         self.check_per_layer(grads_wrt_effective)?;
         let combined = self.is_combined(slot);
-        let mut score_grads = Vec::with_capacity(self.layers.len());
-        let mut beta_grads = combined.then(Vec::new);
-        for (layer, grad_eff) in grads_wrt_effective.iter().enumerate() {
+        grads.slot = slot;
+        let fits = grads.scores.len() == self.layers.len()
+            && grads
+                .scores
+                .iter()
+                .zip(&self.layers)
+                .all(|(g, l)| g.shape() == l.weight.shape() && g.is_standard_layout());
+        if !fits {
+            grads.scores = self
+                .layers
+                .iter()
+                .map(|l| ArrayD::zeros(l.weight.raw_dim()))
+                .collect();
+        }
+        let mut beta_grads = grads.beta.take().filter(|_| combined).unwrap_or_default();
+        beta_grads.resize_with(if combined { self.layers.len() } else { 0 }, Vec::new);
+        let mut sum_sq = Vec::with_capacity(2 * self.layers.len());
+        for (layer, (grad_eff, out)) in grads_wrt_effective
+            .iter()
+            .zip(&mut grads.scores)
+            .enumerate()
+        {
             let bank = &self.layers[layer];
             let weight = bank
                 .weight
                 .as_slice()
                 .expect("backbone is kept in standard layout");
             let grad_eff = grad_eff.as_standard_layout();
-            let g =
-                combine::straight_through(grad_eff.as_slice().expect("standard layout"), weight);
-            let grad_scores = if let Some(beta_grads) = beta_grads.as_mut() {
+            let grad_eff = grad_eff.as_slice().expect("standard layout");
+            let out = out.as_slice_mut().expect("checked standard layout");
+            if combined {
                 let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
                 let slots: Vec<&[f32]> = bank.scores[..=slot]
                     .iter()
                     .map(|s| s.as_slice().expect("scores are kept in standard layout"))
                     .collect();
-                let grad_b = combine::coefficient_grads(&g, &slots);
-                let grad_beta_row = combine::softmax_backward(&b, &grad_b);
-                let mut grad_beta = vec![0.0; beta_len(self.n_slots)];
+                let combination = combine::Combination {
+                    slots: &slots,
+                    b_k: b[slot],
+                };
+                let (grad_b, squares) =
+                    combine::score_grads_into(grad_eff, weight, Some(&combination), out);
+                sum_sq.push(squares);
+                let grad_beta = &mut beta_grads[layer];
+                grad_beta.clear();
+                grad_beta.resize(beta_len(self.n_slots), 0.0);
                 let offset = beta_row_offset(slot);
-                grad_beta[offset..=offset + slot].copy_from_slice(&grad_beta_row);
-                beta_grads.push(grad_beta);
-                let b_k = b[slot];
-                combine::scaled(g, b_k)
+                grad_beta[offset..=offset + slot]
+                    .copy_from_slice(&combine::softmax_backward(&b, &grad_b));
             } else {
-                g
-            };
-            score_grads.push(
-                ArrayD::from_shape_vec(bank.weight.raw_dim(), grad_scores).expect("same size"),
-            );
+                sum_sq.push(combine::score_grads_into(grad_eff, weight, None, out).1);
+            }
         }
-        Ok(MaskGrads {
-            slot,
-            scores: score_grads,
-            beta: beta_grads,
-        })
+        sum_sq.extend(beta_grads.iter().map(|g| crate::simd::sum_sq(g)));
+        grads.beta = combined.then_some(beta_grads);
+        Ok(sum_sq)
     }
 
     /// S~ (combined) or S_k of one layer, flat.

@@ -49,6 +49,15 @@ pub struct MaskGrads {
 }
 
 impl MaskGrads {
+    /// No gradients yet: a buffer for [`super::MaskBank::backward_into`] to fill.
+    pub fn empty() -> Self {
+        Self {
+            slot: 0,
+            scores: Vec::new(),
+            beta: None,
+        }
+    }
+
     /// The gradient of one parameter, or `None` if it is not on this pass's gradient path.
     pub fn get(&self, key: ParamKey) -> Option<&[f32]> {
         match key {

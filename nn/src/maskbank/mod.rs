@@ -42,6 +42,7 @@ mod combine;
 mod forward;
 mod grads;
 mod params;
+mod step;
 mod tasks;
 
 use std::collections::HashMap;

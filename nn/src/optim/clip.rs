@@ -19,12 +19,9 @@ pub fn total_norm(grads: &[ArrayViewD<'_, f32>]) -> f32 {
 /// Scales all gradients so that their total norm is at most `max_norm`; returns the norm
 /// before clipping (what torch returns).
 pub fn clip_grad_norm(grads: &mut [ArrayViewMutD<'_, f32>], max_norm: f32) -> Result<f32> {
-    if max_norm.is_nan() || max_norm < 0.0 {
-        return Err(Error::value("max_norm", max_norm, "must be ≥ 0"));
-    }
-    let norm = grads.iter().map(|g| sum_sq(&g.view())).sum::<f64>().sqrt() as f32;
-    let coef = max_norm / (norm + 1e-6);
-    if coef < 1.0 {
+    let squares: Vec<f64> = grads.iter().map(|g| sum_sq(&g.view())).collect();
+    let (norm, coef) = clip_coefficient(&squares, max_norm)?;
+    if let Some(coef) = coef {
         for g in grads.iter_mut() {
             match g.as_slice_mut() {
                 Some(values) => crate::simd::with_avx2!(values.iter_mut().for_each(|v| *v *= coef)),
@@ -33,6 +30,17 @@ pub fn clip_grad_norm(grads: &mut [ArrayViewMutD<'_, f32>], max_norm: f32) -> Re
         }
     }
     Ok(norm)
+}
+
+/// The total norm from each gradient's `Σ v²` (in order), and the factor every gradient is
+/// multiplied by, if the norm is above `max_norm`.
+pub(crate) fn clip_coefficient(squares: &[f64], max_norm: f32) -> Result<(f32, Option<f32>)> {
+    if max_norm.is_nan() || max_norm < 0.0 {
+        return Err(Error::value("max_norm", max_norm, "must be ≥ 0"));
+    }
+    let norm = squares.iter().sum::<f64>().sqrt() as f32;
+    let coef = max_norm / (norm + 1e-6);
+    Ok((norm, (coef < 1.0).then_some(coef)))
 }
 
 /// `Σ v²`: on contiguous data the blocked f32-lane sum of [`crate::simd::sum_sq`].

@@ -12,6 +12,7 @@ mod clip;
 mod rmsprop;
 
 pub use adam::{Adam, AdamConfig, AdamState};
+pub(crate) use clip::clip_coefficient;
 pub use clip::{clip_grad_norm, total_norm};
 pub use rmsprop::{Rmsprop, RmspropConfig};
 

@@ -41,6 +41,15 @@ impl RmspropConfig {
         }
     }
 
+    /// One element's update: `v ← α·v + (1 − α)·g²` (moments below the normal range
+    /// flushed to 0), `θ ← θ − lr · g / (√v + ε)`. Every RMSprop path goes through this.
+    #[inline(always)]
+    pub(crate) fn update(self, theta: &mut f32, v: &mut f32, g: f32) {
+        let Self { lr, alpha, eps } = self;
+        *v = flush_subnormal(alpha * *v + (1.0 - alpha) * (g * g));
+        *theta -= lr * (g / (v.sqrt() + eps));
+    }
+
     fn validate(&self) -> Result<()> {
         if self.lr.is_nan() || self.lr < 0.0 {
             return Err(Error::value("rmsprop lr", self.lr, "must be ≥ 0"));
@@ -104,21 +113,25 @@ impl Rmsprop {
         self.square_avg = square_avg;
     }
 
+    /// The square average of parameter `id` with shape `shape`, created as zeros on its
+    /// first step (as torch creates state lazily) and grown with a growing flat parameter.
+    pub(crate) fn state_for(&mut self, id: usize, shape: &[usize]) -> Result<&mut ArrayD<f32>> {
+        if self.square_avg.len() <= id {
+            self.square_avg.resize(id + 1, None);
+        }
+        let v = self.square_avg[id].get_or_insert_with(|| ArrayD::zeros(shape));
+        grow_state(v, shape);
+        check_state(id, v.shape(), shape)?;
+        Ok(v)
+    }
+
     /// One step over the given parameters.
     pub fn step<'a>(&mut self, params: impl IntoIterator<Item = ParamGrad<'a>>) -> Result<()> {
-        let RmspropConfig { lr, alpha, eps } = self.config;
+        let config = self.config;
+        let update = |theta: &mut f32, v: &mut f32, g: f32| config.update(theta, v, g);
         for mut p in params {
             check_param(&p)?;
-            if self.square_avg.len() <= p.id {
-                self.square_avg.resize(p.id + 1, None);
-            }
-            let v = self.square_avg[p.id].get_or_insert_with(|| ArrayD::zeros(p.param.raw_dim()));
-            grow_state(v, p.param.shape());
-            check_state(p.id, v.shape(), p.param.shape())?;
-            let update = |theta: &mut f32, v: &mut f32, g: f32| {
-                *v = flush_subnormal(alpha * *v + (1.0 - alpha) * (g * g));
-                *theta -= lr * (g / (v.sqrt() + eps));
-            };
+            let v = self.state_for(p.id, p.param.shape())?;
             match (p.param.as_slice_mut(), v.as_slice_mut(), p.grad.as_slice()) {
                 (Some(theta), Some(v), Some(g)) => with_avx2!(
                     theta

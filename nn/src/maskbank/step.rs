@@ -1,0 +1,109 @@
+//! The optimiser step of the trained slot in one pass per layer: RMSprop on its scores, then
+//! its effective weights from the updated scores (what the next forward pass needs), written
+//! straight into the effective-weight cache.
+//!
+//! The numbers are those of `clip_grad_norm` → `Rmsprop::step` → [`MaskBank::effective_weights`]
+//! (tested bit for bit in `policy`); only the number of passes over memory changes, which is
+//! what a CT-graph PPO update of 512 batch-8 steps per iteration spends its time on.
+
+use ndarray::{ArrayD, ArrayViewD, ArrayViewMutD, IxDyn};
+
+use super::{MaskBank, MaskGrads, ParamKey, combine};
+use crate::optim::{ParamGrad, Rmsprop};
+
+impl MaskBank {
+    /// Steps the parameters `grads` holds gradients for (`grads.slot`'s scores and, when
+    /// combined, every layer's β) with RMSprop, each gradient first scaled by `coef` when
+    /// given (global-norm clipping), and caches `grads.slot`'s new effective weights. Other
+    /// slots' cached weights are dropped, as any parameter change drops them.
+    pub(crate) fn rmsprop_step_slot(
+        &mut self,
+        grads: &mut MaskGrads,
+        coef: Option<f32>,
+        optimiser: &mut Rmsprop,
+    ) -> crate::Result<()> {
+        let slot = grads.slot;
+        let n_layers = self.layers.len();
+        // β first: the slot's combination weights come from the updated rows.
+        if let Some(beta_grads) = grads.beta.as_mut() {
+            for (layer, (bank, g)) in self
+                .layers
+                .iter_mut()
+                .zip(beta_grads.iter_mut())
+                .enumerate()
+            {
+                if let Some(c) = coef {
+                    g.iter_mut().for_each(|v| *v *= c);
+                }
+                let id = ParamKey::Beta { layer }.id(n_layers);
+                let param = ArrayViewMutD::from_shape(IxDyn(&[bank.beta.len()]), &mut bank.beta)
+                    .expect("a flat parameter");
+                // `step` checks the gradient's length against the parameter's.
+                let grad = ArrayViewD::from_shape(IxDyn(&[g.len()]), g.as_slice())
+                    .expect("a flat gradient");
+                optimiser.step([ParamGrad::new(id, param, grad)])?;
+            }
+        }
+        let combined = grads.beta.is_some();
+        let mut effective = self.cache.remove(&slot).unwrap_or_default();
+        self.cache.clear();
+        if effective.len() != n_layers
+            || effective
+                .iter()
+                .zip(&self.layers)
+                .any(|(e, l)| e.shape() != l.weight.shape())
+        {
+            effective = self
+                .layers
+                .iter()
+                .map(|l| ArrayD::zeros(l.weight.raw_dim()))
+                .collect();
+        }
+        let rmsprop = optimiser.config();
+        let kind = self.config.kind;
+        for (layer, out) in effective.iter_mut().enumerate() {
+            let b = combined.then(|| combine::softmax(&self.beta_row_or_zeros(layer, slot)));
+            let bank = &mut self.layers[layer];
+            let shape = bank.weight.shape().to_vec();
+            let g = grads.scores[layer]
+                .as_slice()
+                .expect("gradients are built in standard layout");
+            if g.len() != bank.weight.len() {
+                return Err(crate::Error::shape(
+                    "score gradient",
+                    grads.scores[layer].shape(),
+                    &shape,
+                ));
+            }
+            let id = ParamKey::Scores { layer, slot }.id(n_layers);
+            let square_avg = optimiser
+                .state_for(id, &shape)?
+                .as_slice_mut()
+                .expect("state is kept contiguous");
+            let (old, rest) = bank.scores.split_at_mut(slot);
+            let scores = rest[0]
+                .as_slice_mut()
+                .expect("scores are kept in standard layout");
+            let old: Vec<&[f32]> = old
+                .iter()
+                .map(|s| s.as_slice().expect("scores are kept in standard layout"))
+                .collect();
+            combine::rmsprop_then_effective(
+                kind,
+                rmsprop,
+                bank.weight
+                    .as_slice()
+                    .expect("backbone is kept in standard layout"),
+                scores,
+                square_avg,
+                g,
+                coef,
+                b.as_deref().map(|b| (b, old.as_slice())),
+                out.as_slice_mut()
+                    .expect("cache is built in standard layout"),
+            );
+        }
+        self.cache.insert(slot, effective);
+        Ok(())
+    }
+}
