@@ -277,8 +277,12 @@ impl<N: RowNet> Masked<N> {
         slots: Vec<usize>,
     ) -> Result<Self, Error> {
         net.set_threads(Threads::single());
+        let mut policy = MaskedPolicy::new(net, bank).map_err(policy_error)?;
+        // The bank's passes stream every score set of the step from L3; a second core
+        // adds its own bandwidth (CT8 LC batch-8 step: 180 → 143 µs at task 7).
+        policy.set_step_threads(Threads::all_cores());
         Ok(Self {
-            policy: MaskedPolicy::new(net, bank).map_err(policy_error)?,
+            policy,
             optimiser,
             backward_of: None,
             task: None,
@@ -451,6 +455,7 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
         let net = self.policy.net().clone();
         let mut policy = MaskedPolicy::from_parts(bank, net).map_err(policy_error)?;
         policy.set_ever_had_grad(state.ever_had_grad.into_iter().collect());
+        policy.set_step_threads(Threads::all_cores());
         self.optimiser.restore(state.optimiser)?;
         self.task = policy.bank().current_visit().map(|v| v.task);
         self.policy = policy;

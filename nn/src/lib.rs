@@ -34,6 +34,7 @@ pub mod matmul;
 pub mod optim;
 pub mod policy;
 pub mod snapshot;
+pub mod team;
 pub mod wire;
 
 mod simd;

@@ -22,9 +22,11 @@ use std::collections::BTreeSet;
 
 use ndarray::{ArrayD, ArrayViewD, ArrayViewMutD, CowArray, IxDyn};
 
+use crate::Threads;
 use crate::arch::{Form, Network};
 use crate::maskbank::{MaskBank, MaskBankConfig, MaskBankError, MaskGrads, ParamKey};
 use crate::optim::{Rmsprop, clip_coefficient};
+use crate::team::Team;
 
 /// Which parameters an optimiser step sees (SPEC §3.5, §4.6).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -85,6 +87,8 @@ pub struct MaskedPolicy<N: Network> {
     ever_had_grad: BTreeSet<ParamKey>,
     /// The gradient buffers of [`MaskedPolicy::rmsprop_step`], reused step after step.
     scratch: MaskGrads,
+    /// Threads for [`MaskedPolicy::rmsprop_step`]'s passes, when more than one.
+    team: Option<Team>,
 }
 
 impl<N: Network> MaskedPolicy<N> {
@@ -99,6 +103,7 @@ impl<N: Network> MaskedPolicy<N> {
             net,
             ever_had_grad: BTreeSet::new(),
             scratch: MaskGrads::empty(),
+            team: None,
         })
     }
 
@@ -118,6 +123,7 @@ impl<N: Network> MaskedPolicy<N> {
             net,
             ever_had_grad: BTreeSet::new(),
             scratch: MaskGrads::empty(),
+            team: None,
         })
     }
 
@@ -197,15 +203,22 @@ impl<N: Network> MaskedPolicy<N> {
         optimiser: &mut Rmsprop,
         max_norm: f32,
     ) -> Result<f32, PolicyError> {
+        let team = self.team.as_ref();
         let squares = self
             .bank
-            .backward_into(task, self.net.grads(), &mut self.scratch)?;
+            .backward_on(team, task, self.net.grads(), &mut self.scratch)?;
         let (norm, coef) = clip_coefficient(&squares, max_norm)?;
         self.ever_had_grad
             .extend(self.scratch.iter().map(|(key, _)| key));
         self.bank
-            .rmsprop_step_slot(&mut self.scratch, coef, optimiser)?;
+            .rmsprop_step_slot(team, &mut self.scratch, coef, optimiser)?;
         Ok(norm)
+    }
+
+    /// Threads for the passes of [`MaskedPolicy::rmsprop_step`] over the bank (the same
+    /// numbers on any count). One thread by default; a learner gives it its cores.
+    pub fn set_step_threads(&mut self, threads: Threads) {
+        self.team = (threads.count() > 1).then(|| Team::new(threads.count()));
     }
 
     /// Parameters that have had a gradient so far (checkpoint this with the optimiser state).

@@ -67,6 +67,20 @@ pub(crate) fn sum_sq(a: &[f32]) -> f64 {
     blocked_sum(a, a, |x, _| x * x)
 }
 
+/// `Σ a²` of each [`BLOCK`]-long block of `a` (the last may be shorter) into `out`, each as
+/// [`sum_sq`] forms it, so that `out` added in order from zero is `sum_sq(a)`.
+pub(crate) fn block_squares(a: &[f32], out: &mut [f64]) {
+    debug_assert_eq!(out.len(), a.len().div_ceil(BLOCK));
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present.
+        return unsafe { fast::block_squares(a, out) };
+    }
+    for (o, block) in out.iter_mut().zip(a.chunks(BLOCK)) {
+        *o = block_sum(block, block, |x, _| x * x);
+    }
+}
+
 /// `totals[j] += Σ a ⊙ bs[j]` over one block (at most [`BLOCK`] entries), each sum exactly
 /// as [`block_sum`] forms it, the `bs` in groups of four so that four accumulations are in
 /// flight instead of one (each is a chain of dependent adds).
@@ -110,7 +124,11 @@ mod fast {
 
     /// Σ a ⊙ b over the first `main` entries of `N` pairs at once, one accumulator each.
     #[inline(always)]
-    unsafe fn chains<const N: usize>(a: [*const f32; N], b: [*const f32; N], main: usize) -> [__m256; N] {
+    unsafe fn chains<const N: usize>(
+        a: [*const f32; N],
+        b: [*const f32; N],
+        main: usize,
+    ) -> [__m256; N] {
         // SAFETY: AVX is present in every caller.
         let mut acc = [unsafe { _mm256_setzero_ps() }; N];
         let mut i = 0;
@@ -160,6 +178,23 @@ mod fast {
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn sum_sq(a: &[f32]) -> f64 {
         let mut total = 0.0f64;
+        // SAFETY: AVX2 is present (this function's own requirement).
+        unsafe { each_block_square(a, |sq| total += sq) };
+        total
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn block_squares(a: &[f32], out: &mut [f64]) {
+        let mut out = out.iter_mut();
+        // SAFETY: AVX2 is present.
+        unsafe {
+            each_block_square(a, |sq| *out.next().expect("one entry per block") = sq);
+        }
+    }
+
+    /// Calls `f` with each block's `Σ a²` in block order, four full blocks in flight at once.
+    #[inline(always)]
+    unsafe fn each_block_square(a: &[f32], mut f: impl FnMut(f64)) {
         let mut quads = a.chunks_exact(4 * BLOCK);
         for quad in &mut quads {
             let p: [*const f32; 4] = std::array::from_fn(|q| quad[q * BLOCK..].as_ptr());
@@ -167,7 +202,7 @@ mod fast {
             let acc = unsafe { chains::<4>(p, p, BLOCK) };
             for acc in acc {
                 // SAFETY: AVX is present.
-                total += finish(unsafe { lanes(acc) }, &[], &[]);
+                f(finish(unsafe { lanes(acc) }, &[], &[]));
             }
         }
         for block in quads.remainder().chunks(BLOCK) {
@@ -175,9 +210,12 @@ mod fast {
             // SAFETY: the block holds `main` entries.
             let acc = unsafe { chains::<1>([block.as_ptr()], [block.as_ptr()], main) };
             // SAFETY: AVX is present.
-            total += finish(unsafe { lanes(acc[0]) }, &block[main..], &block[main..]);
+            f(finish(
+                unsafe { lanes(acc[0]) },
+                &block[main..],
+                &block[main..],
+            ));
         }
-        total
     }
 }
 
@@ -268,18 +306,28 @@ mod tests {
 
     #[test]
     fn fast_sums_are_the_portable_ones_bit_for_bit() {
-        for n in [0, 3, 8, 1000, 1024, 4096, 4099, 5 * 1024 + 17, 111_200] {
+        for n in [0usize, 3, 8, 1000, 1024, 4096, 4099, 5 * 1024 + 17, 111_200] {
             let a: Vec<f32> = (0..n)
                 .map(|i| ((i * 7919 % 1013) as f32).sin() * 3.0)
                 .collect();
             let want = blocked_sum(&a, &a, |x, _| x * x);
             assert_eq!(sum_sq(&a).to_bits(), want.to_bits(), "n={n}");
+            let mut blocks = vec![0.0; n.div_ceil(BLOCK)];
+            block_squares(&a, &mut blocks);
+            let added = blocks.iter().fold(0.0f64, |t, &v| t + v);
+            assert_eq!(added.to_bits(), want.to_bits(), "n={n}");
         }
         for n in [0, 5, 8, 1023, 1024] {
             for n_b in 1..=9 {
-                let a: Vec<f32> = (0..n).map(|i| ((i * 31 % 97) as f32 - 48.0) / 9.0).collect();
+                let a: Vec<f32> = (0..n)
+                    .map(|i| ((i * 31 % 97) as f32 - 48.0) / 9.0)
+                    .collect();
                 let bs: Vec<Vec<f32>> = (0..n_b)
-                    .map(|j| (0..n).map(|i| ((i * (j + 5)) % 53) as f32 / 17.0 - 1.5).collect())
+                    .map(|j| {
+                        (0..n)
+                            .map(|i| ((i * (j + 5)) % 53) as f32 / 17.0 - 1.5)
+                            .collect()
+                    })
                     .collect();
                 let refs: Vec<&[f32]> = bs.iter().map(Vec::as_slice).collect();
                 let mut got = vec![0.25f64; n_b];
@@ -288,7 +336,11 @@ mod tests {
                     .iter()
                     .map(|b| (0.25 + block_sum(&a, b, |x, y| x * y)).to_bits())
                     .collect();
-                assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want, "n={n} slots={n_b}");
+                assert_eq!(
+                    got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    want,
+                    "n={n} slots={n_b}"
+                );
             }
         }
     }

@@ -234,10 +234,19 @@ fn fused_rmsprop_step_is_the_unfused_sequence_bit_for_bit() {
         .unwrap()
     };
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    for method in [MaskMethod::Ri, MaskMethod::Lc, MaskMethod::Blc] {
+    // One, two and three threads for the fused passes: the same bits.
+    for (method, threads) in [
+        (MaskMethod::Ri, 1),
+        (MaskMethod::Lc, 1),
+        (MaskMethod::Blc, 1),
+        (MaskMethod::Ri, 2),
+        (MaskMethod::Lc, 2),
+        (MaskMethod::Lc, 3),
+    ] {
         for kind in [MaskKind::Binary, MaskKind::Continuous] {
             let mut reference = MaskedPolicy::new(net(), config(method, kind, 12)).unwrap();
             let mut fused = reference.clone();
+            fused.set_step_threads(nn::Threads::new(threads));
             let mut opt_ref = Rmsprop::new(RmspropConfig::ppo()).unwrap();
             let mut opt_fused = opt_ref.clone();
             let mut r = rng(12);
@@ -274,7 +283,8 @@ fn fused_rmsprop_step_is_the_unfused_sequence_bit_for_bit() {
                         )
                         .unwrap();
                     let norm_fused = fused.rmsprop_step(task, &mut opt_fused, max_norm).unwrap();
-                    let at = format!("{method:?} {kind:?} task {task} step {step}");
+                    let at =
+                        format!("{method:?} {kind:?} {threads} threads task {task} step {step}");
                     assert_eq!(norm_fused.to_bits(), norm_ref.to_bits(), "norm, {at}");
                     for key in reference.bank().param_keys() {
                         let (a, b) = (

@@ -13,7 +13,7 @@ use super::MaskKind;
 use crate::optim::RmspropConfig;
 #[cfg(test)]
 use crate::simd::dots;
-use crate::simd::{BLOCK, block_dots, with_avx2};
+use crate::simd::{BLOCK, block_dots, block_squares, with_avx2};
 
 /// `torch.softmax` over one row, in f32: subtract the maximum, exponentiate, normalise.
 pub(crate) fn softmax(logits: &[f32]) -> Vec<f32> {
@@ -96,18 +96,40 @@ pub(crate) struct Combination<'a> {
 /// coefficient gradients `Σ G ⊙ S_j` (returned) and `out = b_k · G`, else `out = G`; and
 /// `Σ out²`. Block by block, the operations of [`straight_through`], [`coefficient_grads`],
 /// [`scaled`] and `simd::sum_sq` in their order, so the same bits as those four passes.
+#[cfg(test)]
 pub(crate) fn score_grads_into(
     grad_eff: &[f32],
     weight: &[f32],
     combination: Option<&Combination<'_>>,
     out: &mut [f32],
 ) -> (Vec<f32>, f64) {
+    let n_dots = combination.map_or(0, |c| c.slots.len());
+    let mut sums = vec![0.0; weight.len().div_ceil(BLOCK) * (n_dots + 1)];
+    score_grads_blocks(grad_eff, weight, combination, out, &mut sums);
+    reduce_block_sums(&sums, n_dots)
+}
+
+/// [`score_grads_into`] over a run of whole blocks (every slice starts at a block boundary of
+/// the layer), leaving the sums per block in `sums`: for each block, its `Σ G ⊙ S_j` for
+/// every slot, then its `Σ out²` ([`reduce_block_sums`] adds them up in block order). Workers
+/// may take the blocks of a layer in any split: the totals do not change.
+pub(crate) fn score_grads_blocks(
+    grad_eff: &[f32],
+    weight: &[f32],
+    combination: Option<&Combination<'_>>,
+    out: &mut [f32],
+    sums: &mut [f64],
+) {
+    let n_dots = combination.map_or(0, |c| c.slots.len());
     debug_assert!(grad_eff.len() == weight.len() && out.len() == weight.len());
+    debug_assert_eq!(sums.len(), weight.len().div_ceil(BLOCK) * (n_dots + 1));
     with_avx2!({
-        let mut grad_b = vec![0.0f64; combination.map_or(0, |c| c.slots.len())];
-        let mut blocks: Vec<&[f32]> = Vec::with_capacity(grad_b.len());
+        let mut blocks: Vec<&[f32]> = Vec::with_capacity(n_dots);
         let mut g = [0.0f32; BLOCK];
-        for start in (0..weight.len()).step_by(BLOCK) {
+        for (start, row) in (0..weight.len())
+            .step_by(BLOCK)
+            .zip(sums.chunks_exact_mut(n_dots + 1))
+        {
             let end = (start + BLOCK).min(weight.len());
             let g = &mut g[..end - start];
             for ((g, &d), &w) in g
@@ -118,21 +140,40 @@ pub(crate) fn score_grads_into(
                 *g = d * w;
             }
             let out = &mut out[start..end];
+            let (dots, square) = row.split_at_mut(n_dots);
             match combination {
                 Some(c) => {
                     blocks.clear();
                     blocks.extend(c.slots.iter().map(|s| &s[start..end]));
-                    block_dots(g, &blocks, &mut grad_b);
+                    dots.fill(0.0);
+                    block_dots(g, &blocks, dots);
                     for (o, &g) in out.iter_mut().zip(g.iter()) {
                         *o = g * c.b_k;
                     }
                 }
                 None => out.copy_from_slice(g),
             }
+            square[0] = 0.0;
         }
-        let grad_b = grad_b.into_iter().map(|t| t as f32).collect();
-        (grad_b, crate::simd::sum_sq(out))
+        let mut squares = vec![0.0f64; sums.len() / (n_dots + 1)];
+        block_squares(out, &mut squares);
+        for (row, sq) in sums.chunks_exact_mut(n_dots + 1).zip(squares) {
+            row[n_dots] = sq;
+        }
     })
+}
+
+/// The coefficient gradients and `Σ out²` of a layer from its per-block sums, added in block
+/// order from zero as the one-pass loops add them.
+pub(crate) fn reduce_block_sums(sums: &[f64], n_dots: usize) -> (Vec<f32>, f64) {
+    let mut totals = vec![0.0f64; n_dots + 1];
+    for row in sums.chunks_exact(n_dots + 1) {
+        for (t, &v) in totals.iter_mut().zip(row) {
+            *t += v;
+        }
+    }
+    let square = totals.pop().expect("one total per dot, then the square");
+    (totals.into_iter().map(|t| t as f32).collect(), square)
 }
 
 /// The update of one layer in one pass: RMSprop on the trained slot's scores `S_k` with the

@@ -7,6 +7,8 @@ use ndarray::ArrayD;
 
 use super::{MaskBank, MaskBankError, MaskGrads, beta_len, beta_row_offset, combine};
 use crate::backbone;
+use crate::simd::BLOCK;
+use crate::team::{self, Team};
 
 impl MaskBank {
     /// `W_ℓ ⊙ M_ℓ` of every layer for `task` (slot chosen by [`MaskBank::eval_slot`]),
@@ -112,6 +114,18 @@ impl MaskBank {
         grads_wrt_effective: &[ArrayD<f32>],
         grads: &mut MaskGrads,
     ) -> Result<Vec<f64>, MaskBankError> {
+        self.backward_on(None, task, grads_wrt_effective, grads)
+    }
+
+    /// [`MaskBank::backward_into`], each layer's blocks shared out to `team` (the same
+    /// numbers: the sums are kept per block and added in block order).
+    pub(crate) fn backward_on(
+        &self,
+        team: Option<&Team>,
+        task: usize,
+        grads_wrt_effective: &[ArrayD<f32>],
+        grads: &mut MaskGrads,
+    ) -> Result<Vec<f64>, MaskBankError> {
         let slot = self.eval_slot(task);
         self.check_slot(slot)?;
         self.check_per_layer(grads_wrt_effective)?;
@@ -146,27 +160,50 @@ impl MaskBank {
             let grad_eff = grad_eff.as_standard_layout();
             let grad_eff = grad_eff.as_slice().expect("standard layout");
             let out = out.as_slice_mut().expect("checked standard layout");
-            if combined {
-                let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
-                let slots: Vec<&[f32]> = bank.scores[..=slot]
+            let b = combined.then(|| combine::softmax(&self.beta_row_or_zeros(layer, slot)));
+            let slots: Vec<&[f32]> = if combined {
+                bank.scores[..=slot]
                     .iter()
                     .map(|s| s.as_slice().expect("scores are kept in standard layout"))
-                    .collect();
-                let combination = combine::Combination {
-                    slots: &slots,
-                    b_k: b[slot],
-                };
-                let (grad_b, squares) =
-                    combine::score_grads_into(grad_eff, weight, Some(&combination), out);
-                sum_sq.push(squares);
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            let n_dots = slots.len();
+            let parts = team::block_parts(weight.len(), BLOCK, team.map_or(1, Team::size));
+            let blocks: Vec<_> = parts
+                .iter()
+                .map(|r| r.start / BLOCK..r.end.div_ceil(BLOCK))
+                .collect();
+            let mut sums = vec![0.0f64; weight.len().div_ceil(BLOCK) * (n_dots + 1)];
+            {
+                let outs = team::split_parts(out, &parts, 1);
+                let part_sums = team::split_parts(&mut sums, &blocks, n_dots + 1);
+                team::run_parts(team, parts.len(), &|w| {
+                    let r = parts[w].clone();
+                    let part_slots: Vec<&[f32]> = slots.iter().map(|s| &s[r.clone()]).collect();
+                    let combination = b.as_ref().map(|b| combine::Combination {
+                        slots: &part_slots,
+                        b_k: b[slot],
+                    });
+                    combine::score_grads_blocks(
+                        &grad_eff[r.clone()],
+                        &weight[r],
+                        combination.as_ref(),
+                        team::take_part(&outs, w),
+                        team::take_part(&part_sums, w),
+                    );
+                });
+            }
+            let (grad_b, squares) = combine::reduce_block_sums(&sums, n_dots);
+            sum_sq.push(squares);
+            if let Some(b) = b {
                 let grad_beta = &mut beta_grads[layer];
                 grad_beta.clear();
                 grad_beta.resize(beta_len(self.n_slots), 0.0);
                 let offset = beta_row_offset(slot);
                 grad_beta[offset..=offset + slot]
                     .copy_from_slice(&combine::softmax_backward(&b, &grad_b));
-            } else {
-                sum_sq.push(combine::score_grads_into(grad_eff, weight, None, out).1);
             }
         }
         sum_sq.extend(beta_grads.iter().map(|g| crate::simd::sum_sq(g)));

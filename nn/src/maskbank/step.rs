@@ -10,14 +10,18 @@ use ndarray::{ArrayD, ArrayViewD, ArrayViewMutD, IxDyn};
 
 use super::{MaskBank, MaskGrads, ParamKey, combine};
 use crate::optim::{ParamGrad, Rmsprop};
+use crate::simd::BLOCK;
+use crate::team::{self, Team};
 
 impl MaskBank {
     /// Steps the parameters `grads` holds gradients for (`grads.slot`'s scores and, when
     /// combined, every layer's β) with RMSprop, each gradient first scaled by `coef` when
     /// given (global-norm clipping), and caches `grads.slot`'s new effective weights. Other
-    /// slots' cached weights are dropped, as any parameter change drops them.
+    /// slots' cached weights are dropped, as any parameter change drops them. Each layer's
+    /// entries are shared out to `team` when given (element-wise work: the same numbers).
     pub(crate) fn rmsprop_step_slot(
         &mut self,
+        team: Option<&Team>,
         grads: &mut MaskGrads,
         coef: Option<f32>,
         optimiser: &mut Rmsprop,
@@ -88,20 +92,33 @@ impl MaskBank {
                 .iter()
                 .map(|s| s.as_slice().expect("scores are kept in standard layout"))
                 .collect();
-            combine::rmsprop_then_effective(
-                kind,
-                rmsprop,
-                bank.weight
-                    .as_slice()
-                    .expect("backbone is kept in standard layout"),
-                scores,
-                square_avg,
-                g,
-                coef,
-                b.as_deref().map(|b| (b, old.as_slice())),
-                out.as_slice_mut()
-                    .expect("cache is built in standard layout"),
-            );
+            let weight = bank
+                .weight
+                .as_slice()
+                .expect("backbone is kept in standard layout");
+            let out = out
+                .as_slice_mut()
+                .expect("cache is built in standard layout");
+            // Element-wise: any split gives the same numbers.
+            let parts = team::block_parts(weight.len(), BLOCK, team.map_or(1, Team::size));
+            let scores = team::split_parts(scores, &parts, 1);
+            let square_avg = team::split_parts(square_avg, &parts, 1);
+            let outs = team::split_parts(out, &parts, 1);
+            team::run_parts(team, parts.len(), &|w| {
+                let r = parts[w].clone();
+                let old: Vec<&[f32]> = old.iter().map(|s| &s[r.clone()]).collect();
+                combine::rmsprop_then_effective(
+                    kind,
+                    rmsprop,
+                    &weight[r.clone()],
+                    team::take_part(&scores, w),
+                    team::take_part(&square_avg, w),
+                    &g[r],
+                    coef,
+                    b.as_deref().map(|b| (b, old.as_slice())),
+                    team::take_part(&outs, w),
+                );
+            });
         }
         self.cache.insert(slot, effective);
         Ok(())

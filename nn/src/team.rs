@@ -1,0 +1,293 @@
+//! [`Team`]: threads kept for the short parallel passes of a learner step.
+//!
+//! A CT-graph PPO update is 512 steps of a few tens of µs each, and each step has two passes
+//! over the mask bank that two cores finish faster than one (the passes stream several MB
+//! from L3, which one core's L2 interface caps). Handing a pass to a thread pool costs a
+//! wake-up of several µs; a team member instead spins for a while after each pass, so the next
+//! one starts within a cache-line transfer, and parks when the learner goes quiet (rollouts,
+//! evaluation) so it does not hold a core it is not using.
+//!
+//! ```text
+//! team.run(&|worker| …)        worker 0 runs on the caller, 1..n on the team's threads;
+//!                              returns when all are done (a panic in any is re-raised)
+//! ```
+
+use std::ops::Range;
+use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::{self, JoinHandle};
+use std::time::{Duration, Instant};
+
+/// How long a member spins for the next pass before it parks.
+const SPIN: Duration = Duration::from_micros(200);
+
+/// A pass: called once per worker index.
+type Job<'a> = dyn Fn(usize) + Sync + 'a;
+
+struct Shared {
+    /// Bumped once per pass (and at shutdown).
+    epoch: AtomicU64,
+    /// The current pass: a `*const &Job` valid until every member has reported done.
+    job: AtomicPtr<()>,
+    done: AtomicUsize,
+    panicked: AtomicBool,
+    shutdown: AtomicBool,
+    /// Members that are parked or about to park, so `run` must unpark them.
+    sleeping: AtomicUsize,
+}
+
+/// The caller plus `size − 1` spinning threads. See the module documentation.
+pub struct Team {
+    shared: Arc<Shared>,
+    members: Vec<JoinHandle<()>>,
+}
+
+impl Team {
+    /// A team of `size` workers (the caller counts as one); `size ≤ 1` runs passes inline.
+    pub fn new(size: usize) -> Self {
+        let shared = Arc::new(Shared {
+            epoch: AtomicU64::new(0),
+            job: AtomicPtr::new(std::ptr::null_mut()),
+            done: AtomicUsize::new(0),
+            panicked: AtomicBool::new(false),
+            shutdown: AtomicBool::new(false),
+            sleeping: AtomicUsize::new(0),
+        });
+        let members = (1..size.max(1))
+            .map(|worker| {
+                let shared = Arc::clone(&shared);
+                thread::Builder::new()
+                    .name(format!("nn-team-{worker}"))
+                    .spawn(move || member(&shared, worker))
+                    .expect("spawning a team thread")
+            })
+            .collect();
+        Self { shared, members }
+    }
+
+    /// Number of workers, the caller included.
+    pub fn size(&self) -> usize {
+        self.members.len() + 1
+    }
+
+    /// Runs `job(w)` for every worker `w` in `0..size()`, worker 0 on the calling thread, and
+    /// returns when all have finished. A panic in any worker is re-raised here, after the
+    /// others have finished.
+    pub fn run(&self, job: &Job<'_>) {
+        if self.members.is_empty() {
+            job(0);
+            return;
+        }
+        let shared = &*self.shared;
+        shared.done.store(0, Ordering::SeqCst);
+        // The pointer is only dereferenced by members between the epoch bump below and their
+        // `done` report, and this function does not return before every report.
+        let job_ref: &Job<'_> = job;
+        shared
+            .job
+            .store(&job_ref as *const &Job<'_> as *mut (), Ordering::SeqCst);
+        shared.epoch.fetch_add(1, Ordering::SeqCst);
+        if shared.sleeping.load(Ordering::SeqCst) > 0 {
+            for m in &self.members {
+                m.thread().unpark();
+            }
+        }
+        let mine = catch_unwind(AssertUnwindSafe(|| job(0)));
+        while shared.done.load(Ordering::Acquire) < self.members.len() {
+            std::hint::spin_loop();
+        }
+        shared.job.store(std::ptr::null_mut(), Ordering::SeqCst);
+        if let Err(payload) = mine {
+            resume_unwind(payload);
+        }
+        if shared.panicked.swap(false, Ordering::SeqCst) {
+            panic!("a team thread panicked during a parallel pass");
+        }
+    }
+}
+
+fn member(shared: &Shared, worker: usize) {
+    let mut seen = 0u64;
+    loop {
+        let started = Instant::now();
+        let mut spins = 0u32;
+        let epoch = loop {
+            let epoch = shared.epoch.load(Ordering::SeqCst);
+            if epoch != seen {
+                break epoch;
+            }
+            spins = spins.wrapping_add(1);
+            if spins % 64 == 0 && started.elapsed() > SPIN {
+                shared.sleeping.fetch_add(1, Ordering::SeqCst);
+                if shared.epoch.load(Ordering::SeqCst) == seen {
+                    thread::park();
+                }
+                shared.sleeping.fetch_sub(1, Ordering::SeqCst);
+            } else {
+                std::hint::spin_loop();
+            }
+        };
+        seen = epoch;
+        if shared.shutdown.load(Ordering::SeqCst) {
+            return;
+        }
+        let job = shared.job.load(Ordering::SeqCst) as *const &Job<'_>;
+        // SAFETY: `run` stored a pointer to a live `&Job` before bumping the epoch, and keeps
+        // it alive until this member's `done` report below.
+        let job = unsafe { *job };
+        if catch_unwind(AssertUnwindSafe(|| job(worker))).is_err() {
+            shared.panicked.store(true, Ordering::SeqCst);
+        }
+        shared.done.fetch_add(1, Ordering::Release);
+    }
+}
+
+impl Drop for Team {
+    fn drop(&mut self) {
+        self.shared.shutdown.store(true, Ordering::SeqCst);
+        self.shared.epoch.fetch_add(1, Ordering::SeqCst);
+        for m in &self.members {
+            m.thread().unpark();
+        }
+        for m in self.members.drain(..) {
+            let _ = m.join();
+        }
+    }
+}
+
+impl std::fmt::Debug for Team {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Team").field("size", &self.size()).finish()
+    }
+}
+
+/// A new team of the same size (a team's threads are its own).
+impl Clone for Team {
+    fn clone(&self) -> Self {
+        Team::new(self.size())
+    }
+}
+
+/// `n` entries in up to `workers` contiguous parts of whole `block`-long blocks (a block is
+/// never split, so per-block sums do not depend on the split), in order.
+pub(crate) fn block_parts(n: usize, block: usize, workers: usize) -> Vec<Range<usize>> {
+    let n_blocks = n.div_ceil(block);
+    let parts = workers.clamp(1, n_blocks.max(1));
+    (0..parts)
+        .map(|w| {
+            let blocks = share(n_blocks, w, parts);
+            (blocks.start * block).min(n)..(blocks.end * block).min(n)
+        })
+        .collect()
+}
+
+/// `s` cut into the consecutive `parts` (each range times `scale` entries of `s`).
+pub(crate) fn split_parts<'a, T>(
+    mut s: &'a mut [T],
+    parts: &[Range<usize>],
+    scale: usize,
+) -> Vec<Mutex<Option<&'a mut [T]>>> {
+    parts
+        .iter()
+        .map(|r| {
+            let (part, rest) = std::mem::take(&mut s).split_at_mut(r.len() * scale);
+            s = rest;
+            Mutex::new(Some(part))
+        })
+        .collect()
+}
+
+/// Takes a part handed out by [`split_parts`] (each is taken once, by its worker).
+pub(crate) fn take_part<'a, T>(parts: &[Mutex<Option<&'a mut [T]>>], w: usize) -> &'a mut [T] {
+    parts[w]
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .take()
+        .expect("each part is taken once")
+}
+
+/// `f(part)` for each of `n_parts` parts: on `team` when there is one and more than one part,
+/// else in order on this thread.
+pub(crate) fn run_parts(team: Option<&Team>, n_parts: usize, f: &(dyn Fn(usize) + Sync)) {
+    match team {
+        Some(team) if n_parts > 1 => {
+            debug_assert!(n_parts <= team.size());
+            team.run(&|w| {
+                if w < n_parts {
+                    f(w);
+                }
+            });
+        }
+        _ => (0..n_parts).for_each(f),
+    }
+}
+
+/// The part `worker` of `workers` takes of `n` items: contiguous, in order, sizes differing
+/// by at most one.
+pub(crate) fn share(n: usize, worker: usize, workers: usize) -> Range<usize> {
+    let (q, r) = (n / workers, n % workers);
+    let start = worker * q + worker.min(r);
+    start..start + q + usize::from(worker < r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_worker_runs_once_per_pass_and_passes_follow_each_other() {
+        for size in [1, 2, 3] {
+            let team = Team::new(size);
+            assert_eq!(team.size(), size);
+            for pass in 0..200 {
+                let hits = Mutex::new(vec![0usize; size]);
+                team.run(&|w| hits.lock().unwrap()[w] += pass + 1);
+                assert_eq!(*hits.lock().unwrap(), vec![pass + 1; size]);
+                if pass == 100 {
+                    // Let the members park, then wake them.
+                    thread::sleep(SPIN * 5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_panicking_worker_is_reported_and_the_team_goes_on() {
+        let team = Team::new(2);
+        let caught = catch_unwind(AssertUnwindSafe(|| {
+            team.run(&|w| assert!(w != 1, "worker 1 fails"));
+        }));
+        assert!(caught.is_err());
+        let sum = AtomicUsize::new(0);
+        team.run(&|w| {
+            sum.fetch_add(w + 1, Ordering::SeqCst);
+        });
+        assert_eq!(sum.load(Ordering::SeqCst), 3);
+    }
+
+    #[test]
+    fn block_parts_are_whole_blocks_in_order() {
+        assert_eq!(block_parts(0, 4, 2), vec![0..0]);
+        assert_eq!(block_parts(3, 4, 2), vec![0..3]);
+        assert_eq!(block_parts(9, 4, 2), vec![0..8, 8..9]);
+        assert_eq!(block_parts(17, 4, 2), vec![0..12, 12..17]);
+        let mut v: Vec<u32> = (0..10).collect();
+        let parts = split_parts(&mut v, &[0..2, 2..5], 2);
+        assert_eq!(take_part(&parts, 1), &[4, 5, 6, 7, 8, 9]);
+        assert_eq!(take_part(&parts, 0), &[0, 1, 2, 3]);
+    }
+
+    #[test]
+    fn shares_cover_the_items_in_order() {
+        for n in [0, 1, 5, 109] {
+            for workers in 1..5 {
+                let parts: Vec<_> = (0..workers).map(|w| share(n, w, workers)).collect();
+                assert_eq!(parts[0].start, 0);
+                assert_eq!(parts[workers - 1].end, n);
+                assert!(parts.windows(2).all(|p| p[0].end == p[1].start));
+                assert!(parts.iter().all(|p| p.len() + 1 >= n / workers));
+            }
+        }
+    }
+}
