@@ -208,19 +208,30 @@ pub(crate) fn take_part<'a, T>(parts: &[Mutex<Option<&'a mut [T]>>], w: usize) -
 }
 
 /// `f(part)` for each of `n_parts` parts: on `team` when there is one and more than one part,
-/// else in order on this thread.
+/// else in order on this thread. Workers take the next part as they finish one, so a worker
+/// that starts late (woken from a park, or sharing its core) takes fewer.
 pub(crate) fn run_parts(team: Option<&Team>, n_parts: usize, f: &(dyn Fn(usize) + Sync)) {
     match team {
         Some(team) if n_parts > 1 => {
-            debug_assert!(n_parts <= team.size());
-            team.run(&|w| {
-                if w < n_parts {
-                    f(w);
+            let next = AtomicUsize::new(0);
+            team.run(&|_| {
+                loop {
+                    let part = next.fetch_add(1, Ordering::Relaxed);
+                    if part >= n_parts {
+                        break;
+                    }
+                    f(part);
                 }
             });
         }
         _ => (0..n_parts).for_each(f),
     }
+}
+
+/// How many parts to cut a pass into for `team`: two per worker, so that a faster one can
+/// take more (more, smaller parts measured no better).
+pub(crate) fn parts_for(team: Option<&Team>) -> usize {
+    team.map_or(1, |t| 2 * t.size())
 }
 
 /// The part `worker` of `workers` takes of `n` items: contiguous, in order, sizes differing

@@ -170,7 +170,7 @@ impl MaskBank {
                 Vec::new()
             };
             let n_dots = slots.len();
-            let parts = team::block_parts(weight.len(), BLOCK, team.map_or(1, Team::size));
+            let parts = team::block_parts(weight.len(), BLOCK, team::parts_for(team));
             let blocks: Vec<_> = parts
                 .iter()
                 .map(|r| r.start / BLOCK..r.end.div_ceil(BLOCK))

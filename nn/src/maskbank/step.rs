@@ -100,7 +100,7 @@ impl MaskBank {
                 .as_slice_mut()
                 .expect("cache is built in standard layout");
             // Element-wise: any split gives the same numbers.
-            let parts = team::block_parts(weight.len(), BLOCK, team.map_or(1, Team::size));
+            let parts = team::block_parts(weight.len(), BLOCK, team::parts_for(team));
             let scores = team::split_parts(scores, &parts, 1);
             let square_avg = team::split_parts(square_avg, &parts, 1);
             let outs = team::split_parts(out, &parts, 1);
