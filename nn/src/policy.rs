@@ -19,6 +19,7 @@
 //! every forward.
 
 use std::collections::BTreeSet;
+use std::sync::Arc;
 
 use ndarray::{ArrayD, ArrayViewD, ArrayViewMutD, CowArray, IxDyn};
 
@@ -88,7 +89,7 @@ pub struct MaskedPolicy<N: Network> {
     /// The gradient buffers of [`MaskedPolicy::rmsprop_step`], reused step after step.
     scratch: MaskGrads,
     /// Threads for [`MaskedPolicy::rmsprop_step`]'s passes, when more than one.
-    team: Option<Team>,
+    team: Option<Arc<Team>>,
 }
 
 impl<N: Network> MaskedPolicy<N> {
@@ -203,7 +204,7 @@ impl<N: Network> MaskedPolicy<N> {
         optimiser: &mut Rmsprop,
         max_norm: f32,
     ) -> Result<f32, PolicyError> {
-        let team = self.team.as_ref();
+        let team = self.team.as_deref();
         let squares = self
             .bank
             .backward_on(team, task, self.net.grads(), &mut self.scratch)?;
@@ -216,9 +217,11 @@ impl<N: Network> MaskedPolicy<N> {
     }
 
     /// Threads for the passes of [`MaskedPolicy::rmsprop_step`] over the bank (the same
-    /// numbers on any count). One thread by default; a learner gives it its cores.
+    /// numbers on any count); clones share them. One thread by default; a learner gives it
+    /// its cores. (Sharing the batch-8 products out as well measured no faster: they take
+    /// 2–4 µs each, against about 1 µs to hand a pass over.)
     pub fn set_step_threads(&mut self, threads: Threads) {
-        self.team = (threads.count() > 1).then(|| Team::new(threads.count()));
+        self.team = (threads.count() > 1).then(|| Arc::new(Team::new(threads.count())));
     }
 
     /// Parameters that have had a gradient so far (checkpoint this with the optimiser state).

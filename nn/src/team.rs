@@ -11,6 +11,8 @@
 //! team.run(&|worker| …)        worker 0 runs on the caller, 1..n on the team's threads;
 //!                              returns when all are done (a panic in any is re-raised)
 //! ```
+//! A team may be shared (`Arc<Team>`, e.g. by clones of a policy); a caller that finds it
+//! busy with another pass runs its own pass alone.
 
 use std::ops::Range;
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
@@ -35,6 +37,8 @@ struct Shared {
     shutdown: AtomicBool,
     /// Members that are parked or about to park, so `run` must unpark them.
     sleeping: AtomicUsize,
+    /// A pass is running: a `run` from elsewhere meanwhile runs its pass on its own thread.
+    busy: AtomicBool,
 }
 
 /// The caller plus `size − 1` spinning threads. See the module documentation.
@@ -53,6 +57,7 @@ impl Team {
             panicked: AtomicBool::new(false),
             shutdown: AtomicBool::new(false),
             sleeping: AtomicUsize::new(0),
+            busy: AtomicBool::new(false),
         });
         let members = (1..size.max(1))
             .map(|worker| {
@@ -75,11 +80,18 @@ impl Team {
     /// returns when all have finished. A panic in any worker is re-raised here, after the
     /// others have finished.
     pub fn run(&self, job: &Job<'_>) {
-        if self.members.is_empty() {
-            job(0);
+        let shared = &*self.shared;
+        if self.members.is_empty() || shared.busy.swap(true, Ordering::Acquire) {
+            (0..self.size()).for_each(job);
             return;
         }
-        let shared = &*self.shared;
+        struct Idle<'a>(&'a AtomicBool);
+        impl Drop for Idle<'_> {
+            fn drop(&mut self) {
+                self.0.store(false, Ordering::Release);
+            }
+        }
+        let _idle = Idle(&shared.busy);
         shared.done.store(0, Ordering::SeqCst);
         // The pointer is only dereferenced by members between the epoch bump below and their
         // `done` report, and this function does not return before every report.
@@ -159,13 +171,6 @@ impl Drop for Team {
 impl std::fmt::Debug for Team {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Team").field("size", &self.size()).finish()
-    }
-}
-
-/// A new team of the same size (a team's threads are its own).
-impl Clone for Team {
-    fn clone(&self) -> Self {
-        Team::new(self.size())
     }
 }
 
@@ -261,6 +266,18 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_pass_started_inside_a_pass_runs_inline() {
+        let team = Team::new(2);
+        let hits = AtomicUsize::new(0);
+        team.run(&|_| {
+            team.run(&|_| {
+                hits.fetch_add(1, Ordering::SeqCst);
+            });
+        });
+        assert_eq!(hits.load(Ordering::SeqCst), 4);
     }
 
     #[test]
