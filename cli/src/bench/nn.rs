@@ -1,13 +1,14 @@
 //! Latency of the hand-written networks of `nn`: the masked CT8 MLP (SPEC §2.1) and the
 //! ProcGen Nature CNN (SPEC §2.3), each trained one step and run for inference, and the
-//! effective-weight recompute `W ⊙ M` that follows every optimiser step.
+//! effective-weight recompute `W ⊙ M` (what a snapshot for the evaluator costs per task).
 //!
 //! Every figure is the median wall time of one call over repeated calls for `--seconds`.
-//! A train step is what the learner does per minibatch (`learner::trainer::MaskedMlp`):
+//! A train step is what the learner does per minibatch (`learner::trainer::Masked`):
 //!
 //! ```text
-//! split (W ⊙ M, recomputed: the last step changed the scores) → forward → categorical head
-//! backward + value gradient → network backward → mask grads → clip to 5 → RMSprop step
+//! split (W ⊙ M, left by the last step) → forward → categorical head backward + value
+//! gradient → network backward → MaskedPolicy::rmsprop_step (mask grads, clip, RMSprop and the
+//! next W ⊙ M in two passes per layer, on the given threads)
 //! ```
 //!
 //! Reference numbers of the hand-written prototype (STACK.md, Zen 5 EPYC; one thread unless
@@ -18,12 +19,12 @@
 
 use std::time::Instant;
 
-use ndarray::{Array1, Array2, Array4, ArrayD, ArrayViewMutD};
+use ndarray::{Array1, Array2, Array4, ArrayD};
 use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig, Network, views};
 use nn::heads::Categorical;
 use nn::maskbank::{MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
-use nn::optim::{ParamGrad, Rmsprop, RmspropConfig, clip_grad_norm};
-use nn::policy::{MaskedPolicy, ZeroGrad};
+use nn::optim::{Rmsprop, RmspropConfig};
+use nn::policy::MaskedPolicy;
 use nn::{MlpSnapshot, Policy, Threads};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -41,8 +42,14 @@ const LC_LEARNED: usize = 4;
 /// Tasks in the LC effective-weight cases: the last one combines all of them.
 const LC_RECOMPUTE_TASKS: usize = 8;
 
+/// CT8's tasks: at the last one a MASK LC step combines eight score sets.
+const CT8_TASKS: usize = 8;
+
 /// PPO's global gradient-norm clip (SPEC §3.4).
 const MAX_GRAD_NORM: f32 = 5.0;
+
+/// IMPALA's global gradient-norm clip (SPEC §4.6).
+const IMPALA_MAX_GRAD_NORM: f32 = 40.0;
 
 /// The IMPALA learner batch: T = 20 steps × B = 32 unrolls (SPEC §4.6).
 const CNN_TRAIN_BATCH: usize = 20 * 32;
@@ -66,25 +73,32 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         });
     };
 
-    for (name, method, learned) in [
-        ("LC", MaskMethod::Lc, LC_LEARNED),
-        ("RI", MaskMethod::Ri, 0),
+    // The targets are for one thread; the learner's step (all cores for the bank's passes)
+    // is shown beside them, and at CT8's last task, whose mask combines all eight.
+    let learner = Threads::all_cores();
+    for (name, method, learned, batch, threads, target_us) in [
+        ("LC", MaskMethod::Lc, LC_LEARNED, 64, Threads::single(), Some(450.0)),
+        ("LC", MaskMethod::Lc, LC_LEARNED, 8, Threads::single(), Some(80.0)),
+        ("RI", MaskMethod::Ri, 0, 64, Threads::single(), Some(450.0)),
+        ("RI", MaskMethod::Ri, 0, 8, Threads::single(), Some(80.0)),
+        ("RI", MaskMethod::Ri, 0, 8, learner, None),
+        ("LC", MaskMethod::Lc, LC_LEARNED, 8, learner, None),
+        ("LC", MaskMethod::Lc, CT8_TASKS - 1, 8, Threads::single(), None),
+        ("LC", MaskMethod::Lc, CT8_TASKS - 1, 8, learner, None),
     ] {
-        for (batch, target_us) in [(64, 450.0), (8, 80.0)] {
-            let mut step = MlpTrainStep::new(method, learned, batch)?;
-            let secs = median_secs(opts.seconds, || step.run())?;
-            let tasks = if learned > 0 {
-                format!(" ({} tasks)", learned + 1)
-            } else {
-                String::new()
-            };
-            push(
-                format!("mlp train b{batch} {name}{tasks}, 1 thread"),
-                secs * 1e6,
-                "µs",
-                Some(Target::AtMost(target_us)),
-            );
-        }
+        let mut step = MlpTrainStep::new(method, learned, batch, threads)?;
+        let secs = median_secs(opts.seconds, || step.run())?;
+        let tasks = if learned > 0 {
+            format!(" ({} tasks)", learned + 1)
+        } else {
+            String::new()
+        };
+        push(
+            format!("mlp train b{batch} {name}{tasks}, {}", threads_label(threads)),
+            secs * 1e6,
+            "µs",
+            target_us.map(Target::AtMost),
+        );
     }
 
     for (batch, target_us) in [(1, Some(10.0)), (4, None)] {
@@ -105,9 +119,11 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     for (n_threads, target_ms) in [(CNN_TRAIN_THREADS, Some(80.0)), (1, None)] {
         let mut step = CnnTrainStep::new(CNN_TRAIN_BATCH, Threads::new(n_threads))?;
         let secs = median_secs(opts.seconds, || step.run())?;
-        let threads = if n_threads == 1 { "thread" } else { "threads" };
         push(
-            format!("cnn train b{CNN_TRAIN_BATCH} (T20xB32) RI, {n_threads} {threads}"),
+            format!(
+                "cnn train b{CNN_TRAIN_BATCH} (T20xB32) RI, {}",
+                threads_label(Threads::new(n_threads))
+            ),
             secs * 1e3,
             "ms",
             target_ms.map(Target::AtMost),
@@ -151,6 +167,13 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         );
     }
     Ok(figures)
+}
+
+fn threads_label(threads: Threads) -> String {
+    match threads.count() {
+        1 => "1 thread".to_owned(),
+        n => format!("{n} threads"),
+    }
 }
 
 /// Median wall time of one call of `f`, in seconds: calls for a tenth of `seconds` (at least
@@ -250,30 +273,6 @@ impl Minibatch {
     }
 }
 
-/// Clips the mask gradients of `policy`'s last backward for `task` and steps `optimiser`
-/// (RMSprop: only this step's gradients, as `learner::trainer` does).
-fn clip_and_step<N: Network>(
-    policy: &mut MaskedPolicy<N>,
-    optimiser: &mut Rmsprop,
-    task: usize,
-) -> anyhow::Result<()> {
-    let mut grads = policy.mask_grads(task)?;
-    {
-        let mut views: Vec<ArrayViewMutD<'_, f32>> = grads
-            .iter_mut()
-            .map(|(_, g)| ndarray::ArrayViewMut1::from(g).into_dyn())
-            .collect();
-        clip_grad_norm(&mut views, MAX_GRAD_NORM)?;
-    }
-    let mut steps = policy.optimiser_inputs(&grads, ZeroGrad::SetToNone)?;
-    optimiser.step(
-        steps
-            .iter_mut()
-            .map(|s| ParamGrad::new(s.id, s.param.view_mut(), s.grad.view())),
-    )?;
-    Ok(())
-}
-
 /// One masked CT8 MLP train step on a fixed minibatch.
 struct MlpTrainStep {
     policy: MaskedPolicy<MlpActorCritic>,
@@ -284,11 +283,17 @@ struct MlpTrainStep {
 }
 
 impl MlpTrainStep {
-    fn new(method: MaskMethod, learned: usize, batch: usize) -> anyhow::Result<Self> {
+    fn new(
+        method: MaskMethod,
+        learned: usize,
+        batch: usize,
+        threads: Threads,
+    ) -> anyhow::Result<Self> {
         let config = MlpConfig::ctgraph_minigrid(CT8_INPUT_DIM);
         let mut net = MlpActorCritic::masked(config.clone())?;
         net.set_threads(Threads::single());
         let mut policy = MaskedPolicy::new(net, binary(method, UnseenTaskPolicy::MaskZero))?;
+        policy.set_step_threads(threads);
         learn_tasks(policy.bank_mut(), learned)?;
         let mut rng = Pcg64Mcg::seed_from_u64(SEED);
         Ok(Self {
@@ -305,7 +310,9 @@ impl MlpTrainStep {
         let out = net.forward(&effective, self.obs.view())?;
         let d_value = self.minibatch.output_grads(out.logits, out.value)?;
         net.backward(&effective, self.minibatch.d_logits.view(), d_value.view())?;
-        clip_and_step(&mut self.policy, &mut self.optimiser, self.task)
+        self.policy
+            .rmsprop_step(self.task, &mut self.optimiser, MAX_GRAD_NORM)?;
+        Ok(())
     }
 }
 
@@ -372,6 +379,7 @@ impl CnnTrainStep {
         let mut net = NatureCnn::masked(config.clone())?;
         net.set_threads(threads);
         let mut policy = MaskedPolicy::new(net, procgen_bank())?;
+        policy.set_step_threads(threads);
         policy.bank_mut().start_task(0)?;
         let mut rng = Pcg64Mcg::seed_from_u64(SEED);
         Ok(Self {
@@ -393,7 +401,9 @@ impl CnnTrainStep {
         )?;
         let d_value = self.minibatch.output_grads(out.logits, out.value)?;
         net.backward(&effective, self.minibatch.d_logits.view(), d_value.view())?;
-        clip_and_step(&mut self.policy, &mut self.optimiser, 0)
+        self.policy
+            .rmsprop_step(0, &mut self.optimiser, IMPALA_MAX_GRAD_NORM)?;
+        Ok(())
     }
 }
 
