@@ -207,12 +207,15 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
                 )
             })
         });
+        // The learner thread's (and so its team's) subnormal handling, for this run only.
+        let was = nn::fpenv::set_flush_denormals(cfg.flush_denormals);
         let outcome = match cfg.algorithm {
             Algorithm::Ppo => train(&ctx, trainer.as_mut(), (start, tape), &mut store, service),
             Algorithm::Impala => {
                 crate::run_impala::train_impala(&ctx, trainer.as_mut(), start, &mut store, service)
             }
         };
+        nn::fpenv::set_flush_denormals(was);
         stop_events.store(true, Ordering::Relaxed);
         if let Some(events) = events {
             match events.join() {

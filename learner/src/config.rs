@@ -93,6 +93,14 @@ pub struct RunConfig {
     /// `--out` overrides it.
     #[serde(default = "defaults::out_dir")]
     pub out_dir: String,
+    /// Treat subnormal floats (|x| < 1.2e-38) as zero on the learner thread (x86 FTZ/DAZ,
+    /// `nn::fpenv`): its updates and, in an embedded run, its rollouts; not the evaluator. PyTorch keeps them, hence `false`. A converged CT-graph policy
+    /// makes many, and x86 computes with them slowly: a late CT8 MASK LC task's update takes
+    /// about 30% longer with them. Results can differ only where such values would have
+    /// changed a normal one (on CT8, seed 86, half length, the checkpoints and every training
+    /// point came out bit-identical either way).
+    #[serde(default)]
+    pub flush_denormals: bool,
     #[serde(default)]
     pub ppo: PpoConfig,
     #[serde(default)]
@@ -381,6 +389,11 @@ mod tests {
         assert_eq!(c.ppo.epochs * c.ppo.n_minibatches, 512);
         assert_eq!(c.seed, 86);
         assert_eq!(c.iterations_per_task(), 200);
+        assert!(!c.flush_denormals, "IEEE subnormals, as PyTorch");
+        let fast =
+            RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'mask-lc'\nflush_denormals = true")
+                .unwrap();
+        assert!(fast.flush_denormals);
     }
 
     #[test]

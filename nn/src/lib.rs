@@ -25,6 +25,7 @@ pub mod backbone;
 pub mod bitpack;
 pub mod buffer;
 pub mod error;
+pub mod fpenv;
 pub mod heads;
 pub mod infer;
 pub mod init;

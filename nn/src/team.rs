@@ -21,6 +21,8 @@ use std::sync::{Arc, Mutex};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
+use crate::fpenv;
+
 /// How long a member spins for the next pass before it parks.
 const SPIN: Duration = Duration::from_micros(200);
 
@@ -39,6 +41,8 @@ struct Shared {
     sleeping: AtomicUsize,
     /// A pass is running: a `run` from elsewhere meanwhile runs its pass on its own thread.
     busy: AtomicBool,
+    /// The caller's subnormal handling ([`crate::fpenv`]), which members take for the pass.
+    flush_denormals: AtomicBool,
 }
 
 /// The caller plus `size − 1` spinning threads. See the module documentation.
@@ -58,6 +62,7 @@ impl Team {
             shutdown: AtomicBool::new(false),
             sleeping: AtomicUsize::new(0),
             busy: AtomicBool::new(false),
+            flush_denormals: AtomicBool::new(false),
         });
         let members = (1..size.max(1))
             .map(|worker| {
@@ -78,7 +83,7 @@ impl Team {
 
     /// Runs `job(w)` for every worker `w` in `0..size()`, worker 0 on the calling thread, and
     /// returns when all have finished. A panic in any worker is re-raised here, after the
-    /// others have finished.
+    /// others have finished. Members compute with the caller's subnormal handling.
     pub fn run(&self, job: &Job<'_>) {
         let shared = &*self.shared;
         if self.members.is_empty() || shared.busy.swap(true, Ordering::Acquire) {
@@ -93,6 +98,9 @@ impl Team {
         }
         let _idle = Idle(&shared.busy);
         shared.done.store(0, Ordering::SeqCst);
+        shared
+            .flush_denormals
+            .store(fpenv::flush_denormals(), Ordering::SeqCst);
         // The pointer is only dereferenced by members between the epoch bump below and their
         // `done` report, and this function does not return before every report.
         let job_ref: &Job<'_> = job;
@@ -143,6 +151,10 @@ fn member(shared: &Shared, worker: usize) {
         seen = epoch;
         if shared.shutdown.load(Ordering::SeqCst) {
             return;
+        }
+        let flush = shared.flush_denormals.load(Ordering::SeqCst);
+        if fpenv::flush_denormals() != flush {
+            fpenv::set_flush_denormals(flush);
         }
         let job = shared.job.load(Ordering::SeqCst) as *const &Job<'_>;
         // SAFETY: `run` stored a pointer to a live `&Job` before bumping the epoch, and keeps
@@ -265,6 +277,19 @@ mod tests {
                     thread::sleep(SPIN * 5);
                 }
             }
+        }
+    }
+
+    #[test]
+    fn members_take_the_callers_subnormal_handling() {
+        let team = Team::new(2);
+        for on in [true, false, true] {
+            let was = fpenv::set_flush_denormals(on);
+            let seen = Mutex::new(Vec::new());
+            team.run(&|_| seen.lock().unwrap().push(fpenv::flush_denormals()));
+            fpenv::set_flush_denormals(was);
+            let on = on && cfg!(target_arch = "x86_64");
+            assert_eq!(*seen.lock().unwrap(), vec![on, on]);
         }
     }
 

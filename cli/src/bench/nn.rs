@@ -77,13 +77,34 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     // is shown beside them, and at CT8's last task, whose mask combines all eight.
     let learner = Threads::all_cores();
     for (name, method, learned, batch, threads, target_us) in [
-        ("LC", MaskMethod::Lc, LC_LEARNED, 64, Threads::single(), Some(450.0)),
-        ("LC", MaskMethod::Lc, LC_LEARNED, 8, Threads::single(), Some(80.0)),
+        (
+            "LC",
+            MaskMethod::Lc,
+            LC_LEARNED,
+            64,
+            Threads::single(),
+            Some(450.0),
+        ),
+        (
+            "LC",
+            MaskMethod::Lc,
+            LC_LEARNED,
+            8,
+            Threads::single(),
+            Some(80.0),
+        ),
         ("RI", MaskMethod::Ri, 0, 64, Threads::single(), Some(450.0)),
         ("RI", MaskMethod::Ri, 0, 8, Threads::single(), Some(80.0)),
         ("RI", MaskMethod::Ri, 0, 8, learner, None),
         ("LC", MaskMethod::Lc, LC_LEARNED, 8, learner, None),
-        ("LC", MaskMethod::Lc, CT8_TASKS - 1, 8, Threads::single(), None),
+        (
+            "LC",
+            MaskMethod::Lc,
+            CT8_TASKS - 1,
+            8,
+            Threads::single(),
+            None,
+        ),
         ("LC", MaskMethod::Lc, CT8_TASKS - 1, 8, learner, None),
     ] {
         let mut step = MlpTrainStep::new(method, learned, batch, threads)?;
@@ -94,7 +115,10 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
             String::new()
         };
         push(
-            format!("mlp train b{batch} {name}{tasks}, {}", threads_label(threads)),
+            format!(
+                "mlp train b{batch} {name}{tasks}, {}",
+                threads_label(threads)
+            ),
             secs * 1e6,
             "µs",
             target_us.map(Target::AtMost),
