@@ -28,6 +28,31 @@ impl MaskBank {
     ) -> crate::Result<()> {
         let slot = grads.slot;
         let n_layers = self.layers.len();
+        // Every check first, so that a bad gradient or optimiser state changes nothing.
+        for (layer, bank) in self.layers.iter().enumerate() {
+            let g = &grads.scores[layer];
+            if g.len() != bank.weight.len() || !g.is_standard_layout() {
+                return Err(crate::Error::shape(
+                    "score gradient",
+                    g.shape(),
+                    bank.weight.shape(),
+                ));
+            }
+            optimiser.state_for(
+                ParamKey::Scores { layer, slot }.id(n_layers),
+                bank.weight.shape(),
+            )?;
+            if let Some(g) = grads.beta.as_ref().map(|b| &b[layer]) {
+                if g.len() != bank.beta.len() {
+                    return Err(crate::Error::shape(
+                        "β gradient",
+                        &[g.len()],
+                        &[bank.beta.len()],
+                    ));
+                }
+                optimiser.state_for(ParamKey::Beta { layer }.id(n_layers), &[bank.beta.len()])?;
+            }
+        }
         // β first: the slot's combination weights come from the updated rows.
         if let Some(beta_grads) = grads.beta.as_mut() {
             for (layer, (bank, g)) in self
@@ -71,14 +96,7 @@ impl MaskBank {
             let shape = bank.weight.shape().to_vec();
             let g = grads.scores[layer]
                 .as_slice()
-                .expect("gradients are built in standard layout");
-            if g.len() != bank.weight.len() {
-                return Err(crate::Error::shape(
-                    "score gradient",
-                    grads.scores[layer].shape(),
-                    &shape,
-                ));
-            }
+                .expect("checked standard layout");
             let id = ParamKey::Scores { layer, slot }.id(n_layers);
             let square_avg = optimiser
                 .state_for(id, &shape)?
