@@ -350,11 +350,12 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
             }
             .into());
         };
-        if let Optimiser::Rmsprop(rmsprop, false) = &mut self.optimiser {
-            // Only this step's gradients are stepped: the fused path (same numbers).
+        let zero_grad = self.optimiser.zero_grad();
+        if let Optimiser::Rmsprop(rmsprop, _) = &mut self.optimiser {
+            // The fused path (same numbers).
             return self
                 .policy
-                .rmsprop_step(task, rmsprop, max_grad_norm)
+                .rmsprop_step(task, rmsprop, max_grad_norm, zero_grad)
                 .map_err(policy_error);
         }
         let mut grads = self.policy.mask_grads(task).map_err(policy_error)?;

@@ -192,10 +192,11 @@ impl<N: Network> MaskedPolicy<N> {
     }
 
     /// One optimiser step from the network's last backward pass, fused: the mask grads of
-    /// `task`, global-norm clipping to `max_norm`, RMSprop on the parameters that have a
-    /// gradient ([`ZeroGrad::SetToNone`]) and the task's effective weights for the next
-    /// forward pass, in two passes over each layer and without allocating. The numbers are
-    /// those of [`MaskedPolicy::mask_grads`] → `clip_grad_norm` →
+    /// `task`, global-norm clipping to `max_norm`, RMSprop on the parameters `zero_grad`
+    /// names and the task's effective weights for the next forward pass, in two passes over
+    /// each layer and without allocating; under [`ZeroGrad::Retain`] the parameters that once
+    /// had a gradient take their zero-gradient step, which only decays their square average.
+    /// The numbers are those of [`MaskedPolicy::mask_grads`] → `clip_grad_norm` →
     /// [`MaskedPolicy::optimiser_inputs`] → `Rmsprop::step` → [`MaskedPolicy::split`], bit
     /// for bit. Returns the norm before clipping.
     pub fn rmsprop_step(
@@ -203,16 +204,24 @@ impl<N: Network> MaskedPolicy<N> {
         task: usize,
         optimiser: &mut Rmsprop,
         max_norm: f32,
+        zero_grad: ZeroGrad,
     ) -> Result<f32, PolicyError> {
         let team = self.team.as_deref();
         let squares = self
             .bank
             .backward_on(team, task, self.net.grads(), &mut self.scratch)?;
         let (norm, coef) = clip_coefficient(&squares, max_norm)?;
-        self.ever_had_grad
-            .extend(self.scratch.iter().map(|(key, _)| key));
         self.bank
             .rmsprop_step_slot(team, &mut self.scratch, coef, optimiser)?;
+        if zero_grad == ZeroGrad::Retain {
+            for &key in &self.ever_had_grad {
+                if self.scratch.get(key).is_none() {
+                    self.bank.rmsprop_zero_grad_step(key, optimiser)?;
+                }
+            }
+        }
+        self.ever_had_grad
+            .extend(self.scratch.iter().map(|(key, _)| key));
         Ok(norm)
     }
 

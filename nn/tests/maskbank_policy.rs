@@ -234,15 +234,22 @@ fn fused_rmsprop_step_is_the_unfused_sequence_bit_for_bit() {
         .unwrap()
     };
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    // One, two and three threads for the fused passes: the same bits.
-    for (method, threads) in [
-        (MaskMethod::Ri, 1),
-        (MaskMethod::Lc, 1),
-        (MaskMethod::Blc, 1),
-        (MaskMethod::Ri, 2),
-        (MaskMethod::Lc, 2),
-        (MaskMethod::Lc, 3),
+    // One, two and three threads for the fused passes: the same bits. Under
+    // `ZeroGrad::Retain` (revisits, as ProcGen's cycles) the curriculum comes back to task 1.
+    for (method, threads, zero_grad) in [
+        (MaskMethod::Ri, 1, ZeroGrad::SetToNone),
+        (MaskMethod::Lc, 1, ZeroGrad::SetToNone),
+        (MaskMethod::Blc, 1, ZeroGrad::SetToNone),
+        (MaskMethod::Ri, 2, ZeroGrad::SetToNone),
+        (MaskMethod::Lc, 2, ZeroGrad::SetToNone),
+        (MaskMethod::Lc, 3, ZeroGrad::SetToNone),
+        (MaskMethod::Ri, 1, ZeroGrad::Retain),
+        (MaskMethod::Lc, 2, ZeroGrad::Retain),
     ] {
+        let tasks: &[usize] = match zero_grad {
+            ZeroGrad::SetToNone => &[0, 1, 2],
+            ZeroGrad::Retain => &[0, 1, 2, 1],
+        };
         for kind in [MaskKind::Binary, MaskKind::Continuous] {
             let mut reference = MaskedPolicy::new(net(), config(method, kind, 12)).unwrap();
             let mut fused = reference.clone();
@@ -250,7 +257,7 @@ fn fused_rmsprop_step_is_the_unfused_sequence_bit_for_bit() {
             let mut opt_ref = Rmsprop::new(RmspropConfig::ppo()).unwrap();
             let mut opt_fused = opt_ref.clone();
             let mut r = rng(12);
-            for task in 0..3 {
+            for &task in tasks {
                 reference.bank_mut().start_task(task).unwrap();
                 fused.bank_mut().start_task(task).unwrap();
                 for step in 0..4 {
@@ -272,9 +279,7 @@ fn fused_rmsprop_step_is_the_unfused_sequence_bit_for_bit() {
                             .collect();
                         clip_grad_norm(&mut views, max_norm).unwrap()
                     };
-                    let mut steps = reference
-                        .optimiser_inputs(&grads, ZeroGrad::SetToNone)
-                        .unwrap();
+                    let mut steps = reference.optimiser_inputs(&grads, zero_grad).unwrap();
                     opt_ref
                         .step(
                             steps
@@ -282,9 +287,12 @@ fn fused_rmsprop_step_is_the_unfused_sequence_bit_for_bit() {
                                 .map(|s| ParamGrad::new(s.id, s.param.view_mut(), s.grad.view())),
                         )
                         .unwrap();
-                    let norm_fused = fused.rmsprop_step(task, &mut opt_fused, max_norm).unwrap();
-                    let at =
-                        format!("{method:?} {kind:?} {threads} threads task {task} step {step}");
+                    let norm_fused = fused
+                        .rmsprop_step(task, &mut opt_fused, max_norm, zero_grad)
+                        .unwrap();
+                    let at = format!(
+                        "{method:?} {kind:?} {threads} threads {zero_grad:?} task {task} step {step}"
+                    );
                     assert_eq!(norm_fused.to_bits(), norm_ref.to_bits(), "norm, {at}");
                     for key in reference.bank().param_keys() {
                         let (a, b) = (

@@ -24,7 +24,7 @@ use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig, Network, v
 use nn::heads::Categorical;
 use nn::maskbank::{MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
 use nn::optim::{Rmsprop, RmspropConfig};
-use nn::policy::MaskedPolicy;
+use nn::policy::{MaskedPolicy, ZeroGrad};
 use nn::{MlpSnapshot, Policy, Threads};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -334,8 +334,12 @@ impl MlpTrainStep {
         let out = net.forward(&effective, self.obs.view())?;
         let d_value = self.minibatch.output_grads(out.logits, out.value)?;
         net.backward(&effective, self.minibatch.d_logits.view(), d_value.view())?;
-        self.policy
-            .rmsprop_step(self.task, &mut self.optimiser, MAX_GRAD_NORM)?;
+        self.policy.rmsprop_step(
+            self.task,
+            &mut self.optimiser,
+            MAX_GRAD_NORM,
+            ZeroGrad::SetToNone,
+        )?;
         Ok(())
     }
 }
@@ -425,8 +429,12 @@ impl CnnTrainStep {
         )?;
         let d_value = self.minibatch.output_grads(out.logits, out.value)?;
         net.backward(&effective, self.minibatch.d_logits.view(), d_value.view())?;
-        self.policy
-            .rmsprop_step(0, &mut self.optimiser, IMPALA_MAX_GRAD_NORM)?;
+        self.policy.rmsprop_step(
+            0,
+            &mut self.optimiser,
+            IMPALA_MAX_GRAD_NORM,
+            ZeroGrad::SetToNone,
+        )?;
         Ok(())
     }
 }

@@ -141,4 +141,30 @@ impl MaskBank {
         self.cache.insert(slot, effective);
         Ok(())
     }
+
+    /// The zero-gradient RMSprop step of `key` ([`crate::policy::ZeroGrad::Retain`]): its
+    /// square average decays, its values stay as they are (so the cache stays valid).
+    pub(crate) fn rmsprop_zero_grad_step(
+        &mut self,
+        key: ParamKey,
+        optimiser: &mut Rmsprop,
+    ) -> crate::Result<()> {
+        let n_layers = self.layers.len();
+        let id = key.id(n_layers);
+        match key {
+            ParamKey::Scores { layer, .. } => {
+                optimiser.zero_grad_step(id, self.layers[layer].weight.shape())
+            }
+            // β grows with the bank: `step` grows its state as the unfused path does.
+            ParamKey::Beta { layer } => {
+                let beta = &mut self.layers[layer].beta;
+                let zeros = vec![0.0f32; beta.len()];
+                let param = ArrayViewMutD::from_shape(IxDyn(&[beta.len()]), beta)
+                    .expect("a flat parameter");
+                let grad =
+                    ArrayViewD::from_shape(IxDyn(&[zeros.len()]), &zeros).expect("a flat gradient");
+                optimiser.step([ParamGrad::new(id, param, grad)])
+            }
+        }
+    }
 }

@@ -125,6 +125,21 @@ impl Rmsprop {
         Ok(v)
     }
 
+    /// The step of parameter `id` (shape `shape`) with a zero gradient (PyTorch 1.12's
+    /// retained `zero_grad`), as [`Rmsprop::step`] would take it: `v ← α·v + (1 − α)·0²`,
+    /// and the parameter unchanged (`θ − lr·0/(√v + ε)` is θ), so neither it nor a gradient
+    /// of zeros is read.
+    pub(crate) fn zero_grad_step(&mut self, id: usize, shape: &[usize]) -> Result<()> {
+        let config = self.config;
+        let v = self.state_for(id, shape)?;
+        let v = v.as_slice_mut().expect("state is kept contiguous");
+        with_avx2!(v.iter_mut().for_each(|v| {
+            let mut theta = 0.0f32;
+            config.update(&mut theta, v, 0.0);
+        }));
+        Ok(())
+    }
+
     /// One step over the given parameters.
     pub fn step<'a>(&mut self, params: impl IntoIterator<Item = ParamGrad<'a>>) -> Result<()> {
         let config = self.config;
