@@ -229,6 +229,7 @@ impl<N: RowNet> NetSnapshot<N> {
         let mut net = net.clone();
         // Inference batches are small (one row per env); threads would cost more than they save.
         net.set_threads(Threads::single());
+        net.set_team(None);
         net.prepare_for_inference();
         Self {
             effective,

@@ -88,7 +88,8 @@ pub struct MaskedPolicy<N: Network> {
     ever_had_grad: BTreeSet<ParamKey>,
     /// The gradient buffers of [`MaskedPolicy::rmsprop_step`], reused step after step.
     scratch: MaskGrads,
-    /// Threads for [`MaskedPolicy::rmsprop_step`]'s passes, when more than one.
+    /// Threads for [`MaskedPolicy::rmsprop_step`]'s passes and the network's products, when
+    /// more than one.
     team: Option<Arc<Team>>,
 }
 
@@ -225,12 +226,13 @@ impl<N: Network> MaskedPolicy<N> {
         Ok(norm)
     }
 
-    /// Threads for the passes of [`MaskedPolicy::rmsprop_step`] over the bank (the same
-    /// numbers on any count); clones share them. One thread by default; a learner gives it
-    /// its cores. (Sharing the batch-8 products out as well measured no faster: they take
-    /// 2–4 µs each, against about 1 µs to hand a pass over.)
+    /// Threads for the passes of [`MaskedPolicy::rmsprop_step`] over the bank and for the
+    /// network's short products ([`Network::set_team`]: a layer's forward, or its backward's
+    /// two products, in one hand-over); the same numbers on any count, and clones share them.
+    /// One thread by default; a learner gives it its cores.
     pub fn set_step_threads(&mut self, threads: Threads) {
         self.team = (threads.count() > 1).then(|| Arc::new(Team::new(threads.count())));
+        self.net.set_team(self.team.clone());
     }
 
     /// Parameters that have had a gradient so far (checkpoint this with the optimiser state).

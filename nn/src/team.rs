@@ -11,8 +11,9 @@
 //! team.run(&|worker| …)        worker 0 runs on the caller, 1..n on the team's threads;
 //!                              returns when all are done (a panic in any is re-raised)
 //! ```
-//! A team may be shared (`Arc<Team>`, e.g. by clones of a policy); a caller that finds it
-//! busy with another pass runs its own pass alone.
+//! One learner shares one team (`Arc<Team>`) between its network's products and its mask
+//! bank's passes, which never run at once; a caller that finds the team busy with another
+//! pass (a clone of the policy on another thread, say) runs its own pass alone.
 
 use std::ops::Range;
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
@@ -138,7 +139,7 @@ fn member(shared: &Shared, worker: usize) {
                 break epoch;
             }
             spins = spins.wrapping_add(1);
-            if spins % 64 == 0 && started.elapsed() > SPIN {
+            if spins.is_multiple_of(64) && started.elapsed() > SPIN {
                 shared.sleeping.fetch_add(1, Ordering::SeqCst);
                 if shared.epoch.load(Ordering::SeqCst) == seen {
                     thread::park();

@@ -5,10 +5,13 @@ use ndarray::{
     ArrayView1, ArrayView2, ArrayViewD, ArrayViewMut1, ArrayViewMut2, ArrayViewMutD, Ix2,
 };
 
+use std::sync::Arc;
+
 use crate::buffer::Buffer;
 use crate::error::Result;
 use crate::layers::{Linear, relu_backward, relu_inplace, tanh_backward, tanh_inplace};
 use crate::matmul::Threads;
+use crate::team::Team;
 
 /// The activation after a [`Dense`] layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -26,6 +29,8 @@ pub(crate) struct Dense {
     pub y: Buffer,
     /// Gradient w.r.t. `y`, turned in place into the gradient w.r.t. the pre-activation.
     pub dy: Buffer,
+    /// Threads sharing out the products' columns (the same bits), if any.
+    pub team: Option<Arc<Team>>,
 }
 
 impl Dense {
@@ -35,6 +40,7 @@ impl Dense {
             act,
             y: Buffer::new(),
             dy: Buffer::new(),
+            team: None,
         }
     }
 
@@ -52,7 +58,14 @@ impl Dense {
         let w = weight
             .into_dimensionality::<Ix2>()
             .expect("shape checked by the store");
-        self.lin.forward(x, w, bias, self.y.view2_mut(), threads)?;
+        self.lin.forward_on(
+            self.team.as_deref(),
+            x,
+            w,
+            bias,
+            self.y.view2_mut(),
+            threads,
+        )?;
         match self.act {
             Act::Identity => {}
             Act::Relu => relu_inplace(self.y.view2_mut()),
@@ -82,7 +95,15 @@ impl Dense {
         let dw = d_weight
             .into_dimensionality::<Ix2>()
             .expect("gradient has the weight's shape");
-        self.lin
-            .backward(x, w, self.dy.view2(), dx, dw, d_bias, threads)
+        self.lin.backward_on(
+            self.team.as_deref(),
+            x,
+            w,
+            self.dy.view2(),
+            dx,
+            dw,
+            d_bias,
+            threads,
+        )
     }
 }

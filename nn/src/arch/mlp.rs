@@ -273,4 +273,15 @@ impl MlpActorCritic {
     }
 }
 
-impl_network!(MlpActorCritic);
+impl_network!(
+    MlpActorCritic,
+    fn set_team(&mut self, team: Option<std::sync::Arc<crate::team::Team>>) {
+        for d in self
+            .body
+            .iter_mut()
+            .chain([&mut self.actor, &mut self.critic])
+        {
+            d.team = team.clone();
+        }
+    }
+);

@@ -65,6 +65,11 @@ pub trait Network {
     fn head_params(&self, task_idx: usize) -> Range<usize>;
     /// Threads for the products.
     fn set_threads(&mut self, threads: Threads);
+    /// A team for the short products of small-batch training steps (`None`: this thread
+    /// alone); the same bits either way. Architectures without such products ignore it.
+    fn set_team(&mut self, team: Option<std::sync::Arc<crate::team::Team>>) {
+        let _ = team;
+    }
 }
 
 /// Views of owned tensors, for passing a stored list of effective weights to `forward`.
@@ -73,10 +78,11 @@ pub fn views(tensors: &[ArrayD<f32>]) -> Vec<ArrayViewD<'_, f32>> {
 }
 
 /// Implements [`Network`] for a struct with fields `store: store::ParamStore` and
-/// `threads: Threads`.
+/// `threads: Threads`; trailing tokens are further methods of the impl (overridden defaults).
 macro_rules! impl_network {
-    ($ty:ty) => {
+    ($ty:ty $(, $($extra:tt)*)?) => {
         impl $crate::arch::Network for $ty {
+            $($($extra)*)?
             fn form(&self) -> $crate::arch::Form {
                 self.store.form()
             }

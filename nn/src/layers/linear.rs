@@ -3,7 +3,8 @@
 use ndarray::{ArrayView1, ArrayView2, ArrayViewMut1, ArrayViewMut2, Axis};
 
 use crate::error::{Result, check_shape};
-use crate::matmul::{Threads, gemm};
+use crate::matmul::{Product, Threads, gemm_team};
+use crate::team::Team;
 
 /// A linear layer's geometry (PyTorch `nn.Linear` layout: weight `[out, in]`).
 ///
@@ -41,6 +42,19 @@ impl Linear {
         x: ArrayView2<'_, f32>,
         weight: ArrayView2<'_, f32>,
         bias: Option<ArrayView1<'_, f32>>,
+        y: ArrayViewMut2<'_, f32>,
+        threads: Threads,
+    ) -> Result<()> {
+        self.forward_on(None, x, weight, bias, y, threads)
+    }
+
+    /// [`Linear::forward`] with the product's columns shared out to `team` ([`gemm_team`]).
+    pub fn forward_on(
+        &self,
+        team: Option<&Team>,
+        x: ArrayView2<'_, f32>,
+        weight: ArrayView2<'_, f32>,
+        bias: Option<ArrayView1<'_, f32>>,
         mut y: ArrayViewMut2<'_, f32>,
         threads: Threads,
     ) -> Result<()> {
@@ -59,13 +73,37 @@ impl Linear {
             }
             None => 0.0,
         };
-        gemm(alpha, &mut y, 1.0, x, weight.t(), threads)
+        let product = Product {
+            alpha,
+            c: &mut y,
+            beta: 1.0,
+            a: x,
+            b: weight.reversed_axes(),
+        };
+        gemm_team(team, &mut [product], threads)
     }
 
     /// `dx ← dy·W` (when asked for), `dW ← dyᵀ·x`, `db ← Σ_B dy` (when asked for).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
+        x: ArrayView2<'_, f32>,
+        weight: ArrayView2<'_, f32>,
+        dy: ArrayView2<'_, f32>,
+        dx: Option<ArrayViewMut2<'_, f32>>,
+        d_weight: ArrayViewMut2<'_, f32>,
+        d_bias: Option<ArrayViewMut1<'_, f32>>,
+        threads: Threads,
+    ) -> Result<()> {
+        self.backward_on(None, x, weight, dy, dx, d_weight, d_bias, threads)
+    }
+
+    /// [`Linear::backward`] with both products' columns shared out to `team` in one pass
+    /// ([`gemm_team`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_on(
+        &self,
+        team: Option<&Team>,
         x: ArrayView2<'_, f32>,
         weight: ArrayView2<'_, f32>,
         dy: ArrayView2<'_, f32>,
@@ -79,11 +117,32 @@ impl Linear {
         check_shape("linear weight", weight.shape(), &self.weight_shape())?;
         check_shape("linear d_output", dy.shape(), &[batch, self.out_features])?;
         check_shape("linear d_weight", d_weight.shape(), &self.weight_shape())?;
-        if let Some(mut dx) = dx {
+        if let Some(dx) = &dx {
             check_shape("linear d_input", dx.shape(), &[batch, self.in_features])?;
-            gemm(0.0, &mut dx, 1.0, dy, weight, threads)?;
         }
-        gemm(0.0, &mut d_weight, 1.0, dy.t(), x, threads)?;
+        // Reborrowed views, so both products have one type.
+        let mut dw = d_weight.view_mut();
+        let d_weight_product = Product {
+            alpha: 0.0,
+            c: &mut dw,
+            beta: 1.0,
+            a: dy.view().reversed_axes(),
+            b: x.view(),
+        };
+        match dx {
+            Some(mut dx) => {
+                let mut dx = dx.view_mut();
+                let dx_product = Product {
+                    alpha: 0.0,
+                    c: &mut dx,
+                    beta: 1.0,
+                    a: dy.view(),
+                    b: weight.view(),
+                };
+                gemm_team(team, &mut [dx_product, d_weight_product], threads)?;
+            }
+            None => gemm_team(team, &mut [d_weight_product], threads)?,
+        }
         if let Some(mut db) = d_bias {
             check_shape("linear d_bias", db.shape(), &[self.out_features])?;
             db.fill(0.0);

@@ -8,9 +8,12 @@
 //! ```
 //! Any strides work, negative ones included, so transposes are just `a.t()`.
 
-use ndarray::{ArrayView2, ArrayViewMut2};
+use std::sync::Mutex;
+
+use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 
 use crate::error::{Error, Result};
+use crate::team::{self, Team};
 
 mod small;
 
@@ -139,6 +142,80 @@ pub fn gemm(
             threads.parallelism(),
         );
     }
+    Ok(())
+}
+
+/// Columns per part when products are shared out to a team: whole blocks of the kernels.
+const TEAM_COLUMNS: usize = 32;
+
+/// One product `c ← alpha·c + beta·a·b` for [`gemm_team`].
+pub struct Product<'p, 'c, 'a, 'b> {
+    pub alpha: f32,
+    pub c: &'p mut ArrayViewMut2<'c, f32>,
+    pub beta: f32,
+    pub a: ArrayView2<'a, f32>,
+    pub b: ArrayView2<'b, f32>,
+}
+
+/// [`gemm`] of every product in `products`, their columns shared out to `team` in one pass
+/// when each is short (the small kernels' shapes) and wide enough to split; otherwise one
+/// after the other on `threads`. Every element is the same sum in the same order wherever
+/// its columns fall, so the bits do not depend on the team.
+pub fn gemm_team(
+    team: Option<&Team>,
+    products: &mut [Product<'_, '_, '_, '_>],
+    threads: Threads,
+) -> Result<()> {
+    for p in products.iter() {
+        let (m, k) = p.a.dim();
+        let (kb, n) = p.b.dim();
+        if kb != k {
+            return Err(Error::shape("gemm rhs", &[kb, n], &[k, n]));
+        }
+        if p.c.dim() != (m, n) {
+            return Err(Error::shape("gemm dst", p.c.shape(), &[m, n]));
+        }
+    }
+    let splittable = |p: &Product<'_, '_, '_, '_>| {
+        let (m, k) = p.a.dim();
+        (m <= small::MAX_SHORT || k <= small::MAX_SHORT)
+            && p.b.ncols() >= 2 * TEAM_COLUMNS
+            && p.c.strides()[1] == 1
+    };
+    let Some(team) = team.filter(|_| products.iter().all(splittable)) else {
+        for p in products.iter_mut() {
+            gemm(p.alpha, p.c, p.beta, p.a, p.b, threads)?;
+        }
+        return Ok(());
+    };
+    let inputs: Vec<_> = products
+        .iter()
+        .map(|p| (p.alpha, p.beta, p.a, p.b))
+        .collect();
+    // Parts: (product, column range), each product cut into one part per worker.
+    let mut parts = Vec::new();
+    for (i, p) in products.iter_mut().enumerate() {
+        let ranges = team::block_parts(p.b.ncols(), TEAM_COLUMNS, team.size());
+        let mut rest = p.c.view_mut();
+        for r in &ranges[..ranges.len() - 1] {
+            let (part, right) = rest.split_at(Axis(1), r.len());
+            parts.push((i, r.clone(), Mutex::new(Some(part))));
+            rest = right;
+        }
+        let last = ranges.last().expect("at least one part").clone();
+        parts.push((i, last, Mutex::new(Some(rest))));
+    }
+    team::run_parts(Some(team), parts.len(), &|w| {
+        let (i, r, c) = &parts[w];
+        let mut c = c
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+            .expect("each part is taken once");
+        let (alpha, beta, a, b) = inputs[*i];
+        let b = b.slice(ndarray::s![.., r.clone()]);
+        gemm(alpha, &mut c, beta, a, b, Threads::single()).expect("shapes checked above");
+    });
     Ok(())
 }
 
@@ -362,6 +439,50 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn products_shared_out_to_a_team_are_the_same_bits() {
+        let team = Team::new(3);
+        let mut rng = Pcg64::seed_from_u64(9);
+        // The MLP's forward, dx and dW at batch 8, and shapes around the 32-column parts.
+        for (m, n, k, ta, tb) in [
+            (8, 200, 152, false, true),
+            (8, 152, 200, false, false),
+            (200, 152, 8, true, false),
+            (5, 65, 9, false, true),
+            (16, 97, 300, false, false),
+            (3, 64, 2, true, false),
+            (40, 200, 40, false, false),
+        ] {
+            let a_store = random(&mut rng, if ta { (k, m) } else { (m, k) });
+            let b_store = random(&mut rng, if tb { (n, k) } else { (k, n) });
+            let a = if ta { a_store.t() } else { a_store.view() };
+            let b = if tb { b_store.t() } else { b_store.view() };
+            let c0 = random(&mut rng, (m, n));
+            for (alpha, beta) in [(0.0, 1.0), (1.0, -0.5)] {
+                let mut alone = c0.clone();
+                gemm(alpha, &mut alone.view_mut(), beta, a, b, Threads::single()).unwrap();
+                let (mut shared, mut twice) = (c0.clone(), c0.clone());
+                let (mut s1, mut s2) = (shared.view_mut(), twice.view_mut());
+                let product = |c| Product {
+                    alpha,
+                    c,
+                    beta,
+                    a,
+                    b,
+                };
+                gemm_team(
+                    Some(&team),
+                    &mut [product(&mut s1), product(&mut s2)],
+                    Threads::single(),
+                )
+                .unwrap();
+                let bits = |c: &Array2<f32>| c.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&shared), bits(&alone), "m={m} n={n} k={k}");
+                assert_eq!(bits(&twice), bits(&alone), "m={m} n={n} k={k}");
             }
         }
     }
