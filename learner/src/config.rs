@@ -94,11 +94,12 @@ pub struct RunConfig {
     #[serde(default = "defaults::out_dir")]
     pub out_dir: String,
     /// Treat subnormal floats (|x| < 1.2e-38) as zero on the learner thread (x86 FTZ/DAZ,
-    /// `nn::fpenv`): its updates and, in an embedded run, its rollouts; not the evaluator. PyTorch keeps them, hence `false`. A converged CT-graph policy
-    /// makes many, and x86 computes with them slowly: a late CT8 MASK LC task's update takes
-    /// about 30% longer with them. Results can differ only where such values would have
-    /// changed a normal one (on CT8, seed 86, half length, the checkpoints and every training
-    /// point came out bit-identical either way).
+    /// `nn::fpenv`): its updates and, in an embedded run, its rollouts; not the evaluator.
+    /// PyTorch keeps them, hence `false`. A converged CT-graph policy makes many (squared
+    /// gradients of near-certain actions), and x86 computes with them through a slow path: in
+    /// one half-length CT8 MASK LC run the last task's update went from 99 to 71 ms per
+    /// iteration with this on. Results can differ only where such a value would have moved a
+    /// normal one; on CT8 (seed 86) the final checkpoint came out bit-identical either way.
     #[serde(default)]
     pub flush_denormals: bool,
     #[serde(default)]

@@ -2,8 +2,8 @@
 //!
 //! IEEE arithmetic keeps subnormals, as PyTorch does by default, and x86 cores compute with
 //! them through a slow microcode path. A converged CT-graph policy produces many (squared
-//! gradients of near-certain actions), which cost a late MASK LC task about 30% of its update
-//! time. [`set_flush_denormals`] sets the SSE control bits that read subnormal inputs as zero
+//! gradients of near-certain actions): a late MASK LC task's update ran about 30% longer with
+//! them in one measurement. [`set_flush_denormals`] sets the SSE control bits that read subnormal inputs as zero
 //! (DAZ) and flush subnormal results to zero (FTZ), for runs that choose speed over
 //! IEEE-exact results below 1.2e-38 (`flush_denormals` in the run config).
 
