@@ -304,6 +304,21 @@ mod tests {
         assert_eq!(dot(&a, &b).to_bits(), plain.to_bits());
     }
 
+    /// `a` and `n_b` vectors `b_j` of length `n`, of varied signs and magnitudes.
+    fn dot_inputs(n: usize, n_b: usize) -> (Vec<f32>, Vec<Vec<f32>>) {
+        let a = (0..n)
+            .map(|i| ((i * 31 % 97) as f32 - 48.0) / 9.0)
+            .collect();
+        let bs = (0..n_b)
+            .map(|j| {
+                (0..n)
+                    .map(|i| ((i * (j + 5)) % 53) as f32 / 17.0 - 1.5)
+                    .collect()
+            })
+            .collect();
+        (a, bs)
+    }
+
     #[test]
     fn fast_sums_are_the_portable_ones_bit_for_bit() {
         for n in [0usize, 3, 8, 1000, 1024, 4096, 4099, 5 * 1024 + 17, 111_200] {
@@ -319,16 +334,7 @@ mod tests {
         }
         for n in [0, 5, 8, 1023, 1024] {
             for n_b in 1..=9 {
-                let a: Vec<f32> = (0..n)
-                    .map(|i| ((i * 31 % 97) as f32 - 48.0) / 9.0)
-                    .collect();
-                let bs: Vec<Vec<f32>> = (0..n_b)
-                    .map(|j| {
-                        (0..n)
-                            .map(|i| ((i * (j + 5)) % 53) as f32 / 17.0 - 1.5)
-                            .collect()
-                    })
-                    .collect();
+                let (a, bs) = dot_inputs(n, n_b);
                 let refs: Vec<&[f32]> = bs.iter().map(Vec::as_slice).collect();
                 let mut got = vec![0.25f64; n_b];
                 block_dots(&a, &refs, &mut got);
@@ -348,16 +354,7 @@ mod tests {
     #[test]
     fn dots_are_each_dot_bit_for_bit() {
         for n in [0, 5, 1024, 2500] {
-            let a: Vec<f32> = (0..n)
-                .map(|i| ((i * 31 % 97) as f32 - 48.0) / 9.0)
-                .collect();
-            let bs: Vec<Vec<f32>> = (0..3)
-                .map(|j| {
-                    (0..n)
-                        .map(|i| ((i * (j + 5)) % 53) as f32 / 17.0 - 1.5)
-                        .collect()
-                })
-                .collect();
+            let (a, bs) = dot_inputs(n, 3);
             let refs: Vec<&[f32]> = bs.iter().map(Vec::as_slice).collect();
             let each: Vec<u32> = refs.iter().map(|b| dot(&a, b).to_bits()).collect();
             let all: Vec<u32> = dots(&a, &refs).iter().map(|v| v.to_bits()).collect();

@@ -308,20 +308,15 @@ fn fused_rmsprop_step_is_the_unfused_sequence_bit_for_bit() {
                         assert_eq!(flat(a), flat(b), "optimiser state, {at}");
                     }
                     assert_eq!(opt_ref.state().len(), opt_fused.state().len());
-                    let eff_ref: Vec<ArrayD<f32>> = reference
-                        .split(task)
-                        .unwrap()
-                        .0
-                        .iter()
-                        .map(|v| v.to_owned())
-                        .collect();
-                    let eff_fused: Vec<ArrayD<f32>> = fused
-                        .split(task)
-                        .unwrap()
-                        .0
-                        .iter()
-                        .map(|v| v.to_owned())
-                        .collect();
+                    let effective = |p: &mut MaskedPolicy<MlpActorCritic>| -> Vec<ArrayD<f32>> {
+                        p.split(task)
+                            .unwrap()
+                            .0
+                            .iter()
+                            .map(|v| v.to_owned())
+                            .collect()
+                    };
+                    let (eff_ref, eff_fused) = (effective(&mut reference), effective(&mut fused));
                     for (a, b) in eff_ref.iter().zip(&eff_fused) {
                         assert_eq!(
                             bits(a.as_slice().unwrap()),
