@@ -276,7 +276,11 @@ impl<N: RowNet> Masked<N> {
         optimiser: Optimiser,
         slots: Vec<usize>,
     ) -> Result<Self, Error> {
-        net.set_threads(Threads::single());
+        // The learner's products on every core: the conv net's batch-640 step 106 → 63 ms
+        // (`bench nn`), a ProcGen two-task run with one gRPC actor on this 2-core machine
+        // 81 → 71 s; the MLP's batch-8 products take the short kernels, which share out to
+        // the team instead.
+        net.set_threads(Threads::all_cores());
         let mut policy = MaskedPolicy::new(net, bank).map_err(policy_error)?;
         // The bank's passes stream every score set of the step from L3; a second core
         // adds its own bandwidth (CT8 LC batch-8 step: 180 → 143 µs at task 7).

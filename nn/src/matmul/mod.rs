@@ -19,9 +19,10 @@ mod small;
 
 /// How many threads a kernel may use.
 ///
-/// The learner's conv path uses several (STACK.md: two threads took the batch-640 conv step
-/// from 86 ms to 64 ms); the MLP paths and the actors use one, because a second thread made
-/// small products 2–4× slower.
+/// A learner's products use every core (the batch-640 conv step: 106 ms on one thread, 63 on
+/// two); actors and the evaluator use one. Products with a short side (the MLP's batch of 8,
+/// actors' batches) take the small kernels whatever the count, on one thread or shared out to
+/// a [`Team`] by [`gemm_team`]: through rayon a second thread made them 2–4× slower.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Threads {
     n: usize,
