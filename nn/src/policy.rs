@@ -195,7 +195,7 @@ impl<N: Network> MaskedPolicy<N> {
     /// One optimiser step from the network's last backward pass, fused: the mask grads of
     /// `task`, global-norm clipping to `max_norm`, RMSprop on the parameters `zero_grad`
     /// names and the task's effective weights for the next forward pass, in two passes over
-    /// each layer and without allocating; under [`ZeroGrad::Retain`] the parameters that once
+    /// each layer, reusing its gradient tensors; under [`ZeroGrad::Retain`] the parameters that once
     /// had a gradient take their zero-gradient step, which only decays their square average.
     /// The numbers are those of [`MaskedPolicy::mask_grads`] → `clip_grad_norm` →
     /// [`MaskedPolicy::optimiser_inputs`] → `Rmsprop::step` → [`MaskedPolicy::split`], bit

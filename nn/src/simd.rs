@@ -54,7 +54,7 @@ pub(crate) const BLOCK: usize = 1024;
 #[cfg(test)]
 pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     debug_assert_eq!(a.len(), b.len());
-    with_avx2!(blocked_sum(a, b, |x, y| x * y) as f32)
+    with_avx2!(blocked_sum(a, b) as f32)
 }
 
 /// `Σ a²`, accumulated as every blocked sum here, returned in f64.
@@ -64,7 +64,7 @@ pub(crate) fn sum_sq(a: &[f32]) -> f64 {
         // SAFETY: AVX2 is present.
         return unsafe { fast::sum_sq(a) };
     }
-    blocked_sum(a, a, |x, _| x * x)
+    blocked_sum(a, a)
 }
 
 /// `Σ a²` of each [`BLOCK`]-long block of `a` (the last may be shorter) into `out`, each as
@@ -77,7 +77,7 @@ pub(crate) fn block_squares(a: &[f32], out: &mut [f64]) {
         return unsafe { fast::block_squares(a, out) };
     }
     for (o, block) in out.iter_mut().zip(a.chunks(BLOCK)) {
-        *o = block_sum(block, block, |x, _| x * x);
+        *o = block_sum(block, block);
     }
 }
 
@@ -94,7 +94,7 @@ pub(crate) fn block_dots(a: &[f32], bs: &[&[f32]], totals: &mut [f64]) {
         return unsafe { fast::block_dots(a, bs, totals) };
     }
     for (total, b) in totals.iter_mut().zip(bs) {
-        *total += block_sum(a, b, |x, y| x * y);
+        *total += block_sum(a, b);
     }
 }
 
@@ -232,33 +232,34 @@ pub(crate) fn dots(a: &[f32], bs: &[&[f32]]) -> Vec<f32> {
         for start in (0..a.len()).step_by(BLOCK) {
             let end = (start + BLOCK).min(a.len());
             for (total, b) in totals.iter_mut().zip(bs) {
-                *total += block_sum(&a[start..end], &b[start..end], |x, y| x * y);
+                *total += block_sum(&a[start..end], &b[start..end]);
             }
         }
         totals.into_iter().map(|t| t as f32).collect()
     })
 }
 
+/// `Σ a ⊙ b` block by block, the block sums added in f64 in order (`Σ a²` is `(a, a)`).
 #[inline(always)]
-fn blocked_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f64 {
+fn blocked_sum(a: &[f32], b: &[f32]) -> f64 {
     a.chunks(BLOCK)
         .zip(b.chunks(BLOCK))
-        .fold(0.0f64, |total, (a, b)| total + block_sum(a, b, term))
+        .fold(0.0f64, |total, (a, b)| total + block_sum(a, b))
 }
 
-/// One block's sum: eight f32 lanes, then the lanes and the tail added in f64.
+/// One block's `Σ a ⊙ b`: eight f32 lanes, then the lanes and the tail added in f64 — the
+/// portable form the AVX2 kernels of `fast` reproduce.
 #[inline(always)]
-pub(crate) fn block_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32 + Copy) -> f64 {
+fn block_sum(a: &[f32], b: &[f32]) -> f64 {
     let mut acc = [0.0f32; LANES];
     let (a_main, a_tail) = a.split_at(a.len() / LANES * LANES);
     let (b_main, b_tail) = b.split_at(a_main.len());
     for (x, y) in a_main.chunks_exact(LANES).zip(b_main.chunks_exact(LANES)) {
         for lane in 0..LANES {
-            acc[lane] += term(x[lane], y[lane]);
+            acc[lane] += x[lane] * y[lane];
         }
     }
-    let tail: f32 = a_tail.iter().zip(b_tail).map(|(&x, &y)| term(x, y)).sum();
-    acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64
+    finish(acc, a_tail, b_tail)
 }
 
 #[cfg(test)]
@@ -300,7 +301,7 @@ mod tests {
         let b: Vec<f32> = (0..3000)
             .map(|i| ((i * 104_729 % 997) as f32).cos())
             .collect();
-        let plain = blocked_sum(&a, &b, |x, y| x * y) as f32;
+        let plain = blocked_sum(&a, &b) as f32;
         assert_eq!(dot(&a, &b).to_bits(), plain.to_bits());
     }
 
@@ -325,7 +326,7 @@ mod tests {
             let a: Vec<f32> = (0..n)
                 .map(|i| ((i * 7919 % 1013) as f32).sin() * 3.0)
                 .collect();
-            let want = blocked_sum(&a, &a, |x, _| x * x);
+            let want = blocked_sum(&a, &a);
             assert_eq!(sum_sq(&a).to_bits(), want.to_bits(), "n={n}");
             let mut blocks = vec![0.0; n.div_ceil(BLOCK)];
             block_squares(&a, &mut blocks);
@@ -340,7 +341,7 @@ mod tests {
                 block_dots(&a, &refs, &mut got);
                 let want: Vec<u64> = refs
                     .iter()
-                    .map(|b| (0.25 + block_sum(&a, b, |x, y| x * y)).to_bits())
+                    .map(|b| (0.25 + block_sum(&a, b)).to_bits())
                     .collect();
                 assert_eq!(
                     got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),

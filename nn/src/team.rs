@@ -216,8 +216,9 @@ pub(crate) fn split_parts<'a, T>(
         .collect()
 }
 
-/// Takes a part handed out by [`split_parts`] (each is taken once, by its worker).
-pub(crate) fn take_part<'a, T>(parts: &[Mutex<Option<&'a mut [T]>>], w: usize) -> &'a mut [T] {
+/// Takes part `w` of those handed out (by [`split_parts`], say); each is taken once, by its
+/// worker.
+pub(crate) fn take_part<P>(parts: &[Mutex<Option<P>>], w: usize) -> P {
     parts[w]
         .lock()
         .unwrap_or_else(|e| e.into_inner())

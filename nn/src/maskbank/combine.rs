@@ -65,25 +65,45 @@ pub(crate) fn effective_weight_combined(
         let mut block = [0.0f32; BLOCK];
         for start in (0..weight.len()).step_by(BLOCK) {
             let end = (start + BLOCK).min(weight.len());
-            let acc = &mut block[..end - start];
-            for (a, &s) in acc.iter_mut().zip(&slots[0][start..end]) {
-                *a = b[0] * s;
-            }
-            for (&bj, sj) in b.iter().zip(slots).skip(1) {
-                for (a, &s) in acc.iter_mut().zip(&sj[start..end]) {
-                    *a += bj * s;
-                }
-            }
-            for ((o, &w), &a) in out[start..end]
-                .iter_mut()
-                .zip(&weight[start..end])
-                .zip(acc.iter())
-            {
-                *o = w * mask_value(kind, a);
-            }
+            let blocks = slots.iter().map(|s| &s[start..end]);
+            combined_block(
+                kind,
+                &weight[start..end],
+                b,
+                blocks,
+                &mut block,
+                &mut out[start..end],
+            );
         }
         out
     })
+}
+
+/// One block of `W ⊙ mask(Σ_j b_j · S_j)`: `acc = b_0·S_0`, then `acc += b_j·S_j` in slot
+/// order, then the mask, through `acc` (a block-long scratch). `slots` yields each slot's
+/// block, as long as `w`.
+#[inline(always)]
+fn combined_block<'s>(
+    kind: MaskKind,
+    w: &[f32],
+    b: &[f32],
+    mut slots: impl Iterator<Item = &'s [f32]>,
+    acc: &mut [f32; BLOCK],
+    out: &mut [f32],
+) {
+    let acc = &mut acc[..w.len()];
+    let first = slots.next().expect("a combination has at least one slot");
+    for (a, &s) in acc.iter_mut().zip(first) {
+        *a = b[0] * s;
+    }
+    for (&bj, sj) in b[1..].iter().zip(slots) {
+        for (a, &s) in acc.iter_mut().zip(sj) {
+            *a += bj * s;
+        }
+    }
+    for ((o, &w), &a) in out.iter_mut().zip(w).zip(acc.iter()) {
+        *o = w * mask_value(kind, a);
+    }
 }
 
 /// The combination in [`score_grads_into`]: the scores of slots `0..=k` and b_k.
@@ -140,7 +160,7 @@ pub(crate) fn score_grads_blocks(
                 *g = d * w;
             }
             let out = &mut out[start..end];
-            let (dots, square) = row.split_at_mut(n_dots);
+            let dots = &mut row[..n_dots];
             match combination {
                 Some(c) => {
                     blocks.clear();
@@ -153,8 +173,8 @@ pub(crate) fn score_grads_blocks(
                 }
                 None => out.copy_from_slice(g),
             }
-            square[0] = 0.0;
         }
+        // The squares last, four blocks at a time; they fill each row's last entry.
         let mut squares = vec![0.0f64; sums.len() / (n_dots + 1)];
         block_squares(out, &mut squares);
         for (row, sq) in sums.chunks_exact_mut(n_dots + 1).zip(squares) {
@@ -217,22 +237,11 @@ pub(crate) fn rmsprop_then_effective(
             let w = &weight[start..end];
             match combination {
                 Some((b, old)) => {
-                    let acc = &mut block[..end - start];
-                    for (a, &s) in acc.iter_mut().zip(&old[0][start..end]) {
-                        *a = b[0] * s;
-                    }
-                    for (&bj, sj) in b[1..].iter().zip(&old[1..]) {
-                        for (a, &s) in acc.iter_mut().zip(&sj[start..end]) {
-                            *a += bj * s;
-                        }
-                    }
-                    let b_k = b[old.len()];
-                    for (a, &s) in acc.iter_mut().zip(s_k.iter()) {
-                        *a += b_k * s;
-                    }
-                    for ((o, &w), &a) in out.iter_mut().zip(w).zip(acc.iter()) {
-                        *o = w * mask_value(kind, a);
-                    }
+                    let blocks = old
+                        .iter()
+                        .map(|s| &s[start..end])
+                        .chain(std::iter::once(&*s_k));
+                    combined_block(kind, w, b, blocks, &mut block, out);
                 }
                 None => {
                     for ((o, &w), &s) in out.iter_mut().zip(w).zip(s_k.iter()) {

@@ -193,26 +193,24 @@ pub fn gemm_team(
         .iter()
         .map(|p| (p.alpha, p.beta, p.a, p.b))
         .collect();
-    // Parts: (product, column range), each product cut into one part per worker.
+    // Parts: (product, column range) and the columns of `c` each writes, one per worker per
+    // product.
     let mut parts = Vec::new();
+    let mut columns = Vec::new();
     for (i, p) in products.iter_mut().enumerate() {
         let ranges = team::block_parts(p.b.ncols(), TEAM_COLUMNS, team.size());
         let mut rest = p.c.view_mut();
         for r in &ranges[..ranges.len() - 1] {
             let (part, right) = rest.split_at(Axis(1), r.len());
-            parts.push((i, r.clone(), Mutex::new(Some(part))));
+            columns.push(Mutex::new(Some(part)));
             rest = right;
         }
-        let last = ranges.last().expect("at least one part").clone();
-        parts.push((i, last, Mutex::new(Some(rest))));
+        columns.push(Mutex::new(Some(rest)));
+        parts.extend(ranges.into_iter().map(|r| (i, r)));
     }
     team::run_parts(Some(team), parts.len(), &|w| {
-        let (i, r, c) = &parts[w];
-        let mut c = c
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .take()
-            .expect("each part is taken once");
+        let (i, r) = &parts[w];
+        let mut c = team::take_part(&columns, w);
         let (alpha, beta, a, b) = inputs[*i];
         let b = b.slice(ndarray::s![.., r.clone()]);
         gemm(alpha, &mut c, beta, a, b, Threads::single()).expect("shapes checked above");
