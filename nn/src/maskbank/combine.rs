@@ -222,17 +222,7 @@ pub(crate) fn rmsprop_then_effective(
         for start in (0..n).step_by(BLOCK) {
             let end = (start + BLOCK).min(n);
             let s_k = &mut scores[start..end];
-            for ((theta, v), &g) in s_k
-                .iter_mut()
-                .zip(&mut square_avg[start..end])
-                .zip(&g[start..end])
-            {
-                let g = match coef {
-                    Some(c) => g * c,
-                    None => g,
-                };
-                rmsprop.update(theta, v, g);
-            }
+            rmsprop.update_slices(s_k, &mut square_avg[start..end], &g[start..end], coef);
             let out = &mut out[start..end];
             let w = &weight[start..end];
             match combination {

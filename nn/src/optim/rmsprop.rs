@@ -50,6 +50,25 @@ impl RmspropConfig {
         *theta -= lr * (g / (v.sqrt() + eps));
     }
 
+    /// [`RmspropConfig::update`] over slices, each gradient scaled by `coef` first where one
+    /// is given. Inlined into the caller's SIMD context, with the scaling decided once outside
+    /// the loop: with a branch inside it, LLVM leaves the AVX2 loop scalar, and the scalar
+    /// square roots and divisions were 70% of a CT8 step on Zen 3.
+    #[inline(always)]
+    pub(crate) fn update_slices(
+        self,
+        theta: &mut [f32],
+        v: &mut [f32],
+        g: &[f32],
+        coef: Option<f32>,
+    ) {
+        let elements = theta.iter_mut().zip(v.iter_mut()).zip(g);
+        match coef {
+            Some(c) => elements.for_each(|((t, v), &g)| self.update(t, v, g * c)),
+            None => elements.for_each(|((t, v), &g)| self.update(t, v, g)),
+        }
+    }
+
     fn validate(&self) -> Result<()> {
         if self.lr.is_nan() || self.lr < 0.0 {
             return Err(Error::value("rmsprop lr", self.lr, "must be ≥ 0"));
@@ -148,13 +167,9 @@ impl Rmsprop {
             check_param(&p)?;
             let v = self.state_for(p.id, p.param.shape())?;
             match (p.param.as_slice_mut(), v.as_slice_mut(), p.grad.as_slice()) {
-                (Some(theta), Some(v), Some(g)) => with_avx2!(
-                    theta
-                        .iter_mut()
-                        .zip(v.iter_mut())
-                        .zip(g)
-                        .for_each(|((t, v), &g)| update(t, v, g))
-                ),
+                (Some(theta), Some(v), Some(g)) => {
+                    with_avx2!(config.update_slices(theta, v, g, None))
+                }
                 _ => Zip::from(&mut p.param)
                     .and(v)
                     .and(&p.grad)
