@@ -52,8 +52,8 @@ impl RmspropConfig {
 
     /// [`RmspropConfig::update`] over slices, each gradient scaled by `coef` first where one
     /// is given. Inlined into the caller's SIMD context, with the scaling decided once outside
-    /// the loop: with a branch inside it, LLVM leaves the AVX2 loop scalar, and the scalar
-    /// square roots and divisions were 70% of a CT8 step on Zen 3.
+    /// the loop: with a branch inside it, LLVM left the AVX2 loop scalar, and the scalar
+    /// square roots and divisions were 72% of a CT8 batch-8 step on a Zen 3 CPU.
     #[inline(always)]
     pub(crate) fn update_slices(
         self,
@@ -254,6 +254,68 @@ mod tests {
             opt.square_avg(0).is_none(),
             "never-stepped parameters have no state"
         );
+    }
+
+    /// The slice update, compiled for the widest SIMD the CPU has, is the element-wise
+    /// update bit for bit (no FMA contraction, no reordering): runs of ±0 gradients beside
+    /// non-zero ones, moments that are 0, subnormal after decay, huge, infinite or NaN,
+    /// parameters of −0, lengths with a tail, with and without a clip coefficient.
+    #[test]
+    fn slice_update_is_the_element_update_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(7);
+        let specials = [0.0, -0.0, 1e-39, 1e-30, 1e30, f32::INFINITY, f32::NAN];
+        let pick = |rng: &mut rand_pcg::Pcg64Mcg| -> f32 {
+            if rng.random_bool(0.2) {
+                specials[rng.random_range(0..specials.len())]
+            } else {
+                rng.random_range(-1.0..1.0)
+            }
+        };
+        for (config, coef) in [
+            (RmspropConfig::ppo(), None),
+            (RmspropConfig::ppo(), Some(0.37)),
+            (RmspropConfig::impala(), Some(1.0)),
+            (
+                RmspropConfig {
+                    lr: 0.0,
+                    alpha: 1.0,
+                    eps: 0.0,
+                },
+                None,
+            ),
+        ] {
+            for n in [0, 1, 7, 8, 9, 64, 203] {
+                let mut theta: Vec<f32> = (0..n).map(|_| pick(&mut rng)).collect();
+                let mut v: Vec<f32> = (0..n).map(|_| pick(&mut rng).abs()).collect();
+                // Runs of eight zero gradients (some of them −0), and scattered zeros.
+                let g: Vec<f32> = (0..n)
+                    .map(|i| match (i / 8) % 3 {
+                        0 if i % 5 == 0 => -0.0,
+                        0 => 0.0,
+                        1 if rng.random_bool(0.5) => 0.0,
+                        _ => pick(&mut rng),
+                    })
+                    .collect();
+                let (mut theta_ref, mut v_ref) = (theta.clone(), v.clone());
+                for ((t, m), &g) in theta_ref.iter_mut().zip(&mut v_ref).zip(&g) {
+                    config.update(t, m, coef.map_or(g, |c| g * c));
+                }
+                with_avx2!(config.update_slices(&mut theta, &mut v, &g, coef));
+                // NaN payloads depend on operand order, which the compiler may commute.
+                let bits = |x: &[f32]| {
+                    x.iter()
+                        .map(|x| if x.is_nan() { u32::MAX } else { x.to_bits() })
+                        .collect::<Vec<_>>()
+                };
+                assert_eq!(
+                    bits(&theta),
+                    bits(&theta_ref),
+                    "θ, n = {n}, {config:?}, {coef:?}"
+                );
+                assert_eq!(bits(&v), bits(&v_ref), "v, n = {n}, {config:?}, {coef:?}");
+            }
+        }
     }
 
     #[test]
