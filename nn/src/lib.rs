@@ -38,7 +38,7 @@ pub mod snapshot;
 pub mod team;
 pub mod wire;
 
-mod simd;
+pub mod simd;
 
 #[cfg(test)]
 pub(crate) mod gradcheck;

@@ -5,36 +5,111 @@
 //! [`with_avx2!`] re-compiles a loop for AVX-512 and for AVX2 and takes the widest path the
 //! CPU has. The loops do the same IEEE operations in the same order per element (no FMA
 //! contraction, and reductions keep their explicit lane layout), so every path gives
-//! bit-identical results.
+//! bit-identical results. [`set_isa_cap`] narrows the choice process-wide, so that one
+//! machine can test (`tests/isa_paths.rs`) and time (`maskrl bench ... --isa avx2`) the
+//! paths another would take: the AVX2 loops once ran scalar unnoticed on AVX-512 machines.
+
+/// The instruction sets the hand-vectorised paths may use, narrowest first. Every path gives
+/// the same bits; [`set_isa_cap`] narrows the choice, so that a machine with AVX-512 can
+/// test and time its AVX2 and portable paths too.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Isa {
+    /// Baseline x86-64 (SSE2) or another architecture: the loops as the compiler makes them.
+    Portable,
+    /// AVX2 with FMA.
+    Avx2,
+    /// AVX-512F (with AVX2 and FMA).
+    Avx512,
+}
+
+impl Isa {
+    /// Every level, narrowest first.
+    pub const ALL: [Isa; 3] = [Isa::Portable, Isa::Avx2, Isa::Avx512];
+
+    /// The widest level this CPU has.
+    pub fn detected() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") && has!("avx2") && has!("fma") {
+                return Isa::Avx512;
+            }
+            if has!("avx2") && has!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Portable
+    }
+
+    /// The lower-case name (`portable`, `avx2`, `avx512`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        }
+    }
+}
+
+/// The cap [`set_isa_cap`] set, as `Isa as u8`; none (the widest) until then.
+static CAP: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(Isa::Avx512 as u8);
+
+/// Lets the vectorised paths use at most `cap` from now on, process-wide (team threads
+/// included); returns the level now in use, `cap` or the CPU's widest if that is narrower.
+pub fn set_isa_cap(cap: Isa) -> Isa {
+    CAP.store(cap as u8, std::sync::atomic::Ordering::Relaxed);
+    isa()
+}
+
+/// The level the vectorised paths use: the CPU's widest, within the cap.
+#[inline]
+pub fn isa() -> Isa {
+    let cap = match CAP.load(std::sync::atomic::Ordering::Relaxed) {
+        0 => Isa::Portable,
+        1 => Isa::Avx2,
+        _ => Isa::Avx512,
+    };
+    detected_isa().min(cap)
+}
+
+/// [`Isa::detected`], found once.
+#[inline]
+pub(crate) fn detected_isa() -> Isa {
+    static DETECTED: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *DETECTED.get_or_init(Isa::detected)
+}
 
 /// Evaluates `$body` in a function compiled with AVX-512F, else AVX2, enabled when the CPU
-/// supports it, else as plain code. `$body` must be safe code; it is inlined into each path.
+/// supports it (and [`isa`] allows it), else as plain code. `$body` must be safe code; it is
+/// inlined into each path.
 macro_rules! with_avx2 {
     ($body:expr) => {{
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                #[target_feature(enable = "avx512f,avx2")]
-                #[inline]
-                unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
-                    f()
+            match $crate::simd::isa() {
+                $crate::simd::Isa::Avx512 => {
+                    #[target_feature(enable = "avx512f,avx2,fma")]
+                    #[inline]
+                    unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
+                        f()
+                    }
+                    // SAFETY: AVX-512F (and with it AVX2) is present; the body is safe code.
+                    #[allow(unused_unsafe)]
+                    let out = unsafe { avx512(|| $body) };
+                    out
                 }
-                // SAFETY: AVX-512F (and with it AVX2) is present; the body is safe code.
-                #[allow(unused_unsafe)]
-                let out = unsafe { avx512(|| $body) };
-                out
-            } else if std::arch::is_x86_feature_detected!("avx2") {
-                #[target_feature(enable = "avx2")]
-                #[inline]
-                unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
-                    f()
+                $crate::simd::Isa::Avx2 => {
+                    #[target_feature(enable = "avx2,fma")]
+                    #[inline]
+                    unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+                        f()
+                    }
+                    // SAFETY: AVX2 is present (checked by `isa`); the body is safe code.
+                    #[allow(unused_unsafe)]
+                    let out = unsafe { avx2(|| $body) };
+                    out
                 }
-                // SAFETY: AVX2 is present (checked just above); the body is safe code.
-                #[allow(unused_unsafe)]
-                let out = unsafe { avx2(|| $body) };
-                out
-            } else {
-                $body
+                $crate::simd::Isa::Portable => $body,
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -60,7 +135,7 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// `Σ a²`, accumulated as every blocked sum here, returned in f64.
 pub(crate) fn sum_sq(a: &[f32]) -> f64 {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if isa() >= Isa::Avx2 {
         // SAFETY: AVX2 is present.
         return unsafe { fast::sum_sq(a) };
     }
@@ -72,7 +147,7 @@ pub(crate) fn sum_sq(a: &[f32]) -> f64 {
 pub(crate) fn block_squares(a: &[f32], out: &mut [f64]) {
     debug_assert_eq!(out.len(), a.len().div_ceil(BLOCK));
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if isa() >= Isa::Avx2 {
         // SAFETY: AVX2 is present.
         return unsafe { fast::block_squares(a, out) };
     }
@@ -89,7 +164,7 @@ pub(crate) fn block_dots(a: &[f32], bs: &[&[f32]], totals: &mut [f64]) {
     debug_assert!(a.len() <= BLOCK && bs.iter().all(|b| b.len() == a.len()));
     debug_assert_eq!(bs.len(), totals.len());
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if isa() >= Isa::Avx2 {
         // SAFETY: AVX2 is present.
         return unsafe { fast::block_dots(a, bs, totals) };
     }

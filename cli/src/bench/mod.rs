@@ -44,6 +44,32 @@ pub struct BenchOpts {
     /// Seconds to measure each case for.
     #[arg(long, default_value_t = 1.0)]
     pub seconds: f64,
+    /// The widest SIMD the hand-vectorised paths may use: `avx2` times a CPU with AVX-512 as
+    /// one without it would run (the `gemm` crate's large products keep their own choice;
+    /// without AVX2 the short products go to it too).
+    #[arg(long, value_enum, default_value_t = IsaCap::Widest)]
+    pub isa: IsaCap,
+}
+
+/// `--isa`.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum IsaCap {
+    /// Whatever the CPU has.
+    Widest,
+    /// At most AVX2 with FMA.
+    Avx2,
+    /// Baseline x86-64 loops.
+    Portable,
+}
+
+impl IsaCap {
+    fn level(self) -> ::nn::simd::Isa {
+        match self {
+            IsaCap::Widest => ::nn::simd::Isa::Avx512,
+            IsaCap::Avx2 => ::nn::simd::Isa::Avx2,
+            IsaCap::Portable => ::nn::simd::Isa::Portable,
+        }
+    }
 }
 
 /// One measured figure.
@@ -94,6 +120,11 @@ impl Target {
 }
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
+    let (BenchCommand::Envs { opts }
+    | BenchCommand::Nn { opts }
+    | BenchCommand::Run { opts }
+    | BenchCommand::Service { opts }) = &command;
+    ::nn::simd::set_isa_cap(opts.isa.level());
     let (opts, figures) = match command {
         BenchCommand::Envs { opts } => (opts, envs::run(opts)?),
         BenchCommand::Nn { opts } => (opts, nn::run(opts)?),
@@ -158,7 +189,8 @@ fn header() -> String {
     } else {
         "release"
     };
-    format!("# maskrl bench profile={profile} cpu=\"{cpu}\" cores={cores}")
+    let isa = ::nn::simd::isa().name();
+    format!("# maskrl bench profile={profile} cpu=\"{cpu}\" cores={cores} simd={isa}")
 }
 
 /// A number with thousands separators (integers) or 3 significant decimals.

@@ -425,7 +425,8 @@ mod tests {
                             };
                             done.then_some(c)
                         };
-                        let (wide, narrow) = (run(small::Isa::Widest), run(small::Isa::Avx2));
+                        let (wide, narrow) =
+                            (run(crate::simd::Isa::Avx512), run(crate::simd::Isa::Avx2));
                         assert_eq!(wide.is_some(), narrow.is_some());
                         if let (Some(wide), Some(narrow)) = (wide, narrow) {
                             for (w, n2) in wide.iter().zip(&narrow) {

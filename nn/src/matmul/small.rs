@@ -16,6 +16,8 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+use crate::simd::Isa;
+
 /// The longest short side these kernels take.
 pub(super) const MAX_SHORT: usize = 16;
 
@@ -44,20 +46,10 @@ pub(super) unsafe fn try_gemm(
     beta: f32,
 ) -> bool {
     // SAFETY: passed through from the caller.
-    unsafe { try_gemm_on(Isa::Widest, shape, c, c_rs, alpha, a, b, beta) }
+    unsafe { try_gemm_on(crate::simd::isa(), shape, c, c_rs, alpha, a, b, beta) }
 }
 
-/// Which vector width [`try_gemm_on`] may use: the results are the same bits either way.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(super) enum Isa {
-    /// AVX-512F where the CPU has it, else AVX2.
-    Widest,
-    /// AVX2 only (for tests comparing the two).
-    #[cfg_attr(not(test), allow(dead_code))]
-    Avx2,
-}
-
-/// [`try_gemm`] restricted to `isa`.
+/// [`try_gemm`] with at most `isa` (the gemm crate takes products it does not).
 ///
 /// # Safety
 /// As [`try_gemm`].
@@ -74,12 +66,12 @@ pub(super) unsafe fn try_gemm_on(
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        if !(std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma"))
-        {
+        // Within what the CPU has, whatever the caller asks for.
+        let isa = isa.min(crate::simd::detected_isa());
+        if isa < Isa::Avx2 {
             return false;
         }
-        let avx512 = isa == Isa::Widest && std::arch::is_x86_feature_detected!("avx512f");
+        let avx512 = isa == Isa::Avx512;
         let out = Out {
             c,
             c_rs,
