@@ -23,9 +23,6 @@ pub enum Isa {
 }
 
 impl Isa {
-    /// Every level, narrowest first.
-    pub const ALL: [Isa; 3] = [Isa::Portable, Isa::Avx2, Isa::Avx512];
-
     /// The widest level this CPU has.
     pub fn detected() -> Isa {
         #[cfg(target_arch = "x86_64")]
