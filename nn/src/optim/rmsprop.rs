@@ -162,7 +162,6 @@ impl Rmsprop {
     /// One step over the given parameters.
     pub fn step<'a>(&mut self, params: impl IntoIterator<Item = ParamGrad<'a>>) -> Result<()> {
         let config = self.config;
-        let update = |theta: &mut f32, v: &mut f32, g: f32| config.update(theta, v, g);
         for mut p in params {
             check_param(&p)?;
             let v = self.state_for(p.id, p.param.shape())?;
@@ -173,7 +172,7 @@ impl Rmsprop {
                 _ => Zip::from(&mut p.param)
                     .and(v)
                     .and(&p.grad)
-                    .for_each(|t, v, &g| update(t, v, g)),
+                    .for_each(|t, v, &g| config.update(t, v, g)),
             }
         }
         Ok(())
