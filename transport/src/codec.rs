@@ -264,13 +264,7 @@ fn all_finite(xs: &[f32]) -> bool {
 
 /// f32 little-endian bytes of `xs`.
 pub fn f32_bytes(xs: &[f32]) -> Bytes {
-    // A plain Vec and fixed-size copies compile to a straight memory copy on little-endian
-    // machines (BytesMut's per-call capacity checks ran at a third of the speed).
-    let mut out = Vec::with_capacity(xs.len() * 4);
-    for x in xs {
-        out.extend_from_slice(&x.to_le_bytes());
-    }
-    out.into()
+    words_to_bytes(xs, f32::to_le_bytes)
 }
 
 fn u32_bytes(xs: impl ExactSizeIterator<Item = u32>) -> Bytes {
@@ -279,6 +273,20 @@ fn u32_bytes(xs: impl ExactSizeIterator<Item = u32>) -> Bytes {
         out.extend_from_slice(&x.to_le_bytes());
     }
     out.into()
+}
+
+/// 4-byte words as little-endian bytes. On a little-endian machine that is the words' own
+/// memory, so one `memcpy`: the per-word loop it replaces did not vectorise (a store and a
+/// capacity check per word) and took a quarter of an unroll's delivery.
+fn words_to_bytes<T: bytemuck::Pod>(xs: &[T], le_bytes: fn(T) -> [u8; 4]) -> Bytes {
+    if cfg!(target_endian = "little") {
+        Bytes::from(bytemuck::cast_slice::<T, u8>(xs).to_vec())
+    } else {
+        xs.iter()
+            .flat_map(|&x| le_bytes(x))
+            .collect::<Vec<u8>>()
+            .into()
+    }
 }
 
 fn f32s(field: &'static str, bytes: &[u8], n: usize) -> Result<Vec<f32>, TransportError> {
@@ -293,7 +301,7 @@ fn f32s(field: &'static str, bytes: &[u8], n: usize) -> Result<Vec<f32>, Transpo
 }
 
 fn f32s_any(field: &'static str, bytes: &[u8]) -> Result<Vec<f32>, TransportError> {
-    words(field, bytes).map(|w| w.map(f32::from_le_bytes).collect())
+    words(field, bytes, f32::from_le_bytes)
 }
 
 fn u32s(field: &'static str, bytes: &[u8], n: usize) -> Result<Vec<u32>, TransportError> {
@@ -308,13 +316,16 @@ fn u32s(field: &'static str, bytes: &[u8], n: usize) -> Result<Vec<u32>, Transpo
 }
 
 fn u32s_any(field: &'static str, bytes: &[u8]) -> Result<Vec<u32>, TransportError> {
-    words(field, bytes).map(|w| w.map(u32::from_le_bytes).collect())
+    words(field, bytes, u32::from_le_bytes)
 }
 
-fn words<'a>(
+/// Little-endian bytes as 4-byte words (a copy into aligned memory: the message's bytes
+/// need not be aligned).
+fn words<T: bytemuck::Pod>(
     field: &'static str,
-    bytes: &'a [u8],
-) -> Result<impl Iterator<Item = [u8; 4]> + 'a, TransportError> {
+    bytes: &[u8],
+    from_le_bytes: fn([u8; 4]) -> T,
+) -> Result<Vec<T>, TransportError> {
     if !bytes.len().is_multiple_of(4) {
         return Err(TransportError::invalid(
             field,
@@ -322,9 +333,16 @@ fn words<'a>(
             "a whole number of 4-byte words",
         ));
     }
-    Ok(bytes
-        .chunks_exact(4)
-        .map(|c| c.try_into().expect("4-byte chunk")))
+    Ok(if cfg!(target_endian = "little") {
+        let mut out = vec![T::zeroed(); bytes.len() / 4];
+        bytemuck::cast_slice_mut::<T, u8>(&mut out).copy_from_slice(bytes);
+        out
+    } else {
+        bytes
+            .chunks_exact(4)
+            .map(|c| from_le_bytes(c.try_into().expect("4-byte chunk")))
+            .collect()
+    })
 }
 
 #[cfg(test)]
@@ -368,6 +386,27 @@ mod tests {
         position: 5,
         shard: 2,
     };
+
+    #[test]
+    fn words_travel_little_endian() {
+        let xs = [1.0f32, -2.5, f32::MIN_POSITIVE, 3.0e38];
+        let want: Vec<u8> = xs.iter().flat_map(|x| x.to_le_bytes()).collect();
+        assert_eq!(f32_bytes(&xs).as_ref(), want.as_slice());
+        // An odd offset: message bytes need not be aligned for f32.
+        let mut shifted = vec![0xAB];
+        shifted.extend_from_slice(&want);
+        let back = f32s("values", &shifted[1..], xs.len()).unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&back), bits(&xs));
+        let us = [0u32, 1, 0xDEAD_BEEF];
+        let ub = u32_bytes(us.into_iter());
+        assert_eq!(
+            ub.as_ref(),
+            [0, 0, 0, 0, 1, 0, 0, 0, 0xEF, 0xBE, 0xAD, 0xDE]
+        );
+        assert_eq!(u32s("actions", &ub, 3).unwrap(), us);
+        assert!(f32s_any("values", &want[..5]).is_err());
+    }
 
     #[test]
     fn round_trip_is_exact() {
