@@ -2,7 +2,8 @@
 //! frames/s on unrolls already in memory (its ceiling), then fed by 1, 2, 4, 8 actors over
 //! gRPC on loopback and over iceoryx2 shared memory (the overhead is the gap), for the CT8
 //! MLP and for the ProcGen Nature CNN (1 and 2 actors, ProcGen-sized unrolls); and the raw
-//! delivery rate of CT-graph and ProcGen-sized (64×64×3 frames) unrolls with no learner.
+//! delivery rate of CT-graph and ProcGen-sized (64×64×3 frames) unrolls with no learner, with
+//! the CPU each unroll costs both ends and what that comes to at the learner's ceiling rate.
 //!
 //! The actors here resend a pre-collected unroll (encoding it each time, as a real actor
 //! does) as fast as the transport takes it: what holds them back is the transport's own
@@ -14,7 +15,7 @@
 //! than the transport costs.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use rand::SeedableRng;
@@ -44,6 +45,8 @@ const PROCGEN: &str = include_str!("../../../configs/procgen.toml");
 const MAX_OVERHEAD: f64 = 0.05;
 /// Ceiling-then-fed rounds per fed case.
 const ROUNDS: usize = 5;
+/// Ceiling-then-delivery rounds per raw-delivery case.
+const DELIVERY_ROUNDS: usize = 3;
 
 pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let mut cfg = RunConfig::from_toml(CT8).map_err(anyhow::Error::msg)?;
@@ -73,6 +76,7 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     };
     let ct8 = Learner {
         name: "ct8",
+        payload: "ct8",
         trainer: trainer.as_mut(),
         unroll: &unroll,
         shape,
@@ -94,6 +98,7 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     }
     let procgen = Learner {
         name: "procgen",
+        payload: "procgen-sized",
         trainer: pg_trainer.as_mut(),
         unroll: &pg_unroll,
         shape: UnrollShape {
@@ -107,50 +112,14 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     };
     learner_cases(procgen, &[1, 2], opts, &mut figures)?;
 
-    // Raw delivery, no learner: CT-graph unrolls and ProcGen-sized ones.
-    for (name, u, obs) in [
-        ("ct8", &unroll, obs_len),
-        ("procgen-sized", &pg_unroll, procgen_obs),
-    ] {
-        let shape = UnrollShape {
-            obs_len: obs,
-            ..shape
-        };
-        for (transport, actors) in Transport::ALL
-            .into_iter()
-            .flat_map(|t| [1, 2].map(|n| (t, n)))
-        {
-            let rate = feed(transport, shape, u, actors, opts.seconds, |queue, _| {
-                let (t0, mut n) = (Instant::now(), 0u64);
-                while t0.elapsed().as_secs_f64() < opts.seconds {
-                    if queue
-                        .pop(0, 0, u64::MAX, Duration::from_millis(100))
-                        .is_ok()
-                    {
-                        n += 1;
-                    }
-                }
-                Ok(n as f64 / t0.elapsed().as_secs_f64())
-            })?;
-            figures.push(Figure {
-                bench: "service",
-                case: format!(
-                    "{name} unrolls delivered over {}, {actors} actor(s)",
-                    transport.name()
-                ),
-                value: rate,
-                unit: "unrolls/s",
-                target: None,
-                anchor: None,
-            });
-        }
-    }
     Ok(figures)
 }
 
 /// A learner to measure: its trainer, a representative unroll and the run's shapes.
 struct Learner<'a> {
     name: &'static str,
+    /// What its unrolls are called in the raw-delivery figures.
+    payload: &'static str,
     trainer: &'a mut (dyn learner::trainer::TrainablePolicy + Send),
     unroll: &'a Unroll,
     shape: UnrollShape,
@@ -158,7 +127,8 @@ struct Learner<'a> {
 }
 
 /// The learner's ceiling on unrolls already in memory, then its frames/s fed by each count
-/// of `actors` over each transport, and the overhead against the ceiling.
+/// of `actors` over each transport, and the overhead against the ceiling; then the raw
+/// delivery of its unrolls by 1 and 2 actors and the CPU that costs.
 fn learner_cases(
     l: Learner<'_>,
     actors: &[usize],
@@ -167,6 +137,7 @@ fn learner_cases(
 ) -> anyhow::Result<()> {
     let Learner {
         name,
+        payload,
         trainer,
         unroll,
         shape,
@@ -205,22 +176,29 @@ fn learner_cases(
         for _ in 0..ROUNDS {
             let ceiling = ceiling_of(trainer)?;
             ceilings.push(ceiling);
-            let fed = feed(transport, shape, unroll, n, opts.seconds, |queue, stop| {
-                let (t0, mut steps) = (Instant::now(), 0u64);
-                while !stop.load(Ordering::Relaxed)
-                    && (steps < 3 || t0.elapsed().as_secs_f64() < opts.seconds)
-                {
-                    let mut got = Vec::with_capacity(per_step);
-                    while got.len() < per_step {
-                        if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
-                            got.push(u);
+            let fed = feed(
+                transport,
+                shape,
+                unroll,
+                n,
+                opts.seconds,
+                |queue, senders| {
+                    let (t0, mut steps) = (Instant::now(), 0u64);
+                    while !senders.stop.load(Ordering::Relaxed)
+                        && (steps < 3 || t0.elapsed().as_secs_f64() < opts.seconds)
+                    {
+                        let mut got = Vec::with_capacity(per_step);
+                        while got.len() < per_step {
+                            if let Ok(u) = queue.pop(0, 0, u64::MAX, Duration::from_millis(100)) {
+                                got.push(u);
+                            }
                         }
+                        impala_step(trainer, &batch_of(&got)?, &step_cfg)?;
+                        steps += 1;
                     }
-                    impala_step(trainer, &batch_of(&got)?, &step_cfg)?;
-                    steps += 1;
-                }
-                Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
-            })?;
+                    Ok(steps as f64 * frames_per_step / t0.elapsed().as_secs_f64())
+                },
+            )?;
             rounds.push((1.0 - fed / ceiling, fed, ceiling));
         }
         rounds.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -245,6 +223,56 @@ fn learner_cases(
             anchor: None,
         });
     }
+    // Raw delivery, no learner. The process does nothing else meanwhile, so its CPU time is
+    // the transport's: both ends' encoding, copies, system calls and wake-ups. Priced at the
+    // learner's ceiling rate (measured right before), that is the share of the machine the
+    // transport takes to keep the learner fed: a ratio of two figures that this VM's drift
+    // moves together, where it blurs the fed-versus-ceiling gap above.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+    let frames_per_unroll = (shape.unroll_len * shape.n_envs) as f64;
+    let mut delivery_cases = Vec::new();
+    for (transport, n) in Transport::ALL
+        .into_iter()
+        .flat_map(|t| [1, 2].map(|n| (t, n)))
+    {
+        let mut rounds = Vec::with_capacity(DELIVERY_ROUNDS);
+        for _ in 0..DELIVERY_ROUNDS {
+            let ceiling = ceiling_of(trainer)?;
+            ceilings.push(ceiling);
+            let (rate, cpu_per_unroll) = deliver(transport, shape, unroll, n, opts.seconds)?;
+            let share = cpu_per_unroll * ceiling / frames_per_unroll / cores;
+            rounds.push((share, rate, cpu_per_unroll));
+        }
+        rounds.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (share, rate, cpu_per_unroll) = rounds[DELIVERY_ROUNDS / 2];
+        let via = transport.name();
+        delivery_cases.extend([
+            Figure {
+                bench: "service",
+                case: format!("{payload} unrolls delivered over {via}, {n} actor(s)"),
+                value: rate,
+                unit: "unrolls/s",
+                target: None,
+                anchor: None,
+            },
+            Figure {
+                bench: "service",
+                case: format!("{payload} {via} CPU per unroll, {n} actor(s)"),
+                value: cpu_per_unroll * 1e6,
+                unit: "µs",
+                target: None,
+                anchor: None,
+            },
+            Figure {
+                bench: "service",
+                case: format!("{name} {via} CPU at the learner ceiling, {n} actor(s), % of cores"),
+                value: 100.0 * share,
+                unit: "%",
+                target: Some(Target::AtMost(100.0 * MAX_OVERHEAD)),
+                anchor: None,
+            },
+        ]);
+    }
     ceilings.sort_by(f64::total_cmp);
     figures.push(Figure {
         bench: "service",
@@ -255,7 +283,53 @@ fn learner_cases(
         anchor: None,
     });
     figures.extend(fed_cases);
+    figures.extend(delivery_cases);
     Ok(())
+}
+
+/// `actors` senders deliver `unroll` to a queue that is only emptied: unrolls/s, and the
+/// process's CPU seconds per unroll (without the senders' copies of the unroll).
+fn deliver(
+    transport: Transport,
+    shape: UnrollShape,
+    unroll: &Unroll,
+    actors: usize,
+    seconds: f64,
+) -> anyhow::Result<(f64, f64)> {
+    feed(
+        transport,
+        shape,
+        unroll,
+        actors,
+        seconds,
+        |queue, senders| {
+            let (t0, mut n) = (Instant::now(), 0u64);
+            let cpu0 = process_cpu().saturating_sub(senders.copy_cpu());
+            while t0.elapsed().as_secs_f64() < seconds {
+                if queue
+                    .pop(0, 0, u64::MAX, Duration::from_millis(100))
+                    .is_ok()
+                {
+                    n += 1;
+                }
+            }
+            let cpu = (process_cpu().saturating_sub(senders.copy_cpu()) - cpu0).as_secs_f64();
+            let n = n.max(1) as f64;
+            Ok((n / t0.elapsed().as_secs_f64(), cpu / n))
+        },
+    )
+}
+
+/// CPU time (user and system) of the whole process so far.
+fn process_cpu() -> Duration {
+    let mut usage = std::mem::MaybeUninit::<libc::rusage>::uninit();
+    // SAFETY: getrusage fills the struct it is given; RUSAGE_SELF is always valid.
+    let usage = unsafe {
+        libc::getrusage(libc::RUSAGE_SELF, usage.as_mut_ptr());
+        usage.assume_init()
+    };
+    let tv = |t: libc::timeval| Duration::new(t.tv_sec as u64, t.tv_usec as u32 * 1000);
+    tv(usage.ru_utime) + tv(usage.ru_stime)
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -278,14 +352,14 @@ impl Transport {
 /// Serves a learner endpoint (and its shared-memory ingress), starts `actors` sender
 /// threads resending `unroll` over `transport`, and runs `consume` on the learner's queue;
 /// returns what `consume` measured.
-fn feed(
+fn feed<T>(
     transport: Transport,
     shape: UnrollShape,
     unroll: &Unroll,
     actors: usize,
     seconds: f64,
-    consume: impl FnOnce(&UnrollQueue, &AtomicBool) -> anyhow::Result<f64>,
-) -> anyhow::Result<f64> {
+    consume: impl FnOnce(&UnrollQueue, &Senders) -> anyhow::Result<T>,
+) -> anyhow::Result<T> {
     let queue = Arc::new(UnrollQueue::new(16));
     let policy = Arc::new(PolicyBoard::default());
     policy.publish(
@@ -332,16 +406,22 @@ fn feed(
     };
     let server = serve(endpoint, "127.0.0.1:0".parse()?)?;
     let addr = server.addr().to_string();
-    let stop = AtomicBool::new(false);
+    let senders_state = Senders::default();
     let deadline = Instant::now() + Duration::from_secs_f64(seconds * 2.0 + 5.0);
-    std::thread::scope(|scope| -> anyhow::Result<f64> {
+    std::thread::scope(|scope| -> anyhow::Result<T> {
         let senders: Vec<_> = (0..actors)
             .map(|_| {
-                let (addr, stop) = (&addr, &stop);
+                let (addr, state) = (&addr, &senders_state);
                 scope.spawn(move || -> anyhow::Result<()> {
                     let pump = |sink: &mut dyn UnrollSink| -> anyhow::Result<()> {
-                        while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
-                            sink.send(unroll.clone(), 0)?;
+                        while !state.stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+                            // A real actor moves the unroll it collected into the sink; the
+                            // copy made here is the bench's, and its CPU is kept apart.
+                            let t0 = thread_cpu();
+                            let copy = unroll.clone();
+                            let ns = (thread_cpu() - t0).as_nanos() as u64;
+                            state.copy_cpu_ns.fetch_add(ns, Ordering::Relaxed);
+                            sink.send(copy, 0)?;
                         }
                         Ok(())
                     };
@@ -363,8 +443,8 @@ fn feed(
                 })
             })
             .collect();
-        let measured = consume(&queue, &stop);
-        stop.store(true, Ordering::Relaxed);
+        let measured = consume(&queue, &senders_state);
+        senders_state.stop.store(true, Ordering::Relaxed);
         // Senders may wait on a full queue; make room until they are gone.
         while senders.iter().any(|s| !s.is_finished()) {
             let _ = queue.pop(0, 0, u64::MAX, Duration::from_millis(10));
@@ -375,6 +455,32 @@ fn feed(
         }
         measured
     })
+}
+
+/// What the sender threads of [`feed`] share with its consumer.
+#[derive(Default)]
+struct Senders {
+    /// Set when the consumer is done.
+    stop: AtomicBool,
+    /// CPU the senders spent copying the unroll they resend (not the transport's).
+    copy_cpu_ns: AtomicU64,
+}
+
+impl Senders {
+    fn copy_cpu(&self) -> Duration {
+        Duration::from_nanos(self.copy_cpu_ns.load(Ordering::Relaxed))
+    }
+}
+
+/// CPU time of the calling thread so far.
+fn thread_cpu() -> Duration {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given; the clock id is valid on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    Duration::new(t.tv_sec as u64, t.tv_nsec as u32)
 }
 
 /// An unroll of `obs_len`-wide observations (values do not matter to the transport).
