@@ -69,7 +69,9 @@ pub struct UnrollShape {
     pub n_actions: usize,
 }
 
-pub fn encode(unroll: &Unroll, origin: Origin) -> v1::Unroll {
+/// The wire form of `unroll`. Its float blocks become the message's bytes without a copy (on
+/// little-endian machines): an actor has no use for an unroll once it is sent.
+pub fn encode(unroll: Unroll, origin: Origin) -> v1::Unroll {
     let obs_bytes = as_bytes(&unroll.obs);
     v1::Unroll {
         actor_id: origin.actor_id,
@@ -85,19 +87,19 @@ pub fn encode(unroll: &Unroll, origin: Origin) -> v1::Unroll {
         obs_encoding: u32::from(obs_bytes.is_some()),
         obs: match obs_bytes {
             Some(bytes) => bytes.into(),
-            None => f32_bytes(&unroll.obs),
+            None => f32_bytes_owned(unroll.obs),
         },
         actions: u32_bytes(unroll.actions.iter().map(|&a| a as u32)),
-        log_probs: f32_bytes(&unroll.log_probs),
-        values: f32_bytes(&unroll.values),
-        rewards: f32_bytes(&unroll.rewards),
+        log_probs: f32_bytes_owned(unroll.log_probs),
+        values: f32_bytes_owned(unroll.values),
+        rewards: f32_bytes_owned(unroll.rewards),
         dones: unroll
             .dones
             .iter()
             .map(|&d| u8::from(d))
             .collect::<Vec<_>>()
             .into(),
-        episode_returns: f32_bytes(&unroll.episode_returns),
+        episode_returns: f32_bytes_owned(unroll.episode_returns),
         episode_envs: u32_bytes(unroll.episode_envs.iter().map(|&e| e as u32)),
     }
 }
@@ -267,6 +269,25 @@ pub fn f32_bytes(xs: &[f32]) -> Bytes {
     words_to_bytes(xs, f32::to_le_bytes)
 }
 
+/// [`f32_bytes`] of a vector the caller is done with: the vector itself becomes the bytes'
+/// storage on a little-endian machine.
+fn f32_bytes_owned(xs: Vec<f32>) -> Bytes {
+    if cfg!(target_endian = "little") {
+        Bytes::from_owner(LeWords(xs))
+    } else {
+        f32_bytes(&xs)
+    }
+}
+
+/// Floats that are their own little-endian bytes (checked by the callers).
+struct LeWords(Vec<f32>);
+
+impl AsRef<[u8]> for LeWords {
+    fn as_ref(&self) -> &[u8] {
+        bytemuck::cast_slice(&self.0)
+    }
+}
+
 fn u32_bytes(xs: impl ExactSizeIterator<Item = u32>) -> Bytes {
     let mut out = Vec::with_capacity(xs.len() * 4);
     for x in xs {
@@ -392,6 +413,7 @@ mod tests {
         let xs = [1.0f32, -2.5, f32::MIN_POSITIVE, 3.0e38];
         let want: Vec<u8> = xs.iter().flat_map(|x| x.to_le_bytes()).collect();
         assert_eq!(f32_bytes(&xs).as_ref(), want.as_slice());
+        assert_eq!(f32_bytes_owned(xs.to_vec()).as_ref(), want.as_slice());
         // An odd offset: message bytes need not be aligned for f32.
         let mut shifted = vec![0xAB];
         shifted.extend_from_slice(&want);
@@ -411,7 +433,7 @@ mod tests {
     #[test]
     fn round_trip_is_exact() {
         let u = unroll();
-        let (back, origin) = decode(&encode(&u, ORIGIN), &shape()).unwrap();
+        let (back, origin) = decode(&encode(u.clone(), ORIGIN), &shape()).unwrap();
         assert_eq!(back, u);
         assert_eq!(origin, ORIGIN);
     }
@@ -420,12 +442,12 @@ mod tests {
     fn integer_frames_travel_as_bytes_and_come_back_exact() {
         let mut u = unroll();
         u.obs = (0..u.obs.len()).map(|i| (i * 37 % 256) as f32).collect();
-        let msg = encode(&u, ORIGIN);
+        let msg = encode(u.clone(), ORIGIN);
         assert_eq!((msg.obs_encoding, msg.obs.len()), (1, u.obs.len()));
         assert_eq!(decode(&msg, &shape()).unwrap().0, u);
         // One value that a byte cannot hold keeps the whole block in f32.
         u.obs[3] = -0.0;
-        let msg = encode(&u, ORIGIN);
+        let msg = encode(u.clone(), ORIGIN);
         assert_eq!((msg.obs_encoding, msg.obs.len()), (0, 4 * u.obs.len()));
         assert_eq!(decode(&msg, &shape()).unwrap().0, u);
     }
@@ -478,7 +500,7 @@ mod tests {
 
     #[test]
     fn each_malformed_field_is_named() {
-        let good = encode(&unroll(), ORIGIN);
+        let good = encode(unroll(), ORIGIN);
         type Breaker = Box<dyn Fn(&mut v1::Unroll)>;
         let cases: Vec<(&str, Breaker)> = vec![
             ("n_envs", Box::new(|m| m.n_envs = 4)),

@@ -424,7 +424,7 @@ fn poll_sleep(retries: u64) -> Duration {
 
 impl UnrollSink for ShmUnrollSink {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
-        let msg = codec::encode(&unroll, self.stamp.next(position));
+        let msg = codec::encode(unroll, self.stamp.next(position));
         self.buf.clear();
         msg.encode(&mut self.buf)
             .map_err(|e| shm_err("encoding")(e.to_string()))?;

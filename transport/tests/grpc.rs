@@ -36,7 +36,7 @@ fn a_joined_actor_streams_and_malformed_unrolls_are_refused_and_counted() {
     // Raw messages, to break them in ways the client never would.
     let good = |seq| {
         codec::encode(
-            &unroll(5),
+            unroll(5),
             Origin {
                 actor_id: join.actor_id,
                 incarnation: join.incarnation,

@@ -249,7 +249,7 @@ impl GrpcUnrollSink {
 
 impl UnrollSink for GrpcUnrollSink {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
-        let msg = codec::encode(&unroll, self.stamp.next(position));
+        let msg = codec::encode(unroll, self.stamp.next(position));
         let tx = self
             .tx
             .as_ref()
