@@ -264,9 +264,18 @@ fn all_finite(xs: &[f32]) -> bool {
     })
 }
 
-/// f32 little-endian bytes of `xs`.
+/// f32 little-endian bytes of `xs`. On a little-endian machine those are the floats' own
+/// memory, so one `memcpy`: the per-float loop this replaces did not vectorise (a store and
+/// a capacity check per float) and took a quarter of a CT-graph unroll's delivery.
 pub fn f32_bytes(xs: &[f32]) -> Bytes {
-    words_to_bytes(xs, f32::to_le_bytes)
+    if cfg!(target_endian = "little") {
+        Bytes::from(bytemuck::cast_slice::<f32, u8>(xs).to_vec())
+    } else {
+        xs.iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect::<Vec<u8>>()
+            .into()
+    }
 }
 
 /// [`f32_bytes`] of a vector the caller is done with: the vector itself becomes the bytes'
@@ -279,7 +288,7 @@ fn f32_bytes_owned(xs: Vec<f32>) -> Bytes {
     }
 }
 
-/// Floats that are their own little-endian bytes (checked by the callers).
+/// Floats seen as their bytes (little-endian on the machines that wrap them).
 struct LeWords(Vec<f32>);
 
 impl AsRef<[u8]> for LeWords {
@@ -294,20 +303,6 @@ fn u32_bytes(xs: impl ExactSizeIterator<Item = u32>) -> Bytes {
         out.extend_from_slice(&x.to_le_bytes());
     }
     out.into()
-}
-
-/// 4-byte words as little-endian bytes. On a little-endian machine that is the words' own
-/// memory, so one `memcpy`: the per-word loop it replaces did not vectorise (a store and a
-/// capacity check per word) and took a quarter of an unroll's delivery.
-fn words_to_bytes<T: bytemuck::Pod>(xs: &[T], le_bytes: fn(T) -> [u8; 4]) -> Bytes {
-    if cfg!(target_endian = "little") {
-        Bytes::from(bytemuck::cast_slice::<T, u8>(xs).to_vec())
-    } else {
-        xs.iter()
-            .flat_map(|&x| le_bytes(x))
-            .collect::<Vec<u8>>()
-            .into()
-    }
 }
 
 fn f32s(field: &'static str, bytes: &[u8], n: usize) -> Result<Vec<f32>, TransportError> {
