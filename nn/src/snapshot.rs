@@ -453,14 +453,30 @@ impl Metadata {
     }
 }
 
+/// `t`'s values in row-major order as little-endian bytes. A standard-layout array on a
+/// little-endian machine is one `memcpy`; the per-element loop over an `IxDyn` iterator ran
+/// at 0.1 GB/s (80 ms for a ProcGen net's 8 MB, on every publish of its plain weights).
+fn f32_le_bytes(t: &ArrayD<f32>) -> Vec<u8> {
+    match t.as_slice() {
+        Some(values) if cfg!(target_endian = "little") => bytemuck::cast_slice(values).to_vec(),
+        _ => {
+            let mut out = Vec::with_capacity(4 * t.len());
+            for v in t {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+            out
+        }
+    }
+}
+
 /// Owned tensor bytes waiting to be serialised.
 #[derive(Default)]
 pub(crate) struct TensorList(Vec<(String, Dtype, Vec<usize>, Vec<u8>)>);
 
 impl TensorList {
     pub(crate) fn push_f32(&mut self, name: String, t: &ArrayD<f32>) {
-        let bytes = t.iter().flat_map(|v| v.to_le_bytes()).collect();
-        self.0.push((name, Dtype::F32, t.shape().to_vec(), bytes));
+        self.0
+            .push((name, Dtype::F32, t.shape().to_vec(), f32_le_bytes(t)));
     }
 
     pub(crate) fn push_u8(&mut self, name: String, shape: Vec<usize>, bytes: Vec<u8>) {
@@ -549,5 +565,29 @@ impl TensorReader<'_> {
 
     pub(crate) fn u8(&mut self, name: &str, shape: &[usize]) -> Result<Vec<u8>, SnapshotErrorKind> {
         Ok(self.view(name, Dtype::U8, shape)?.to_vec())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::ShapeBuilder;
+
+    #[test]
+    fn tensor_bytes_are_row_major_little_endian_whatever_the_layout() {
+        let t = ArrayD::from_shape_vec(IxDyn(&[2, 3]), vec![1.0f32, -2.0, 3.5, 0.0, -0.0, 1e-40])
+            .unwrap();
+        let want: Vec<u8> = t.iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!(f32_le_bytes(&t), want);
+        // A transposed view is not in standard layout: the bytes follow its logical order.
+        let tt = t.t().to_owned();
+        assert!(t.t().as_slice().is_none());
+        let want_t: Vec<u8> = t.t().iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!(f32_le_bytes(&t.t().into_owned()), want_t);
+        assert_eq!(f32_le_bytes(&tt), want_t);
+        let mut fortran = ArrayD::<f32>::zeros(IxDyn(&[3, 2]).f());
+        fortran.assign(&t.t());
+        assert!(fortran.as_slice().is_none());
+        assert_eq!(f32_le_bytes(&fortran), want_t);
     }
 }
