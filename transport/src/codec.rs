@@ -87,19 +87,19 @@ pub fn encode(unroll: Unroll, origin: Origin) -> v1::Unroll {
         obs_encoding: u32::from(obs_bytes.is_some()),
         obs: match obs_bytes {
             Some(bytes) => bytes.into(),
-            None => f32_bytes_owned(unroll.obs),
+            None => f32_bytes(unroll.obs),
         },
         actions: u32_bytes(unroll.actions.iter().map(|&a| a as u32)),
-        log_probs: f32_bytes_owned(unroll.log_probs),
-        values: f32_bytes_owned(unroll.values),
-        rewards: f32_bytes_owned(unroll.rewards),
+        log_probs: f32_bytes(unroll.log_probs),
+        values: f32_bytes(unroll.values),
+        rewards: f32_bytes(unroll.rewards),
         dones: unroll
             .dones
             .iter()
             .map(|&d| u8::from(d))
             .collect::<Vec<_>>()
             .into(),
-        episode_returns: f32_bytes_owned(unroll.episode_returns),
+        episode_returns: f32_bytes(unroll.episode_returns),
         episode_envs: u32_bytes(unroll.episode_envs.iter().map(|&e| e as u32)),
     }
 }
@@ -264,27 +264,18 @@ fn all_finite(xs: &[f32]) -> bool {
     })
 }
 
-/// f32 little-endian bytes of `xs`. On a little-endian machine those are the floats' own
-/// memory, so one `memcpy`: the per-float loop this replaces did not vectorise (a store and
-/// a capacity check per float) and took a quarter of a CT-graph unroll's delivery.
-pub fn f32_bytes(xs: &[f32]) -> Bytes {
+/// f32 little-endian bytes of `xs`, which the caller is done with. On a little-endian
+/// machine those are the floats' own memory, so the vector itself becomes the bytes' storage,
+/// without a copy: the per-float loop that the other machines keep did not vectorise here (a
+/// store and a capacity check per float) and took a quarter of a CT-graph unroll's delivery.
+pub fn f32_bytes(xs: Vec<f32>) -> Bytes {
     if cfg!(target_endian = "little") {
-        Bytes::from(bytemuck::cast_slice::<f32, u8>(xs).to_vec())
+        Bytes::from_owner(LeWords(xs))
     } else {
         xs.iter()
             .flat_map(|x| x.to_le_bytes())
             .collect::<Vec<u8>>()
             .into()
-    }
-}
-
-/// [`f32_bytes`] of a vector the caller is done with: the vector itself becomes the bytes'
-/// storage on a little-endian machine.
-fn f32_bytes_owned(xs: Vec<f32>) -> Bytes {
-    if cfg!(target_endian = "little") {
-        Bytes::from_owner(LeWords(xs))
-    } else {
-        f32_bytes(&xs)
     }
 }
 
@@ -407,8 +398,7 @@ mod tests {
     fn words_travel_little_endian() {
         let xs = [1.0f32, -2.5, f32::MIN_POSITIVE, 3.0e38];
         let want: Vec<u8> = xs.iter().flat_map(|x| x.to_le_bytes()).collect();
-        assert_eq!(f32_bytes(&xs).as_ref(), want.as_slice());
-        assert_eq!(f32_bytes_owned(xs.to_vec()).as_ref(), want.as_slice());
+        assert_eq!(f32_bytes(xs.to_vec()).as_ref(), want.as_slice());
         // An odd offset: message bytes need not be aligned for f32.
         let mut shifted = vec![0xAB];
         shifted.extend_from_slice(&want);
@@ -512,7 +502,7 @@ mod tests {
             ),
             (
                 "rewards",
-                Box::new(|m| m.rewards = f32_bytes(&[f32::NAN; 6])),
+                Box::new(|m| m.rewards = f32_bytes(vec![f32::NAN; 6])),
             ),
             (
                 "episode_envs",
