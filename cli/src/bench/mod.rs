@@ -16,7 +16,8 @@ pub enum BenchCommand {
         opts: BenchOpts,
     },
     /// Latency of the hand-written networks: masked MLP and Nature CNN train steps and
-    /// inference, and the effective-weight recompute W ⊙ M.
+    /// inference, each with the GFLOP/s of its matrix products, and the effective-weight
+    /// recompute W ⊙ M.
     Nn {
         #[command(flatten)]
         opts: BenchOpts,

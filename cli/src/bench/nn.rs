@@ -2,7 +2,9 @@
 //! ProcGen Nature CNN (SPEC §2.3), each trained one step and run for inference, and the
 //! effective-weight recompute `W ⊙ M` (what a snapshot for the evaluator costs per task).
 //!
-//! Every figure is the median wall time of one call over repeated calls for `--seconds`.
+//! Every figure is the median wall time of one call over repeated calls for `--seconds`,
+//! followed by the GFLOP/s of that call's matrix products (`2·m·n·k` each, forward and
+//! backward; the element-wise passes over the mask bank are in the time but not counted).
 //! A train step is what the learner does per minibatch (`learner::trainer::Masked`):
 //!
 //! ```text
@@ -73,6 +75,8 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         });
     };
 
+    let mlp = MlpConfig::ctgraph_minigrid(CT8_INPUT_DIM);
+    let cnn = NatureCnnConfig::procgen();
     // The targets are for one thread; the learner's step (all cores for the bank's passes)
     // is shown beside them, and at CT8's last task, whose mask combines all eight.
     let learner = Threads::all_cores();
@@ -95,6 +99,15 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         ),
         ("RI", MaskMethod::Ri, 0, 64, Threads::single(), Some(450.0)),
         ("RI", MaskMethod::Ri, 0, 8, Threads::single(), Some(80.0)),
+        (
+            "LC",
+            MaskMethod::Lc,
+            LC_LEARNED,
+            512,
+            Threads::single(),
+            None,
+        ),
+        ("RI", MaskMethod::Ri, 0, 512, Threads::single(), None),
         ("RI", MaskMethod::Ri, 0, 8, learner, None),
         ("LC", MaskMethod::Lc, LC_LEARNED, 8, learner, None),
         (
@@ -114,28 +127,42 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         } else {
             String::new()
         };
+        let case = format!(
+            "mlp train b{batch} {name}{tasks}, {}",
+            threads_label(threads)
+        );
         push(
-            format!(
-                "mlp train b{batch} {name}{tasks}, {}",
-                threads_label(threads)
-            ),
+            case.clone(),
             secs * 1e6,
             "µs",
             target_us.map(Target::AtMost),
         );
+        push(
+            format!("{case}: products"),
+            gflops(mlp.product_flops(batch).train_step(), secs),
+            "GFLOP/s",
+            None,
+        );
     }
 
-    for (batch, target_us) in [(1, Some(10.0)), (4, None)] {
+    for (batch, target_us) in [(1, Some(10.0)), (4, None), (16, None)] {
         let (snapshot, task, obs) = mlp_inference(batch)?;
         let secs = median_secs(opts.seconds, || {
             snapshot.infer(task, obs.view())?;
             Ok(())
         })?;
+        let case = format!("mlp infer b{batch} LC snapshot, 1 thread");
         push(
-            format!("mlp infer b{batch} LC snapshot, 1 thread"),
+            case.clone(),
             secs * 1e6,
             "µs",
             target_us.map(Target::AtMost),
+        );
+        push(
+            format!("{case}: products"),
+            gflops(mlp.product_flops(batch).forward, secs),
+            "GFLOP/s",
+            None,
         );
     }
 
@@ -143,30 +170,44 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     for (n_threads, target_ms) in [(CNN_TRAIN_THREADS, Some(80.0)), (1, None)] {
         let mut step = CnnTrainStep::new(CNN_TRAIN_BATCH, Threads::new(n_threads))?;
         let secs = median_secs(opts.seconds, || step.run())?;
+        let case = format!(
+            "cnn train b{CNN_TRAIN_BATCH} (T20xB32) RI, {}",
+            threads_label(Threads::new(n_threads))
+        );
         push(
-            format!(
-                "cnn train b{CNN_TRAIN_BATCH} (T20xB32) RI, {}",
-                threads_label(Threads::new(n_threads))
-            ),
+            case.clone(),
             secs * 1e3,
             "ms",
             target_ms.map(Target::AtMost),
+        );
+        push(
+            format!("{case}: products"),
+            gflops(cnn.product_flops(CNN_TRAIN_BATCH)?.train_step(), secs),
+            "GFLOP/s",
+            None,
         );
     }
 
     for (batch, target_ms) in [(64, Some(3.0)), (1, None)] {
         let mut infer = CnnInference::new(batch)?;
         let secs = median_secs(opts.seconds, || infer.run())?;
+        let case = format!("cnn infer b{batch} RI, 1 thread");
         push(
-            format!("cnn infer b{batch} RI, 1 thread"),
+            case.clone(),
             secs * 1e3,
             "ms",
             target_ms.map(Target::AtMost),
         );
+        push(
+            format!("{case}: products"),
+            gflops(cnn.product_flops(batch)?.forward, secs),
+            "GFLOP/s",
+            None,
+        );
     }
 
-    let mlp_shapes = MlpConfig::ctgraph_minigrid(CT8_INPUT_DIM).masked_shapes();
-    let cnn_shapes = NatureCnnConfig::procgen().masked_shapes();
+    let mlp_shapes = mlp.masked_shapes();
+    let cnn_shapes = cnn.masked_shapes();
     for (net, shapes, method, n_tasks) in [
         ("mlp", &mlp_shapes, MaskMethod::Lc, LC_RECOMPUTE_TASKS),
         ("mlp", &mlp_shapes, MaskMethod::Ri, 1),
@@ -191,6 +232,12 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         );
     }
     Ok(figures)
+}
+
+/// The rate of the matrix products of a call that took `secs`
+/// ([`nn::arch::ProductFlops`]: element-wise work is in the time, not in the count).
+fn gflops(flops: f64, secs: f64) -> f64 {
+    flops / secs / 1e9
 }
 
 fn threads_label(threads: Threads) -> String {

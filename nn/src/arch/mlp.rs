@@ -46,6 +46,19 @@ impl MlpConfig {
         self.layers().into_iter().map(|l| l.weight_shape).collect()
     }
 
+    /// The matrix-product FLOPs of a forward and backward pass over `batch` rows.
+    pub fn product_flops(&self, batch: usize) -> super::ProductFlops {
+        let mut flops = super::ProductFlops::default();
+        for (l, spec) in self.layers().iter().enumerate() {
+            let [out, inner] = spec.weight_shape[..] else {
+                unreachable!("linear layers have 2-D weights")
+            };
+            // Both heads read the last hidden layer; only L1 reads the data.
+            flops.add(batch, inner, out, l == 0);
+        }
+        flops
+    }
+
     fn layers(&self) -> Vec<LayerSpec> {
         const NAMES: [&str; 8] = ["l1", "l2", "l3", "l4", "l5", "l6", "l7", "l8"];
         let mut layers = Vec::new();

@@ -72,6 +72,30 @@ pub trait Network {
     }
 }
 
+/// Floating-point operations of a network's matrix products for one batch, counted as
+/// `2·m·n·k` per product (what GFLOP/s figures divide): the forward pass, and the backward
+/// pass's weight gradients and input gradients (none for the first layer, whose input is the
+/// data). The element-wise work (activations, masks, optimiser) is not counted.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ProductFlops {
+    pub forward: f64,
+    pub backward: f64,
+}
+
+impl ProductFlops {
+    /// Forward and backward: one train step.
+    pub fn train_step(self) -> f64 {
+        self.forward + self.backward
+    }
+
+    /// Adds a layer whose forward is one `[rows, inner] × [inner, out]` product.
+    fn add(&mut self, rows: usize, inner: usize, out: usize, first: bool) {
+        let product = 2.0 * rows as f64 * inner as f64 * out as f64;
+        self.forward += product;
+        self.backward += if first { product } else { 2.0 * product };
+    }
+}
+
 /// Views of owned tensors, for passing a stored list of effective weights to `forward`.
 pub fn views(tensors: &[ArrayD<f32>]) -> Vec<ArrayViewD<'_, f32>> {
     tensors.iter().map(ArrayD::view).collect()

@@ -58,6 +58,25 @@ impl NatureCnnConfig {
             .unwrap_or_default()
     }
 
+    /// The matrix-product FLOPs of a forward and backward pass over `batch` frames: each conv
+    /// as its im2col product (`[B·H'·W', C·k·k] × [C·k·k, O]`), then fc and both heads.
+    pub fn product_flops(&self, batch: usize) -> Result<super::ProductFlops> {
+        let geom = self.geometry()?;
+        let mut flops = super::ProductFlops::default();
+        for (l, conv) in geom.convs.iter().enumerate() {
+            let (oh, ow) = geom.hw[l + 1];
+            let patch = conv.in_channels * conv.kernel * conv.kernel;
+            flops.add(batch * oh * ow, patch, conv.out_channels, l == 0);
+        }
+        for spec in &geom.layers(self)[FC..] {
+            let [out, inner] = spec.weight_shape[..] else {
+                unreachable!("fc and heads have 2-D weights")
+            };
+            flops.add(batch, inner, out, false);
+        }
+        Ok(flops)
+    }
+
     fn geometry(&self) -> Result<Geometry> {
         let convs = [
             Conv2d::new(self.in_channels, 32, 8, 4, 0),

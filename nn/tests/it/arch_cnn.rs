@@ -243,3 +243,20 @@ fn inference_only_forward_matches_the_training_forward() {
     run(&mut net);
     net.backward(&[], d_logits.view(), d_value.view()).unwrap();
 }
+
+#[test]
+fn product_flops_follow_the_im2col_products() {
+    // 3×64×64 → conv1 32@8×8/4 → 15×15 → conv2 64@4×4/2 → 6×6 → conv3 64@3×3/1 → 4×4
+    // → fc 1024→512 → heads on 512 + 1 + 15 = 528 inputs (15 logits, 1 value).
+    let flops = NatureCnnConfig::procgen().product_flops(640).unwrap();
+    let conv1: usize = 2 * 225 * (3 * 64) * 32;
+    let per_frame = conv1
+        + 2 * 36 * (32 * 16) * 64
+        + 2 * 16 * (64 * 9) * 64
+        + 2 * 1024 * 512
+        + 2 * 528 * 15
+        + 2 * 528;
+    assert_eq!(per_frame, 7_369_216);
+    assert_eq!(flops.forward, (640 * per_frame) as f64);
+    assert_eq!(flops.backward, (640 * (2 * per_frame - conv1)) as f64);
+}

@@ -260,3 +260,23 @@ fn wrong_inputs_are_errors() {
         .is_err()
     );
 }
+
+#[test]
+fn product_flops_count_every_product_once() {
+    // CT8 at batch 8: L1 152→200, L2 and L3 200→200, actor 200→3, critic 200→1.
+    let flops = MlpConfig::ctgraph_minigrid(152).product_flops(8);
+    let per_layer: [usize; 5] = [152 * 200, 200 * 200, 200 * 200, 200 * 3, 200];
+    let forward: usize = per_layer.iter().map(|mk| 2 * 8 * mk).sum();
+    assert_eq!(flops.forward, 1_779_200.0);
+    assert_eq!(flops.forward, forward as f64);
+    // dW for every layer, dx for all but L1 (its input is the data).
+    assert_eq!(
+        flops.backward,
+        2.0 * flops.forward - (2 * 8 * 152 * 200) as f64
+    );
+    assert_eq!(flops.train_step(), flops.forward + flops.backward);
+    assert_eq!(
+        MlpConfig::ctgraph_minigrid(152).product_flops(64).forward,
+        8.0 * flops.forward
+    );
+}
