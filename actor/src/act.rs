@@ -77,12 +77,25 @@ pub fn run(
     sink: &mut dyn UnrollSink,
     stop: &AtomicBool,
 ) -> Result<ActorReport, ActorError> {
+    let mut report = ActorReport::default();
+    run_counting(spec, source, sink, stop, &mut report)?;
+    Ok(report)
+}
+
+/// [`run`], adding what it sends to `report` as it goes, so that what a lost link's
+/// incarnation sent is counted too (a process actor's totals over its incarnations).
+pub fn run_counting(
+    spec: &ActorSpec,
+    source: &mut dyn PolicySource,
+    sink: &mut dyn UnrollSink,
+    stop: &AtomicBool,
+    report: &mut ActorReport,
+) -> Result<(), ActorError> {
     let index = spec.index;
     let link = |source| ActorError::Link { index, source };
     let mut head = Head::default();
     let mut policy: Option<Arc<dyn Policy>> = None;
     let mut visit: Option<Visit> = None;
-    let mut report = ActorReport::default();
     // PPO: the (position, version) last acted on; the next rollout waits for a newer one.
     let mut acted: Option<(u32, u64)> = None;
     let done_with = |head: &Head, acted: Option<(u32, u64)>| {
@@ -123,12 +136,13 @@ pub fn run(
             &mut v.rng,
         )
         .map_err(|source| ActorError::Policy { index, source })?;
-        report.frames += (unroll.unroll_len * unroll.n_envs) as u64;
+        let frames = (unroll.unroll_len * unroll.n_envs) as u64;
         sink.send(unroll, head.position).map_err(link)?;
         acted = Some((head.position, head.version));
         report.unrolls += 1;
+        report.frames += frames;
     }
-    Ok(report)
+    Ok(())
 }
 
 /// Fresh environments for the visit at `head.position`, seeded as every process seeds them.
@@ -157,4 +171,104 @@ fn open_visit(spec: &ActorSpec, head: &Head) -> Result<Visit, EnvError> {
         venv,
         rng: Pcg64::seed_from_u64(derive_seed(seed, 1)),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{Array1, Array2, ArrayView2};
+    use transport::board::PolicyBoard;
+
+    /// Uniform logits and zero values for CT8's observation rows.
+    struct Uniform;
+
+    impl Policy for Uniform {
+        fn obs_dim(&self) -> usize {
+            152
+        }
+        fn n_actions(&self) -> usize {
+            3
+        }
+        fn infer(
+            &self,
+            _task: usize,
+            obs: ArrayView2<'_, f32>,
+        ) -> nn::Result<(Array2<f32>, Array1<f32>)> {
+            Ok((Array2::zeros((obs.nrows(), 3)), Array1::zeros(obs.nrows())))
+        }
+    }
+
+    /// Takes `room` unrolls, then fails as a dropped connection does (or, with `board`,
+    /// announces the end of the run instead).
+    struct Limited {
+        room: usize,
+        finish: Option<Arc<PolicyBoard>>,
+    }
+
+    impl UnrollSink for Limited {
+        fn send(&mut self, _unroll: envs::Unroll, _position: u32) -> Result<(), TransportError> {
+            if self.room == 0 {
+                return match &self.finish {
+                    Some(board) => {
+                        board.set_state(RunState::Finished);
+                        Ok(())
+                    }
+                    None => Err(TransportError::Closed("the test's stream")),
+                };
+            }
+            self.room -= 1;
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_lost_links_unrolls_count_towards_the_actors_totals() {
+        let board = Arc::new(PolicyBoard::default());
+        let head = Head {
+            state: RunState::Training,
+            ..Head::default()
+        };
+        board.publish(head, Some(Arc::new(Uniform)), Default::default());
+        let spec = ActorSpec {
+            curriculum: "ct8".into(),
+            envs_per_actor: 2,
+            unroll_len: 5,
+            seed: 1,
+            index: 0,
+            sync: None,
+        };
+        let stop = AtomicBool::new(false);
+        let mut sent = ActorReport::default();
+        let mut lost = Limited {
+            room: 3,
+            finish: None,
+        };
+        let err = run_counting(&spec, &mut board.clone(), &mut lost, &stop, &mut sent);
+        assert!(matches!(err, Err(ActorError::Link { .. })), "{err:?}");
+        assert_eq!(
+            sent,
+            ActorReport {
+                unrolls: 3,
+                frames: 30
+            }
+        );
+        // The next incarnation adds to the same totals; the unroll that finished the run was
+        // taken by the sink too.
+        let mut last = Limited {
+            room: 2,
+            finish: Some(board.clone()),
+        };
+        run_counting(&spec, &mut board.clone(), &mut last, &stop, &mut sent).unwrap();
+        assert_eq!(
+            sent,
+            ActorReport {
+                unrolls: 6,
+                frames: 60
+            }
+        );
+        assert_eq!(
+            run(&spec, &mut board.clone(), &mut last, &stop).unwrap(),
+            ActorReport::default()
+        );
+    }
 }

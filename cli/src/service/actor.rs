@@ -5,7 +5,7 @@
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use ::actor::act::{ActorError, ActorSpec, Shard};
+use ::actor::act::{ActorError, ActorReport, ActorSpec, Shard, run_counting};
 use transport::grpc::client::LearnerLink;
 use transport::shm::ShmUnrollSink;
 
@@ -43,6 +43,10 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
     let patience = Duration::from_secs(args.patience_s);
     let security = args.connect.security()?;
     let mut backoff = Duration::from_millis(200);
+    // Over every incarnation: a learner that restarts (or closes a stream as it shuts
+    // down) starts a new one, and the last may send nothing.
+    let mut sent = ActorReport::default();
+    let mut incarnations = 0u32;
     loop {
         let link = LearnerLink::connect(&args.learner, &security, patience)?;
         let join = link.join(&name, if args.shm { "shm" } else { "grpc" })?;
@@ -67,6 +71,7 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
             index: join.actor_id,
             sync,
         };
+        incarnations += 1;
         tracing::info!(
             actor_id = join.actor_id,
             incarnation = join.incarnation,
@@ -76,22 +81,25 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
         let mut source = link.policy_source(template.decode);
         let acted = if args.shm {
             let mut sink = ShmUnrollSink::open(&join)?.with_shard(args.shard);
-            ::actor::act::run(&spec, &mut source, &mut sink, &stop).map(|report| (report, None))
+            run_counting(&spec, &mut source, &mut sink, &stop, &mut sent).map(|()| None)
         } else {
             let mut sink = link.unroll_sink(&join).with_shard(args.shard);
-            ::actor::act::run(&spec, &mut source, &mut sink, &stop).and_then(|report| {
+            run_counting(&spec, &mut source, &mut sink, &stop, &mut sent).and_then(|()| {
                 let summary = sink.finish().map_err(|source| ActorError::Link {
                     index: join.actor_id,
                     source,
                 })?;
-                Ok((report, Some(summary)))
+                Ok(Some(summary))
             })
         };
         match acted {
-            Ok((report, summary)) => {
+            Ok(summary) => {
+                // `accepted`/`rejected`: the learner's count for the last stream only (a
+                // lost stream's summary never arrives).
                 tracing::info!(
-                    unrolls = report.unrolls,
-                    frames = report.frames,
+                    unrolls = sent.unrolls,
+                    frames = sent.frames,
+                    incarnations,
                     accepted = summary.as_ref().map(|s| s.accepted),
                     rejected = summary.as_ref().map(|s| s.rejected),
                     "actor done"
@@ -99,7 +107,12 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
                 return Ok(());
             }
             Err(ActorError::Link { source, .. }) if !stop.load(Ordering::Relaxed) => {
-                tracing::warn!(error = %source, retry_in = ?backoff, "lost the learner; joining again");
+                tracing::warn!(
+                    error = %source,
+                    unrolls = sent.unrolls,
+                    retry_in = ?backoff,
+                    "lost the learner; joining again"
+                );
                 std::thread::sleep(backoff);
                 backoff = (backoff * 2).min(Duration::from_secs(5));
             }
