@@ -130,6 +130,8 @@ impl RowNet for NatureCnn {
 
     fn prepare_for_inference(&mut self) {
         self.set_inference_only(true);
+        // A snapshot's weights never change.
+        self.set_pinned_weights(true);
     }
 }
 

@@ -500,6 +500,7 @@ impl CnnInference {
         net.set_threads(Threads::single());
         // As `NetSnapshot` sets it up for actors and the evaluator.
         net.set_inference_only(true);
+        net.set_pinned_weights(true);
         let (bank, task) = bank_at_task(procgen_bank(), &net.masked_shapes(), 0)?;
         let effective = bank.compute_effective_weights(task)?;
         let mut rng = Pcg64Mcg::seed_from_u64(SEED);

@@ -13,7 +13,9 @@
 //! U(±1/√fan_in), heads not scaled. Conv activations are stored channels-last (NHWC);
 //! see [`crate::layers::conv`].
 
-use ndarray::{ArrayD, ArrayView1, ArrayView2, ArrayView4, ArrayViewD, ArrayViewMut2, Axis, s};
+use ndarray::{
+    Array2, ArrayD, ArrayView1, ArrayView2, ArrayView4, ArrayViewD, ArrayViewMut2, Axis, s,
+};
 use rand::Rng;
 
 use super::dense::{Act, Dense};
@@ -130,6 +132,36 @@ impl Geometry {
 /// than the whole-batch matrices; 512 KB, 4%).
 pub const INFERENCE_COLS_BYTES: usize = 2 * 1024 * 1024;
 
+/// Weight sets whose patch-order conv weights a pinned network keeps: a ProcGen snapshot's
+/// twelve tasks fit.
+pub const PATCH_CACHE_SETS: usize = 16;
+
+/// Patch-order conv weights of pinned weight sets, by the addresses of their conv weights.
+#[derive(Debug, Default)]
+struct PatchCache {
+    sets: Vec<([usize; 3], [Array2<f32>; 3])>,
+}
+
+impl PatchCache {
+    fn find(&self, key: [usize; 3]) -> Option<usize> {
+        self.sets.iter().position(|(k, _)| *k == key)
+    }
+
+    fn insert(&mut self, key: [usize; 3], wp: [Array2<f32>; 3]) {
+        if self.sets.len() == PATCH_CACHE_SETS {
+            self.sets.remove(0);
+        }
+        self.sets.push((key, wp));
+    }
+}
+
+/// A copy's weights live at other addresses: it starts empty.
+impl Clone for PatchCache {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
 const FC: usize = 3;
 const POLICY: usize = 4;
 const BASELINE: usize = 5;
@@ -144,6 +176,10 @@ pub struct NatureCnn {
     batch: usize,
     /// Forward passes keep nothing for a backward pass ([`Self::set_inference_only`]).
     inference_only: bool,
+    /// The weights passed in never change in place ([`Self::set_pinned_weights`]).
+    pinned: bool,
+    /// Patch-order conv weights of pinned weight sets.
+    patch_cache: PatchCache,
     /// Whether the last forward pass kept what `backward` needs.
     kept_for_backward: bool,
     /// u8 frames converted to f32 / 255, stored `[B, H, W, C]`.
@@ -206,6 +242,8 @@ impl NatureCnn {
             threads: Threads::all_cores(),
             batch: 0,
             inference_only: false,
+            pinned: false,
+            patch_cache: PatchCache::default(),
             kept_for_backward: false,
             frames: Buffer::new(),
             cols: Default::default(),
@@ -228,6 +266,19 @@ impl NatureCnn {
     /// a backward pass, and `backward` is an error. Off by default.
     pub fn set_inference_only(&mut self, inference_only: bool) {
         self.inference_only = inference_only;
+    }
+
+    /// A promise that the weights forward passes read (the effective weights passed in, or
+    /// in plain form the network's own) never change in place while this network lives, as
+    /// in a snapshot (`NetSnapshot`): each weight set's conv weights are then put in patch
+    /// order once (kept by their addresses, up to [`PATCH_CACHE_SETS`] sets) instead of on
+    /// every pass, where the permutation was 30–45% of a batch-1 forward. Off by default;
+    /// turning it off forgets the kept copies, and a clone starts without them.
+    pub fn set_pinned_weights(&mut self, pinned: bool) {
+        self.pinned = pinned;
+        if !pinned {
+            self.patch_cache = PatchCache::default();
+        }
     }
 
     /// The sizes.
@@ -327,6 +378,10 @@ impl NatureCnn {
         self.batch = b;
         self.kept_for_backward = !self.inference_only;
         let t = self.threads;
+        let key = self
+            .pinned
+            .then(|| [0, 1, 2].map(|l| self.store.weight(effective, l).as_ptr() as usize));
+        let hit = key.and_then(|k| self.patch_cache.find(k));
         for l in 0..3 {
             let conv = self.geom.convs[l];
             let (oh, ow) = self.geom.hw[l + 1];
@@ -350,8 +405,14 @@ impl NatureCnn {
                     nhwc_view(done[l - 1].view2(), b, ih, iw)?
                 }
             };
-            let w = conv_weight(self.store.weight(effective, l))?;
-            conv.weight_to_patch_order(w, self.wp[l].view2_mut())?;
+            let wp = match hit {
+                Some(i) => self.patch_cache.sets[i].1[l].view(),
+                None => {
+                    let w = conv_weight(self.store.weight(effective, l))?;
+                    conv.weight_to_patch_order(w, self.wp[l].view2_mut())?;
+                    self.wp[l].view2()
+                }
+            };
             let forward = if self.inference_only {
                 Conv2d::forward_blocked
             } else {
@@ -360,13 +421,17 @@ impl NatureCnn {
             forward(
                 &conv,
                 input,
-                self.wp[l].view2(),
+                wp,
                 self.store.bias(l),
                 self.cols[l].view2_mut(),
                 rest[0].view2_mut(),
                 t,
             )?;
             relu_inplace(rest[0].view2_mut());
+        }
+        if let (Some(key), None) = (key, hit) {
+            let wp = [0, 1, 2].map(|l| self.wp[l].view2().to_owned());
+            self.patch_cache.insert(key, wp);
         }
         let (h3, w3) = self.geom.hw[3];
         self.flat.reshape(&[b, self.geom.flat()]);

@@ -123,7 +123,7 @@ impl Conv2d {
     }
 
     /// `wp[o, (i·k + j)·C + c] ← w[o, (c·k + i)·k + j]`: PyTorch's `[O, C·k·k]` weight in the
-    /// patch order of `cols`.
+    /// patch order of `cols`. Both in standard layout.
     pub fn weight_to_patch_order(
         &self,
         w: ArrayView2<'_, f32>,
@@ -133,11 +133,16 @@ impl Conv2d {
         let w4 = w
             .into_shape_with_order((o, c, k, k))
             .map_err(|_| layout_error("conv weight", &[o, c * k * k]))?;
-        let wp4 = wp
+        let mut wp4 = wp
             .into_shape_with_order((o, k, k, c))
             .map_err(|_| layout_error("conv patch-order weight", &[o, k * k * c]))?;
-        let mut wp4 = wp4.permuted_axes([0, 3, 1, 2]);
-        wp4.assign(&w4);
+        // Per output channel a [C, k·k] → [k·k, C] transpose. ndarray's `assign` over the
+        // permuted view walked lanes of k (3 to 8) elements and took 45% of a batch-1
+        // forward (what the evaluator runs per step); a plain loop is one pass.
+        let (Some(src), Some(dst)) = (w4.as_slice(), wp4.as_slice_mut()) else {
+            return Err(layout_error("conv weight", &[o, c * k * k]));
+        };
+        transpose_rows(src, dst, c, k * k);
         Ok(())
     }
 
@@ -154,7 +159,10 @@ impl Conv2d {
         let mut dw4 = dw
             .into_shape_with_order((o, c, k, k))
             .map_err(|_| layout_error("conv gradient", &[o, c * k * k]))?;
-        dw4.assign(&dwp4.permuted_axes([0, 3, 1, 2]));
+        let (Some(src), Some(dst)) = (dwp4.as_slice(), dw4.as_slice_mut()) else {
+            return Err(layout_error("conv gradient", &[o, c * k * k]));
+        };
+        transpose_rows(src, dst, k * k, c);
         Ok(())
     }
 
@@ -552,11 +560,58 @@ fn col2im_image(g: &Geom, rows: &[f32], mut dx: ArrayViewMut3<'_, f32>) {
     }
 }
 
+/// Each `rows × cols` block of `src` (row-major, one after the other) transposed into the
+/// matching `cols × rows` block of `dst`: `dst[b][j][i] = src[b][i][j]`.
+fn transpose_rows(src: &[f32], dst: &mut [f32], rows: usize, cols: usize) {
+    debug_assert_eq!(src.len(), dst.len());
+    let block = rows * cols;
+    for (s, d) in src.chunks_exact(block).zip(dst.chunks_exact_mut(block)) {
+        for (i, row) in s.chunks_exact(cols).enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                d[j * rows + i] = v;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::gradcheck::{assert_close, numeric_grad, random_array};
-    use ndarray::{Array1, Array2, Array4, ArrayD};
+    use ndarray::{Array1, Array2, Array4, ArrayD, ShapeBuilder};
+
+    #[test]
+    fn patch_order_is_the_index_map_for_any_layout_and_inverts() {
+        // The Nature CNN's three convs, and a small odd one.
+        for (c, o, k) in [(3, 32, 8), (32, 64, 4), (64, 64, 3), (5, 2, 1)] {
+            let layer = Conv2d::new(c, o, k, 1, 0);
+            let kk = k * k;
+            let w = random_array(&[o, c * kk], 41).mapv(|v| v as f32);
+            let w: Array2<f32> = w.into_dimensionality().unwrap();
+            let want = Array2::from_shape_fn((o, kk * c), |(oi, q)| {
+                let (p, ci) = (q / c, q % c);
+                w[[oi, ci * kk + p]]
+            });
+            let mut fast = Array2::<f32>::zeros((o, kk * c));
+            layer
+                .weight_to_patch_order(w.view(), fast.view_mut())
+                .unwrap();
+            assert_eq!(fast, want, "C={c} O={o} k={k}");
+            // Only row-major weights are taken, with an error naming the tensor otherwise.
+            let mut w_f = Array2::<f32>::zeros((o, c * kk).f());
+            w_f.assign(&w);
+            let mut out = Array2::<f32>::zeros((o, kk * c));
+            if o > 1 && c * kk > 1 {
+                let err = layer.weight_to_patch_order(w_f.view(), out.view_mut());
+                assert!(err.unwrap_err().to_string().contains("conv weight"));
+            }
+            let mut back = Array2::<f32>::zeros((o, c * kk));
+            layer
+                .grad_from_patch_order(fast.view(), back.view_mut())
+                .unwrap();
+            assert_eq!(back, w);
+        }
+    }
 
     /// Direct f64 convolution, the reference for the im2col path.
     fn conv_ref(layer: &Conv2d, x: &Array4<f64>, w: &Array4<f64>, b: &Array1<f64>) -> Array4<f64> {

@@ -260,3 +260,49 @@ fn product_flops_follow_the_im2col_products() {
     assert_eq!(flops.forward, (640 * per_frame) as f64);
     assert_eq!(flops.backward, (640 * (2 * per_frame - conv1)) as f64);
 }
+
+#[test]
+fn pinned_weights_give_the_same_bits_for_every_weight_set() {
+    // Masked form, two weight sets used in turns (an evaluator snapshot's tasks), with and
+    // without pinning: the kept patch-order copies must belong to the set they came from.
+    let config = small_config();
+    let mut plain = NatureCnn::masked(config.clone()).unwrap();
+    plain.set_threads(nn::Threads::single());
+    plain.set_inference_only(true);
+    let mut pinned = plain.clone();
+    pinned.set_pinned_weights(true);
+    let shapes = plain.masked_shapes();
+    let sets: Vec<Vec<ArrayD<f32>>> = (0..2)
+        .map(|s| {
+            random_weights(&shapes, 50 + 10 * s)
+                .iter()
+                .map(to_f32)
+                .collect()
+        })
+        .collect();
+    let b = 3;
+    let side = config.image_size;
+    let reward = Array1::from_elem(b, 0.25f32);
+    let actions: Vec<usize> = (0..b).map(|i| i % config.n_actions).collect();
+    for (round, set) in [0, 1, 0, 1, 1, 0].into_iter().enumerate() {
+        let x = random(&[b, config.in_channels, side, side], 1.0, 70 + round as u64)
+            .mapv(|v| v as f32)
+            .into_dimensionality::<Ix4>()
+            .unwrap();
+        let run = |net: &mut NatureCnn| {
+            let out = net
+                .forward(&views(&sets[set]), x.view(), reward.view(), &actions)
+                .unwrap();
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            (
+                bits(out.logits.to_owned().as_slice().unwrap()),
+                bits(out.value.to_owned().as_slice().unwrap()),
+            )
+        };
+        assert_eq!(
+            run(&mut pinned),
+            run(&mut plain),
+            "round {round}, set {set}"
+        );
+    }
+}
