@@ -137,8 +137,9 @@ impl Conv2d {
             .into_shape_with_order((o, k, k, c))
             .map_err(|_| layout_error("conv patch-order weight", &[o, k * k * c]))?;
         // Per output channel a [C, k·k] → [k·k, C] transpose. ndarray's `assign` over the
-        // permuted view walked lanes of k (3 to 8) elements and took 45% of a batch-1
-        // forward (what the evaluator runs per step); a plain loop is one pass.
+        // permuted view walked lanes of k (3 to 8) elements: 45% of a batch-1 forward (what
+        // the evaluator runs per step), and this loop still ~30%, which is why snapshots keep
+        // the result (`NatureCnn::set_pinned_weights`).
         let (Some(src), Some(dst)) = (w4.as_slice(), wp4.as_slice_mut()) else {
             return Err(layout_error("conv weight", &[o, c * k * k]));
         };
@@ -581,7 +582,7 @@ mod tests {
     use ndarray::{Array1, Array2, Array4, ArrayD, ShapeBuilder};
 
     #[test]
-    fn patch_order_is_the_index_map_for_any_layout_and_inverts() {
+    fn patch_order_is_the_index_map_and_inverts() {
         // The Nature CNN's three convs, and a small odd one.
         for (c, o, k) in [(3, 32, 8), (32, 64, 4), (64, 64, 3), (5, 2, 1)] {
             let layer = Conv2d::new(c, o, k, 1, 0);
