@@ -198,8 +198,8 @@ mod tests {
         }
     }
 
-    /// Takes `room` unrolls, then fails as a dropped connection does (or, with `board`,
-    /// announces the end of the run instead).
+    /// Takes `room` unrolls, then fails as a dropped connection does (or, with `finish`,
+    /// takes one more and announces the end of the run on that board instead).
     struct Limited {
         room: usize,
         finish: Option<Arc<PolicyBoard>>,
