@@ -137,7 +137,14 @@ pub fn run_counting(
         )
         .map_err(|source| ActorError::Policy { index, source })?;
         let frames = (unroll.unroll_len * unroll.n_envs) as u64;
-        sink.send(unroll, head.position).map_err(link)?;
+        match sink.send(unroll, head.position) {
+            Ok(()) => {}
+            // The learner ended the run while this unroll waited for room (a full queue at
+            // the last step), or was told to stop and closed its queue: the end, not a loss.
+            Err(TransportError::RunFinished) => break,
+            Err(_) if stop.load(Ordering::Relaxed) => break,
+            Err(e) => return Err(link(e)),
+        }
         acted = Some((head.position, head.version));
         report.unrolls += 1;
         report.frames += frames;
@@ -270,5 +277,43 @@ mod tests {
             run(&spec, &mut board.clone(), &mut last, &stop).unwrap(),
             ActorReport::default()
         );
+    }
+
+    /// `maskrl run`'s IMPALA actors wait on a full queue while the learner ends the run
+    /// (sets `Finished`, tells them to stop, closes the queue): that is the end, not a
+    /// failure that fails the run.
+    #[test]
+    fn an_actor_waiting_on_a_full_queue_when_the_run_stops_ends_cleanly() {
+        let board = Arc::new(PolicyBoard::default());
+        let head = Head {
+            state: RunState::Training,
+            ..Head::default()
+        };
+        board.publish(head, Some(Arc::new(Uniform)), Default::default());
+        let queue = Arc::new(transport::queue::UnrollQueue::new(1));
+        let spec = ActorSpec {
+            curriculum: "ct8".into(),
+            envs_per_actor: 2,
+            unroll_len: 5,
+            seed: 1,
+            index: 0,
+            sync: None,
+        };
+        let stop = AtomicBool::new(false);
+        let report = std::thread::scope(|scope| {
+            let (mut source, mut sink) = (board.clone(), queue.clone());
+            let (spec, stop) = (&spec, &stop);
+            let actor = scope.spawn(move || run(spec, &mut source, &mut sink, stop));
+            while queue.is_empty() {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            std::thread::sleep(Duration::from_millis(100)); // the next one waits for room
+            board.set_state(RunState::Finished);
+            stop.store(true, Ordering::Relaxed);
+            queue.close();
+            actor.join().unwrap()
+        });
+        // The unroll the queue refused is not counted.
+        assert_eq!(report.unwrap().unrolls, 1);
     }
 }

@@ -32,6 +32,10 @@ pub enum TransportError {
     },
     #[error("{0} is closed")]
     Closed(&'static str),
+    /// The learner finished its curriculum and took no more unrolls: the end of the run,
+    /// not a failure of the link.
+    #[error("the run is finished: the learner takes no more unrolls")]
+    RunFinished,
     #[error("connecting to {addr}: {reason}")]
     Connect { addr: String, reason: String },
     #[error("rpc {rpc}: {status}")]

@@ -244,6 +244,11 @@ impl IngressPorts {
         let mut check = SeqCheck::default();
         let mut last_cleanup = Instant::now();
         let publishers = &target.admission.shm_publishers;
+        // Once the learner's queue closes (the run ended), samples are still taken and
+        // dropped until the ingress is stopped, so that a publisher waiting on a full buffer
+        // sees its unroll go instead of a vanished ingress, and learns of the end from the
+        // policy board as a gRPC actor does.
+        let mut closed = false;
         while !stop.load(Ordering::Relaxed) {
             if let Err(e) = self.listener.timed_wait(|_| {}, WAKE_TIMEOUT) {
                 tracing::warn!(error = ?e, "shared-memory wake-up failed");
@@ -252,8 +257,9 @@ impl IngressPorts {
             while !stop.load(Ordering::Relaxed) {
                 match self.subscriber.receive() {
                     Ok(Some(sample)) => {
-                        if !admit(sample.payload(), target, &mut check) {
-                            return; // the learner's queue closed
+                        if !closed && !admit(sample.payload(), target, &mut check) {
+                            closed = true;
+                            tracing::debug!("the learner's queue closed; draining");
                         }
                     }
                     Ok(None) => break,
@@ -345,6 +351,11 @@ impl ShmUnrollSink {
     pub fn with_shard(mut self, shard: u32) -> Self {
         self.stamp = self.stamp.with_shard(shard);
         self
+    }
+
+    /// How many unrolls no ingress took (the learner was gone or stuck past the patience).
+    pub fn undelivered(&self) -> u64 {
+        self.undelivered
     }
 
     /// Opens the ingress the learner named in `join` (`shm_service`).

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use proto::v1;
 use transport::TransportError;
+use transport::board::RunState;
 use transport::codec::{self, Origin};
 use transport::grpc::client::LearnerLink;
 use transport::grpc::security::{ClientSecurity, ClientTls, ServerTls};
@@ -189,6 +190,44 @@ fn a_full_queue_holds_a_fast_actor_back_and_drops_nothing() {
     let expected: Vec<u64> = (0..30).map(|v| v % 6).collect();
     assert_eq!(consumer.join().unwrap(), expected);
     assert_eq!(ep.queue.counters.dropped_oldest.load(Ordering::Relaxed), 0);
+}
+
+/// An actor whose unrolls wait for room when the curriculum ends is told the run is over
+/// (and its stream's summary says so); a learner that goes away otherwise is a lost link.
+#[test]
+fn the_end_of_the_run_ends_a_waiting_stream_cleanly_and_a_failure_does_not() {
+    for finished in [true, false] {
+        let ep = LearnerEndpoint {
+            room_patience: Duration::from_secs(60),
+            ..endpoint(1, None)
+        };
+        let (_server, link) = serve_and_connect(&ep);
+        let join = link.join("waiting", "grpc").unwrap();
+        let mut sink = link.unroll_sink(&join);
+        sink.send(unroll(5), 1).unwrap();
+        wait_until("the first unroll", || ep.queue.len() == 1);
+        // The second waits for room in the learner; more sit in the stream's buffers.
+        sink.send(unroll(5), 1).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        if finished {
+            ep.policy.set_state(RunState::Finished);
+        }
+        ep.queue.close();
+        let err = (0..1000)
+            .find_map(|_| sink.send(unroll(5), 1).err())
+            .expect("the stream ended");
+        if finished {
+            assert!(matches!(err, TransportError::RunFinished), "{err}");
+            let summary = sink.finish().unwrap();
+            assert!(summary.run_finished, "{summary:?}");
+            assert_eq!(summary.accepted, 1, "{summary:?}");
+        } else {
+            let TransportError::Rpc { status, .. } = &err else {
+                panic!("{err}")
+            };
+            assert_eq!(status.code(), tonic::Code::Unavailable, "{err}");
+        }
+    }
 }
 
 #[test]

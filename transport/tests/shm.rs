@@ -8,6 +8,7 @@ mod common;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
+use transport::board::RunState;
 use transport::grpc::server::LearnerEndpoint;
 use transport::link::UnrollSink;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
@@ -125,6 +126,36 @@ fn a_full_queue_holds_a_fast_shm_actor_back_and_drops_nothing() {
     let expected: Vec<u64> = (0..30).map(|v| v % 6).collect();
     assert_eq!(consumer.join().unwrap(), expected);
     assert_eq!(ep.queue.counters.dropped_oldest.load(Ordering::Relaxed), 0);
+}
+
+/// When the curriculum ends, an actor whose buffer is full sees its unrolls go (the ingress
+/// drains until it is stopped) instead of an ingress that vanished, and learns of the end
+/// from the policy board.
+#[test]
+fn the_end_of_the_run_lets_a_waiting_shm_actor_go() {
+    let mut ep = endpoint(1, None);
+    ep.room_patience = Duration::from_secs(60);
+    let shm = ingress(&ep);
+    ep.join.shm_service = Some(shm.service().to_owned());
+    let (_server, link) = serve_and_connect(&ep);
+    let join = link.join("waiting", "shm").unwrap();
+    let mut sink = ShmUnrollSink::open(&join).unwrap();
+    sink.send(unroll(5), 1).unwrap();
+    wait_until("the first unroll", || ep.queue.len() == 1);
+    // The ingress holds the next, waiting for room; the buffer takes two more.
+    for _ in 0..3 {
+        sink.send(unroll(5), 1).unwrap();
+    }
+    ep.policy.set_state(RunState::Finished);
+    ep.queue.close();
+    let t0 = std::time::Instant::now();
+    for _ in 0..8 {
+        sink.send(unroll(5), 1).unwrap();
+    }
+    assert_eq!(sink.undelivered(), 0);
+    assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+    assert_eq!(ep.queue.counters.accepted.load(Ordering::Relaxed), 1);
+    drop(shm);
 }
 
 #[test]

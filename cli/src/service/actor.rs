@@ -81,7 +81,14 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
         let mut source = link.policy_source(template.decode);
         let acted = if args.shm {
             let mut sink = ShmUnrollSink::open(&join)?.with_shard(args.shard);
-            run_counting(&spec, &mut source, &mut sink, &stop, &mut sent).map(|()| None)
+            let acted = run_counting(&spec, &mut source, &mut sink, &stop, &mut sent);
+            if sink.undelivered() > 0 {
+                tracing::warn!(
+                    undelivered = sink.undelivered(),
+                    "unrolls no shared-memory ingress took"
+                );
+            }
+            acted.map(|()| None)
         } else {
             let mut sink = link.unroll_sink(&join).with_shard(args.shard);
             run_counting(&spec, &mut source, &mut sink, &stop, &mut sent).and_then(|()| {

@@ -158,6 +158,7 @@ impl LearnerLink {
         GrpcUnrollSink {
             tx: Some(tx),
             done: Some(done_rx),
+            ended: None,
             stamp: Stamp::new(join),
         }
     }
@@ -218,6 +219,9 @@ impl LearnerLink {
 pub struct GrpcUnrollSink {
     tx: Option<mpsc::Sender<v1::Unroll>>,
     done: Option<oneshot::Receiver<Result<v1::UnrollSummary, Status>>>,
+    /// The summary of a stream the learner ended early (the run finished), kept for
+    /// [`GrpcUnrollSink::finish`].
+    ended: Option<v1::UnrollSummary>,
     stamp: Stamp,
 }
 
@@ -231,7 +235,10 @@ impl GrpcUnrollSink {
     /// Ends the stream and returns the learner's summary of it.
     pub fn finish(mut self) -> Result<v1::UnrollSummary, TransportError> {
         self.tx.take();
-        self.wait_done()
+        match self.ended.take() {
+            Some(summary) => Ok(summary),
+            None => self.wait_done(),
+        }
     }
 
     fn wait_done(&mut self) -> Result<v1::UnrollSummary, TransportError> {
@@ -258,6 +265,10 @@ impl UnrollSink for GrpcUnrollSink {
             // The stream task ended: report why.
             self.tx.take();
             return Err(match self.wait_done() {
+                Ok(summary) if summary.run_finished => {
+                    self.ended = Some(summary);
+                    TransportError::RunFinished
+                }
                 Ok(summary) => TransportError::Invalid {
                     field: "stream",
                     value: format!("{} rejected", summary.rejected),

@@ -15,7 +15,7 @@ use proto::v1::{self, learner_server};
 
 use crate::TransportError;
 use crate::admission::{Admission, Live};
-use crate::board::{EvalBoard, NextEval, PolicyBoard};
+use crate::board::{EvalBoard, NextEval, PolicyBoard, RunState};
 use crate::codec::{self, UnrollShape};
 use crate::grpc::security::ServerTls;
 use crate::grpc::{BearerCheck, Server, head_to_wire, tuned_server};
@@ -167,7 +167,13 @@ impl learner_server::Learner for Service {
                         )
                         .await
                     {
-                        return Err(Status::unavailable("the learner is shutting down"));
+                        // The queue closes as the curriculum ends (the run is over: say so
+                        // and end the stream cleanly) or as a learner that failed goes away.
+                        if self.endpoint.policy.head().state != RunState::Finished {
+                            return Err(Status::unavailable("the learner is shutting down"));
+                        }
+                        summary.run_finished = true;
+                        break;
                     }
                     summary.accepted += 1;
                 }
@@ -179,6 +185,7 @@ impl learner_server::Learner for Service {
                 }
             }
         }
+        summary.run_finished |= self.endpoint.policy.head().state == RunState::Finished;
         Ok(Response::new(summary))
     }
 
