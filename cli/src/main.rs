@@ -74,16 +74,23 @@ fn main() -> anyhow::Result<()> {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
     keep_freed_memory();
+    let cli = Cli::parse();
+    // A bench's output is its table: the servers and actors it starts would log every
+    // join and listen at info (RUST_LOG still turns them on).
+    let default_level = match cli.command {
+        Command::Bench { .. } => "warn",
+        _ => "info",
+    };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level)),
         )
         .with_writer(std::io::stderr)
         // Colours only on a terminal: `maskrl launch` and log files read children's stderr.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    match Cli::parse().command {
+    match cli.command {
         Command::Envs { command } => envs_cmd::run(command),
         Command::Run(args) => run::run(args),
         Command::Metrics(args) => metrics::run(args),
