@@ -228,22 +228,33 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_lost_links_unrolls_count_towards_the_actors_totals() {
+    /// A board training task 0 with the [`Uniform`] policy.
+    fn training_board() -> Arc<PolicyBoard> {
         let board = Arc::new(PolicyBoard::default());
         let head = Head {
             state: RunState::Training,
             ..Head::default()
         };
         board.publish(head, Some(Arc::new(Uniform)), Default::default());
-        let spec = ActorSpec {
+        board
+    }
+
+    /// An IMPALA actor of 2 CT8 envs and unrolls of 5 steps.
+    fn ct8_spec() -> ActorSpec {
+        ActorSpec {
             curriculum: "ct8".into(),
             envs_per_actor: 2,
             unroll_len: 5,
             seed: 1,
             index: 0,
             sync: None,
-        };
+        }
+    }
+
+    #[test]
+    fn a_lost_links_unrolls_count_towards_the_actors_totals() {
+        let board = training_board();
+        let spec = ct8_spec();
         let stop = AtomicBool::new(false);
         let mut sent = ActorReport::default();
         let mut lost = Limited {
@@ -284,21 +295,9 @@ mod tests {
     /// failure that fails the run.
     #[test]
     fn an_actor_waiting_on_a_full_queue_when_the_run_stops_ends_cleanly() {
-        let board = Arc::new(PolicyBoard::default());
-        let head = Head {
-            state: RunState::Training,
-            ..Head::default()
-        };
-        board.publish(head, Some(Arc::new(Uniform)), Default::default());
+        let board = training_board();
         let queue = Arc::new(transport::queue::UnrollQueue::new(1));
-        let spec = ActorSpec {
-            curriculum: "ct8".into(),
-            envs_per_actor: 2,
-            unroll_len: 5,
-            seed: 1,
-            index: 0,
-            sync: None,
-        };
+        let spec = ct8_spec();
         let stop = AtomicBool::new(false);
         let report = std::thread::scope(|scope| {
             let (mut source, mut sink) = (board.clone(), queue.clone());

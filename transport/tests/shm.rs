@@ -9,6 +9,7 @@ use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use transport::board::RunState;
+use transport::grpc::Server;
 use transport::grpc::server::LearnerEndpoint;
 use transport::link::UnrollSink;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
@@ -128,20 +129,27 @@ fn a_full_queue_holds_a_fast_shm_actor_back_and_drops_nothing() {
     assert_eq!(ep.queue.counters.dropped_oldest.load(Ordering::Relaxed), 0);
 }
 
+/// A learner whose queue of one is full and takes nothing more, its ingress waiting (as
+/// good as) forever for room, and the shm actor that filled it.
+fn full_queue_of_one() -> (LearnerEndpoint, Ingress, Server, ShmUnrollSink) {
+    let mut ep = endpoint(1, None);
+    ep.room_patience = Duration::from_secs(60);
+    let shm = ingress(&ep);
+    ep.join.shm_service = Some(shm.service().to_owned());
+    let (server, link) = serve_and_connect(&ep);
+    let join = link.join("stuck", "shm").unwrap();
+    let mut sink = ShmUnrollSink::open(&join).unwrap();
+    sink.send(unroll(5), 1).unwrap();
+    wait_until("the first unroll", || ep.queue.len() == 1);
+    (ep, shm, server, sink)
+}
+
 /// When the curriculum ends, an actor whose buffer is full sees its unrolls go (the ingress
 /// drains until it is stopped) instead of an ingress that vanished, and learns of the end
 /// from the policy board.
 #[test]
 fn the_end_of_the_run_lets_a_waiting_shm_actor_go() {
-    let mut ep = endpoint(1, None);
-    ep.room_patience = Duration::from_secs(60);
-    let shm = ingress(&ep);
-    ep.join.shm_service = Some(shm.service().to_owned());
-    let (_server, link) = serve_and_connect(&ep);
-    let join = link.join("waiting", "shm").unwrap();
-    let mut sink = ShmUnrollSink::open(&join).unwrap();
-    sink.send(unroll(5), 1).unwrap();
-    wait_until("the first unroll", || ep.queue.len() == 1);
+    let (ep, shm, _server, mut sink) = full_queue_of_one();
     // The ingress holds the next, waiting for room; the buffer takes two more.
     for _ in 0..3 {
         sink.send(unroll(5), 1).unwrap();
@@ -160,16 +168,7 @@ fn the_end_of_the_run_lets_a_waiting_shm_actor_go() {
 
 #[test]
 fn a_learner_that_stops_consuming_costs_a_send_only_its_patience() {
-    let mut ep = endpoint(1, None);
-    // The ingress waits (as good as) forever: the learner takes nothing more.
-    ep.room_patience = Duration::from_secs(60);
-    let shm = ingress(&ep);
-    ep.join.shm_service = Some(shm.service().to_owned());
-    let (_server, link) = serve_and_connect(&ep);
-    let join = link.join("stuck", "shm").unwrap();
-    let mut sink = ShmUnrollSink::open(&join).unwrap();
-    sink.send(unroll(5), 1).unwrap();
-    wait_until("the first unroll", || ep.queue.len() == 1);
+    let (ep, shm, _server, mut sink) = full_queue_of_one();
     sink.send(unroll(4), 1).unwrap();
     std::thread::sleep(Duration::from_millis(200)); // the ingress holds it, waiting
     let t0 = std::time::Instant::now();
