@@ -167,12 +167,11 @@ impl learner_server::Learner for Service {
                         )
                         .await
                     {
-                        // The queue closes as the curriculum ends (the run is over: say so
-                        // and end the stream cleanly) or as a learner that failed goes away.
-                        if self.endpoint.policy.head().state != RunState::Finished {
+                        // The queue closes as the curriculum ends (the run is over: end the
+                        // stream cleanly, the summary says so) or as a failed learner goes.
+                        if !self.run_finished() {
                             return Err(Status::unavailable("the learner is shutting down"));
                         }
-                        summary.run_finished = true;
                         break;
                     }
                     summary.accepted += 1;
@@ -185,7 +184,7 @@ impl learner_server::Learner for Service {
                 }
             }
         }
-        summary.run_finished |= self.endpoint.policy.head().state == RunState::Finished;
+        summary.run_finished = self.run_finished();
         Ok(Response::new(summary))
     }
 
@@ -308,6 +307,11 @@ impl learner_server::Learner for Service {
 }
 
 impl Service {
+    /// Whether the learner has announced the end of its curriculum.
+    fn run_finished(&self) -> bool {
+        self.endpoint.policy.head().state == RunState::Finished
+    }
+
     /// The SEED RL rule ([`Admission::check`]), and sequence numbers that run without gaps
     /// within one stream (HTTP/2 loses nothing, so a gap is a broken actor).
     fn check_origin(
