@@ -183,6 +183,9 @@ fn learner_cases(
                 n,
                 opts.seconds,
                 |queue, senders| {
+                    // The clock starts on a full queue: the actors' connecting and joining
+                    // and their first unrolls are not the steady cost of feeding a learner.
+                    wait_until_full(queue)?;
                     let (t0, mut steps) = (Instant::now(), 0u64);
                     while !senders.stop.load(Ordering::Relaxed)
                         && (steps < 3 || t0.elapsed().as_secs_f64() < opts.seconds)
@@ -318,6 +321,22 @@ fn deliver(
             Ok((n / t0.elapsed().as_secs_f64(), cpu / n))
         },
     )
+}
+
+/// Waits until the actors have filled `queue`.
+fn wait_until_full(queue: &UnrollQueue) -> anyhow::Result<()> {
+    const PATIENCE: Duration = Duration::from_secs(10);
+    let deadline = Instant::now() + PATIENCE;
+    while queue.len() < queue.capacity() {
+        anyhow::ensure!(
+            Instant::now() < deadline,
+            "the actors filled {} of the queue's {} slots in {PATIENCE:?}",
+            queue.len(),
+            queue.capacity()
+        );
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    Ok(())
 }
 
 /// CPU time (user and system) of the whole process so far.
