@@ -7,8 +7,8 @@
 //! accepts joins, so an actor's publisher always finds it connected.
 //!
 //! Backpressure works as over gRPC. When the learner's queue is full the ingress waits up
-//! to its patience for room before it takes the next sample, and only then drops the
-//! oldest. Meanwhile each publisher's few buffer slots fill and its `send` waits: sleeping,
+//! to its patience for room for each sample it took, and only then drops the oldest; it
+//! takes what every publisher has waiting before it looks again, so actors take turns. Meanwhile each publisher's few buffer slots fill and its `send` waits: sleeping,
 //! so that actors on a learner-bound host leave the cores to the learner instead of
 //! collecting unrolls that would be thrown away. A publisher waits at most
 //! [`SEND_PATIENCE`] for one sample (a SIGKILLed learner still looks subscribed until its
@@ -41,7 +41,7 @@ use proto::v1;
 use crate::TransportError;
 use crate::admission::Admission;
 use crate::board::PolicyBoard;
-use crate::codec::{self, Stamp, UnrollShape};
+use crate::codec::{self, Origin, Stamp, UnrollShape};
 use crate::link::UnrollSink;
 use crate::queue::{UnrollQueue, WhenFull};
 
@@ -241,7 +241,7 @@ impl IngressPorts {
     }
 
     fn serve(&self, target: &IngressTarget, stop: &AtomicBool) {
-        let mut check = SeqCheck::default();
+        let mut seqs = SeqCheck::default();
         let mut last_cleanup = Instant::now();
         let publishers = &target.admission.shm_publishers;
         // Once the learner's queue closes (the run ended), samples are still taken and
@@ -249,28 +249,47 @@ impl IngressPorts {
         // sees its unroll go instead of a vanished ingress, and learns of the end from the
         // policy board as a gRPC actor does.
         let mut closed = false;
+        let mut taken = Vec::new();
         while !stop.load(Ordering::Relaxed) {
             if let Err(e) = self.listener.timed_wait(|_| {}, WAKE_TIMEOUT) {
                 tracing::warn!(error = ?e, "shared-memory wake-up failed");
                 std::thread::sleep(WAKE_TIMEOUT);
             }
             while !stop.load(Ordering::Relaxed) {
-                match self.subscriber.receive() {
-                    Ok(Some(sample)) => {
-                        if !closed && !admit(sample.payload(), target, &mut check) {
-                            closed = true;
-                            tracing::debug!("the learner's queue closed; draining");
+                // Everything the publishers have waiting is taken before any of it goes
+                // into the queue: iceoryx2's `receive` always looks at the first
+                // publisher's buffer first, so taking one sample per room made on a
+                // learner-bound queue let the first actor refill and win every time, and
+                // the others' unrolls waited out their patience and were discarded. The
+                // pass is bounded by what the buffers hold.
+                let n = self.unrolls.dynamic_config().number_of_publishers();
+                publishers.store(n as u32, Ordering::Relaxed);
+                while taken.len() < (n * BUFFER).max(1) {
+                    match self.subscriber.receive() {
+                        Ok(Some(_)) if closed => {}
+                        Ok(Some(sample)) => {
+                            taken.extend(check(sample.payload(), target, &mut seqs));
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            tracing::warn!(error = ?e, "shared-memory receive failed");
+                            break;
                         }
                     }
-                    Ok(None) => break,
-                    Err(e) => {
-                        tracing::warn!(error = ?e, "shared-memory receive failed");
+                }
+                if taken.is_empty() {
+                    break;
+                }
+                for (unroll, origin) in taken.drain(..) {
+                    if stop.load(Ordering::Relaxed) {
                         break;
+                    }
+                    if !closed && !enter(unroll, origin, target) {
+                        closed = true;
+                        tracing::debug!("the learner's queue closed; draining");
                     }
                 }
             }
-            let n = self.unrolls.dynamic_config().number_of_publishers();
-            publishers.store(n as u32, Ordering::Relaxed);
             if last_cleanup.elapsed() > CLEANUP_EVERY {
                 let _ = self.node.try_cleanup_dead_nodes();
                 last_cleanup = Instant::now();
@@ -307,9 +326,8 @@ impl SeqCheck {
     }
 }
 
-/// Checks one published message into the queue; false once the queue is closed.
-fn admit(bytes: &[u8], target: &IngressTarget, seqs: &mut SeqCheck) -> bool {
-    let queue = &target.queue;
+/// Decodes and checks one published message; a rejected one is counted and logged.
+fn check(bytes: &[u8], target: &IngressTarget, seqs: &mut SeqCheck) -> Option<(Unroll, Origin)> {
     let checked = v1::Unroll::decode(bytes)
         .map_err(|e| TransportError::invalid("unroll", format!("{} bytes", bytes.len()), e))
         .and_then(|msg| {
@@ -318,19 +336,26 @@ fn admit(bytes: &[u8], target: &IngressTarget, seqs: &mut SeqCheck) -> bool {
             Ok((codec::decode(&msg, &target.shape)?, lost))
         });
     match checked {
-        Ok(((unroll, origin), lost)) => {
+        Ok((unroll, lost)) => {
             if lost > 0 {
-                queue.count_dropped_oldest(lost);
+                target.queue.count_dropped_oldest(lost);
             }
-            let when_full = WhenFull::Wait(target.room_patience);
-            queue.push_from(unroll, origin.position, origin.shard, when_full)
+            Some(unroll)
         }
         Err(e) => {
-            queue.reject();
+            target.queue.reject();
             tracing::warn!(error = %e, "shared-memory unroll rejected");
-            true
+            None
         }
     }
+}
+
+/// Puts a checked unroll into the learner's queue; false once the queue is closed.
+fn enter(unroll: Unroll, origin: Origin, target: &IngressTarget) -> bool {
+    let when_full = WhenFull::Wait(target.room_patience);
+    target
+        .queue
+        .push_from(unroll, origin.position, origin.shard, when_full)
 }
 
 /// An actor's end: publishes each unroll and wakes the ingress.
@@ -519,13 +544,13 @@ mod tests {
         };
         let (actor_id, incarnation) = target.admission.join();
         let mut seqs = SeqCheck::default();
-        assert!(admit(b"\xff\xff\xff not protobuf", &target, &mut seqs));
+        assert!(check(b"\xff\xff\xff not protobuf", &target, &mut seqs).is_none());
         let empty = v1::Unroll {
             actor_id,
             incarnation,
             ..v1::Unroll::default()
         };
-        assert!(admit(&empty.encode_to_vec(), &target, &mut seqs));
+        assert!(check(&empty.encode_to_vec(), &target, &mut seqs).is_none());
         let c = &target.queue.counters;
         assert_eq!(c.rejected.load(Ordering::Relaxed), 2);
         assert_eq!(c.accepted.load(Ordering::Relaxed), 0);

@@ -5,7 +5,7 @@
 
 mod common;
 
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use transport::board::RunState;
@@ -127,6 +127,44 @@ fn a_full_queue_holds_a_fast_shm_actor_back_and_drops_nothing() {
     let expected: Vec<u64> = (0..30).map(|v| v % 6).collect();
     assert_eq!(consumer.join().unwrap(), expected);
     assert_eq!(ep.queue.counters.dropped_oldest.load(Ordering::Relaxed), 0);
+}
+
+/// Two actors flooding a learner-bound queue take turns: neither's unrolls wait out their
+/// patience behind the other's (iceoryx2 hands out the first publisher's samples first).
+#[test]
+fn shm_actors_on_a_learner_bound_queue_take_turns() {
+    let mut ep = endpoint(2, None);
+    let shm = ingress(&ep);
+    ep.join.shm_service = Some(shm.service().to_owned());
+    let (_server, link) = serve_and_connect(&ep);
+    let stop = AtomicBool::new(false);
+    let (got, undelivered) = std::thread::scope(|s| {
+        // The actors tell themselves apart by the version they send.
+        let actors: Vec<_> = [("first", 5), ("second", 4)]
+            .map(|(name, version)| {
+                let (join, stop) = (link.join(name, "shm").unwrap(), &stop);
+                s.spawn(move || {
+                    let mut sink = ShmUnrollSink::open(&join).unwrap();
+                    while !stop.load(Ordering::Relaxed) {
+                        sink.send(unroll(version), 1).unwrap();
+                    }
+                    sink.undelivered()
+                })
+            })
+            .into();
+        let got = slow_consumer(&ep.queue, 60).join().unwrap();
+        stop.store(true, Ordering::Relaxed);
+        ep.queue.close();
+        let undelivered: Vec<u64> = actors.into_iter().map(|a| a.join().unwrap()).collect();
+        (got, undelivered)
+    });
+    assert_eq!(got.len(), 60);
+    for version in [5, 4] {
+        let share = got.iter().filter(|&&v| v == version).count();
+        assert!(share >= 15, "version {version}: {share} of 60: {got:?}");
+    }
+    assert_eq!(undelivered, [0, 0]);
+    drop(shm);
 }
 
 /// A learner whose queue of one is full and takes nothing more, its ingress waiting (as
