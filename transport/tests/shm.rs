@@ -1,7 +1,7 @@
 //! The shared-memory ingress through iceoryx2 between real ports (one process, several
 //! nodes): unrolls arrive bit for bit beside the gRPC ones, under the same admission; a full
-//! queue holds a fast actor back, and an actor whose learner is gone or stuck neither
-//! blocks for long nor fails.
+//! queue holds a fast actor back, actors flooding it take turns, and an actor whose learner
+//! is gone or stuck neither blocks for long nor fails.
 
 mod common;
 
@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use transport::board::RunState;
 use transport::grpc::Server;
+use transport::grpc::client::LearnerLink;
 use transport::grpc::server::LearnerEndpoint;
 use transport::link::UnrollSink;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
@@ -30,12 +31,17 @@ fn ingress(ep: &LearnerEndpoint) -> Ingress {
     .unwrap()
 }
 
-#[test]
-fn shm_and_grpc_actors_feed_one_queue_under_one_admission() {
-    let mut ep = endpoint(64, None);
+/// Serves `ep` with a shared-memory ingress that its joins name, and connects a client.
+fn serve_with_shm(mut ep: LearnerEndpoint) -> (LearnerEndpoint, Ingress, Server, LearnerLink) {
     let shm = ingress(&ep);
     ep.join.shm_service = Some(shm.service().to_owned());
-    let (_server, link) = serve_and_connect(&ep);
+    let (server, link) = serve_and_connect(&ep);
+    (ep, shm, server, link)
+}
+
+#[test]
+fn shm_and_grpc_actors_feed_one_queue_under_one_admission() {
+    let (ep, shm, _server, link) = serve_with_shm(endpoint(64, None));
 
     let join = link.join("shm-actor", "shm").unwrap();
     assert_eq!(join.shm_service, shm.service());
@@ -106,10 +112,7 @@ fn a_learner_without_shm_is_named_and_a_gone_learner_does_not_block_the_actor() 
 
 #[test]
 fn a_full_queue_holds_a_fast_shm_actor_back_and_drops_nothing() {
-    let mut ep = endpoint(2, None);
-    let shm = ingress(&ep);
-    ep.join.shm_service = Some(shm.service().to_owned());
-    let (_server, link) = serve_and_connect(&ep);
+    let (ep, _shm, _server, link) = serve_with_shm(endpoint(2, None));
     let join = link.join("fast", "shm").unwrap();
     let consumer = slow_consumer(&ep.queue, 30);
     let mut sink = ShmUnrollSink::open(&join).unwrap();
@@ -133,10 +136,7 @@ fn a_full_queue_holds_a_fast_shm_actor_back_and_drops_nothing() {
 /// patience behind the other's (iceoryx2 hands out the first publisher's samples first).
 #[test]
 fn shm_actors_on_a_learner_bound_queue_take_turns() {
-    let mut ep = endpoint(2, None);
-    let shm = ingress(&ep);
-    ep.join.shm_service = Some(shm.service().to_owned());
-    let (_server, link) = serve_and_connect(&ep);
+    let (ep, shm, _server, link) = serve_with_shm(endpoint(2, None));
     let stop = AtomicBool::new(false);
     let (got, undelivered) = std::thread::scope(|s| {
         // The actors tell themselves apart by the version they send.
@@ -172,9 +172,7 @@ fn shm_actors_on_a_learner_bound_queue_take_turns() {
 fn full_queue_of_one() -> (LearnerEndpoint, Ingress, Server, ShmUnrollSink) {
     let mut ep = endpoint(1, None);
     ep.room_patience = Duration::from_secs(60);
-    let shm = ingress(&ep);
-    ep.join.shm_service = Some(shm.service().to_owned());
-    let (server, link) = serve_and_connect(&ep);
+    let (ep, shm, server, link) = serve_with_shm(ep);
     let join = link.join("stuck", "shm").unwrap();
     let mut sink = ShmUnrollSink::open(&join).unwrap();
     sink.send(unroll(5), 1).unwrap();
