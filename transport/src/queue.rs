@@ -61,7 +61,8 @@ struct Queued {
 pub struct UnrollQueue {
     items: Mutex<State>,
     changed: Condvar,
-    /// Wakes async producers ([`UnrollQueue::push_async`]) whenever something left.
+    /// Wakes async producers ([`UnrollQueue::push_async`]): the longest waiting one for each
+    /// unroll consumed, all of them on a clear or a close.
     room: tokio::sync::Notify,
     capacity: usize,
     pub counters: IngressCounters,
@@ -217,14 +218,16 @@ impl UnrollQueue {
         let deadline = Instant::now() + timeout;
         let mut state = self.lock();
         loop {
+            let mut freed = 0;
             while let Some(q) = state.queue.pop_front() {
+                freed += 1;
                 let lag = current_version.saturating_sub(q.unroll.policy_version);
                 if q.position != position || lag > max_lag {
                     IngressCounters::count(&self.counters.dropped_stale);
                     continue;
                 }
                 drop(state);
-                self.wake();
+                self.made_room(freed);
                 self.counters.lag_sum.fetch_add(lag, Ordering::Relaxed);
                 IngressCounters::count(&self.counters.consumed);
                 return Ok((q.unroll, q.shard));
@@ -274,10 +277,21 @@ impl UnrollQueue {
         self.wake();
     }
 
-    /// Wakes blocked producers and consumers, and async producers: something left.
+    /// Wakes blocked producers and consumers, and all async producers: something left.
     fn wake(&self) {
         self.changed.notify_all();
         self.room.notify_waiters();
+    }
+
+    /// Wakes blocked producers and consumers, and as many async producers as slots were
+    /// freed, longest waiting first (`Notify::notify_one` is FIFO). Waking them all let the
+    /// runtime run the last woken first, so one flooding stream took every slot while
+    /// another's unrolls waited out their patience.
+    fn made_room(&self, freed: usize) {
+        self.changed.notify_all();
+        for _ in 0..freed {
+            self.room.notify_one();
+        }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {

@@ -3,7 +3,7 @@
 
 mod common;
 
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use proto::v1;
@@ -190,6 +190,35 @@ fn a_full_queue_holds_a_fast_actor_back_and_drops_nothing() {
     let expected: Vec<u64> = (0..30).map(|v| v % 6).collect();
     assert_eq!(consumer.join().unwrap(), expected);
     assert_eq!(ep.queue.counters.dropped_oldest.load(Ordering::Relaxed), 0);
+}
+
+/// Two actors flooding a learner-bound queue take turns: neither's stream starves behind
+/// the other's.
+#[test]
+fn grpc_actors_on_a_learner_bound_queue_take_turns() {
+    let ep = endpoint(2, None);
+    let (_server, link) = serve_and_connect(&ep);
+    let stop = AtomicBool::new(false);
+    let got = std::thread::scope(|s| {
+        // The actors tell themselves apart by the version they send.
+        for (name, version) in [("first", 5), ("second", 4)] {
+            let (join, link, stop) = (link.join(name, "grpc").unwrap(), &link, &stop);
+            s.spawn(move || {
+                let mut sink = link.unroll_sink(&join);
+                while !stop.load(Ordering::Relaxed) && sink.send(unroll(version), 1).is_ok() {}
+            });
+        }
+        let got = slow_consumer(&ep.queue, 60).join().unwrap();
+        stop.store(true, Ordering::Relaxed);
+        ep.policy.set_state(RunState::Finished);
+        ep.queue.close();
+        got
+    });
+    assert_eq!(got.len(), 60);
+    for version in [5, 4] {
+        let share = got.iter().filter(|&&v| v == version).count();
+        assert!(share >= 15, "version {version}: {share} of 60: {got:?}");
+    }
 }
 
 /// An actor whose unrolls wait for room when the curriculum ends is told the run is over
