@@ -1,5 +1,6 @@
 //! The learner endpoint over real loopback sockets: what it accepts, what it refuses and
-//! counts, and that a flooding actor cannot grow the learner's memory.
+//! counts, that a flooding actor cannot grow the learner's memory, and that flooding actors
+//! take turns.
 
 mod common;
 
