@@ -7,6 +7,7 @@ mod common;
 
 use std::path::Path;
 use std::process::{Command, Stdio};
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use evaluator::store::{RunStatus, Store};
@@ -50,8 +51,17 @@ fn sigkill(pid: u32) {
     assert!(ok, "kill -KILL {pid}");
 }
 
+/// The tests here take turns: each launches a learner, an evaluator and up to 7 actors,
+/// and three such runs at once on CI's 2 cores left asynchronous IMPALA's policy lag at
+/// 100+ learner steps (2 on a quiet machine), too stale for the learning criterion below.
+fn one_run_at_a_time() -> MutexGuard<'static, ()> {
+    static RUNS: Mutex<()> = Mutex::new(());
+    RUNS.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 #[test]
 fn a_launched_run_finishes_with_every_eval_point_once_despite_kills() {
+    let _turn = one_run_at_a_time();
     let out = tempfile::tempdir().unwrap();
     let config = write_config(out.path());
     let log_path = out.path().join("launch.log");
@@ -178,6 +188,7 @@ fn final_means(run_dir: &Path, run: &str) -> Vec<f64> {
 
 #[test]
 fn grpc_and_shared_memory_actors_reach_the_in_process_runs_criterion() {
+    let _turn = one_run_at_a_time();
     let out = tempfile::tempdir().unwrap();
     let config = out.path().join("ct8-learnable.toml");
     std::fs::write(&config, LEARNABLE).unwrap();
@@ -313,6 +324,7 @@ fn ppo_numbers(run_dir: &Path, run: &str) -> (Vec<TrainRow>, Vec<Vec<f64>>) {
 
 #[test]
 fn ppo_over_the_service_is_the_embedded_run_number_for_number() {
+    let _turn = one_run_at_a_time();
     let out = tempfile::tempdir().unwrap();
     let config = out.path().join("ct8-two.toml");
     std::fs::write(
