@@ -8,8 +8,9 @@
 //!
 //! Backpressure works as over gRPC. When the learner's queue is full the ingress waits up
 //! to its patience for room for each sample it took, and only then drops the oldest; it
-//! takes what every publisher has waiting before it looks again, so actors take turns. Meanwhile each publisher's few buffer slots fill and its `send` waits: sleeping,
-//! so that actors on a learner-bound host leave the cores to the learner instead of
+//! takes what every publisher has waiting before it looks again, so actors take turns.
+//! Meanwhile each publisher's few buffer slots fill and its `send` waits: sleeping, so that
+//! actors on a learner-bound host leave the cores to the learner instead of
 //! collecting unrolls that would be thrown away. A publisher waits at most
 //! [`SEND_PATIENCE`] for one sample (a SIGKILLed learner still looks subscribed until its
 //! files are cleaned up) and then discards it; the ingress counts what was lost from the

@@ -16,7 +16,9 @@ use transport::grpc::security::{ClientSecurity, ClientTls, ServerTls};
 use transport::grpc::server::{LearnerEndpoint, serve};
 use transport::link::UnrollSink;
 
-use common::{endpoint, serve_and_connect, slow_consumer, unroll, wait_until};
+use common::{
+    assert_both_had_turns, endpoint, serve_and_connect, slow_consumer, unroll, wait_until,
+};
 
 #[test]
 fn a_joined_actor_streams_and_malformed_unrolls_are_refused_and_counted() {
@@ -215,11 +217,7 @@ fn grpc_actors_on_a_learner_bound_queue_take_turns() {
         ep.queue.close();
         got
     });
-    assert_eq!(got.len(), 60);
-    for version in [5, 4] {
-        let share = got.iter().filter(|&&v| v == version).count();
-        assert!(share >= 15, "version {version}: {share} of 60: {got:?}");
-    }
+    assert_both_had_turns(&got);
 }
 
 /// An actor whose unrolls wait for room when the curriculum ends is told the run is over

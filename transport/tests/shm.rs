@@ -15,7 +15,9 @@ use transport::grpc::server::LearnerEndpoint;
 use transport::link::UnrollSink;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
 
-use common::{endpoint, serve_and_connect, slow_consumer, unroll, wait_until};
+use common::{
+    assert_both_had_turns, endpoint, serve_and_connect, slow_consumer, unroll, wait_until,
+};
 
 fn ingress(ep: &LearnerEndpoint) -> Ingress {
     Ingress::start(
@@ -158,11 +160,7 @@ fn shm_actors_on_a_learner_bound_queue_take_turns() {
         let undelivered: Vec<u64> = actors.into_iter().map(|a| a.join().unwrap()).collect();
         (got, undelivered)
     });
-    assert_eq!(got.len(), 60);
-    for version in [5, 4] {
-        let share = got.iter().filter(|&&v| v == version).count();
-        assert!(share >= 15, "version {version}: {share} of 60: {got:?}");
-    }
+    assert_both_had_turns(&got);
     assert_eq!(undelivered, [0, 0]);
     drop(shm);
 }

@@ -115,3 +115,13 @@ pub fn slow_consumer(queue: &Arc<UnrollQueue>, n: usize) -> std::thread::JoinHan
         got
     })
 }
+
+/// Checks that two actors flooding a queue, told apart by the versions 5 and 4 they send,
+/// each had at least a quarter of the 60 unrolls `got`.
+pub fn assert_both_had_turns(got: &[u64]) {
+    assert_eq!(got.len(), 60);
+    for version in [5, 4] {
+        let share = got.iter().filter(|&&v| v == version).count();
+        assert!(share >= 15, "version {version}: {share} of 60: {got:?}");
+    }
+}
