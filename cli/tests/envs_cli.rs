@@ -9,9 +9,7 @@ use common::{maskrl, text};
 #[test]
 fn replay_passes_on_every_env_vector_file() {
     for family in envs::vectors::FAMILIES {
-        let Some(files) = testkit::family_files(family) else {
-            return;
-        };
+        let files = testkit::family_files(family);
         let args: Vec<&str> = ["envs", "replay"]
             .into_iter()
             .chain(files.iter().map(|p| p.to_str().unwrap()))
@@ -29,9 +27,7 @@ fn replay_passes_on_every_env_vector_file() {
 
 #[test]
 fn replay_reports_a_tampered_file_with_its_location() {
-    let Some(files) = testkit::family_files("ctgraph_ct8") else {
-        return;
-    };
+    let files = testkit::family_files("ctgraph_ct8");
     let original = std::fs::read_to_string(&files[0]).unwrap();
     let mut value: serde_json::Value = serde_json::from_str(&original).unwrap();
     // Flip the reward of the first step of the first episode.

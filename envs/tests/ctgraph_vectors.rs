@@ -2,9 +2,7 @@
 
 #[test]
 fn every_ctgraph_vector_file_replays_exactly() {
-    let Some(files) = testkit::family_files("ctgraph_") else {
-        return;
-    };
+    let files = testkit::family_files("ctgraph_");
     let mut failed = Vec::new();
     for path in &files {
         let report = envs::vectors::replay(path)

@@ -60,9 +60,7 @@ fn step_and_reset_do_not_allocate() {
 
 #[test]
 fn minigrid_vectors_replay_without_mismatch() {
-    let Some(files) = testkit::family_files("minigrid_") else {
-        return;
-    };
+    let files = testkit::family_files("minigrid_");
     let mut failed = Vec::new();
     for path in files {
         let report = envs::vectors::replay(&path)

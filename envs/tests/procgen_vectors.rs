@@ -22,9 +22,7 @@ fn library() -> Option<Arc<ProcgenLib>> {
 
 #[test]
 fn every_procgen_vector_file_replays_exactly() {
-    let Some(files) = testkit::family_files("procgen_") else {
-        return;
-    };
+    let files = testkit::family_files("procgen_");
     let Some(_) = library() else { return };
     for path in files {
         let report = envs::vectors::replay(&path).unwrap_or_else(|e| panic!("{e}"));
@@ -48,9 +46,7 @@ fn every_procgen_vector_file_replays_exactly() {
 
 #[test]
 fn a_tampered_stream_is_reported_with_its_location() {
-    let Some(files) = testkit::family_files("procgen_") else {
-        return;
-    };
+    let files = testkit::family_files("procgen_");
     let Some(lib) = library() else { return };
     let mut value = envs::vectors::load(&files[0]).unwrap();
     let step = value

@@ -136,10 +136,18 @@ pub struct PpoConfig {
     pub rollout_len: usize,
     /// Number of workers N (environments stepped in lock-step).
     pub n_workers: usize,
-    /// Optimisation epochs per iteration.
+    /// Optimisation epochs per iteration (Table 14: 8 CT/MG, 16 CW); see
+    /// `batcher_resets_each_epoch` for how many of them the original actually runs.
     pub epochs: usize,
     /// Number of minibatches per epoch (Table 14's "mini batch" is this count, SPEC §11 #1).
     pub n_minibatches: usize,
+    /// Whether every epoch walks the reshuffled rollout from its start. mask-lrl's DeepRL
+    /// `Batcher.shuffle` reshuffles without resetting the batch cursor, so from the second
+    /// epoch on `end()` is already true and the epoch takes no step: the paper's runs made
+    /// `n_minibatches` gradient steps per iteration (64 CT/MG, 160 CW), not
+    /// `epochs × n_minibatches` (512, 2560). false (default) is the original's behaviour;
+    /// true runs every epoch, as Table 14 reads.
+    pub batcher_resets_each_epoch: bool,
     /// Write a checkpoint every this many iterations within a task as well as at its end
     /// (scaled by `--scale` like the task length), at the first iteration after which every
     /// eval point so far is stored; 0 = at task ends only. Not a paper setting: it bounds
@@ -251,6 +259,7 @@ impl Default for PpoConfig {
             n_workers: 4,
             epochs: 8,
             n_minibatches: 64,
+            batcher_resets_each_epoch: false,
             checkpoint_interval_iterations: 50,
         }
     }

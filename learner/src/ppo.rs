@@ -63,7 +63,7 @@ pub fn ppo_update<P: TrainablePolicy + ?Sized>(
         ..Default::default()
     };
     let mut mb_obs = Array2::<f32>::zeros((mb_size, obs_len));
-    for _ in 0..cfg.epochs {
+    for _ in 0..epochs_run(cfg) {
         indices.shuffle(rng);
         // DeepRL `random_sample`: full chunks, then the remainder as a last chunk.
         for chunk in indices.chunks(mb_size) {
@@ -100,6 +100,16 @@ pub fn ppo_update<P: TrainablePolicy + ?Sized>(
     stats.grad_norm /= k;
     scale(&mut stats.loss, 1.0 / k);
     Ok(stats)
+}
+
+/// The epochs that take gradient steps: all of them, or only the first as in mask-lrl
+/// (see [`PpoConfig::batcher_resets_each_epoch`]).
+pub fn epochs_run(cfg: &PpoConfig) -> usize {
+    if cfg.batcher_resets_each_epoch {
+        cfg.epochs
+    } else {
+        cfg.epochs.min(1)
+    }
 }
 
 fn accumulate(acc: &mut PpoLoss, l: &PpoLoss) {

@@ -10,7 +10,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
 use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig};
-use nn::maskbank::{MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
+use nn::maskbank::{MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
 use nn::optim::{Adam, AdamConfig, ParamGrad, Rmsprop, RmspropConfig, all_params, clip_grad_norm};
 use nn::policy::{MaskedPolicy, ZeroGrad};
 use nn::wire::PolicyWeights;
@@ -281,17 +281,34 @@ impl<N: RowNet> Masked<N> {
         // 81 → 71 s; the MLP's batch-8 products take the short kernels, which share out to
         // the team instead.
         net.set_threads(Threads::all_cores());
-        let mut policy = MaskedPolicy::new(net, bank).map_err(policy_error)?;
+        let policy = MaskedPolicy::new(net, bank).map_err(policy_error)?;
+        Ok(Self::from_policy(policy, optimiser, slots))
+    }
+
+    /// A trainer over a bank made elsewhere ([`nn::maskbank::MaskBank::from_tensors`]: the
+    /// original's tensors, a golden vector) instead of one drawn from its config's seed.
+    pub fn from_bank(
+        mut net: N,
+        bank: MaskBank,
+        optimiser: Optimiser,
+        slots: Vec<usize>,
+    ) -> Result<Self, Error> {
+        net.set_threads(Threads::all_cores());
+        let policy = MaskedPolicy::from_parts(bank, net).map_err(policy_error)?;
+        Ok(Self::from_policy(policy, optimiser, slots))
+    }
+
+    fn from_policy(mut policy: MaskedPolicy<N>, optimiser: Optimiser, slots: Vec<usize>) -> Self {
         // The bank's passes stream every score set of the step from L3; a second core
         // adds its own bandwidth (CT8 LC batch-8 step: 180 → 143 µs at task 7).
         policy.set_step_threads(Threads::all_cores());
-        Ok(Self {
+        Self {
             policy,
             optimiser,
             backward_of: None,
             task: None,
             slots,
-        })
+        }
     }
 
     /// The policy, for snapshots to disk and inspection.

@@ -105,9 +105,7 @@ fn check_file<F: NdFloat>(path: &Path, rel: f64, failures: &mut Vec<String>) {
 }
 
 fn check_family<F: NdFloat>(rel: f64) {
-    let Some(files) = testkit::family_files("ppo_gae_") else {
-        return;
-    };
+    let files = testkit::family_files("ppo_gae_");
     let mut failures = Vec::new();
     for path in &files {
         check_file::<F>(path, rel, &mut failures);

@@ -74,7 +74,31 @@ fn small_ppo() -> PpoConfig {
         rollout_len: 16,
         epochs: 2,
         n_minibatches: 8,
+        batcher_resets_each_epoch: true,
         ..PpoConfig::default()
+    }
+}
+
+/// mask-lrl's Batcher is not reset between epochs: by default only the first epoch steps;
+/// with the reset every epoch does, as appendix Table 14 reads.
+#[test]
+fn an_update_takes_the_first_epoch_only_unless_the_batcher_resets() {
+    for (reset, steps) in [(false, 8), (true, 16)] {
+        let cfg = PpoConfig {
+            batcher_resets_each_epoch: reset,
+            ..small_ppo()
+        };
+        let mut policy =
+            for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 5, &cfg).unwrap();
+        policy.start_task(0).unwrap();
+        let mut rng = Pcg64::seed_from_u64(3);
+        let u = bandit_unroll(policy.as_mut(), 0, cfg.rollout_len, &mut rng);
+        let stats = ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
+        assert_eq!(
+            stats.gradient_steps, steps,
+            "batcher_resets_each_epoch = {reset}"
+        );
+        assert_eq!(learner::ppo::epochs_run(&cfg), steps / cfg.n_minibatches);
     }
 }
 

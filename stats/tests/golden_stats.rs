@@ -206,9 +206,7 @@ fn check_bootstrap(file: &str, v: &Vector, failures: &mut Vec<String>) {
 
 #[test]
 fn stats_match_scipy_and_bootstrap_target() {
-    let Some(files) = testkit::family_files("stats_") else {
-        return;
-    };
+    let files = testkit::family_files("stats_");
     let mut failures = Vec::new();
     for path in &files {
         let file = path.file_name().unwrap().to_string_lossy().into_owned();

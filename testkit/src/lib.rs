@@ -1,16 +1,17 @@
 //! Golden-vector discovery, shared by every crate's golden tests.
 //!
 //! The rule (DEVELOPERS.md): read *every* file of a family (`ctgraph_*`,
-//! `vtrace_*`, ...) found in `$MASKRL_VECTORS`, else `../shared/vectors`
-//! relative to the workspace root; a missing directory skips with a message.
+//! `vtrace_*`, ...) found in `$MASKRL_VECTORS`, else in the project's own copy,
+//! `vectors/` at the workspace root, so a fresh clone tests exactness. A family
+//! with no file there fails its tests instead of passing silently.
 
 use std::path::{Path, PathBuf};
 
-/// The vectors directory, if it exists.
+/// The vectors directory: `$MASKRL_VECTORS` when set, else the project's `vectors/`.
 pub fn vectors_dir() -> Option<PathBuf> {
     let dir = match std::env::var_os("MASKRL_VECTORS") {
         Some(d) => PathBuf::from(d),
-        None => workspace_root().join("../shared/vectors"),
+        None => workspace_root().join("vectors"),
     };
     dir.is_dir().then_some(dir)
 }
@@ -25,17 +26,16 @@ pub fn workspace_root() -> PathBuf {
 
 /// All `<prefix>*.json` files of the vectors directory, sorted by name.
 ///
-/// Returns `None` (after printing a skip message) when the directory is missing.
-/// Panics when the directory exists but holds no file of the family: a family
-/// whose files vanished must not pass silently.
-pub fn family_files(prefix: &str) -> Option<Vec<PathBuf>> {
-    let Some(dir) = vectors_dir() else {
-        eprintln!(
-            "SKIP: no vectors directory (set MASKRL_VECTORS or provide ../shared/vectors); \
-             `{prefix}*` golden tests not run"
-        );
-        return None;
-    };
+/// Panics when the directory is missing (`$MASKRL_VECTORS` naming nothing, or a checkout
+/// without `vectors/`) or holds no file of the family: a family whose files vanished must
+/// not pass silently.
+pub fn family_files(prefix: &str) -> Vec<PathBuf> {
+    let dir = vectors_dir().unwrap_or_else(|| {
+        panic!(
+            "no vectors directory for `{prefix}*`: $MASKRL_VECTORS is not a directory, or \
+             the checkout has no vectors/"
+        )
+    });
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap_or_else(|e| panic!("cannot read {}: {e}", dir.display()))
         .filter_map(|entry| entry.ok().map(|e| e.path()))
@@ -51,5 +51,5 @@ pub fn family_files(prefix: &str) -> Option<Vec<PathBuf>> {
         "vectors directory {} has no `{prefix}*.json` file",
         dir.display()
     );
-    Some(files)
+    files
 }

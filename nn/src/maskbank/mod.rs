@@ -145,6 +145,25 @@ pub enum MaskBankError {
         expected: Vec<usize>,
         found: Vec<usize>,
     },
+    /// A backbone entry that is not ±c_ℓ (SPEC §1.2).
+    #[error(
+        "masked layer {layer}: backbone entry {index} is {value}, a signed-constant backbone holds ±{c} (or 0)"
+    )]
+    NotSignedConstant {
+        layer: usize,
+        index: usize,
+        value: f32,
+        c: f32,
+    },
+    /// Layers given different numbers of score tensors.
+    #[error(
+        "masked layer {layer}: {found} score tensors, expected {expected} (one per slot, as layer 0)"
+    )]
+    SlotCount {
+        layer: usize,
+        expected: usize,
+        found: usize,
+    },
     /// `start_task` while another task is still training.
     #[error(
         "cannot start task {requested}: task {training} is still training (call task_train_end first)"

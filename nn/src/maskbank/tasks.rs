@@ -5,6 +5,8 @@ use super::{
     LayerBank, MaskBank, MaskBankConfig, MaskBankError, MaskMethod, TrainingVisit,
     UnseenTaskPolicy, beta_len, beta_row_offset, combine,
 };
+use ndarray::ArrayD;
+
 use crate::backbone;
 
 impl MaskBank {
@@ -31,6 +33,77 @@ impl MaskBank {
             config,
             layers,
             n_slots: 0,
+            seen_tasks: Vec::new(),
+            trained_tasks: Vec::new(),
+            current: None,
+            cache: Default::default(),
+        })
+    }
+
+    /// A bank over tensors made elsewhere — the original's `state_dict` (`weight`,
+    /// `scores.{k}` of each `MultitaskMaskLinear`), a golden vector — in place of the seeded
+    /// backbone and initial scores: `backbone[ℓ]` must be signed-constant (±c_ℓ, SPEC §1.2)
+    /// and `scores[ℓ]` holds one tensor of that shape per slot, the same count in every
+    /// layer. β starts at zero and no task has been seen, as in a freshly built network.
+    pub fn from_tensors(
+        config: MaskBankConfig,
+        backbone: Vec<ArrayD<f32>>,
+        scores: Vec<Vec<ArrayD<f32>>>,
+    ) -> Result<Self, MaskBankError> {
+        if backbone.is_empty() {
+            return Err(MaskBankError::NoLayers);
+        }
+        if scores.len() != backbone.len() {
+            return Err(MaskBankError::LayerCount {
+                expected: backbone.len(),
+                found: scores.len(),
+            });
+        }
+        let n_slots = scores[0].len();
+        let mut layers = Vec::with_capacity(backbone.len());
+        for (layer, (weight, slots)) in backbone.into_iter().zip(scores).enumerate() {
+            let fan = backbone::fan_in(weight.shape())
+                .map_err(|source| MaskBankError::Shape { layer, source })?;
+            let c = backbone::signed_constant(fan);
+            if let Some((index, &value)) = weight
+                .iter()
+                .enumerate()
+                .find(|&(_, &w)| w != c && w != -c && w != 0.0)
+            {
+                return Err(MaskBankError::NotSignedConstant {
+                    layer,
+                    index,
+                    value,
+                    c,
+                });
+            }
+            if slots.len() != n_slots {
+                return Err(MaskBankError::SlotCount {
+                    layer,
+                    expected: n_slots,
+                    found: slots.len(),
+                });
+            }
+            if let Some(s) = slots.iter().find(|s| s.shape() != weight.shape()) {
+                return Err(MaskBankError::TensorShape {
+                    layer,
+                    expected: weight.shape().to_vec(),
+                    found: s.shape().to_vec(),
+                });
+            }
+            layers.push(LayerBank {
+                weight: weight.as_standard_layout().into_owned(),
+                scores: slots
+                    .into_iter()
+                    .map(|s| s.as_standard_layout().into_owned())
+                    .collect(),
+                beta: vec![0.0; beta_len(n_slots)],
+            });
+        }
+        Ok(Self {
+            config,
+            layers,
+            n_slots,
             seen_tasks: Vec::new(),
             trained_tasks: Vec::new(),
             current: None,
