@@ -422,11 +422,10 @@ fn restore_checkpoint(
     cfg: &RunConfig,
     trainer: &mut dyn TrainablePolicy,
 ) -> anyhow::Result<(Position, Option<SavedTape>)> {
-    let ckpt = dir.join(CHECKPOINT_DIR);
-    if !ckpt.is_dir() {
+    let Some(ckpt) = learner::checkpoint::latest(&dir.join(CHECKPOINT_DIR)) else {
         tracing::warn!(dir = %dir.display(), "no checkpoint yet; the run starts over");
         return Ok((Position::default(), None));
-    }
+    };
     let (state, files) = learner::checkpoint::load(&ckpt, &[RUN_STATE_FILE])?;
     let position: Position = serde_json::from_slice(&files[RUN_STATE_FILE])
         .with_context(|| format!("checkpoint {}: {RUN_STATE_FILE} is corrupt", ckpt.display()))?;

@@ -1,9 +1,11 @@
 //! Trainer checkpoints: everything a [`crate::trainer::TrainablePolicy`] needs to continue
 //! exactly where it stopped (mask bank, plain network parameters, optimiser state).
 //!
-//! A checkpoint is a directory, written under a temporary name, flushed to disk and renamed
-//! into place, so a crash leaves either the previous checkpoint or the new one, never half
-//! of one:
+//! A checkpoint is a directory `dir`. [`save`] writes the new one as `dir.tmp`, marks it
+//! complete (`COMPLETE`, written and flushed last), moves the previous one aside to `dir.old`,
+//! renames `dir.tmp` to `dir` and only then deletes `dir.old`. At every instant one complete
+//! checkpoint exists, and [`latest`] finds the newest: a complete `dir.tmp` (a swap cut short),
+//! else `dir`, else `dir.old`. The next [`save`] first finishes a swap that was cut short.
 //!
 //! | file | content |
 //! |---|---|
@@ -27,6 +29,8 @@ pub const FORMAT_VERSION: u32 = 1;
 
 const BANK_FILE: &str = "bank.safetensors";
 const TRAINER_FILE: &str = "trainer.safetensors";
+/// Written last into a new checkpoint: its presence means every other file is on disk.
+const COMPLETE_FILE: &str = "COMPLETE";
 
 /// The learning state of a trainer.
 #[derive(Debug, Clone, PartialEq)]
@@ -65,14 +69,65 @@ fn error(path: &Path, reason: impl std::fmt::Display) -> CheckpointError {
 }
 
 /// Writes `state` (and the caller's `extra` files, name → bytes) as the checkpoint directory
-/// `dir`, atomically: into `dir` + `.tmp`, fsynced, then renamed. An existing `dir` is
-/// replaced.
+/// `dir`, replacing the one there without a moment in which no complete checkpoint exists
+/// (see the module documentation).
 pub fn save(
     dir: &Path,
     state: &TrainerState,
     extra: &BTreeMap<String, Vec<u8>>,
 ) -> Result<(), CheckpointError> {
-    let tmp = dir.with_extension("tmp");
+    save_until(dir, state, extra, None)
+}
+
+/// The steps of [`save`], in order; a test stops after any of them to play a crash there.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum SaveStep {
+    /// `dir.tmp` holds the files, not yet the marker.
+    Written,
+    /// `dir.tmp` is complete.
+    Marked,
+    /// The previous checkpoint is `dir.old`.
+    MovedAside,
+    /// The new checkpoint is `dir` (then `dir.old` is deleted).
+    Renamed,
+}
+
+fn staging(dir: &Path) -> PathBuf {
+    dir.with_extension("tmp")
+}
+
+fn previous(dir: &Path) -> PathBuf {
+    dir.with_extension("old")
+}
+
+fn is_complete(dir: &Path) -> bool {
+    dir.join(COMPLETE_FILE).is_file()
+}
+
+/// The directory that holds the newest complete checkpoint at `dir`, if any: `dir.tmp` when a
+/// swap was cut short after it was complete, else `dir`, else `dir.old`. A `dir` written
+/// before checkpoints carried the marker counts as complete: it was renamed into place whole.
+pub fn latest(dir: &Path) -> Option<PathBuf> {
+    let (tmp, old) = (staging(dir), previous(dir));
+    if is_complete(&tmp) {
+        Some(tmp)
+    } else if is_complete(dir) || dir.join(TRAINER_FILE).is_file() {
+        Some(dir.to_path_buf())
+    } else if is_complete(&old) {
+        Some(old)
+    } else {
+        None
+    }
+}
+
+fn save_until(
+    dir: &Path,
+    state: &TrainerState,
+    extra: &BTreeMap<String, Vec<u8>>,
+    stop_after: Option<SaveStep>,
+) -> Result<(), CheckpointError> {
+    settle(dir)?;
+    let (tmp, old) = (staging(dir), previous(dir));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| error(&tmp, e))?;
     }
@@ -85,22 +140,68 @@ pub fn save(
     }
     files.push((TRAINER_FILE.into(), trainer_bytes(state, &tmp)?));
     for (name, bytes) in &files {
-        let path = tmp.join(name);
-        write_synced(&path, bytes)?;
+        write_synced(&tmp.join(name), bytes)?;
     }
     sync_dir(&tmp)?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| error(dir, e))?;
+    let stop = |step: SaveStep| stop_after == Some(step);
+    if stop(SaveStep::Written) {
+        return Ok(());
     }
-    std::fs::rename(&tmp, dir).map_err(|e| error(dir, e))?;
-    if let Some(parent) = dir.parent() {
+    write_synced(&tmp.join(COMPLETE_FILE), b"")?;
+    sync_dir(&tmp)?;
+    if stop(SaveStep::Marked) {
+        return Ok(());
+    }
+    swap_in(dir, &tmp, &old, stop)
+}
+
+/// `tmp` (complete) becomes `dir`: the previous `dir` moves to `old` first and is deleted last.
+fn swap_in(
+    dir: &Path,
+    tmp: &Path,
+    old: &Path,
+    stop: impl Fn(SaveStep) -> bool,
+) -> Result<(), CheckpointError> {
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty());
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(old).map_err(|e| error(old, e))?;
+        }
+        std::fs::rename(dir, old).map_err(|e| error(dir, e))?;
+        if let Some(parent) = parent {
+            sync_dir(parent)?;
+        }
+    }
+    if stop(SaveStep::MovedAside) {
+        return Ok(());
+    }
+    std::fs::rename(tmp, dir).map_err(|e| error(dir, e))?;
+    if let Some(parent) = parent {
         sync_dir(parent)?;
+    }
+    if stop(SaveStep::Renamed) {
+        return Ok(());
+    }
+    if old.exists() {
+        std::fs::remove_dir_all(old).map_err(|e| error(old, e))?;
     }
     Ok(())
 }
 
-/// Reads a checkpoint directory written by [`save`]; `extra` names the caller's files to
-/// return as bytes (each must be there).
+/// Finishes a swap that a crash cut short, so that `dir` is the newest complete checkpoint.
+fn settle(dir: &Path) -> Result<(), CheckpointError> {
+    let (tmp, old) = (staging(dir), previous(dir));
+    if is_complete(&tmp) {
+        return swap_in(dir, &tmp, &old, |_| false);
+    }
+    if !dir.exists() && is_complete(&old) {
+        std::fs::rename(&old, dir).map_err(|e| error(&old, e))?;
+    }
+    Ok(())
+}
+
+/// Reads a checkpoint directory written by [`save`] (the one [`latest`] names); `extra`
+/// names the caller's files to return as bytes (each must be there).
 pub fn load(
     dir: &Path,
     extra: &[&str],
@@ -293,4 +394,83 @@ fn sync_dir(dir: &Path) -> Result<(), CheckpointError> {
     File::open(dir)
         .and_then(|d| d.sync_all())
         .map_err(|e| error(dir, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(v: f32) -> TrainerState {
+        TrainerState {
+            bank: None,
+            net_params: vec![ArrayD::from_elem(ndarray::IxDyn(&[3]), v)],
+            optimiser: OptimiserState::Rmsprop(Vec::new()),
+            ever_had_grad: Vec::new(),
+        }
+    }
+
+    fn extra(tag: &str) -> BTreeMap<String, Vec<u8>> {
+        BTreeMap::from([("run_state.json".to_string(), tag.as_bytes().to_vec())])
+    }
+
+    fn read(dir: &Path) -> (TrainerState, String) {
+        let at = latest(dir).expect("a complete checkpoint exists");
+        let (s, files) = load(&at, &["run_state.json"]).unwrap();
+        (
+            s,
+            String::from_utf8(files["run_state.json"].clone()).unwrap(),
+        )
+    }
+
+    /// A crash after any step of a save leaves a complete checkpoint, the old one until the
+    /// new one is complete and the new one from then on; the next save finishes the swap.
+    #[test]
+    fn a_crash_at_any_step_of_a_save_leaves_a_complete_checkpoint() {
+        let steps = [
+            SaveStep::Written,
+            SaveStep::Marked,
+            SaveStep::MovedAside,
+            SaveStep::Renamed,
+        ];
+        for step in steps {
+            let root =
+                std::env::temp_dir().join(format!("maskrl-ckpt-{}-{step:?}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&root);
+            std::fs::create_dir_all(&root).unwrap();
+            let dir = root.join("checkpoint");
+            save(&dir, &state(1.0), &extra("a")).unwrap();
+            save_until(&dir, &state(2.0), &extra("b"), Some(step)).unwrap();
+            let (s, tag) = read(&dir);
+            let want = if step >= SaveStep::Marked {
+                ("b", 2.0)
+            } else {
+                ("a", 1.0)
+            };
+            assert_eq!(tag, want.0, "crash after {step:?}");
+            assert_eq!(s, state(want.1), "crash after {step:?}");
+            save(&dir, &state(3.0), &extra("c")).unwrap();
+            assert_eq!(latest(&dir).as_deref(), Some(dir.as_path()), "{step:?}");
+            assert_eq!(read(&dir), (state(3.0), "c".to_string()), "{step:?}");
+            assert!(
+                !staging(&dir).exists() && !previous(&dir).exists(),
+                "{step:?}"
+            );
+            std::fs::remove_dir_all(&root).unwrap();
+        }
+    }
+
+    #[test]
+    fn no_checkpoint_and_a_half_written_first_one_are_none() {
+        let root = std::env::temp_dir().join(format!("maskrl-ckpt-none-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let dir = root.join("checkpoint");
+        assert_eq!(latest(&dir), None);
+        save_until(&dir, &state(1.0), &extra("a"), Some(SaveStep::Written)).unwrap();
+        assert_eq!(
+            latest(&dir),
+            None,
+            "a checkpoint without its marker is not complete"
+        );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }

@@ -41,6 +41,10 @@ pub struct LaunchArgs {
     /// The learner's port on loopback (default: a free one).
     #[arg(long)]
     pub(crate) port: Option<u16>,
+    /// Passed to the learner: drop unrolls acted with a policy more than this many learner
+    /// steps old (counted), which bounds staleness on a crowded host.
+    #[arg(long)]
+    pub(crate) max_policy_lag: Option<u64>,
     #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
     pub(crate) token: Option<String>,
 }
@@ -151,6 +155,9 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         ]);
         if ppo {
             a.extend(["--ppo-shards".into(), shards.to_string()]);
+        }
+        if let Some(lag) = args.max_policy_lag {
+            a.extend(["--max-policy-lag".into(), lag.to_string()]);
         }
         a
     };
