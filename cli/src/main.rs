@@ -20,6 +20,12 @@ use clap::{Parser, Subcommand};
     about = "Lifelong reinforcement learning with modulating masks"
 )]
 struct Cli {
+    /// Threads this process may compute on (default: every core it sees). Give each process
+    /// on a shared host its share: a learner that counts on a core another process holds
+    /// waits for it on every pass. `maskrl launch` gives its learner the cores its actors
+    /// leave free (`--threads` given to it caps the whole run's cores).
+    #[arg(long, global = true, env = "MASKRL_THREADS")]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
 }
@@ -75,6 +81,7 @@ fn main() -> anyhow::Result<()> {
     }
     keep_freed_memory();
     let cli = Cli::parse();
+    nn::set_thread_budget(cli.threads);
     // A bench's output is its table: the servers and actors it starts would log every
     // join and listen at info (RUST_LOG still turns them on).
     let default_level = match cli.command {

@@ -46,4 +46,4 @@ pub(crate) mod gradcheck;
 pub use buffer::Buffer;
 pub use error::{Error, ErrorKind, Result};
 pub use infer::{MlpSnapshot, NetSnapshot, Policy, RowNet};
-pub use matmul::Threads;
+pub use matmul::{Threads, set_thread_budget};

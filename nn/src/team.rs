@@ -26,6 +26,9 @@ use crate::fpenv;
 
 /// How long a member spins for the next pass before it parks.
 const SPIN: Duration = Duration::from_micros(200);
+/// How long the caller spins for its members to finish a pass before it yields its core
+/// between checks.
+const YIELD_AFTER: Duration = Duration::from_micros(50);
 
 /// A pass: called once per worker index.
 type Job<'a> = dyn Fn(usize) + Sync + 'a;
@@ -115,8 +118,17 @@ impl Team {
             }
         }
         let mine = catch_unwind(AssertUnwindSafe(|| job(0)));
+        let waited = Instant::now();
+        let mut spins = 0u32;
         while shared.done.load(Ordering::Acquire) < self.members.len() {
-            std::hint::spin_loop();
+            // A member this late has most likely lost its core (more runnable threads than
+            // cores): hand this one over instead of spinning out the scheduler's quantum.
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(64) && waited.elapsed() > YIELD_AFTER {
+                thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
         }
         shared.job.store(std::ptr::null_mut(), Ordering::SeqCst);
         if let Err(payload) = mine {

@@ -132,6 +132,13 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         (None, None) => 1,
     };
     let shards = n_actors + args.shm_actors;
+    // The run's cores (`--threads`, else every core) less one per actor process (each acts
+    // on one thread): the learner's budget, so that its team never waits on a member the
+    // actors keep off a core.
+    let learner_threads = nn::Threads::all_cores()
+        .count()
+        .saturating_sub(shards)
+        .max(1);
     if ppo && shards == 0 {
         bail!("--actors 0 --shm-actors 0: a PPO run needs at least one actor");
     }
@@ -159,6 +166,7 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         if let Some(lag) = args.max_policy_lag {
             a.extend(["--max-policy-lag".into(), lag.to_string()]);
         }
+        a.extend(["--threads".into(), learner_threads.to_string()]);
         a
     };
     let mut procs = vec![Proc::new(Role::Learner, "learner", learner_args(&args.run))];

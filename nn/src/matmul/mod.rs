@@ -9,6 +9,7 @@
 //! Any strides work, negative ones included, so transposes are just `a.t()`.
 
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 
@@ -23,6 +24,17 @@ mod small;
 /// two); actors and the evaluator use one. Products with a short side (the MLP's batch of 8,
 /// actors' batches) take the small kernels whatever the count, on one thread or shared out to
 /// a [`Team`] by [`gemm_team`]: through rayon a second thread made them 2–4× slower.
+/// The process's thread budget (0: none, every core).
+static THREAD_BUDGET: AtomicUsize = AtomicUsize::new(0);
+
+/// Caps [`Threads::all_cores`] for this process at `threads` (`None` lifts the cap). A process
+/// that shares its cores with others (a learner beside its actors, several runs on one host)
+/// takes its share here, so that no pass waits on a team member that has no core to run on.
+/// Set it before building networks: those built earlier keep their count.
+pub fn set_thread_budget(threads: Option<usize>) {
+    THREAD_BUDGET.store(threads.map_or(0, |n| n.max(1)), Ordering::Relaxed);
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Threads {
     n: usize,
@@ -39,9 +51,14 @@ impl Threads {
         Self { n: n.max(1) }
     }
 
-    /// Every core the OS reports (the learner's default).
+    /// Every core this process may use (the learner's default): the cores the OS reports,
+    /// capped by the process's thread budget ([`set_thread_budget`]).
     pub fn all_cores() -> Self {
-        Self::new(std::thread::available_parallelism().map_or(1, |n| n.get()))
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        match THREAD_BUDGET.load(Ordering::Relaxed) {
+            0 => Self::new(cores),
+            budget => Self::new(budget.min(cores)),
+        }
     }
 
     /// The thread count.
@@ -248,6 +265,27 @@ mod tests {
 
     fn random(rng: &mut Pcg64, shape: (usize, usize)) -> Array2<f32> {
         Array2::from_shape_fn(shape, |_| rng.random_range(-1.0f32..1.0))
+    }
+
+    #[test]
+    fn the_thread_budget_caps_all_cores_and_lifts() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        set_thread_budget(Some(1));
+        assert_eq!(Threads::all_cores().count(), 1);
+        set_thread_budget(Some(cores + 7));
+        assert_eq!(
+            Threads::all_cores().count(),
+            cores,
+            "a budget never adds cores"
+        );
+        set_thread_budget(Some(0));
+        assert_eq!(
+            Threads::all_cores().count(),
+            1,
+            "a zero budget is one thread"
+        );
+        set_thread_budget(None);
+        assert_eq!(Threads::all_cores().count(), cores);
     }
 
     fn to64(a: &ArrayView2<'_, f32>) -> Array2<f64> {
