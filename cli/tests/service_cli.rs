@@ -386,3 +386,62 @@ fn ppo_over_the_service_is_the_embedded_run_number_for_number() {
     // Its own streams: the comparison above would have seen a difference.
     assert_ne!(train, want_train);
 }
+
+/// A launcher killed by SIGKILL takes its children with it: none outlives it.
+#[test]
+fn the_children_of_a_killed_launcher_do_not_outlive_it() {
+    let _turn = one_run_at_a_time();
+    let out = tempfile::tempdir().unwrap();
+    // The full CT8 run: far longer than this test waits.
+    let mut launch = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args(["launch", "ct8", "--actors", "1", "--out"])
+        .arg(out.path())
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let manifest = out.path().join("ct8-mask-lc-s86/run.json");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let pids: Vec<u32> = loop {
+        let pids: Vec<u32> = std::fs::read_to_string(&manifest)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| {
+                v["children"].as_array().map(|c| {
+                    c.iter()
+                        .filter_map(|c| c["pid"].as_u64().map(|p| p as u32))
+                        .collect()
+                })
+            })
+            .unwrap_or_default();
+        if pids.len() >= 3 {
+            break pids;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no learner, evaluator and actor started"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    sigkill(launch.id());
+    launch.wait().unwrap();
+    let alive = |pid: u32| Path::new(&format!("/proc/{pid}")).exists() && !is_zombie(pid);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while pids.iter().any(|&p| alive(p)) {
+        assert!(
+            Instant::now() < deadline,
+            "children {:?} outlived their launcher",
+            pids.iter().filter(|&&p| alive(p)).collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A child that has exited but not been reaped (its parent is gone: init reaps it soon).
+fn is_zombie(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| s.rsplit_once(") ").map(|(_, rest)| rest.starts_with('Z')))
+        .unwrap_or(false)
+}

@@ -179,6 +179,7 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         if let Some(t) = &args.token {
             cmd.env("MASKRL_TOKEN", t);
         }
+        die_with_launcher(&mut cmd);
         let mut child = cmd
             .spawn()
             .with_context(|| format!("starting {} ({})", p.name, exe.display()))?;
@@ -286,8 +287,7 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
                     for &i in live.iter().rev().take(live.len() - wanted) {
                         let p = &mut procs[i];
                         if let Some(mut c) = p.child.take() {
-                            let _ = c.kill();
-                            let _ = c.wait();
+                            stop_child(&mut c);
                         }
                         p.restart_at = None;
                         p.done = true;
@@ -465,14 +465,79 @@ fn wait_for_learner(dir: &Path, learner: &mut Proc) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// How long a child has to exit after SIGTERM before it is killed.
+const STOP_GRACE: Duration = Duration::from_secs(10);
+
 fn stop_all(procs: &mut [Proc]) {
-    for p in procs {
-        if let Some(mut c) = p.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
+    let mut children: Vec<Child> = procs.iter_mut().filter_map(|p| p.child.take()).collect();
+    for p in procs.iter_mut() {
         p.restart_at = None;
     }
+    for c in &children {
+        terminate(c);
+    }
+    let deadline = Instant::now() + STOP_GRACE;
+    for c in &mut children {
+        wait_or_kill(c, deadline);
+    }
+}
+
+/// SIGTERM, up to [`STOP_GRACE`] to exit, then SIGKILL.
+fn stop_child(c: &mut Child) {
+    terminate(c);
+    wait_or_kill(c, Instant::now() + STOP_GRACE);
+}
+
+fn terminate(c: &Child) {
+    let Ok(pid) = libc::pid_t::try_from(c.id()) else {
+        return;
+    };
+    // SAFETY: `kill` only sends a signal; the child is not reaped yet (we hold its `Child`
+    // and have not waited on it), so the pid is still this child's.
+    unsafe {
+        libc::kill(pid, libc::SIGTERM);
+    }
+}
+
+fn wait_or_kill(c: &mut Child, deadline: Instant) {
+    while Instant::now() < deadline {
+        if !matches!(c.try_wait(), Ok(None)) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    tracing::warn!(
+        pid = c.id(),
+        "a child ignored SIGTERM for {STOP_GRACE:?}; killing it"
+    );
+    let _ = c.kill();
+    let _ = c.wait();
+}
+
+/// A child gets SIGTERM when the launcher dies, even by SIGKILL, so that no learner or actor
+/// outlives it (Linux: `PR_SET_PDEATHSIG`; the launcher spawns from its main thread).
+fn die_with_launcher(cmd: &mut Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        let launcher = std::process::id();
+        // SAFETY: the hook runs in the forked child before exec and calls only `prctl` and
+        // `getppid`, both async-signal-safe; it allocates nothing.
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The launcher may have died before the flag was set.
+                if libc::getppid() as u32 != launcher {
+                    return Err(std::io::Error::other("the launcher exited"));
+                }
+                Ok(())
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = cmd;
 }
 
 fn free_port() -> anyhow::Result<u16> {
