@@ -271,16 +271,11 @@ pub struct Masked<N: RowNet> {
 
 impl<N: RowNet> Masked<N> {
     pub fn new(
-        mut net: N,
+        net: N,
         bank: MaskBankConfig,
         optimiser: Optimiser,
         slots: Vec<usize>,
     ) -> Result<Self, Error> {
-        // The learner's products on every core: the conv net's batch-640 step 106 → 63 ms
-        // (`bench nn`), a ProcGen two-task run with one gRPC actor on this 2-core machine
-        // 81 → 71 s; the MLP's batch-8 products take the short kernels, which share out to
-        // the team instead.
-        net.set_threads(Threads::all_cores());
         let policy = MaskedPolicy::new(net, bank).map_err(policy_error)?;
         Ok(Self::from_policy(policy, optimiser, slots))
     }
@@ -288,17 +283,21 @@ impl<N: RowNet> Masked<N> {
     /// A trainer over a bank made elsewhere ([`nn::maskbank::MaskBank::from_tensors`]: the
     /// original's tensors, a golden vector) instead of one drawn from its config's seed.
     pub fn from_bank(
-        mut net: N,
+        net: N,
         bank: MaskBank,
         optimiser: Optimiser,
         slots: Vec<usize>,
     ) -> Result<Self, Error> {
-        net.set_threads(Threads::all_cores());
         let policy = MaskedPolicy::from_parts(bank, net).map_err(policy_error)?;
         Ok(Self::from_policy(policy, optimiser, slots))
     }
 
     fn from_policy(mut policy: MaskedPolicy<N>, optimiser: Optimiser, slots: Vec<usize>) -> Self {
+        // The learner's products on every core: the conv net's batch-640 step 106 → 63 ms
+        // (`bench nn`), a ProcGen two-task run with one gRPC actor on this 2-core machine
+        // 81 → 71 s; the MLP's batch-8 products take the short kernels, which share out to
+        // the team instead.
+        policy.net_mut().set_threads(Threads::all_cores());
         // The bank's passes stream every score set of the step from L3; a second core
         // adds its own bandwidth (CT8 LC batch-8 step: 180 → 143 µs at task 7).
         policy.set_step_threads(Threads::all_cores());

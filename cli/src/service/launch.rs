@@ -286,9 +286,7 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
                 } else {
                     for &i in live.iter().rev().take(live.len() - wanted) {
                         let p = &mut procs[i];
-                        if let Some(mut c) = p.child.take() {
-                            stop_child(&mut c);
-                        }
+                        stop_children(p.child.take().into_iter().collect());
                         p.restart_at = None;
                         p.done = true;
                         tracing::info!(child = p.name, "stopped (scaled down)");
@@ -469,10 +467,14 @@ fn wait_for_learner(dir: &Path, learner: &mut Proc) -> anyhow::Result<()> {
 const STOP_GRACE: Duration = Duration::from_secs(10);
 
 fn stop_all(procs: &mut [Proc]) {
-    let mut children: Vec<Child> = procs.iter_mut().filter_map(|p| p.child.take()).collect();
     for p in procs.iter_mut() {
         p.restart_at = None;
     }
+    stop_children(procs.iter_mut().filter_map(|p| p.child.take()).collect());
+}
+
+/// SIGTERM to every child, up to [`STOP_GRACE`] for them all to exit, then SIGKILL.
+fn stop_children(mut children: Vec<Child>) {
     for c in &children {
         terminate(c);
     }
@@ -480,12 +482,6 @@ fn stop_all(procs: &mut [Proc]) {
     for c in &mut children {
         wait_or_kill(c, deadline);
     }
-}
-
-/// SIGTERM, up to [`STOP_GRACE`] to exit, then SIGKILL.
-fn stop_child(c: &mut Child) {
-    terminate(c);
-    wait_or_kill(c, Instant::now() + STOP_GRACE);
 }
 
 fn terminate(c: &Child) {
