@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
 use envs::{EnvError, VecEnv, derive_seed, registry};
@@ -14,6 +14,7 @@ use nn::Policy;
 use transport::TransportError;
 use transport::board::{Head, RunState};
 use transport::link::{PolicySource, UnrollSink};
+use transport::tape::{TaskTape, fingerprint};
 
 use crate::collect_unroll;
 
@@ -53,6 +54,8 @@ pub enum ActorError {
     Policy { index: u64, source: nn::Error },
     #[error("actor {index}: link: {source}")]
     Link { index: u64, source: TransportError },
+    #[error("actor {index}: replaying the task tape: {reason}")]
+    Replay { index: u64, reason: String },
 }
 
 /// What the actor did.
@@ -123,8 +126,15 @@ pub fn run_counting(
         }
         let Some(p) = policy.as_ref() else { continue };
         if visit.as_ref().map(|v| v.position) != Some(head.position) {
-            visit =
-                Some(open_visit(spec, &head).map_err(|source| ActorError::Env { index, source })?);
+            let mut v =
+                open_visit(spec, &head).map_err(|source| ActorError::Env { index, source })?;
+            if let Some(shard) = spec.sync {
+                let tape = source.tape(head.position, shard.index).map_err(link)?;
+                if let Some(tape) = tape.filter(|t| t.steps() > 0) {
+                    replay(&mut v, &tape).map_err(|reason| ActorError::Replay { index, reason })?;
+                }
+            }
+            visit = Some(v);
         }
         let v = visit.as_mut().expect("opened above");
         let unroll = collect_unroll(
@@ -180,6 +190,41 @@ fn open_visit(spec: &ActorSpec, head: &Head) -> Result<Visit, EnvError> {
     })
 }
 
+/// Steps a fresh visit's environments through `tape` (the shard's actions so far) and
+/// advances its sampling stream as acting did: one uniform draw per action
+/// (`Categorical::sample`). The environments must land where the tape says they were.
+fn replay(visit: &mut Visit, tape: &TaskTape) -> Result<(), String> {
+    let n = visit.venv.len();
+    if tape.n_envs as usize != n {
+        return Err(format!(
+            "the tape has {} environments, the actor steps {n}",
+            tape.n_envs
+        ));
+    }
+    let mut step = vec![0usize; n];
+    for chunk in tape.actions().chunks_exact(n) {
+        for (s, &a) in step.iter_mut().zip(chunk) {
+            *s = usize::from(a);
+            let _: f32 = visit.rng.random();
+        }
+        visit.venv.step_discrete(&step);
+    }
+    if fingerprint(visit.venv.obs(), visit.venv.first()) != tape.obs_fingerprint() {
+        return Err(format!(
+            "{} steps did not reach the learner's environments (the environments are not \
+             deterministic, or this build steps them differently)",
+            tape.steps()
+        ));
+    }
+    tracing::info!(
+        position = tape.position,
+        shard = tape.shard,
+        steps = tape.steps(),
+        "task visit replayed from its tape"
+    );
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -213,7 +258,11 @@ mod tests {
     }
 
     impl UnrollSink for Limited {
-        fn send(&mut self, _unroll: envs::Unroll, _position: u32) -> Result<(), TransportError> {
+        fn send(
+            &mut self,
+            _unroll: transport::Unroll,
+            _position: u32,
+        ) -> Result<(), TransportError> {
             if self.room == 0 {
                 return match &self.finish {
                     Some(board) => {
@@ -249,6 +298,47 @@ mod tests {
             index: 0,
             sync: None,
         }
+    }
+
+    /// A replayed tape lands a fresh visit where acting left it, environments and sampling
+    /// stream alike; another task's environments do not replay to it.
+    #[test]
+    fn a_replayed_tape_rebuilds_the_visit_exactly() {
+        let spec = ActorSpec {
+            sync: Some(Shard { index: 0, count: 1 }),
+            ..ct8_spec()
+        };
+        let head = Head {
+            position: 3,
+            task: 1,
+            state: RunState::Training,
+            ..Head::default()
+        };
+        let mut acted = open_visit(&spec, &head).unwrap();
+        let mut tape = TaskTape::new(3, 0, 2);
+        for version in 0..4 {
+            let u = collect_unroll(&Uniform, &mut acted.venv, 1, version, 5, &mut acted.rng);
+            tape.record(&u.unwrap()).unwrap();
+        }
+        let mut replayed = open_visit(&spec, &head).unwrap();
+        replay(&mut replayed, &tape).unwrap();
+        assert_eq!(replayed.venv.obs(), acted.venv.obs());
+        assert_eq!(replayed.venv.first(), acted.venv.first());
+        assert_eq!(replayed.rng, acted.rng);
+
+        let other_task = Head { task: 2, ..head };
+        let mut wrong = open_visit(&spec, &other_task).unwrap();
+        let err = replay(&mut wrong, &tape).unwrap_err();
+        assert!(err.contains("did not reach"), "{err}");
+        let mut narrow = open_visit(
+            &ActorSpec {
+                envs_per_actor: 1,
+                ..spec
+            },
+            &head,
+        )
+        .unwrap();
+        assert!(replay(&mut narrow, &tape).is_err());
     }
 
     #[test]

@@ -1,5 +1,5 @@
 //! The acting side of maskrl: a policy snapshot plus environments make
-//! [`envs::Unroll`]s. An actor holds no learning state; it can be restarted
+//! [`transport::Unroll`]s. An actor holds no learning state; it can be restarted
 //! from (snapshot, environments, seed) at any time.
 //!
 //! - [`collect_unroll`] is the lock-step rollout (SPEC §3.1): T steps of N environments with

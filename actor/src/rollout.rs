@@ -1,9 +1,10 @@
 use ndarray::ArrayView2;
 use rand::Rng;
 
-use envs::{Unroll, VecEnv};
+use envs::VecEnv;
 use nn::Policy;
 use nn::heads::Categorical;
+use transport::Unroll;
 
 /// Steps `venv` for `unroll_len` steps on `task` with actions sampled from
 /// `policy` (SPEC §3.1) and returns the unroll, including the observation and

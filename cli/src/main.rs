@@ -1,15 +1,11 @@
 //! `maskrl`: lifelong RL with modulating masks.
 
 mod bench;
-mod cora;
 mod envs_cmd;
 mod metrics;
 mod report;
 mod run;
-mod run_impala;
-mod runs;
 mod service;
-mod task_tape;
 
 use clap::{Parser, Subcommand};
 

@@ -4,7 +4,7 @@
 //! Runs made with `--single-task K` are single-task-expert references: forward transfer of
 //! task K in every lifelong run of the same curriculum is measured against them (the mean of
 //! their AUCs where several seeds of one reference are given). The computation lives in
-//! [`crate::runs`], shared with `maskrl report`.
+//! [`crate::report::runs`], shared with `maskrl report`.
 
 use std::path::PathBuf;
 
@@ -12,9 +12,9 @@ use anyhow::bail;
 
 use stats::TepRule;
 
-use crate::cora::{self, CoraGroup};
+use crate::report::cora::{self, CoraGroup};
+use crate::report::runs::{self, LoadedRun, RunMetrics};
 use crate::report::table::Format;
-use crate::runs::{self, LoadedRun, RunMetrics};
 
 #[derive(clap::Args)]
 pub struct MetricsArgs {

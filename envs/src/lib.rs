@@ -18,13 +18,11 @@ pub mod registry;
 pub mod render;
 mod seed;
 mod spec;
-mod unroll;
 mod vec_env;
 pub mod vectors;
 
 pub use seed::derive_seed;
 pub use spec::{Action, ActionSpec, EnvError, ObsSpec, Step};
-pub use unroll::Unroll;
 pub use vec_env::{VecEnv, VecStep};
 
 /// One environment instance.

@@ -3,7 +3,8 @@
 //!
 //! # Brief overview
 //! - [`continual`]: every curriculum task, greedy episodes, on an immutable
-//!   [`nn::Policy`] snapshot; [`continual::EvaluatorThread`] runs eval points beside training.
+//!   [`nn::Policy`] snapshot; [`follow`], the pull → evaluate → store → ack loop, beside an
+//!   in-process learner as a thread (`follow::spawn_thread`) or as the evaluator process.
 //! - [`store::Store`]: one SQLite file holding runs ([`store::RunInfo`]),
 //!   eval points ([`store::EvalPoint`]) with per-task raw episode values
 //!   ([`store::EvalRecord`]), the training curve ([`store::TrainPoint`]) and task boundaries
@@ -47,5 +48,6 @@
 //! ```
 
 pub mod continual;
+pub mod follow;
 pub mod service;
 pub mod store;

@@ -200,6 +200,23 @@ fn settle(dir: &Path) -> Result<(), CheckpointError> {
     Ok(())
 }
 
+/// Every file of checkpoint `dir` that its caller added to [`save`], by name.
+pub fn caller_files(dir: &Path) -> Result<BTreeMap<String, Vec<u8>>, CheckpointError> {
+    let mut files = BTreeMap::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| error(dir, e))? {
+        let path = entry.map_err(|e| error(dir, e))?.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        if [BANK_FILE, TRAINER_FILE, COMPLETE_FILE].contains(&name) || !path.is_file() {
+            continue;
+        }
+        let bytes = std::fs::read(&path).map_err(|e| error(&path, e))?;
+        files.insert(name.to_owned(), bytes);
+    }
+    Ok(files)
+}
+
 /// Reads a checkpoint directory written by [`save`] (the one [`latest`] names); `extra`
 /// names the caller's files to return as bytes (each must be there).
 pub fn load(

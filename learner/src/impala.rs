@@ -9,9 +9,10 @@
 
 use ndarray::{Array1, Array2, ArrayView2, s};
 
-use envs::Unroll;
+use transport::Unroll;
 
 use crate::losses::{ImpalaCoefficients, ImpalaLoss, OutputGrads, impala_categorical};
+use crate::method::{Method, TrainerEvents};
 use crate::trainer::TrainablePolicy;
 use crate::vtrace::{VtraceClip, from_importance_weights};
 use crate::{Error, ErrorKind};
@@ -54,11 +55,24 @@ pub struct ImpalaStepStats {
     pub grad_norm: f32,
     /// Mean of ρ_t = π/μ at the taken actions (1 on-policy).
     pub mean_rho: f32,
+    /// The method's own loss terms ([`Method::before_step`]).
+    pub method_loss: f32,
 }
 
 /// One learner step on `unroll`, collected by a (possibly older) behaviour policy.
-pub fn impala_step<P: TrainablePolicy + ?Sized>(
-    policy: &mut P,
+pub fn impala_step(
+    policy: &mut dyn TrainablePolicy,
+    unroll: &Unroll,
+    cfg: &ImpalaConfig,
+) -> Result<ImpalaStepStats, Error> {
+    impala_step_with(policy, &mut TrainerEvents, unroll, cfg)
+}
+
+/// [`impala_step`] with `method`'s loss terms added before the optimiser steps
+/// ([`Method::before_step`]; their value is `stats.method_loss`).
+pub fn impala_step_with(
+    policy: &mut dyn TrainablePolicy,
+    method: &mut dyn Method,
     unroll: &Unroll,
     cfg: &ImpalaConfig,
 ) -> Result<ImpalaStepStats, Error> {
@@ -129,10 +143,12 @@ pub fn impala_step<P: TrainablePolicy + ?Sized>(
     let mut d_values = Array1::<f32>::zeros(rows);
     d_values.slice_mut(s![..steps]).assign(&grads.d_values);
     policy.backward(&OutputGrads { d_logits, d_values })?;
+    let method_loss = method.before_step(policy)?;
     let grad_norm = policy.step(cfg.grad_clip)?;
     Ok(ImpalaStepStats {
         loss,
         grad_norm,
+        method_loss,
         mean_rho: log_rhos.mapv(f32::exp).mean().unwrap_or(1.0),
     })
 }

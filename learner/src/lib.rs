@@ -1,4 +1,5 @@
-//! The maskrl learner's pure algorithms: arrays in, arrays out, no IO.
+//! The maskrl learner: its algorithms (arrays in, arrays out, no IO) and the lifelong
+//! engine that runs them over a curriculum.
 //!
 //! - [`vtrace`]: V-trace targets for IMPALA (SPEC §4.4): [`vtrace::from_logits`]
 //!   and [`vtrace::from_importance_weights`], exactly as torchbeast.
@@ -11,6 +12,10 @@
 //! - [`ppo`]: one PPO iteration's update over an unroll (SPEC §3.2–3.3).
 //! - [`checkpoint`]: a trainer's learning state as an atomically written directory (the
 //!   one module here that does file IO).
+//! - [`method`]: what a lifelong method does at the moments the loops give it (task start,
+//!   each batch, each gradient step, task end, checkpoint).
+//! - [`lifelong`]: the engine — the curriculum's loops (PPO lock-step, IMPALA asynchronous),
+//!   eval points and checkpoints — talking to actors and the evaluator through the links.
 //! - [`trainer`]: the trained networks behind [`trainer::TrainablePolicy`] (mask-form MLP
 //!   with its mask bank, plain MLP baseline) and the run's optimiser.
 //!
@@ -41,7 +46,9 @@ pub mod checkpoint;
 pub mod config;
 pub mod gae;
 pub mod impala;
+pub mod lifelong;
 pub mod losses;
+pub mod method;
 pub mod ppo;
 pub mod trainer;
 pub mod vtrace;

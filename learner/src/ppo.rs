@@ -9,8 +9,9 @@ use rand::seq::SliceRandom;
 use crate::config::PpoConfig;
 use crate::gae::{MASK_LRL_ADVANTAGE_STD_EPS, normalize_advantages, returns_and_advantages};
 use crate::losses::{PpoCoefficients, PpoLoss, ppo_categorical};
+use crate::method::{Method, TrainerEvents};
 use crate::trainer::TrainablePolicy;
-use envs::Unroll;
+use transport::Unroll;
 
 /// Diagnostics of one PPO iteration's update, averaged over its gradient steps.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -20,12 +21,26 @@ pub struct PpoUpdateStats {
     /// 1 − Var(R − V)/Var(R) over the rollout, before the update.
     pub explained_variance: f32,
     pub gradient_steps: usize,
+    /// The method's own loss terms ([`Method::before_step`]), 0 for the mask methods.
+    pub method_loss: f32,
 }
 
 /// Runs the PPO update for `unroll` (every env's T steps, collected with the
 /// current parameters).
-pub fn ppo_update<P: TrainablePolicy + ?Sized>(
-    policy: &mut P,
+pub fn ppo_update(
+    policy: &mut dyn TrainablePolicy,
+    unroll: &Unroll,
+    cfg: &PpoConfig,
+    rng: &mut impl Rng,
+) -> Result<PpoUpdateStats, crate::Error> {
+    ppo_update_with(policy, &mut TrainerEvents, unroll, cfg, rng)
+}
+
+/// [`ppo_update`] with `method`'s loss terms added to every gradient step
+/// ([`Method::before_step`]); their mean value is `stats.method_loss`.
+pub fn ppo_update_with(
+    policy: &mut dyn TrainablePolicy,
+    method: &mut dyn Method,
     unroll: &Unroll,
     cfg: &PpoConfig,
     rng: &mut impl Rng,
@@ -91,6 +106,7 @@ pub fn ppo_update<P: TrainablePolicy + ?Sized>(
                 coef,
             );
             policy.backward(&grads)?;
+            stats.method_loss += method.before_step(policy)?;
             stats.grad_norm += policy.step(cfg.grad_clip)?;
             accumulate(&mut stats.loss, &loss);
             stats.gradient_steps += 1;
@@ -98,6 +114,7 @@ pub fn ppo_update<P: TrainablePolicy + ?Sized>(
     }
     let k = stats.gradient_steps.max(1) as f32;
     stats.grad_norm /= k;
+    stats.method_loss /= k;
     scale(&mut stats.loss, 1.0 / k);
     Ok(stats)
 }

@@ -8,7 +8,7 @@ use ndarray::Array2;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
-use envs::Unroll;
+use transport::Unroll;
 
 const OBS: usize = 10;
 const T: usize = 20;

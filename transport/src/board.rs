@@ -13,6 +13,9 @@ use tokio::sync::watch;
 
 use nn::Policy;
 
+use crate::tape::TaskTape;
+use crate::{TransportError, Unroll};
+
 /// Where the run is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum RunState {
@@ -45,11 +48,13 @@ pub struct Published {
     pub weights: Bytes,
 }
 
-/// The acting policy board.
+/// The acting policy board, and the tapes of the PPO visit being trained (one per shard) that
+/// an actor opening the visit replays.
 pub struct PolicyBoard {
     current: Mutex<Published>,
     changed: Condvar,
     generation: watch::Sender<u64>,
+    tapes: Mutex<BTreeMap<u32, TaskTape>>,
 }
 
 impl Default for PolicyBoard {
@@ -62,11 +67,46 @@ impl Default for PolicyBoard {
             }),
             changed: Condvar::new(),
             generation: watch::Sender::new(0),
+            tapes: Mutex::default(),
         }
     }
 }
 
 impl PolicyBoard {
+    /// Appends shard `shard`'s rollout of the visit at `position` to its tape (a new visit
+    /// drops the old visit's tapes).
+    pub fn record_tape(
+        &self,
+        position: u32,
+        shard: u32,
+        unroll: &Unroll,
+    ) -> Result<(), TransportError> {
+        let mut tapes = lock(&self.tapes);
+        tapes.retain(|_, t| t.position == position);
+        tapes
+            .entry(shard)
+            .or_insert_with(|| TaskTape::new(position, shard, unroll.n_envs as u32))
+            .record(unroll)
+    }
+
+    /// The tape of shard `shard` in the visit at `position`, if it has one.
+    pub fn tape(&self, position: u32, shard: u32) -> Option<TaskTape> {
+        lock(&self.tapes)
+            .get(&shard)
+            .filter(|t| t.position == position)
+            .cloned()
+    }
+
+    /// Every shard's tape (for a checkpoint).
+    pub fn tapes(&self) -> Vec<TaskTape> {
+        lock(&self.tapes).values().cloned().collect()
+    }
+
+    /// Replaces the tapes (a resume within a task; empty: a new visit).
+    pub fn set_tapes(&self, tapes: Vec<TaskTape>) {
+        *lock(&self.tapes) = tapes.into_iter().map(|t| (t.shard, t)).collect();
+    }
+
     /// Publishes a new head (its generation is set here) with its policy and encoding.
     pub fn publish(&self, mut head: Head, policy: Option<Arc<dyn Policy>>, weights: Bytes) {
         let generation = {
@@ -153,9 +193,12 @@ pub struct EvalJob {
 
 #[derive(Default)]
 struct EvalState {
-    /// Submitted and not acknowledged, by eval index.
-    pending: BTreeMap<u64, EvalJob>,
+    /// Submitted and not acknowledged, by eval index, with the in-process snapshot when the
+    /// learner gave one (an evaluator thread uses it without decoding).
+    pending: BTreeMap<u64, (EvalJob, Option<Arc<dyn Policy>>)>,
     finished: bool,
+    /// Why the evaluator of this board stopped for good (an in-process one that failed).
+    failed: Option<String>,
 }
 
 /// Eval boundaries the learner keeps until the evaluator acknowledges them.
@@ -187,15 +230,31 @@ impl EvalBoard {
         }
     }
 
-    /// Adds an eval job; blocks while `capacity` jobs are waiting for acknowledgement.
-    pub fn submit(&self, job: EvalJob) {
+    /// Adds an eval job (with its in-process snapshot, if any); blocks while `capacity` jobs
+    /// are waiting for acknowledgement. An error: the evaluator failed (see [`Self::fail`]).
+    pub fn submit(&self, job: EvalJob, policy: Option<Arc<dyn Policy>>) -> Result<(), String> {
         let mut state = lock(&self.state);
-        while state.pending.len() >= self.capacity {
+        while state.pending.len() >= self.capacity && state.failed.is_none() {
             state = self.changed.wait(state).unwrap_or_else(|e| e.into_inner());
         }
-        state.pending.insert(job.eval_index, job);
+        if let Some(why) = &state.failed {
+            return Err(why.clone());
+        }
+        state.pending.insert(job.eval_index, (job, policy));
         drop(state);
         self.bump();
+        Ok(())
+    }
+
+    /// The evaluator stopped for good: submitting and waiting fail from now on.
+    pub fn fail(&self, why: String) {
+        lock(&self.state).failed.get_or_insert(why);
+        self.bump();
+    }
+
+    /// Why the evaluator stopped for good, if it did.
+    pub fn failure(&self) -> Option<String> {
+        lock(&self.state).failed.clone()
     }
 
     pub fn pending(&self) -> usize {
@@ -218,7 +277,7 @@ impl EvalBoard {
     pub fn wait_all_acked(&self, timeout: Duration) -> bool {
         let deadline = Instant::now() + timeout;
         let mut state = lock(&self.state);
-        while !state.pending.is_empty() {
+        while !state.pending.is_empty() && state.failed.is_none() {
             let now = Instant::now();
             if now >= deadline {
                 return false;
@@ -229,7 +288,7 @@ impl EvalBoard {
                 .unwrap_or_else(|e| e.into_inner())
                 .0;
         }
-        true
+        state.pending.is_empty()
     }
 
     /// No more jobs will come.
@@ -240,12 +299,45 @@ impl EvalBoard {
 
     /// The oldest pending job with an index above `after` (`None`: any).
     pub fn next_after(&self, after: Option<u64>) -> NextEval {
+        match self.next_with_policy(after) {
+            (NextEval::Job(job), _) => NextEval::Job(job),
+            (other, _) => other,
+        }
+    }
+
+    /// As [`Self::next_after`], with the job's in-process snapshot, waiting up to `timeout`.
+    pub fn wait_next(
+        &self,
+        after: Option<u64>,
+        timeout: Duration,
+    ) -> (NextEval, Option<Arc<dyn Policy>>) {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let next = self.next_with_policy(after);
+            let now = Instant::now();
+            if !matches!(next.0, NextEval::NotYet) || now >= deadline {
+                return next;
+            }
+            let state = lock(&self.state);
+            // Re-checked under the lock, so a submit between the two is not missed.
+            let from = after.map_or(0, |a| a + 1);
+            if state.pending.range(from..).next().is_none() && !state.finished {
+                drop(
+                    self.changed
+                        .wait_timeout(state, deadline - now)
+                        .unwrap_or_else(|e| e.into_inner()),
+                );
+            }
+        }
+    }
+
+    fn next_with_policy(&self, after: Option<u64>) -> (NextEval, Option<Arc<dyn Policy>>) {
         let state = lock(&self.state);
         let from = after.map_or(0, |a| a + 1);
         match state.pending.range(from..).next() {
-            Some((_, job)) => NextEval::Job(job.clone()),
-            None if state.finished && state.pending.is_empty() => NextEval::Finished,
-            None => NextEval::NotYet,
+            Some((_, (job, policy))) => (NextEval::Job(job.clone()), policy.clone()),
+            None if state.finished && state.pending.is_empty() => (NextEval::Finished, None),
+            None => (NextEval::NotYet, None),
         }
     }
 
@@ -299,8 +391,8 @@ mod tests {
     #[test]
     fn eval_jobs_are_kept_until_acknowledged() {
         let board = EvalBoard::new(4);
-        board.submit(job(0));
-        board.submit(job(1));
+        board.submit(job(0), None).unwrap();
+        board.submit(job(1), None).unwrap();
         assert_eq!(board.next_after(None), NextEval::Job(job(0)));
         // An evaluator that restarts after storing point 0 asks again from there.
         assert_eq!(board.next_after(Some(0)), NextEval::Job(job(1)));
@@ -311,6 +403,27 @@ mod tests {
         board.ack(1);
         assert_eq!(board.next_after(Some(1)), NextEval::Finished);
         assert!(board.wait_all_acked(Duration::ZERO));
+    }
+
+    /// A failed evaluator releases a learner waiting on a full board, and every later
+    /// submit or wait says why.
+    #[test]
+    fn a_failed_evaluator_stops_the_waiting_learner() {
+        let board = Arc::new(EvalBoard::new(1));
+        board.submit(job(0), None).unwrap();
+        let failing = board.clone();
+        let evaluator = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(50));
+            failing.fail("the evaluator thread stopped".into());
+        });
+        let err = board.submit(job(1), None).unwrap_err();
+        assert!(err.contains("stopped"), "{err}");
+        evaluator.join().unwrap();
+        assert!(!board.wait_all_acked(Duration::from_millis(10)));
+        assert_eq!(
+            board.failure().as_deref(),
+            Some("the evaluator thread stopped")
+        );
     }
 
     #[test]

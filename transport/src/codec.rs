@@ -1,9 +1,9 @@
-//! [`envs::Unroll`] ⇄ `maskrl.v1.Unroll`: little-endian byte blocks, and the checks that
+//! [`crate::Unroll`] ⇄ `maskrl.v1.Unroll`: little-endian byte blocks, and the checks that
 //! keep a malformed unroll out of the learner.
 
 use bytes::Bytes;
 
-use envs::Unroll;
+use crate::Unroll;
 use proto::v1;
 
 use crate::TransportError;

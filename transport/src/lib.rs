@@ -16,8 +16,13 @@ pub mod codec;
 pub mod grpc;
 pub mod link;
 pub mod queue;
+pub mod record;
 pub mod report;
 pub mod shm;
+pub mod tape;
+mod unroll;
+
+pub use unroll::Unroll;
 
 use std::fmt::Display;
 

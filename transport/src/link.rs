@@ -1,16 +1,19 @@
-//! The two links an actor needs — where its unrolls go ([`UnrollSink`]) and where its policy
-//! comes from ([`PolicySource`]) — and their in-process implementations: the learner's
-//! [`UnrollQueue`] and [`PolicyBoard`] used directly, without encoding anything.
+//! The links between the learner and the others — where an actor's unrolls go
+//! ([`UnrollSink`]), where its policy comes from ([`PolicySource`]), where an evaluator's
+//! eval points come from ([`EvalSource`]) — and their in-process implementations: the
+//! learner's [`UnrollQueue`], [`PolicyBoard`] and [`EvalBoard`] used directly, without
+//! encoding anything.
 
 use std::sync::Arc;
 use std::time::Duration;
 
-use envs::Unroll;
+use crate::Unroll;
 use nn::Policy;
 
 use crate::TransportError;
-use crate::board::{Head, PolicyBoard};
+use crate::board::{EvalBoard, EvalJob, Head, NextEval, PolicyBoard};
 use crate::queue::{UnrollQueue, WhenFull};
+use crate::tape::TaskTape;
 
 /// A newer head and, when it came with one, its policy.
 pub type PolicyUpdate = (Head, Option<Arc<dyn Policy>>);
@@ -28,11 +31,54 @@ pub trait PolicySource: Send {
     /// nothing newer appeared. The policy is `None` only before the first publication.
     fn newer(&mut self, since: u64, wait: Duration)
     -> Result<Option<PolicyUpdate>, TransportError>;
+    /// The tape of PPO shard `shard` in the visit at `position` so far (`None`: nothing
+    /// recorded yet), for an actor that opens the visit after it began.
+    fn tape(&mut self, position: u32, shard: u32) -> Result<Option<TaskTape>, TransportError>;
+}
+
+/// What an evaluator is handed: an eval job with the policy to evaluate, or why there is none.
+pub enum EvalWork {
+    Job(EvalJob, Arc<dyn Policy>),
+    /// Nothing yet; ask again.
+    NotYet,
+    /// The run is done and every point is acknowledged.
+    Finished,
+}
+
+/// Where an evaluator's eval points come from.
+pub trait EvalSource: Send {
+    /// The oldest eval job after index `after` (`None`: any), waiting up to `wait`.
+    fn next(&mut self, after: Option<u64>, wait: Duration) -> Result<EvalWork, TransportError>;
+    /// Whether `job`'s outcome may still be stored: the learner that handed it out is still
+    /// the learner (a restarted one truncated the store and hands the point out again).
+    fn still_current(&mut self, job: &EvalJob) -> Result<bool, TransportError>;
+    /// The point `eval_index` (and every older one) is stored.
+    fn ack(&mut self, eval_index: u64) -> Result<(), TransportError>;
 }
 
 impl UnrollSink for Arc<UnrollQueue> {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
         if self.push(unroll, position, WhenFull::Block) {
+            Ok(())
+        } else {
+            Err(TransportError::Closed("the learner's unroll queue"))
+        }
+    }
+}
+
+/// An in-process actor's sink for PPO shard `shard`: the learner's queue, each unroll tagged
+/// with the shard (`Arc<UnrollQueue>` itself sends as shard 0).
+pub struct ShardSink {
+    pub queue: Arc<UnrollQueue>,
+    pub shard: u32,
+}
+
+impl UnrollSink for ShardSink {
+    fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
+        if self
+            .queue
+            .push_from(unroll, position, self.shard, WhenFull::Block)
+        {
             Ok(())
         } else {
             Err(TransportError::Closed("the learner's unroll queue"))
@@ -47,5 +93,35 @@ impl PolicySource for Arc<PolicyBoard> {
         wait: Duration,
     ) -> Result<Option<PolicyUpdate>, TransportError> {
         Ok(self.wait_newer(since, wait).map(|p| (p.head, p.policy)))
+    }
+
+    fn tape(&mut self, position: u32, shard: u32) -> Result<Option<TaskTape>, TransportError> {
+        Ok(PolicyBoard::tape(self, position, shard))
+    }
+}
+
+impl EvalSource for Arc<EvalBoard> {
+    fn next(&mut self, after: Option<u64>, wait: Duration) -> Result<EvalWork, TransportError> {
+        Ok(match self.wait_next(after, wait) {
+            (NextEval::Job(job), Some(policy)) => EvalWork::Job(job, policy),
+            (NextEval::Job(job), None) => {
+                return Err(TransportError::Invalid {
+                    field: "eval_index",
+                    value: job.eval_index.to_string(),
+                    reason: "an in-process eval job came without its snapshot".into(),
+                });
+            }
+            (NextEval::NotYet, _) => EvalWork::NotYet,
+            (NextEval::Finished, _) => EvalWork::Finished,
+        })
+    }
+
+    fn still_current(&mut self, _job: &EvalJob) -> Result<bool, TransportError> {
+        Ok(true)
+    }
+
+    fn ack(&mut self, eval_index: u64) -> Result<(), TransportError> {
+        EvalBoard::ack(self, eval_index);
+        Ok(())
     }
 }

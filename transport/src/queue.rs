@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use envs::Unroll;
+use crate::Unroll;
 
 /// What a push does when the queue is full.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

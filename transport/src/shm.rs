@@ -36,7 +36,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2::service::{Service, ipc, ipc_threadsafe};
 use prost::Message;
 
-use envs::Unroll;
+use crate::Unroll;
 use proto::v1;
 
 use crate::TransportError;

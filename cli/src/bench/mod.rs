@@ -5,6 +5,7 @@ mod envs;
 mod nn;
 mod run;
 mod service;
+mod service_e2e;
 
 use clap::{Args, Subcommand};
 
@@ -34,6 +35,11 @@ pub enum BenchCommand {
     Service {
         #[command(flatten)]
         opts: BenchOpts,
+        /// Which cases: the transport's cost, whole CT8 PPO runs (`maskrl run` beside
+        /// `maskrl launch` with 1 and 4 gRPC actors and 1 iceoryx2 actor, alone and beside a
+        /// CPU-bound process), or both.
+        #[arg(long, value_enum, default_value_t = service::ServiceCases::All)]
+        cases: service::ServiceCases,
     },
 }
 
@@ -124,13 +130,13 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     let (BenchCommand::Envs { opts }
     | BenchCommand::Nn { opts }
     | BenchCommand::Run { opts }
-    | BenchCommand::Service { opts }) = &command;
+    | BenchCommand::Service { opts, .. }) = &command;
     ::nn::simd::set_isa_cap(opts.isa.level());
     let (opts, figures) = match command {
         BenchCommand::Envs { opts } => (opts, envs::run(opts)?),
         BenchCommand::Nn { opts } => (opts, nn::run(opts)?),
         BenchCommand::Run { opts } => (opts, run::run(opts)?),
-        BenchCommand::Service { opts } => (opts, service::run(opts)?),
+        BenchCommand::Service { opts, cases } => (opts, service::run(opts, cases)?),
     };
     report(&figures, opts.json);
     Ok(())

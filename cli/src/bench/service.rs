@@ -10,6 +10,9 @@
 //! backpressure, HTTP/2 flow control or the shared-memory slots, behind the learner's
 //! queue. They share the machine's cores with the learner, as `maskrl launch` actors do.
 //!
+//! The end-to-end cases (`--cases end-to-end`, [`super::service_e2e`]) time whole CT8 PPO
+//! runs in one process and launched as processes.
+//!
 //! Each fed case is measured in [`ROUNDS`] rounds, each against a ceiling measured right
 //! before it, and the round of median overhead is reported: this VM's speed drifts by more
 //! than the transport costs.
@@ -21,9 +24,10 @@ use std::time::{Duration, Instant};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
-use envs::{Unroll, VecEnv, registry};
+use envs::{VecEnv, registry};
 use learner::config::{Algorithm, ImpalaRunConfig, Method, RunConfig};
 use learner::impala::impala_step;
+use transport::Unroll;
 use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
 use transport::codec::UnrollShape;
@@ -36,8 +40,7 @@ use transport::queue::UnrollQueue;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
 
 use super::{BenchOpts, Figure, Target};
-use crate::run::build_trainer;
-use crate::run_impala::step_config;
+use learner::lifelong::{build_trainer, step_config};
 
 const CT8: &str = include_str!("../../../configs/ct8.toml");
 const PROCGEN: &str = include_str!("../../../configs/procgen.toml");
@@ -48,14 +51,35 @@ const ROUNDS: usize = 5;
 /// Ceiling-then-delivery rounds per raw-delivery case.
 const DELIVERY_ROUNDS: usize = 3;
 
-pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
+/// Which of `maskrl bench service`'s cases to run.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ServiceCases {
+    /// The learner fed over gRPC and iceoryx2, and raw delivery rates.
+    Transport,
+    /// CT8 PPO runs: `maskrl run` beside `maskrl launch`, alone and under load.
+    EndToEnd,
+    All,
+}
+
+pub fn run(opts: BenchOpts, cases: ServiceCases) -> anyhow::Result<Vec<Figure>> {
+    let mut figures = Vec::new();
+    if cases != ServiceCases::EndToEnd {
+        transport_cases(opts, &mut figures)?;
+    }
+    if cases != ServiceCases::Transport {
+        super::service_e2e::run(opts, &mut figures)?;
+    }
+    Ok(figures)
+}
+
+fn transport_cases(opts: BenchOpts, figures: &mut Vec<Figure>) -> anyhow::Result<()> {
     let mut cfg = RunConfig::from_toml(CT8).map_err(anyhow::Error::msg)?;
     cfg.algorithm = Algorithm::Impala;
     cfg.method = Method::MaskLc;
     let im = cfg.impala.clone();
     let probe = registry::make(&cfg.curriculum)?;
     let (n_tasks, obs_len) = (probe.num_tasks(), probe.obs_spec().len());
-    let mut trainer = build_trainer(&cfg, n_tasks, 3)?;
+    let mut trainer = build_trainer(&cfg, n_tasks, 3, obs_len)?;
     trainer.start_task(0)?;
     // One real unroll per actor slot of a batch, collected with the initial policy.
     let envs: Vec<Box<dyn envs::Env>> = (0..im.envs_per_actor)
@@ -66,7 +90,6 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let mut rng = Pcg64::seed_from_u64(cfg.seed);
     let acting = trainer.snapshot(n_tasks, &[0])?;
     let unroll = actor::collect_unroll(acting.as_ref(), &mut venv, 0, 0, im.unroll_len, &mut rng)?;
-    let mut figures = Vec::new();
     let shape = UnrollShape {
         unroll_len: im.unroll_len,
         n_envs: im.envs_per_actor,
@@ -82,14 +105,14 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         shape,
         im: &im,
     };
-    learner_cases(ct8, &[1, 2, 4, 8], opts, &mut figures)?;
+    learner_cases(ct8, &[1, 2, 4, 8], opts, figures)?;
 
     // The ProcGen learner (Nature CNN, masks on every layer) on ProcGen-sized unrolls.
     let mut pg = RunConfig::from_toml(PROCGEN).map_err(anyhow::Error::msg)?;
     pg.method = Method::MaskLc;
     // A 64×64×3 frame, then the previous reward and action (`procgen::curriculum`).
     let procgen_obs = 64 * 64 * 3 + 2;
-    let mut pg_trainer = build_trainer(&pg, 12, 15)?;
+    let mut pg_trainer = build_trainer(&pg, 12, 15, procgen_obs)?;
     pg_trainer.start_task(0)?;
     let mut pg_unroll = synthetic(pg.impala.unroll_len, pg.impala.envs_per_actor, procgen_obs);
     for (i, row) in pg_unroll.obs.chunks_mut(procgen_obs).enumerate() {
@@ -110,9 +133,7 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         },
         im: &pg.impala,
     };
-    learner_cases(procgen, &[1, 2], opts, &mut figures)?;
-
-    Ok(figures)
+    learner_cases(procgen, &[1, 2], opts, figures)
 }
 
 /// A learner to measure: its trainer, a representative unroll and the run's shapes.

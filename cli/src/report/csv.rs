@@ -9,7 +9,7 @@ use anyhow::bail;
 use evaluator::store::Store;
 
 use super::RunsArgs;
-use crate::runs;
+use crate::report::runs;
 
 #[derive(clap::Args)]
 pub struct CsvArgs {

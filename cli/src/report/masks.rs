@@ -118,7 +118,10 @@ pub(super) fn draw_all(out: &Path, c: &CurriculumRuns) -> anyhow::Result<()> {
 
 fn bank_of(r: &Run) -> anyhow::Result<MaskBank> {
     // The folder is `maskrl run`'s; the layout inside it is `learner::checkpoint`'s.
-    let dir = r.loaded.dir.join(crate::run::CHECKPOINT_DIR);
+    let dir = r
+        .loaded
+        .dir
+        .join(learner::lifelong::checkpoint::CHECKPOINT_DIR);
     let dir = learner::checkpoint::latest(&dir)
         .with_context(|| format!("{} holds no complete checkpoint", dir.display()))?;
     let (state, _) = learner::checkpoint::load(&dir, &[])?;

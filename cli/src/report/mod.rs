@@ -1,7 +1,7 @@
 //! `maskrl report`: the appendix's tables and figures from many run folders.
 //!
 //! Every subcommand first collects its runs ([`collect`]): it reads each folder
-//! ([`crate::runs::load`]), leaves out those it cannot use (unreadable, empty, still running;
+//! ([`crate::report::runs::load`]), leaves out those it cannot use (unreadable, empty, still running;
 //! each named on stderr, and the command then exits non-zero), refuses the same curriculum,
 //! method and seed twice and runs of one curriculum trained on different schedules, and groups
 //! the rest by curriculum, then method ([`Collection`]). Single-task runs are the references of
@@ -17,10 +17,15 @@
 //! - [`tensorboard`]: each run's eval, training-return, frames/s and loss curves as a
 //!   TensorBoard event file.
 //! - [`csv`]: each run's store as one CSV file per table.
+//!
+//! Underneath: [`runs`] reads run folders into the paper's per-run metrics (shared with
+//! `maskrl metrics`), [`cora`] lays out CORA's matrices for the ProcGen tables.
 
+pub(crate) mod cora;
 mod csv;
 mod masks;
 mod plots;
+pub(crate) mod runs;
 mod significance;
 pub(crate) mod table;
 mod tables;
@@ -35,7 +40,7 @@ use evaluator::store::RunStatus;
 use learner::config::{Algorithm, RunConfig};
 use stats::TepRule;
 
-use crate::runs::{self, LoadedRun, RunMetrics, method_label};
+use runs::{LoadedRun, RunMetrics, method_label};
 
 #[derive(clap::Subcommand)]
 pub enum ReportCommand {
@@ -413,7 +418,7 @@ pub(super) mod fixture {
     use evaluator::store::{EvalMatrix, RunInfo, StoredRun};
 
     use super::*;
-    use crate::runs::TaskMetrics;
+    use crate::report::runs::TaskMetrics;
 
     /// A completed CT8-like run of `method` with the given TPOT and per-task FT (`None`: no
     /// reference for that task); every task's final value is 1 and its time to target `time`.

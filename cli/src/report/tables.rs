@@ -7,7 +7,7 @@ use anyhow::bail;
 
 use super::table::{Cell, Format, Table, mean_and_std, mean_std};
 use super::{CurriculumRuns, MethodRuns, RunsArgs};
-use crate::runs::TaskMetrics;
+use crate::report::runs::TaskMetrics;
 
 #[derive(clap::Args)]
 pub struct TablesArgs {
@@ -86,13 +86,13 @@ fn cora_tables(c: &CurriculumRuns) -> anyhow::Result<Vec<Table>> {
     let mut tables = Vec::new();
     for m in &c.methods {
         let first = &m.runs[0].loaded;
-        let has_test_tasks = crate::cora::Layout::of(&first.config, c.task_names.len())
+        let has_test_tasks = crate::report::cora::Layout::of(&first.config, c.task_names.len())
             .is_some_and(|l| l.has_test_tasks());
         if !has_test_tasks {
             continue;
         }
         let runs: Vec<_> = m.runs.iter().map(|r| &r.loaded).collect();
-        if let Some(group) = crate::cora::of_runs(&runs, &c.task_names)? {
+        if let Some(group) = crate::report::cora::of_runs(&runs, &c.task_names)? {
             tables.extend(group.tables());
         }
     }

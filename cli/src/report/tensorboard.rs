@@ -25,7 +25,7 @@ use evaluator::store::{RunStatus, Store};
 use stats::tensorboard::EventWriter;
 
 use super::RunsArgs;
-use crate::runs::{self, LoadedRun};
+use crate::report::runs::{self, LoadedRun};
 
 #[derive(clap::Args)]
 pub struct TensorboardArgs {

@@ -52,25 +52,7 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
         let join = link.join(&name, if args.shm { "shm" } else { "grpc" })?;
         let cfg = joined_config(&join.config_toml)?;
         let template = Template::new(&cfg)?;
-        let sync = match join.ppo_shards {
-            0 => None,
-            count if args.shard < count => Some(Shard {
-                index: args.shard,
-                count,
-            }),
-            count => anyhow::bail!(
-                "--shard {}: the learner runs PPO with {count} shard(s), 0..{count}",
-                args.shard
-            ),
-        };
-        let spec = ActorSpec {
-            curriculum: cfg.curriculum.clone(),
-            envs_per_actor: join.envs_per_actor as usize,
-            unroll_len: join.unroll_len as usize,
-            seed: cfg.seed,
-            index: join.actor_id,
-            sync,
-        };
+        let spec = spec_of(&args, &join, &cfg)?;
         incarnations += 1;
         tracing::info!(
             actor_id = join.actor_id,
@@ -126,4 +108,31 @@ pub fn run(args: ActorArgs) -> anyhow::Result<()> {
             Err(e) => return Err(e.into()),
         }
     }
+}
+
+/// Who this actor is in the run the learner described at `Join`.
+fn spec_of(
+    args: &ActorArgs,
+    join: &proto::v1::JoinReply,
+    cfg: &learner::config::RunConfig,
+) -> anyhow::Result<ActorSpec> {
+    let sync = match join.ppo_shards {
+        0 => None,
+        count if args.shard < count => Some(Shard {
+            index: args.shard,
+            count,
+        }),
+        count => anyhow::bail!(
+            "--shard {}: the learner runs PPO with {count} shard(s), 0..{count}",
+            args.shard
+        ),
+    };
+    Ok(ActorSpec {
+        curriculum: cfg.curriculum.clone(),
+        envs_per_actor: join.envs_per_actor as usize,
+        unroll_len: join.unroll_len as usize,
+        seed: cfg.seed,
+        index: join.actor_id,
+        sync,
+    })
 }

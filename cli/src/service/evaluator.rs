@@ -2,24 +2,21 @@
 //! every curriculum task, stores the point, acknowledges it, and answers queries
 //! (`Evaluator` service) about the run.
 //!
-//! Exactly once: the next point asked for is always the one after the last index in the
-//! store, and the learner keeps a snapshot until it is acknowledged, so an evaluator killed
-//! at any moment and restarted neither skips nor repeats a point.
+//! The loop is `evaluator::follow`'s, as for the thread of `maskrl run`: exactly once,
+//! whenever it is killed and restarted.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Context;
 
-use evaluator::continual::{EvalOutcome, evaluate_all};
+use evaluator::follow::{EvalSettings, follow};
 use evaluator::service::QueryTarget;
 use evaluator::store::{RunInfo, Store};
-use transport::board::NextEval;
 use transport::grpc::client::LearnerLink;
 
-use crate::run::{method_name, rfc3339_now, store_outcome};
+use crate::run::{method_name, rfc3339_now};
 use crate::service::{Connect, ServeTls, Template, interrupted, joined_config};
 
 #[derive(clap::Args)]
@@ -85,59 +82,20 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
         std::fs::write(dir.join(EVALUATOR_ADDR_FILE), server.addr().to_string())
             .with_context(|| format!("writing {}", dir.join(EVALUATOR_ADDR_FILE).display()))?;
     }
-    let started = Instant::now();
-    let mut stored = 0u64;
-    while !stop.load(Ordering::Relaxed) {
-        let after = store.last_eval_index(&join.run_id)?;
-        let job = match link.next_eval(after, Duration::from_secs(5)) {
-            Ok(NextEval::Job(job)) => job,
-            Ok(NextEval::NotYet) => continue,
-            Ok(NextEval::Finished) => break,
-            Err(e) => return Err(e).context("asking the learner for the next eval point"),
-        };
-        let policy = (template.decode)(&job.weights)
-            .map_err(|e| anyhow::anyhow!("eval point {}: {e}", job.eval_index))?;
-        let returns = evaluate_all(
-            policy.as_ref(),
-            env.as_mut(),
-            cfg.eval.episodes,
-            cfg.eval.max_episode_steps,
-        )?;
-        // Store only while the learner that handed the job out is still the learner: a
-        // restarted one has truncated the store to its checkpoint and hands the point out again.
-        let epoch = link
-            .status()
-            .context("checking the learner before storing an eval point")?
-            .epoch;
-        if epoch != job.epoch {
-            tracing::warn!(
-                eval_index = job.eval_index,
-                "the learner restarted; dropping its old eval point"
-            );
-            continue;
-        }
-        store_outcome(
-            &mut store,
-            &join.run_id,
-            EvalOutcome {
-                eval_index: job.eval_index,
-                global_step: job.global_step,
-                iteration: job.iteration,
-                train_task: job.train_task,
-                cycle: job.cycle,
-                policy_version: job.policy_version,
-                returns,
-            },
-            started.elapsed().as_secs_f64(),
-        )?;
-        link.ack_eval(job.eval_index)?;
-        stored += 1;
-        tracing::debug!(
-            eval_index = job.eval_index,
-            global_step = job.global_step,
-            "eval point stored"
-        );
-    }
+    let settings = EvalSettings {
+        episodes: cfg.eval.episodes,
+        max_episode_steps: cfg.eval.max_episode_steps,
+    };
+    let mut source = link.eval_source(template.decode);
+    let stored = follow(
+        &mut source,
+        env.as_mut(),
+        settings,
+        &mut store,
+        &join.run_id,
+        &stop,
+    )
+    .context("evaluating the learner's eval points")?;
     tracing::info!(stored, "evaluator done");
     drop(server);
     Ok(())

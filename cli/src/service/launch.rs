@@ -16,8 +16,8 @@ use serde::Serialize;
 use learner::config::Algorithm;
 
 use crate::run::RunArgs;
-use crate::run_impala::LEARNER_ADDR_FILE;
 use crate::service::interrupted;
+use crate::service::learner::LEARNER_ADDR_FILE;
 
 /// The file in the run folder `maskrl scale` writes the wanted actor counts to (JSON,
 /// [`Wanted`]).
@@ -120,109 +120,145 @@ struct ManifestEntry<'a> {
 
 pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
     let stop = interrupted();
-    let dir = args.run.run_dir()?;
-    let cfg = crate::run::resolve_config(&args.run).ok();
-    // PPO is synchronous: every actor is one shard of the workers, fixed for the run
-    // (default one, which is `maskrl run`'s numbers exactly).
-    let ppo = cfg.as_ref().is_some_and(|c| c.algorithm == Algorithm::Ppo);
-    let n_actors = match (args.actors, &cfg) {
-        (Some(n), _) => n,
-        (None, Some(_)) if ppo => usize::from(args.shm_actors == 0),
-        (None, Some(c)) => c.impala.n_actors.saturating_sub(args.shm_actors),
-        (None, None) => 1,
-    };
-    let shards = n_actors + args.shm_actors;
-    // The run's cores (`--threads`, else every core) less one per actor process (each acts
-    // on one thread): the learner's budget, so that its team never waits on a member the
-    // actors keep off a core.
-    let learner_threads = nn::Threads::all_cores()
-        .count()
-        .saturating_sub(shards)
-        .max(1);
-    if ppo && shards == 0 {
-        bail!("--actors 0 --shm-actors 0: a PPO run needs at least one actor");
+    let mut l = Launcher::new(&args)?;
+    let _ = std::fs::remove_file(l.dir.join(LEARNER_ADDR_FILE));
+    let mut learner = Proc::new(Role::Learner, "learner", l.learner_args(&args.run));
+    spawn_child(&l.exe, l.token.as_deref(), &mut learner)?;
+    wait_for_learner(&l.dir, &mut learner)?;
+    l.procs.push(learner);
+    let store = l.dir.join("results.sqlite").display().to_string();
+    let evaluator_args = ["evaluator", "--learner", &l.addr, "--store", &store];
+    l.procs.push(Proc::new(
+        Role::Evaluator,
+        "evaluator",
+        evaluator_args.map(String::from).to_vec(),
+    ));
+    let (grpc, shm) = (l.n_actors, args.shm_actors);
+    let actors: Vec<Proc> = (0..grpc)
+        .map(|i| l.new_actor(i, Transport::Grpc))
+        .chain((0..shm).map(|i| l.new_actor(grpc + i, Transport::Shm)))
+        .collect();
+    l.procs.extend(actors);
+    l.next_actor = grpc + shm;
+    let _ = std::fs::remove_file(l.dir.join(SCALE_FILE));
+    for p in l.procs.iter_mut().skip(1) {
+        spawn_child(&l.exe, l.token.as_deref(), p)?;
     }
-    let port = match args.port {
-        Some(p) => p,
-        None => free_port()?,
-    };
-    let addr: SocketAddr = ([127, 0, 0, 1], port).into();
-    let exe = std::env::current_exe().context("finding the maskrl binary")?;
-    let _ = std::fs::remove_file(dir.join(LEARNER_ADDR_FILE));
+    l.write_manifest()?;
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            l.stop_all()?;
+            bail!(
+                "interrupted: every child stopped (resume with `maskrl launch --resume {}`)",
+                l.dir.display()
+            );
+        }
+        let mut changed = l.learner_done_at.is_none() && l.apply_scaling()?;
+        changed |= l.supervise()?;
+        if changed {
+            l.write_manifest()?;
+        }
+        if l.wound_down() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    l.stop_all()?;
+    if !l.procs.iter().any(|p| p.role == Role::Evaluator && p.done) {
+        bail!("the evaluator did not finish its eval points");
+    }
+    tracing::info!(dir = %l.dir.display(), "run finished");
+    Ok(())
+}
 
-    let learner_args = |run: &RunArgs| -> Vec<String> {
+/// The launcher's state: what it starts, and every child it has started.
+struct Launcher {
+    dir: PathBuf,
+    exe: PathBuf,
+    /// The learner's address on loopback.
+    addr: String,
+    token: Option<String>,
+    ppo: bool,
+    /// gRPC actors at the start.
+    n_actors: usize,
+    /// PPO: the fixed shard count (every actor process is one).
+    shards: usize,
+    learner_threads: usize,
+    max_policy_lag: Option<u64>,
+    procs: Vec<Proc>,
+    /// The index the next new actor gets.
+    next_actor: usize,
+    learner_done_at: Option<Instant>,
+}
+
+impl Launcher {
+    fn new(args: &LaunchArgs) -> anyhow::Result<Self> {
+        let dir = args.run.run_dir()?;
+        let cfg = crate::run::resolve_config(&args.run).ok();
+        // PPO is synchronous: every actor is one shard of the workers, fixed for the run
+        // (default one, which is `maskrl run`'s numbers exactly).
+        let ppo = cfg.as_ref().is_some_and(|c| c.algorithm == Algorithm::Ppo);
+        let n_actors = match (args.actors, &cfg) {
+            (Some(n), _) => n,
+            (None, Some(_)) if ppo => usize::from(args.shm_actors == 0),
+            (None, Some(c)) => c.impala.n_actors.saturating_sub(args.shm_actors),
+            (None, None) => 1,
+        };
+        let shards = n_actors + args.shm_actors;
+        if ppo && shards == 0 {
+            bail!("--actors 0 --shm-actors 0: a PPO run needs at least one actor");
+        }
+        // The run's cores (`--threads`, else every core) less one per actor process (each
+        // acts on one thread), so that the learner's team never waits on a member the actors
+        // keep off a core. Lock-step PPO actors wait while the learner updates: it takes all.
+        let cores = nn::Threads::all_cores().count();
+        let learner_threads = if ppo {
+            cores
+        } else {
+            cores.saturating_sub(shards).max(1)
+        };
+        let port = match args.port {
+            Some(p) => p,
+            None => free_port()?,
+        };
+        let addr: SocketAddr = ([127, 0, 0, 1], port).into();
+        Ok(Self {
+            dir,
+            exe: std::env::current_exe().context("finding the maskrl binary")?,
+            addr: addr.to_string(),
+            token: args.token.clone(),
+            ppo,
+            n_actors,
+            shards,
+            learner_threads,
+            max_policy_lag: args.max_policy_lag,
+            procs: Vec::new(),
+            next_actor: 0,
+            learner_done_at: None,
+        })
+    }
+
+    fn learner_args(&self, run: &RunArgs) -> Vec<String> {
         let mut a = vec!["learner".to_owned()];
         a.extend(run.to_cli());
         a.extend([
             "--listen".into(),
-            addr.to_string(),
+            self.addr.clone(),
             "--external-evaluator".into(),
             // Always: `maskrl scale --shm-actors` may add same-host actors later.
             "--shm".into(),
         ]);
-        if ppo {
-            a.extend(["--ppo-shards".into(), shards.to_string()]);
+        if self.ppo {
+            a.extend(["--ppo-shards".into(), self.shards.to_string()]);
         }
-        if let Some(lag) = args.max_policy_lag {
+        if let Some(lag) = self.max_policy_lag {
             a.extend(["--max-policy-lag".into(), lag.to_string()]);
         }
-        a.extend(["--threads".into(), learner_threads.to_string()]);
+        a.extend(["--threads".into(), self.learner_threads.to_string()]);
         a
-    };
-    let mut procs = vec![Proc::new(Role::Learner, "learner", learner_args(&args.run))];
-    let spawn = |p: &mut Proc| -> anyhow::Result<()> {
-        let mut cmd = Command::new(&exe);
-        cmd.args(&p.args)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        if let Some(t) = &args.token {
-            cmd.env("MASKRL_TOKEN", t);
-        }
-        die_with_launcher(&mut cmd);
-        let mut child = cmd
-            .spawn()
-            .with_context(|| format!("starting {} ({})", p.name, exe.display()))?;
-        for stream in [
-            child
-                .stdout
-                .take()
-                .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
-            child
-                .stderr
-                .take()
-                .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
-        ]
-        .into_iter()
-        .flatten()
-        {
-            let prefix = p.name.clone();
-            std::thread::spawn(move || {
-                for line in BufReader::new(stream).lines().map_while(Result::ok) {
-                    eprintln!("[{prefix}] {line}");
-                }
-            });
-        }
-        tracing::info!(child = p.name, pid = child.id(), "started");
-        p.child = Some(child);
-        Ok(())
-    };
-    spawn(&mut procs[0])?;
-    wait_for_learner(&dir, &mut procs[0])?;
-    let addr_s = addr.to_string();
-    let store = dir.join("results.sqlite").display().to_string();
-    procs.push(Proc::new(
-        Role::Evaluator,
-        "evaluator",
-        vec![
-            "evaluator".into(),
-            "--learner".into(),
-            addr_s.clone(),
-            "--store".into(),
-            store,
-        ],
-    ));
-    let new_actor = |i: usize, transport: Transport| {
+    }
+
+    fn new_actor(&self, i: usize, transport: Transport) -> Proc {
         let name = match transport {
             Transport::Grpc => format!("actor-{i}"),
             Transport::Shm => format!("shm-actor-{i}"),
@@ -230,110 +266,96 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
         let mut args = vec![
             "actor".into(),
             "--learner".into(),
-            addr_s.clone(),
+            self.addr.clone(),
             "--name".into(),
             name.clone(),
         ];
         if transport == Transport::Shm {
             args.push("--shm".into());
         }
-        if ppo {
+        if self.ppo {
             // Actors are numbered 0.. across both transports: their index is the shard.
             args.extend(["--shard".into(), i.to_string()]);
         }
         let mut p = Proc::new(Role::Actor, &name, args);
         p.transport = Some(transport);
         p
-    };
-    procs.extend((0..n_actors).map(|i| new_actor(i, Transport::Grpc)));
-    procs.extend((0..args.shm_actors).map(|i| new_actor(n_actors + i, Transport::Shm)));
-    let _ = std::fs::remove_file(dir.join(SCALE_FILE));
-    let mut next_actor = n_actors + args.shm_actors;
-    for p in procs.iter_mut().skip(1) {
-        spawn(p)?;
     }
-    write_manifest(&dir, &addr_s, &procs)?;
 
-    let mut learner_done_at: Option<Instant> = None;
-    loop {
-        if stop.load(Ordering::Relaxed) {
-            stop_all(&mut procs);
-            write_manifest(&dir, &addr_s, &procs)?;
-            bail!(
-                "interrupted: every child stopped (resume with `maskrl launch --resume {}`)",
-                dir.display()
-            );
+    /// Starts or stops actors as `maskrl scale` asked; whether anything changed.
+    fn apply_scaling(&mut self) -> anyhow::Result<bool> {
+        let Some(wanted) = wanted_actors(&self.dir) else {
+            return Ok(false);
+        };
+        if ppo_refuses_scaling(self.ppo) {
+            return Ok(false);
         }
         let mut changed = false;
-        if learner_done_at.is_none()
-            && let Some(wanted) = wanted_actors(&dir)
-            && !ppo_refuses_scaling(ppo)
-        {
-            for transport in Transport::ALL {
-                let Some(wanted) = wanted.of(transport) else {
-                    continue;
-                };
-                let live: Vec<usize> = (0..procs.len())
-                    .filter(|&i| procs[i].transport == Some(transport) && !procs[i].done)
-                    .collect();
-                if wanted > live.len() {
-                    for _ in live.len()..wanted {
-                        let mut p = new_actor(next_actor, transport);
-                        next_actor += 1;
-                        spawn(&mut p)?;
-                        procs.push(p);
-                    }
-                } else {
-                    for &i in live.iter().rev().take(live.len() - wanted) {
-                        let p = &mut procs[i];
-                        stop_children(p.child.take().into_iter().collect());
-                        p.restart_at = None;
-                        p.done = true;
-                        tracing::info!(child = p.name, "stopped (scaled down)");
-                    }
-                }
-                if wanted != live.len() {
-                    tracing::info!(?transport, actors = wanted, "scaled");
-                    changed = true;
-                }
+        for transport in Transport::ALL {
+            let Some(wanted) = wanted.of(transport) else {
+                continue;
+            };
+            let live: Vec<usize> = (0..self.procs.len())
+                .filter(|&i| self.procs[i].transport == Some(transport) && !self.procs[i].done)
+                .collect();
+            for _ in live.len()..wanted {
+                let mut p = self.new_actor(self.next_actor, transport);
+                self.next_actor += 1;
+                spawn_child(&self.exe, self.token.as_deref(), &mut p)?;
+                self.procs.push(p);
+            }
+            for &i in live.iter().rev().take(live.len().saturating_sub(wanted)) {
+                let p = &mut self.procs[i];
+                stop_children(p.child.take().into_iter().collect());
+                p.restart_at = None;
+                p.done = true;
+                tracing::info!(child = p.name, "stopped (scaled down)");
+            }
+            if wanted != live.len() {
+                tracing::info!(?transport, actors = wanted, "scaled");
+                changed = true;
             }
         }
-        for i in 0..procs.len() {
-            let p = &mut procs[i];
-            if let Some(at) = p.restart_at
+        Ok(changed)
+    }
+
+    /// Restarts children whose backoff is over and notes those that exited; whether
+    /// anything changed. A child that keeps failing stops the run.
+    fn supervise(&mut self) -> anyhow::Result<bool> {
+        let mut changed = false;
+        for i in 0..self.procs.len() {
+            if let Some(at) = self.procs[i].restart_at
                 && Instant::now() >= at
             {
-                p.restart_at = None;
-                if p.role == Role::Learner {
-                    p.args = learner_args(&RunArgs::resume_of(&dir));
+                if self.procs[i].role == Role::Learner {
+                    self.procs[i].args = self.learner_args(&RunArgs::resume_of(&self.dir));
                 }
-                spawn(p)?;
+                let p = &mut self.procs[i];
+                p.restart_at = None;
+                spawn_child(&self.exe, self.token.as_deref(), p)?;
                 changed = true;
                 continue;
             }
-            let Some(child) = p.child.as_mut() else {
-                continue;
-            };
-            let Some(status) = child.try_wait()? else {
+            let p = &mut self.procs[i];
+            let Some(status) = p.child.as_mut().map(Child::try_wait).transpose()?.flatten() else {
                 continue;
             };
             p.child = None;
             changed = true;
-            let finished_role = learner_done_at.is_some() && p.role == Role::Actor;
+            let finished_role = self.learner_done_at.is_some() && p.role == Role::Actor;
             if status.success() || finished_role {
                 p.done = true;
                 if p.role == Role::Learner {
-                    learner_done_at = Some(Instant::now());
+                    self.learner_done_at = Some(Instant::now());
                 }
                 tracing::info!(child = p.name, %status, "exited");
                 continue;
             }
             if p.restarts >= MAX_RESTARTS {
-                stop_all(&mut procs);
-                write_manifest(&dir, &addr_s, &procs)?;
+                let name = p.name.clone();
+                self.stop_all()?;
                 bail!(
-                    "{} failed {} times ({status}); the run is stopped",
-                    procs[i].name,
+                    "{name} failed {} times ({status}); the run is stopped",
                     MAX_RESTARTS + 1
                 );
             }
@@ -342,30 +364,74 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
             tracing::warn!(child = p.name, %status, restart_in = ?backoff, "died; restarting");
             p.restart_at = Some(Instant::now() + backoff);
         }
-        if changed {
-            write_manifest(&dir, &addr_s, &procs)?;
-        }
-        if let Some(at) = learner_done_at {
-            let evaluator_done = procs.iter().any(|p| p.role == Role::Evaluator && p.done);
-            let actors_done = procs.iter().all(|p| p.role != Role::Actor || p.done);
-            if evaluator_done && (actors_done || at.elapsed() > Duration::from_secs(5)) {
-                break;
-            }
-            if at.elapsed() > WIND_DOWN {
-                tracing::warn!(
-                    "children still running {WIND_DOWN:?} after the learner finished; stopping them"
-                );
-                break;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(100));
+        Ok(changed)
     }
-    stop_all(&mut procs);
-    write_manifest(&dir, &addr_s, &procs)?;
-    if !procs.iter().any(|p| p.role == Role::Evaluator && p.done) {
-        bail!("the evaluator did not finish its eval points");
+
+    /// The learner finished, the evaluator stored everything, and the actors are done (or
+    /// had their time to finish).
+    fn wound_down(&self) -> bool {
+        let Some(at) = self.learner_done_at else {
+            return false;
+        };
+        let evaluator_done = self
+            .procs
+            .iter()
+            .any(|p| p.role == Role::Evaluator && p.done);
+        let actors_done = self.procs.iter().all(|p| p.role != Role::Actor || p.done);
+        if evaluator_done && (actors_done || at.elapsed() > Duration::from_secs(5)) {
+            return true;
+        }
+        if at.elapsed() > WIND_DOWN {
+            tracing::warn!(
+                "children still running {WIND_DOWN:?} after the learner finished; stopping them"
+            );
+            return true;
+        }
+        false
     }
-    tracing::info!(dir = %dir.display(), "run finished");
+
+    fn stop_all(&mut self) -> anyhow::Result<()> {
+        stop_all(&mut self.procs);
+        self.write_manifest()
+    }
+
+    fn write_manifest(&self) -> anyhow::Result<()> {
+        write_manifest(&self.dir, &self.addr, &self.procs)
+    }
+}
+
+/// Starts `p`'s process, its output streamed to stderr with its name as a prefix.
+fn spawn_child(exe: &Path, token: Option<&str>, p: &mut Proc) -> anyhow::Result<()> {
+    let mut cmd = Command::new(exe);
+    cmd.args(&p.args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    if let Some(t) = token {
+        cmd.env("MASKRL_TOKEN", t);
+    }
+    die_with_launcher(&mut cmd);
+    let mut child = cmd
+        .spawn()
+        .with_context(|| format!("starting {} ({})", p.name, exe.display()))?;
+    let out = child
+        .stdout
+        .take()
+        .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>);
+    let err = child
+        .stderr
+        .take()
+        .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>);
+    for stream in [out, err].into_iter().flatten() {
+        let prefix = p.name.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stream).lines().map_while(Result::ok) {
+                eprintln!("[{prefix}] {line}");
+            }
+        });
+    }
+    tracing::info!(child = p.name, pid = child.id(), "started");
+    p.child = Some(child);
     Ok(())
 }
 

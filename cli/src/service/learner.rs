@@ -3,10 +3,48 @@
 //! `--external-evaluator` is given, otherwise a thread of the learner evaluates.
 
 use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::Context;
+
+use learner::lifelong::checkpoint::CHECKPOINT_DIR;
+use learner::lifelong::{Links, RunPlan};
+use transport::admission::Admission;
+use transport::codec::UnrollShape;
+use transport::grpc::security::ServerTls;
+use transport::grpc::server::{DEFAULT_ROOM_PATIENCE, JoinInfo, LearnerEndpoint};
+use transport::report::Reporter;
+use transport::shm::{self, IngressTarget};
 
 use crate::run::{self, RunArgs};
-use crate::run_impala::ServiceOpts;
 use crate::service::ServeTls;
+
+/// The learner as a service: where it listens and who evaluates.
+#[derive(Clone, Debug)]
+pub(crate) struct ServiceOpts {
+    pub(crate) listen: SocketAddr,
+    pub(crate) token: Option<String>,
+    /// An evaluator process (`maskrl evaluator`) pulls the eval points; otherwise a thread
+    /// of the learner evaluates them.
+    pub(crate) external_evaluator: bool,
+    /// IMPALA actor threads inside the learner process, beside the remote ones.
+    pub(crate) local_actors: usize,
+    /// Unrolls whose policy is more than this many versions old are dropped (counted).
+    pub(crate) max_policy_lag: Option<u64>,
+    /// Also take unrolls from same-host actors over iceoryx2 shared memory.
+    pub(crate) shm: bool,
+    /// Serve TLS.
+    pub(crate) tls: Option<ServerTls>,
+    /// PPO: the actor shards each iteration waits for (they split `ppo.n_workers`).
+    pub(crate) ppo_shards: usize,
+}
+
+/// The file in the run folder that holds the learner's bound address.
+pub(crate) const LEARNER_ADDR_FILE: &str = "learner.addr";
+
+/// How often the learner service logs its rates.
+const REPORT_EVERY: Duration = Duration::from_secs(10);
 
 #[derive(clap::Args)]
 pub struct LearnerArgs {
@@ -54,4 +92,89 @@ pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
         ppo_shards: args.ppo_shards,
     };
     run::execute(args.run, Some(&opts))
+}
+
+/// The learner's endpoint for other processes: the gRPC server and the shared-memory
+/// ingress. Dropping it stops both.
+pub(crate) struct Remote {
+    _report: Reporter,
+    _server: transport::grpc::Server,
+    _ingress: Option<shm::Ingress>,
+}
+
+/// Serves `links` to actor and evaluator processes as `opts` says and writes the bound
+/// address to RUN_DIR/learner.addr.
+pub(crate) fn serve_remote(
+    plan: &RunPlan,
+    opts: &ServiceOpts,
+    links: &Links,
+) -> anyhow::Result<Remote> {
+    let cfg = &plan.cfg;
+    let (envs_per_actor, unroll_len, ppo_shards) = match cfg.algorithm {
+        learner::config::Algorithm::Ppo => (
+            cfg.ppo.n_workers / links.ppo_shards.max(1),
+            cfg.ppo.rollout_len,
+            links.ppo_shards as u32,
+        ),
+        learner::config::Algorithm::Impala => (cfg.impala.envs_per_actor, cfg.impala.unroll_len, 0),
+    };
+    let admission = Arc::new(Admission::new());
+    let shape = UnrollShape {
+        unroll_len,
+        n_envs: envs_per_actor,
+        obs_len: plan.obs_len,
+        n_tasks: plan.n_tasks,
+        n_actions: plan.n_actions,
+    };
+    // Before the server: a joining shm actor must find the subscriber there.
+    let ingress = opts
+        .shm
+        .then(|| {
+            let target = IngressTarget {
+                queue: links.queue.clone(),
+                policy: links.board.clone(),
+                admission: admission.clone(),
+                shape,
+                room_patience: DEFAULT_ROOM_PATIENCE,
+            };
+            shm::Ingress::start(&plan.run_id, target)
+        })
+        .transpose()?;
+    let report = Reporter::start(
+        links.queue.clone(),
+        links.gauges.clone(),
+        admission.clone(),
+        REPORT_EVERY,
+    )?;
+    let endpoint = LearnerEndpoint {
+        queue: links.queue.clone(),
+        policy: links.board.clone(),
+        evals: links.evals.clone(),
+        gauges: links.gauges.clone(),
+        admission,
+        shape,
+        join: JoinInfo {
+            config_toml: toml::to_string(cfg).context("serialising the run config")?,
+            envs_per_actor,
+            unroll_len,
+            run_id: plan.run_id.clone(),
+            shm_service: ingress.as_ref().map(|i| i.service().to_owned()),
+            ppo_shards,
+        },
+        token: opts.token.clone(),
+        tls: opts.tls.clone(),
+        checkpoint: Arc::new(Mutex::new(Some(
+            plan.dir.join(CHECKPOINT_DIR).display().to_string(),
+        ))),
+        room_patience: DEFAULT_ROOM_PATIENCE,
+    };
+    let server = transport::grpc::server::serve(endpoint, opts.listen)?;
+    let addr_file = plan.dir.join(LEARNER_ADDR_FILE);
+    std::fs::write(&addr_file, server.addr().to_string())
+        .with_context(|| format!("writing {}", addr_file.display()))?;
+    Ok(Remote {
+        _report: report,
+        _server: server,
+        _ingress: ingress,
+    })
 }

@@ -10,9 +10,9 @@ use proto::v1::{self, evaluator_client::EvaluatorClient};
 use transport::grpc::client::{Bearer, LearnerLink};
 use transport::grpc::security::ClientSecurity;
 
-use crate::run_impala::LEARNER_ADDR_FILE;
 use crate::service::Connect;
 use crate::service::evaluator::EVALUATOR_ADDR_FILE;
+use crate::service::learner::LEARNER_ADDR_FILE;
 
 #[derive(clap::Args)]
 pub struct StatusArgs {

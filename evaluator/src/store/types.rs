@@ -3,9 +3,9 @@
 //! Counters (`global_step`, `policy_version`, `eval_index`, ...) are `u64` here and SQLite
 //! `INTEGER` (i64) on disk; a write rejects a value above `i64::MAX` instead of wrapping it.
 
-use std::collections::BTreeMap;
-
 use serde::Serialize;
+
+pub use transport::record::{BoundaryKind, TaskBoundary, TrainPoint};
 
 /// What a run is, written once by `create_run` (SPEC §8.2: the benchmark is part of every eval
 /// point's key and reaches it through the run).
@@ -114,61 +114,6 @@ impl EvalRecord {
 /// The arithmetic mean, summed in order; NaN for an empty slice.
 pub(crate) fn mean_of(values: &[f64]) -> f64 {
     values.iter().sum::<f64>() / values.len() as f64
-}
-
-/// A point of the training curve (diagnostics, not a metric input).
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct TrainPoint {
-    pub run_id: String,
-    pub global_step: u64,
-    /// The task being trained.
-    pub task_k: u32,
-    /// Mean return of the training episodes that ended since the previous point; `None` when
-    /// none ended.
-    pub episode_return_mean: Option<f64>,
-    /// Number of training episodes that ended since the previous point.
-    pub episodes: u64,
-    /// Environment steps per second over the interval.
-    pub fps: f64,
-    /// Loss diagnostics keyed by metric name (PPO: `policy`, `value`, `entropy`, `approx_kl`,
-    /// ...; IMPALA: `policy`, `baseline`, `mean_rho`, `policy_lag`, ...); stored as a
-    /// JSON object in one column so new keys need no migration.
-    pub losses: BTreeMap<String, f64>,
-}
-
-/// Whether a boundary opens or closes a task visit.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum BoundaryKind {
-    Start,
-    End,
-}
-
-impl BoundaryKind {
-    /// The on-disk spelling.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            BoundaryKind::Start => "start",
-            BoundaryKind::End => "end",
-        }
-    }
-
-    /// Parses the on-disk spelling.
-    pub(crate) fn parse(text: &str) -> Option<BoundaryKind> {
-        [BoundaryKind::Start, BoundaryKind::End]
-            .into_iter()
-            .find(|k| k.as_str() == text)
-    }
-}
-
-/// The start or end of one task visit, at a global step.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct TaskBoundary {
-    pub run_id: String,
-    pub task_k: u32,
-    pub cycle: u32,
-    pub kind: BoundaryKind,
-    pub global_step: u64,
 }
 
 /// Whether an idempotent write added a row or found the identical row already there (the

@@ -342,3 +342,22 @@ fn first_eval_difference(
         }
     })
 }
+
+/// The learner records its training curve and task boundaries here.
+impl transport::record::RunRecorder for Store {
+    fn train_points(
+        &mut self,
+        points: &[TrainPoint],
+    ) -> Result<(), transport::record::RecordError> {
+        self.insert_train_points(points)?;
+        Ok(())
+    }
+
+    fn task_boundary(
+        &mut self,
+        boundary: &TaskBoundary,
+    ) -> Result<(), transport::record::RecordError> {
+        self.insert_task_boundary(boundary)?;
+        Ok(())
+    }
+}

@@ -14,7 +14,7 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 use tonic::{Request, Status};
 
-use envs::Unroll;
+use crate::Unroll;
 use nn::Policy;
 use proto::v1::{self, learner_client::LearnerClient};
 
@@ -23,7 +23,8 @@ use crate::board::{EvalJob, NextEval};
 use crate::codec::{self, Stamp};
 use crate::grpc::security::ClientSecurity;
 use crate::grpc::{MAX_MESSAGE, head_from_wire};
-use crate::link::{PolicySource, PolicyUpdate, UnrollSink};
+use crate::link::{EvalSource, EvalWork, PolicySource, PolicyUpdate, UnrollSink};
+use crate::tape::TaskTape;
 
 /// Turns `nn::wire` bytes into a policy the actor can act with.
 pub type DecodePolicy =
@@ -168,6 +169,19 @@ impl LearnerLink {
         GrpcPolicySource {
             runtime: self.runtime.clone(),
             client: self.control.clone(),
+            decode,
+        }
+    }
+
+    /// An evaluator's source of eval points that decodes their weights with `decode`.
+    pub fn eval_source(&self, decode: DecodePolicy) -> GrpcEvalSource {
+        GrpcEvalSource {
+            link: LearnerLink {
+                runtime: self.runtime.clone(),
+                control: self.control.clone(),
+                data: self.data.clone(),
+                addr: self.addr.clone(),
+            },
             decode,
         }
     }
@@ -318,5 +332,49 @@ impl PolicySource for GrpcPolicySource {
             )
         };
         Ok(Some((head, policy)))
+    }
+
+    fn tape(&mut self, position: u32, shard: u32) -> Result<Option<TaskTape>, TransportError> {
+        let reply = self
+            .runtime
+            .block_on(self.client.get_tape(v1::TapeRequest { position, shard }))
+            .map_err(|s| TransportError::rpc("GetTape", s))?
+            .into_inner();
+        reply
+            .present
+            .then(|| TaskTape::from_bytes(&reply.tape))
+            .transpose()
+    }
+}
+
+/// Eval jobs over `NextEval`/`AckEval`, their weights decoded on the template network.
+pub struct GrpcEvalSource {
+    link: LearnerLink,
+    decode: DecodePolicy,
+}
+
+impl EvalSource for GrpcEvalSource {
+    fn next(&mut self, after: Option<u64>, wait: Duration) -> Result<EvalWork, TransportError> {
+        Ok(match self.link.next_eval(after, wait)? {
+            NextEval::Job(job) => {
+                let policy =
+                    (self.decode)(&job.weights).map_err(|reason| TransportError::Invalid {
+                        field: "eval_job.weights",
+                        value: format!("eval point {}", job.eval_index),
+                        reason,
+                    })?;
+                EvalWork::Job(job, policy)
+            }
+            NextEval::NotYet => EvalWork::NotYet,
+            NextEval::Finished => EvalWork::Finished,
+        })
+    }
+
+    fn still_current(&mut self, job: &EvalJob) -> Result<bool, TransportError> {
+        Ok(self.link.status()?.epoch == job.epoch)
+    }
+
+    fn ack(&mut self, eval_index: u64) -> Result<(), TransportError> {
+        self.link.ack_eval(eval_index).map(drop)
     }
 }

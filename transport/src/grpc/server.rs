@@ -211,6 +211,19 @@ impl learner_server::Learner for Service {
         ))
     }
 
+    async fn get_tape(&self, req: Request<v1::TapeRequest>) -> Result<Response<v1::Tape>, Status> {
+        let req = req.into_inner();
+        Ok(Response::new(
+            match self.endpoint.policy.tape(req.position, req.shard) {
+                Some(tape) => v1::Tape {
+                    present: true,
+                    tape: tape.to_bytes().into(),
+                },
+                None => v1::Tape::default(),
+            },
+        ))
+    }
+
     type WatchPolicyStream = BoxStream<v1::PolicyVersion>;
 
     async fn watch_policy(

@@ -5,7 +5,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use envs::Unroll;
+use transport::Unroll;
 use transport::admission::Admission;
 use transport::board::{EvalBoard, Head, PolicyBoard, RunState};
 use transport::codec::UnrollShape;

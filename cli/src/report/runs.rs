@@ -57,7 +57,7 @@ pub(crate) struct RunMetrics {
     pub(crate) forward_transfer_mean: Option<f64>,
     /// This run's CORA cells (SPEC §8.6), normalised over the runs of its method given.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub(crate) cora: Option<crate::cora::RunCora>,
+    pub(crate) cora: Option<crate::report::cora::RunCora>,
 }
 
 /// What is read from one run folder.

@@ -14,8 +14,8 @@ use learner::config::RunConfig;
 use stats::CurvePoint;
 use stats::cora::{CoraConfig, CoraMatrix, CoraRun, CoraTables, MeanSem};
 
+use crate::report::runs::LoadedRun;
 use crate::report::table::{Cell, Table};
-use crate::runs::LoadedRun;
 
 /// Which curriculum tasks are CORA's columns and rows.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -153,7 +153,7 @@ pub(crate) fn of_runs(runs: &[&LoadedRun], names: &[String]) -> anyhow::Result<O
     let info = &first.stored.info;
     Ok(Some(CoraGroup {
         label: info.benchmark.clone(),
-        method: crate::runs::method_label(&first.config),
+        method: crate::report::runs::method_label(&first.config),
         runs: runs.iter().map(|r| r.stored.info.run_id.clone()).collect(),
         rows: layout.affected.iter().map(|&t| short(t)).collect(),
         columns: (0..n).map(|j| short(layout.trained[j])).collect(),

@@ -1,0 +1,154 @@
+//! The evaluator's loop: pull the next eval point's pinned snapshot from the learner,
+//! evaluate every curriculum task, store the point, acknowledge it — until the run is done.
+//! The same loop runs as a thread beside an in-process learner (`maskrl run`, over the
+//! learner's `EvalBoard` itself) and as a process (`maskrl evaluator`, over gRPC).
+//!
+//! Exactly once: the next point asked for is always the one after the last index in the
+//! store, and the learner keeps a snapshot until it is acknowledged, so an evaluator killed
+//! at any moment and restarted neither skips nor repeats a point.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use envs::Env;
+use transport::TransportError;
+use transport::board::{EvalBoard, EvalJob};
+use transport::link::{EvalSource, EvalWork};
+
+use crate::continual::{EvalError, evaluate_all};
+use crate::store::{EvalPoint, EvalRecord, Store, StoreError};
+
+/// How long one ask for the next eval point waits on the learner.
+const ASK_WAIT: Duration = Duration::from_secs(5);
+
+/// How the tasks are evaluated (SPEC §8.2).
+#[derive(Clone, Copy, Debug)]
+pub struct EvalSettings {
+    /// Greedy episodes per task.
+    pub episodes: usize,
+    /// Bound on an episode that never ends under the greedy policy.
+    pub max_episode_steps: usize,
+}
+
+/// Why the loop stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum FollowError {
+    #[error("eval point {eval_index}: {source}")]
+    Eval { eval_index: u64, source: EvalError },
+    #[error("results store: {0}")]
+    Store(#[from] StoreError),
+    #[error("link to the learner: {0}")]
+    Link(#[from] TransportError),
+}
+
+/// Evaluates the eval points `source` hands out into run `run_id` of `store` until the run is
+/// finished (Ok, with the points stored) or `stop` is set.
+pub fn follow(
+    source: &mut dyn EvalSource,
+    env: &mut dyn Env,
+    settings: EvalSettings,
+    store: &mut Store,
+    run_id: &str,
+    stop: &AtomicBool,
+) -> Result<u64, FollowError> {
+    let started = Instant::now();
+    let mut stored = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        let after = store.last_eval_index(run_id)?;
+        let (job, policy) = match source.next(after, ASK_WAIT)? {
+            EvalWork::Job(job, policy) => (job, policy),
+            EvalWork::NotYet => continue,
+            EvalWork::Finished => break,
+        };
+        let returns = evaluate_all(
+            policy.as_ref(),
+            env,
+            settings.episodes,
+            settings.max_episode_steps,
+        )
+        .map_err(|source| FollowError::Eval {
+            eval_index: job.eval_index,
+            source,
+        })?;
+        if !source.still_current(&job)? {
+            tracing::warn!(
+                eval_index = job.eval_index,
+                "the learner restarted; dropping its old eval point"
+            );
+            continue;
+        }
+        store_point(
+            store,
+            run_id,
+            &job,
+            returns,
+            started.elapsed().as_secs_f64(),
+        )?;
+        source.ack(job.eval_index)?;
+        stored += 1;
+        tracing::debug!(
+            eval_index = job.eval_index,
+            global_step = job.global_step,
+            "eval point stored"
+        );
+    }
+    Ok(stored)
+}
+
+/// [`follow`] on a thread beside an in-process learner, over its eval board. A failure
+/// marks the board failed, so the learner stops waiting for the points and fails the run.
+pub fn spawn_thread(
+    board: Arc<EvalBoard>,
+    mut env: Box<dyn Env>,
+    settings: EvalSettings,
+    mut store: Store,
+    run_id: String,
+) -> std::thread::JoinHandle<Result<u64, FollowError>> {
+    std::thread::Builder::new()
+        .name("evaluator".into())
+        .spawn(move || {
+            let never = AtomicBool::new(false);
+            let mut source = board.clone();
+            let out = follow(
+                &mut source,
+                env.as_mut(),
+                settings,
+                &mut store,
+                &run_id,
+                &never,
+            );
+            if let Err(e) = &out {
+                board.fail(format!("the evaluator thread stopped: {e}"));
+            }
+            out
+        })
+        .expect("spawn the evaluator thread")
+}
+
+/// Writes one eval point and its per-task episode returns (`[task][episode]`).
+pub fn store_point(
+    store: &mut Store,
+    run_id: &str,
+    job: &EvalJob,
+    returns: Vec<Vec<f64>>,
+    wall_time_s: f64,
+) -> Result<(), StoreError> {
+    let point = EvalPoint {
+        run_id: run_id.into(),
+        eval_index: job.eval_index,
+        global_step: job.global_step,
+        learner_step: job.iteration,
+        train_task_k: job.train_task as u32,
+        cycle: job.cycle,
+        policy_version: job.policy_version,
+        wall_time_s,
+    };
+    let records: Vec<EvalRecord> = returns
+        .into_iter()
+        .enumerate()
+        .map(|(k, returns)| EvalRecord::new(job.eval_index, k as u32, returns))
+        .collect();
+    store.insert_eval_point(&point, &records)?;
+    Ok(())
+}

@@ -1,0 +1,219 @@
+//! A run's checkpoint: the trainer's state ([`crate::checkpoint`]), the method's files, the
+//! loop's [`Position`], and — within a PPO task — the shuffling stream and every actor
+//! shard's tape, so that a resume continues exactly as the uninterrupted run does.
+//!
+//! | file | content |
+//! |---|---|
+//! | `run_state.json` | the [`Position`] |
+//! | `ppo_task.json` | within a PPO task: format version, position, shards, the shuffling stream |
+//! | `tape_shard{s}.bin` | within a PPO task: shard s's [`TaskTape`] |
+//! | `method.{name}` | the method's [`Method::state`] files |
+//!
+//! A checkpoint of format 1 (one tape of every worker in `ppo_actions.bin`, written by
+//! `maskrl run` before the tape moved to the actors) is read as one shard's tape.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
+
+use transport::tape::TaskTape;
+
+use super::{Position, RunError, Start};
+use crate::checkpoint::{self as trainer_checkpoint};
+use crate::config::{Algorithm, RunConfig};
+use crate::method::Method;
+use crate::trainer::TrainablePolicy;
+
+/// The checkpoint directory inside a run folder.
+pub const CHECKPOINT_DIR: &str = "checkpoint";
+const RUN_STATE_FILE: &str = "run_state.json";
+const PPO_TASK_FILE: &str = "ppo_task.json";
+const FORMAT_1_TAPE_FILE: &str = "ppo_actions.bin";
+const METHOD_PREFIX: &str = "method.";
+const FORMAT_VERSION: u32 = 2;
+
+/// What a PPO checkpoint within a task holds beyond the learner's state.
+#[derive(Clone, Debug)]
+pub struct WithinTask {
+    /// The minibatch shuffling stream.
+    pub shuffle_rng: Pcg64,
+    /// Every actor shard's tape of the visit, in shard order.
+    pub tapes: Vec<TaskTape>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Header {
+    format_version: u32,
+    /// Index into the run's task list of the task the tapes belong to.
+    position: usize,
+    #[serde(default)]
+    shards: usize,
+    shuffle_rng: Pcg64,
+    // Format 1 only: one tape of every worker.
+    #[serde(default)]
+    n_workers: usize,
+    #[serde(default)]
+    actions: usize,
+    #[serde(default)]
+    tape_checksum: u64,
+    #[serde(default)]
+    obs_fingerprint: u64,
+}
+
+/// The newest complete checkpoint of the run folder `run_dir`, if any.
+pub fn latest(run_dir: &Path) -> Option<PathBuf> {
+    trainer_checkpoint::latest(&run_dir.join(CHECKPOINT_DIR))
+}
+
+/// Writes the checkpoint of the run folder `run_dir`.
+pub fn save(
+    run_dir: &Path,
+    trainer: &dyn TrainablePolicy,
+    method: &dyn Method,
+    at: &Position,
+    within: Option<&WithinTask>,
+) -> Result<(), RunError> {
+    let mut files: BTreeMap<String, Vec<u8>> = method
+        .state()
+        .into_iter()
+        .map(|(name, bytes)| (format!("{METHOD_PREFIX}{name}"), bytes))
+        .collect();
+    files.insert(RUN_STATE_FILE.into(), to_json(at));
+    if let Some(w) = within {
+        let header = Header {
+            format_version: FORMAT_VERSION,
+            position: at.next_task,
+            shards: w.tapes.len(),
+            shuffle_rng: w.shuffle_rng.clone(),
+            n_workers: 0,
+            actions: 0,
+            tape_checksum: 0,
+            obs_fingerprint: 0,
+        };
+        files.insert(PPO_TASK_FILE.into(), to_json(&header));
+        for tape in &w.tapes {
+            files.insert(tape_file(tape.shard), tape.to_bytes());
+        }
+    }
+    trainer_checkpoint::save(&run_dir.join(CHECKPOINT_DIR), &trainer.state(), &files)?;
+    Ok(())
+}
+
+/// Loads the newest checkpoint of `run_dir` into `trainer` and `method`. Without one (killed
+/// during the first task), the run starts over. Everything is read and checked before the
+/// trainer changes.
+pub fn restore(
+    run_dir: &Path,
+    cfg: &RunConfig,
+    trainer: &mut dyn TrainablePolicy,
+    method: &mut dyn Method,
+) -> Result<Start, RunError> {
+    let Some(ckpt) = latest(run_dir) else {
+        tracing::warn!(dir = %run_dir.display(), "no checkpoint yet; the run starts over");
+        return Ok(Start::default());
+    };
+    let (state, _) = trainer_checkpoint::load(&ckpt, &[RUN_STATE_FILE])?;
+    let files = trainer_checkpoint::caller_files(&ckpt)?;
+    let corrupt = |name: &str, e: &dyn std::fmt::Display| {
+        RunError::Invalid(format!(
+            "checkpoint {}: {name} is corrupt: {e}",
+            ckpt.display()
+        ))
+    };
+    let position: Position =
+        serde_json::from_slice(&files[RUN_STATE_FILE]).map_err(|e| corrupt(RUN_STATE_FILE, &e))?;
+    let within_task = (cfg.algorithm == Algorithm::Ppo && position.task_frames > 0)
+        .then(|| read_within_task(&ckpt, &files, position.next_task))
+        .transpose()?;
+    let method_files: BTreeMap<String, Vec<u8>> = files
+        .iter()
+        .filter_map(|(name, bytes)| {
+            let name = name.strip_prefix(METHOD_PREFIX)?;
+            Some((name.to_owned(), bytes.clone()))
+        })
+        .collect();
+    trainer.restore(state)?;
+    method.restore(&method_files)?;
+    Ok(Start {
+        position,
+        within_task,
+    })
+}
+
+fn read_within_task(
+    ckpt: &Path,
+    files: &BTreeMap<String, Vec<u8>>,
+    position: usize,
+) -> Result<WithinTask, RunError> {
+    let bad = |what: String| RunError::Invalid(format!("checkpoint {}: {what}", ckpt.display()));
+    let file = |name: &str| {
+        files
+            .get(name)
+            .cloned()
+            .ok_or_else(|| bad(format!("within a task, but {name} is missing")))
+    };
+    let header: Header = serde_json::from_slice(&file(PPO_TASK_FILE)?)
+        .map_err(|e| bad(format!("{PPO_TASK_FILE} is corrupt: {e}")))?;
+    if header.position != position {
+        return Err(bad(format!(
+            "{PPO_TASK_FILE}: position {} (the run state says {position})",
+            header.position
+        )));
+    }
+    let tapes = match header.format_version {
+        1 => {
+            let actions = file(FORMAT_1_TAPE_FILE)?;
+            if actions.len() != header.actions {
+                return Err(bad(format!(
+                    "{FORMAT_1_TAPE_FILE} is corrupt: {} bytes, {} recorded",
+                    actions.len(),
+                    header.actions
+                )));
+            }
+            let tape = TaskTape::from_parts(
+                position as u32,
+                0,
+                header.n_workers as u32,
+                actions,
+                header.obs_fingerprint,
+                header.tape_checksum,
+            )
+            .map_err(|e| bad(format!("{FORMAT_1_TAPE_FILE}: {e}")))?;
+            vec![tape]
+        }
+        FORMAT_VERSION => (0..header.shards as u32)
+            .map(|s| {
+                let tape = TaskTape::from_bytes(&file(&tape_file(s))?)
+                    .map_err(|e| bad(format!("{}: {e}", tape_file(s))))?;
+                if tape.shard != s || tape.position != position as u32 {
+                    return Err(bad(format!(
+                        "{}: shard {} of position {}",
+                        tape_file(s),
+                        tape.shard,
+                        tape.position
+                    )));
+                }
+                Ok(tape)
+            })
+            .collect::<Result<_, _>>()?,
+        other => {
+            return Err(bad(format!(
+                "{PPO_TASK_FILE}: format_version {other} (this build reads 1 and {FORMAT_VERSION})"
+            )));
+        }
+    };
+    Ok(WithinTask {
+        shuffle_rng: header.shuffle_rng,
+        tapes,
+    })
+}
+
+fn tape_file(shard: u32) -> String {
+    format!("tape_shard{shard}.bin")
+}
+
+fn to_json<T: Serialize>(value: &T) -> Vec<u8> {
+    serde_json::to_vec_pretty(value).expect("plain data serialises")
+}

@@ -1,0 +1,84 @@
+//! The lifelong method: what a run does beyond its base algorithm (PPO or IMPALA) at the
+//! moments the loops of [`crate::lifelong`] give it, and never more. The loops call a
+//! [`Method`] and never look past it, so a new baseline is a new implementation of this
+//! trait, not a change to the loops.
+//!
+//! | moment | hook |
+//! |---|---|
+//! | a task visit opens | [`Method::start_task`] |
+//! | a batch arrives, before the update | [`Method::batch`] (see it, keep it, extend it) |
+//! | every gradient step, after backward, before the optimiser | [`Method::before_step`] |
+//! | a task visit closes | [`Method::end_task`] (consolidation) |
+//! | a checkpoint | [`Method::state`] / [`Method::restore`] |
+//!
+//! Today's methods: [`TrainerEvents`], which hands the task events to the trainer — the mask
+//! bank's (MASK RI / LC / BLC: new scores, β initialisation, consolidation, SPEC §1.5–1.7)
+//! or nothing (plain PPO / IMPALA). The paper's baselines fit it as follows:
+//!
+//! - **EWC (PPO, SPEC §5.2)**: `batch` keeps the task's processed rollouts; `end_task`
+//!   runs the Fisher pass over them (full PPO loss, one shuffled pass per rollout, g²/|mb|
+//!   summed), merges it with the moving average (α) and stores θ*; `before_step` adds
+//!   λ·2F⊙(θ−θ*) to every parameter gradient and returns λ·ΣF⊙(θ−θ*)²; `state` holds F and
+//!   θ*. EWC_MH's per-task heads are extra parameters it steps in `before_step`.
+//! - **Online EWC (IMPALA, SPEC §5.3)**: `batch` fills per-actor FIFO rings; the Fisher is
+//!   taken in `batch` at a new task's first step (100 × 32 replayed unrolls), merged with
+//!   γ = 0.99 and row-normalised; `before_step` adds the penalty (λ = 175).
+//! - **Progress & Compress (SPEC §5.4)**: the knowledge base and the active column with its
+//!   adaptors are the method's own state; `start_task` resets the column, `before_step`
+//!   steps the column in the progress phase, `end_task` runs the compress phase (KL
+//!   distillation from the replay + online EWC on the KB).
+//! - **CLEAR (SPEC §5.5)**: `batch` adds 32 reservoir-sampled replayed unrolls to the 32 new
+//!   ones (V-trace over all 64 with their stored logits as μ); `before_step` adds the
+//!   policy- and value-cloning gradients of the replayed half; `state` holds the reservoir.
+
+use std::collections::BTreeMap;
+
+use crate::Error;
+use crate::trainer::TrainablePolicy;
+use transport::Unroll;
+
+/// A lifelong method's hooks (see the module documentation).
+pub trait Method: Send {
+    /// A visit of curriculum task `task` opens.
+    fn start_task(&mut self, trainer: &mut dyn TrainablePolicy, task: usize) -> Result<(), Error>;
+
+    /// The batch an update is about to train on; returns the batch to train on instead
+    /// (replay methods keep it, CLEAR appends replayed unrolls). The default trains on it.
+    fn batch(&mut self, batch: Unroll) -> Result<Unroll, Error> {
+        Ok(batch)
+    }
+
+    /// After a gradient step's backward pass, before the optimiser steps: adds the method's
+    /// loss terms' gradients to the trainer's and returns their value (0: none).
+    fn before_step(&mut self, _trainer: &mut dyn TrainablePolicy) -> Result<f32, Error> {
+        Ok(0.0)
+    }
+
+    /// The visit of the current task closes (consolidation).
+    fn end_task(&mut self, trainer: &mut dyn TrainablePolicy) -> Result<(), Error>;
+
+    /// What a checkpoint must hold of the method beyond the trainer's state: named files.
+    fn state(&self) -> BTreeMap<String, Vec<u8>> {
+        BTreeMap::new()
+    }
+
+    /// Continues from a checkpoint's [`Self::state`].
+    fn restore(&mut self, _files: &BTreeMap<String, Vec<u8>>) -> Result<(), Error> {
+        Ok(())
+    }
+}
+
+/// The method whose task events are the trainer's own: the mask methods (the bank adds,
+/// initialises and consolidates scores) and the plain baselines (nothing to do).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TrainerEvents;
+
+impl Method for TrainerEvents {
+    fn start_task(&mut self, trainer: &mut dyn TrainablePolicy, task: usize) -> Result<(), Error> {
+        trainer.start_task(task)
+    }
+
+    fn end_task(&mut self, trainer: &mut dyn TrainablePolicy) -> Result<(), Error> {
+        trainer.end_task()
+    }
+}

@@ -1,0 +1,171 @@
+//! The engine over in-process links, with actor threads on the far side: a PPO run split
+//! into two actor shards, cut short after a checkpoint within a task and resumed from it,
+//! trains exactly as the uninterrupted run does.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use actor::act::{ActorSpec, Shard};
+use learner::config::RunConfig;
+use learner::lifelong::{Engine, Links, Quiet, RunError, RunPlan, Start, checkpoint};
+use learner::method::TrainerEvents;
+use transport::link::ShardSink;
+use transport::record::{RecordError, RunRecorder, TaskBoundary, TrainPoint};
+
+const SHARDS: usize = 2;
+
+/// Keeps what the engine records; fails once it holds `fail_after` train points.
+#[derive(Default)]
+struct Memory {
+    points: Vec<TrainPoint>,
+    boundaries: Vec<TaskBoundary>,
+    fail_after: Option<usize>,
+}
+
+impl RunRecorder for Memory {
+    fn train_points(&mut self, points: &[TrainPoint]) -> Result<(), RecordError> {
+        if self.fail_after == Some(self.points.len()) {
+            return Err("the recorder was told to fail here".into());
+        }
+        self.points.extend_from_slice(points);
+        Ok(())
+    }
+
+    fn task_boundary(&mut self, boundary: &TaskBoundary) -> Result<(), RecordError> {
+        self.boundaries.push(boundary.clone());
+        Ok(())
+    }
+}
+
+/// CT8's first two tasks at 5% (10 iterations each), a checkpoint every 3 iterations, no
+/// eval point.
+fn plan(dir: &std::path::Path) -> RunPlan {
+    let mut cfg = RunConfig::from_toml(include_str!("../../configs/ct8.toml")).unwrap();
+    cfg.scale = 0.05;
+    cfg.train_tasks = Some(vec![0, 1]);
+    cfg.ppo.checkpoint_interval_iterations = 60;
+    cfg.eval.interval_iterations = 1_000;
+    RunPlan::new(cfg, "engine-test".into(), dir.to_path_buf()).unwrap()
+}
+
+/// Runs the engine from `start` with two actor threads, one per shard.
+fn run(
+    plan: &RunPlan,
+    trainer: &mut dyn learner::trainer::TrainablePolicy,
+    start: Start,
+    recorder: &mut Memory,
+) -> Result<(), RunError> {
+    let mut links = Links::new(4 * SHARDS);
+    links.ppo_shards = SHARDS;
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        let actors: Vec<_> = (0..SHARDS)
+            .map(|index| {
+                let spec = ActorSpec {
+                    curriculum: "ct8".into(),
+                    envs_per_actor: plan.cfg.ppo.n_workers / SHARDS,
+                    unroll_len: plan.cfg.ppo.rollout_len,
+                    seed: plan.cfg.seed,
+                    index: index as u64,
+                    sync: Some(Shard {
+                        index: index as u32,
+                        count: SHARDS as u32,
+                    }),
+                };
+                let mut source = links.board.clone();
+                let mut sink = ShardSink {
+                    queue: links.queue.clone(),
+                    shard: index as u32,
+                };
+                let stop = &stop;
+                scope.spawn(move || actor::act::run(&spec, &mut source, &mut sink, stop))
+            })
+            .collect();
+        let outcome = Engine {
+            plan,
+            trainer,
+            method: &mut TrainerEvents,
+            links: &links,
+            recorder,
+            progress: &mut Quiet,
+        }
+        .run(start);
+        stop.store(true, Ordering::Relaxed);
+        for a in actors {
+            a.join().unwrap().unwrap();
+        }
+        outcome
+    })
+}
+
+#[test]
+fn a_sharded_run_resumed_within_a_task_trains_as_the_uninterrupted_one() {
+    let whole_dir = tempfile::tempdir().unwrap();
+    let whole_plan = plan(whole_dir.path());
+    let mut whole = Memory::default();
+    run(
+        &whole_plan,
+        whole_plan.build_trainer().unwrap().as_mut(),
+        Start::default(),
+        &mut whole,
+    )
+    .unwrap();
+    assert_eq!(whole.points.len(), 20);
+    assert_eq!(whole.boundaries.len(), 4);
+
+    // Cut short at the 15th iteration: the last checkpoint is task 1's third iteration.
+    let cut_dir = tempfile::tempdir().unwrap();
+    let cut_plan = plan(cut_dir.path());
+    let mut cut = Memory {
+        fail_after: Some(15),
+        ..Memory::default()
+    };
+    let err = run(
+        &cut_plan,
+        cut_plan.build_trainer().unwrap().as_mut(),
+        Start::default(),
+        &mut cut,
+    )
+    .unwrap_err();
+    assert!(matches!(err, RunError::Record(_)), "{err}");
+
+    let mut trainer = cut_plan.build_trainer().unwrap();
+    let start = checkpoint::restore(
+        cut_dir.path(),
+        &cut_plan.cfg,
+        trainer.as_mut(),
+        &mut TrainerEvents,
+    )
+    .unwrap();
+    assert_eq!(start.position.next_task, 1);
+    assert_eq!(start.position.task_frames, 3 * 512);
+    let tapes = &start.within_task.as_ref().unwrap().tapes;
+    assert_eq!(tapes.len(), SHARDS);
+    assert!(tapes.iter().all(|t| t.steps() == 3 * 128 && t.n_envs == 2));
+    let resumed_from = start.position.global_step;
+    let mut resumed = Memory::default();
+    run(&cut_plan, trainer.as_mut(), start, &mut resumed).unwrap();
+
+    let after = |m: &Memory| -> Vec<(u64, Option<f64>, String)> {
+        m.points
+            .iter()
+            .filter(|p| p.global_step > resumed_from)
+            .map(|p| {
+                let losses = format!(
+                    "{:?}",
+                    p.losses
+                        .iter()
+                        .filter(|(k, _)| *k != "fps")
+                        .collect::<Vec<_>>()
+                );
+                (p.global_step, p.episode_return_mean, losses)
+            })
+            .collect()
+    };
+    assert_eq!(after(&resumed).len(), 7);
+    assert_eq!(after(&resumed), after(&whole));
+    // The whole run and the cut one agree up to the cut, too.
+    assert_eq!(cut.points.len(), 15);
+    for (a, b) in cut.points.iter().zip(&whole.points) {
+        assert_eq!((a.global_step, &a.losses), (b.global_step, &b.losses));
+    }
+}
