@@ -8,9 +8,13 @@
 //! evaluation) so it does not hold a core it is not using.
 //!
 //! ```text
-//! team.run(&|worker| …)        worker 0 runs on the caller, 1..n on the team's threads;
-//!                              returns when all are done (a panic in any is re-raised)
+//! team.run(&|worker| …)        job(w) once for each w in 0..n, each claimed by whichever of
+//!                              the caller and the team's threads comes first; returns when
+//!                              all are done (a panic in any is re-raised)
 //! ```
+//! A member that has lost its core (more runnable threads than cores: a learner beside its
+//! actors, or another run) claims nothing: the caller does its share, and waits only for
+//! work a member started, never for a member that did not start.
 //! One learner shares one team (`Arc<Team>`) between its network's products and its mask
 //! bank's passes, which never run at once; a caller that finds the team busy with another
 //! pass (a clone of the policy on another thread, say) runs its own pass alone.
@@ -38,8 +42,13 @@ struct Shared {
     epoch: AtomicU64,
     /// The current pass: a `*const &Job` valid until every member has reported done.
     job: AtomicPtr<()>,
+    /// The next unclaimed worker index of the current pass, and how many are finished.
+    next: AtomicUsize,
     done: AtomicUsize,
-    panicked: AtomicBool,
+    /// Members between loading `job` and letting go of it: `run` returns only once none is.
+    inside: AtomicUsize,
+    /// The first panic of the pass, re-raised by `run`.
+    panicked: Mutex<Option<Box<dyn std::any::Any + Send>>>,
     shutdown: AtomicBool,
     /// Members that are parked or about to park, so `run` must unpark them.
     sleeping: AtomicUsize,
@@ -47,6 +56,8 @@ struct Shared {
     busy: AtomicBool,
     /// The caller's subnormal handling ([`crate::fpenv`]), which members take for the pass.
     flush_denormals: AtomicBool,
+    /// Workers, the caller included: the worker indices of every pass.
+    size: usize,
 }
 
 /// The caller plus `size − 1` spinning threads. See the module documentation.
@@ -61,19 +72,22 @@ impl Team {
         let shared = Arc::new(Shared {
             epoch: AtomicU64::new(0),
             job: AtomicPtr::new(std::ptr::null_mut()),
+            next: AtomicUsize::new(0),
             done: AtomicUsize::new(0),
-            panicked: AtomicBool::new(false),
+            inside: AtomicUsize::new(0),
+            panicked: Mutex::new(None),
             shutdown: AtomicBool::new(false),
             sleeping: AtomicUsize::new(0),
             busy: AtomicBool::new(false),
             flush_denormals: AtomicBool::new(false),
+            size: size.max(1),
         });
         let members = (1..size.max(1))
             .map(|worker| {
                 let shared = Arc::clone(&shared);
                 thread::Builder::new()
                     .name(format!("nn-team-{worker}"))
-                    .spawn(move || member(&shared, worker))
+                    .spawn(move || member(&shared))
                     .expect("spawning a team thread")
             })
             .collect();
@@ -85,9 +99,10 @@ impl Team {
         self.members.len() + 1
     }
 
-    /// Runs `job(w)` for every worker `w` in `0..size()`, worker 0 on the calling thread, and
-    /// returns when all have finished. A panic in any worker is re-raised here, after the
-    /// others have finished. Members compute with the caller's subnormal handling.
+    /// Runs `job(w)` once for every worker index `w` in `0..size()`, on the calling thread and
+    /// the team's, whichever claims `w` first, and returns when all have finished. A panic in
+    /// any is re-raised here, after the others have finished. Members compute with the
+    /// caller's subnormal handling.
     pub fn run(&self, job: &Job<'_>) {
         let shared = &*self.shared;
         if self.members.is_empty() || shared.busy.swap(true, Ordering::Acquire) {
@@ -101,12 +116,14 @@ impl Team {
             }
         }
         let _idle = Idle(&shared.busy);
+        let n = self.size();
+        shared.next.store(0, Ordering::SeqCst);
         shared.done.store(0, Ordering::SeqCst);
         shared
             .flush_denormals
             .store(fpenv::flush_denormals(), Ordering::SeqCst);
-        // The pointer is only dereferenced by members between the epoch bump below and their
-        // `done` report, and this function does not return before every report.
+        // The pointer is only dereferenced by members counted in `inside`, and this function
+        // does not return while one is.
         let job_ref: &Job<'_> = job;
         shared
             .job
@@ -117,30 +134,55 @@ impl Team {
                 m.thread().unpark();
             }
         }
-        let mine = catch_unwind(AssertUnwindSafe(|| job(0)));
-        let waited = Instant::now();
-        let mut spins = 0u32;
-        while shared.done.load(Ordering::Acquire) < self.members.len() {
-            // A member this late has most likely lost its core (more runnable threads than
-            // cores): hand this one over instead of spinning out the scheduler's quantum.
-            spins = spins.wrapping_add(1);
-            if spins.is_multiple_of(64) && waited.elapsed() > YIELD_AFTER {
-                thread::yield_now();
-            } else {
-                std::hint::spin_loop();
-            }
-        }
+        claim_all(shared, job, n);
+        // Work a member claimed is under way on a running thread (or one preempted mid-part).
+        wait_until(|| shared.done.load(Ordering::Acquire) >= n);
         shared.job.store(std::ptr::null_mut(), Ordering::SeqCst);
-        if let Err(payload) = mine {
+        // A member that loaded the pointer finds nothing left to claim and lets go of it.
+        wait_until(|| shared.inside.load(Ordering::SeqCst) == 0);
+        let panicked = shared
+            .panicked
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take();
+        if let Some(payload) = panicked {
             resume_unwind(payload);
-        }
-        if shared.panicked.swap(false, Ordering::SeqCst) {
-            panic!("a team thread panicked during a parallel pass");
         }
     }
 }
 
-fn member(shared: &Shared, worker: usize) {
+/// Claims worker indices of the current pass and runs them until none is left. A panicking
+/// part is recorded (and counted done) so that the pass still ends.
+fn claim_all(shared: &Shared, job: &Job<'_>, n: usize) {
+    loop {
+        let w = shared.next.fetch_add(1, Ordering::AcqRel);
+        if w >= n {
+            return;
+        }
+        if let Err(payload) = catch_unwind(AssertUnwindSafe(|| job(w))) {
+            let mut first = shared.panicked.lock().unwrap_or_else(|e| e.into_inner());
+            first.get_or_insert(payload);
+        }
+        shared.done.fetch_add(1, Ordering::Release);
+    }
+}
+
+/// Spins briefly for `ready`, then yields the core between checks: a thread this late has
+/// most likely lost its core, and spinning out the scheduler's quantum would keep it off.
+fn wait_until(ready: impl Fn() -> bool) {
+    let waited = Instant::now();
+    let mut spins = 0u32;
+    while !ready() {
+        spins = spins.wrapping_add(1);
+        if spins.is_multiple_of(64) && waited.elapsed() > YIELD_AFTER {
+            thread::yield_now();
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+fn member(shared: &Shared) {
     let mut seen = 0u64;
     loop {
         let started = Instant::now();
@@ -169,14 +211,15 @@ fn member(shared: &Shared, worker: usize) {
         if fpenv::flush_denormals() != flush {
             fpenv::set_flush_denormals(flush);
         }
+        shared.inside.fetch_add(1, Ordering::SeqCst);
         let job = shared.job.load(Ordering::SeqCst) as *const &Job<'_>;
-        // SAFETY: `run` stored a pointer to a live `&Job` before bumping the epoch, and keeps
-        // it alive until this member's `done` report below.
-        let job = unsafe { *job };
-        if catch_unwind(AssertUnwindSafe(|| job(worker))).is_err() {
-            shared.panicked.store(true, Ordering::SeqCst);
+        if !job.is_null() {
+            // SAFETY: `run` stored a pointer to a live `&Job` before bumping the epoch, and
+            // does not return while this member is `inside`.
+            let job = unsafe { *job };
+            claim_all(shared, job, shared.size);
         }
-        shared.done.fetch_add(1, Ordering::Release);
+        shared.inside.fetch_sub(1, Ordering::SeqCst);
     }
 }
 
@@ -325,7 +368,13 @@ mod tests {
         let caught = catch_unwind(AssertUnwindSafe(|| {
             team.run(&|w| assert!(w != 1, "worker 1 fails"));
         }));
-        assert!(caught.is_err());
+        // The part's own panic, whichever thread ran it.
+        let payload = caught.unwrap_err();
+        let message = payload
+            .downcast_ref::<&str>()
+            .copied()
+            .or_else(|| payload.downcast_ref::<String>().map(String::as_str));
+        assert_eq!(message, Some("worker 1 fails"));
         let sum = AtomicUsize::new(0);
         team.run(&|w| {
             sum.fetch_add(w + 1, Ordering::SeqCst);

@@ -14,7 +14,7 @@ use std::thread::JoinHandle;
 
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Status};
 
 use proto::v1;
@@ -85,7 +85,7 @@ impl Server {
     pub fn start(
         name: &'static str,
         addr: SocketAddr,
-        serve: impl FnOnce(TcpListenerStream, Pin<Box<dyn Future<Output = ()> + Send>>) -> ServeFuture
+        serve: impl FnOnce(TcpIncoming, Pin<Box<dyn Future<Output = ()> + Send>>) -> ServeFuture
         + Send
         + 'static,
     ) -> Result<Server, TransportError> {
@@ -103,7 +103,10 @@ impl Server {
                 let signal: Pin<Box<dyn Future<Output = ()> + Send>> = Box::pin(async move {
                     let _ = rx.await;
                 });
-                if let Err(e) = runtime.block_on(serve(TcpListenerStream::new(listener), signal)) {
+                // The builder's `tcp_nodelay` reaches only listeners it binds itself. Without it a
+                // reply's last partial segment waits for the client's delayed ACK (40 ms).
+                let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+                if let Err(e) = runtime.block_on(serve(incoming, signal)) {
                     tracing::error!(server = name, error = %e, "gRPC server failed");
                 }
             })?;
