@@ -1,7 +1,9 @@
 //! The multi-process run as a user launches it (`maskrl launch`): learner, evaluator and
 //! actors as separate processes on loopback, queried and scaled up while it runs, with an
 //! actor, the evaluator and the learner each SIGKILLed at a different moment of the run; and
-//! a run fed over gRPC and shared memory at once learning what the in-process run learns.
+//! a run fed over gRPC and shared memory at once learning what the in-process run learns; and
+//! PPO runs that give the embedded run's numbers exactly, one of them on a crowded host
+//! with its learner killed within a task.
 
 mod common;
 
@@ -444,4 +446,86 @@ fn is_zombie(pid: u32) -> bool {
         .ok()
         .and_then(|s| s.rsplit_once(") ").map(|(_, rest)| rest.starts_with('Z')))
         .unwrap_or(false)
+}
+
+/// A launched PPO run on a crowded host (a CPU-bound process beside it) whose learner is
+/// SIGKILLed right after a checkpoint within a task: the launcher resumes the learner from
+/// it, the surviving actor re-joins and replays its shard's tape (`GetTape`), and the run
+/// ends with exactly the embedded run's training points and eval matrix.
+#[test]
+fn a_killed_ppo_learner_resumes_within_its_task_number_for_number() {
+    let _turn = one_run_at_a_time();
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("ct8-ckpt.toml");
+    // 2 tasks × 10 iterations at --scale 0.05; a checkpoint every 3 iterations.
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'mask-lc'\nsteps_per_task = 102400\ntrain_tasks = [0, 1]\n\
+         [ppo]\ncheckpoint_interval_iterations = 60\n[eval]\ninterval_iterations = 2\n",
+    )
+    .unwrap();
+    let config = config.to_str().unwrap();
+    let run = "ct8-mask-lc-s86";
+    let dir = |name: &str| out.path().join(name);
+    let embedded = common::maskrl(&[
+        "run",
+        config,
+        "--scale",
+        "0.05",
+        "--out",
+        dir("embedded").to_str().unwrap(),
+    ]);
+    assert!(embedded.status.success(), "{}", common::text(&embedded));
+
+    let mut hog = Command::new("sh")
+        .args(["-c", "while :; do :; done"])
+        .spawn()
+        .unwrap();
+    let log_path = out.path().join("launch.log");
+    let mut launch = Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args(["launch", config, "--scale", "0.05", "--out"])
+        .arg(dir("launched"))
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let run_dir = dir("launched").join(run);
+    let state = run_dir.join("checkpoint").join("run_state.json");
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let mut killed = false;
+    let status = loop {
+        if let Some(status) = launch.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "the launched run did not finish");
+        let within_task_1 = std::fs::read_to_string(&state)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .is_some_and(|s| s["next_task"] == 1 && s["task_frames"].as_u64() > Some(0));
+        if !killed
+            && within_task_1
+            && let Some(pid) = pid_of(&run_dir, "learner")
+        {
+            sigkill(pid);
+            killed = true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let _ = hog.kill();
+    let _ = hog.wait();
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(status.success(), "launch failed:\n{log}");
+    assert!(
+        killed,
+        "the run ended before a checkpoint within task 1:\n{log}"
+    );
+    assert!(log.contains("replayed from its tape"), "{log}");
+    let (want_train, want_evals) = ppo_numbers(&dir("embedded").join(run), run);
+    let (train, evals) = ppo_numbers(&run_dir, run);
+    assert_eq!(want_train.len(), 20);
+    assert_eq!(train, want_train, "training diverged from the embedded run");
+    assert_eq!(
+        evals, want_evals,
+        "evaluation diverged from the embedded run"
+    );
 }
