@@ -76,6 +76,11 @@ pub struct RunArgs {
     /// task, training return, frames/s, losses).
     #[arg(long)]
     tensorboard: bool,
+    /// Override one config field before the config is checked, e.g. `--set ppo.lr=3e-4
+    /// --set eval.episodes=20` (repeatable; a value that is not TOML is a string). The run
+    /// folder's config.toml records the result.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
@@ -410,6 +415,9 @@ impl RunArgs {
         if self.tensorboard {
             out.push("--tensorboard".into());
         }
+        for set in &self.set {
+            out.extend(["--set".into(), set.clone()]);
+        }
         out
     }
 
@@ -427,6 +435,7 @@ impl RunArgs {
             resume: Some(dir.to_path_buf()),
             // A restarted learner keeps the folder's event files going if it has them.
             tensorboard: dir.join("tensorboard").is_dir(),
+            set: Vec::new(),
         }
     }
 }
@@ -455,9 +464,10 @@ fn resumed_config(args: &RunArgs, dir: &Path) -> anyhow::Result<(RunConfig, Stri
         || args.scale.is_some()
         || args.single_task.is_some()
         || args.cycles.is_some()
+        || !args.set.is_empty()
     {
         bail!(
-            "--resume takes the run's own config; --method/--seed/--scale/--single-task/--cycles cannot change it"
+            "--resume takes the run's own config; --method/--seed/--scale/--single-task/--cycles/--set cannot change it"
         );
     }
     let parent = dir.parent().map(Path::to_path_buf).unwrap_or_default();
@@ -484,8 +494,8 @@ pub(crate) fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
             )
         })?,
     };
-    let mut cfg =
-        RunConfig::from_toml(&text).map_err(|e| anyhow::anyhow!("run config `{config}`: {e}"))?;
+    let mut cfg = RunConfig::from_toml_with(&text, &args.set)
+        .map_err(|e| anyhow::anyhow!("run config `{config}`: {e}"))?;
     if let Some(m) = &args.method {
         let de: serde::de::value::StrDeserializer<'_, serde::de::value::Error> =
             m.as_str().into_deserializer();

@@ -98,6 +98,11 @@ fn bad_input_names_the_field_and_the_value() {
             &["run", "no-such-config.toml", "--out", out],
             "no-such-config.toml",
         ),
+        (&["run", "ct8", "--set", "ppo.lrr=1", "--out", out], "lrr"),
+        (
+            &["run", "ct8", "--set", "ppo.gamma=2", "--out", out],
+            "ppo.gamma",
+        ),
     ];
     for (args, needle) in cases {
         let run = maskrl(args);
@@ -117,6 +122,44 @@ fn bad_input_names_the_field_and_the_value() {
         "{}",
         text(&run)
     );
+}
+
+/// `--set` overrides reach the run and its recorded config, and a resume keeps them.
+#[test]
+fn set_overrides_are_applied_and_recorded() {
+    let out = tempfile::tempdir().unwrap();
+    let sets = [
+        "--set",
+        "ppo.lr=3e-4",
+        "--set",
+        "eval.episodes=2",
+        "--set",
+        "eval.interval_iterations=2",
+        "--set",
+        "train_tasks=[0]",
+    ];
+    let args = [&short_args("ct8", out.path())[..], &sets[..]].concat();
+    let run = maskrl(&args);
+    assert!(run.status.success(), "{}", text(&run));
+    let dir = out.path().join("ct8-mask-lc-s5");
+    let stored = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    let cfg = learner::config::RunConfig::from_toml(&stored).unwrap();
+    assert_eq!((cfg.ppo.lr, cfg.eval.episodes), (3e-4, 2));
+    assert_eq!(cfg.train_tasks, Some(vec![0]));
+    let store = evaluator::store::Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    let matrix = store.eval_matrix("ct8-mask-lc-s5").unwrap();
+    // One task trained for 4 iterations, an eval point every 2.
+    assert_eq!(matrix.means.len(), 2);
+    assert_eq!(store.train_points("ct8-mask-lc-s5").unwrap().len(), 4);
+    let resume = maskrl(&[
+        "run",
+        "--resume",
+        dir.to_str().unwrap(),
+        "--set",
+        "ppo.lr=1e-3",
+    ]);
+    assert!(!resume.status.success());
+    assert!(text(&resume).contains("--set"), "{}", text(&resume));
 }
 
 /// `maskrl run` of a short CT8 `config` (4 iterations per task) into `out`.

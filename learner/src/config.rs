@@ -275,6 +275,35 @@ impl Default for EvalConfig {
     }
 }
 
+/// Sets `KEY=VALUE` (`KEY` a dotted path of tables) in `table`.
+fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), String> {
+    let bad = |why: &str| format!("--set {assignment}: {why}");
+    let (key, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| bad("expected KEY=VALUE, e.g. ppo.lr=3e-4"))?;
+    let path: Vec<&str> = key.trim().split('.').map(str::trim).collect();
+    if path.iter().any(|p| p.is_empty()) {
+        return Err(bad("the key has an empty part"));
+    }
+    let raw = raw.trim();
+    let value = match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").expect("parsed a `v` key"),
+        Err(_) => toml::Value::String(raw.to_owned()),
+    };
+    let (last, parents) = path.split_last().expect("split gives one part");
+    let mut at = table;
+    for (i, part) in parents.iter().enumerate() {
+        let entry = at
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        at = entry
+            .as_table_mut()
+            .ok_or_else(|| bad(&format!("`{}` is not a table", path[..=i].join("."))))?;
+    }
+    at.insert(last.to_string(), value);
+    Ok(())
+}
+
 /// A config field with a value it may not take.
 #[derive(Debug, thiserror::Error)]
 #[error("invalid config field `{field}` = {value}: {reason}")]
@@ -287,7 +316,24 @@ pub struct ConfigError {
 impl RunConfig {
     /// Parses TOML text and validates it.
     pub fn from_toml(text: &str) -> Result<Self, String> {
-        let c: RunConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        Self::from_toml_with(text, &[])
+    }
+
+    /// Parses TOML text with `overrides` applied first — `ppo.lr=3e-4`, `eval.episodes=20`,
+    /// `method="mask-ri"` (a value that is not TOML is taken as a string) — then parses it as
+    /// strictly as a file: an unknown key or a value of the wrong type is an error naming it.
+    pub fn from_toml_with(text: &str, overrides: &[String]) -> Result<Self, String> {
+        let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| e.to_string())?;
+        for o in overrides {
+            apply_override(&mut table, o)?;
+        }
+        let c: RunConfig = table.try_into().map_err(|e: toml::de::Error| {
+            if overrides.is_empty() {
+                e.to_string()
+            } else {
+                format!("{e} (with --set {})", overrides.join(" --set "))
+            }
+        })?;
         c.validate().map_err(|e| e.to_string())?;
         Ok(c)
     }
@@ -415,5 +461,38 @@ mod tests {
         assert!(e.contains("mask-xx"), "{e}");
         let e = RunConfig::from_toml("curriculum = 'ct8'\nmethod = 'ppo'\nbogus = 1").unwrap_err();
         assert!(e.contains("bogus"), "{e}");
+    }
+
+    #[test]
+    fn overrides_apply_before_strict_parsing() {
+        let base = "curriculum = 'ct8'\nmethod = 'mask-lc'\n[ppo]\nlr = 0.00025\n";
+        let sets = [
+            "ppo.lr=3e-4".to_owned(),
+            "eval.episodes = 20".to_owned(),
+            "method=mask-ri".to_owned(),
+            "train_tasks=[0, 2]".to_owned(),
+        ];
+        let c = RunConfig::from_toml_with(base, &sets).unwrap();
+        assert_eq!(c.ppo.lr, 3e-4);
+        assert_eq!(c.eval.episodes, 20);
+        assert_eq!(c.method, Method::MaskRi);
+        assert_eq!(c.train_tasks, Some(vec![0, 2]));
+        // The resolved config round-trips with the overrides in it.
+        let again = RunConfig::from_toml(&toml::to_string(&c).unwrap()).unwrap();
+        assert_eq!(again, c);
+
+        let err = |set: &str| RunConfig::from_toml_with(base, &[set.to_owned()]).unwrap_err();
+        let e = err("ppo.lrr=1");
+        assert!(e.contains("lrr"), "{e}");
+        let e = err("ppo.lr=fast");
+        assert!(e.contains("lr") && e.contains("fast"), "{e}");
+        let e = err("ppo.gamma=1.5");
+        assert!(e.contains("ppo.gamma") && e.contains("1.5"), "{e}");
+        let e = err("ppo.lr.x=1");
+        assert!(e.contains("`ppo.lr` is not a table"), "{e}");
+        let e = err("seed.x=1");
+        assert!(e.contains("seed") && e.contains("--set seed.x=1"), "{e}");
+        assert!(err("ppo.lr").contains("KEY=VALUE"));
+        assert!(err("ppo..lr=1").contains("empty part"));
     }
 }
