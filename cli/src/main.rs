@@ -2,6 +2,7 @@
 
 mod bench;
 mod envs_cmd;
+mod grid;
 mod metrics;
 mod report;
 mod run;
@@ -35,6 +36,9 @@ enum Command {
     },
     /// Train one lifelong-learning run (embedded: actor, learner and evaluator in one process).
     Run(run::RunArgs),
+    /// An experiment grid (configs × methods × seeds, with the single-task references) as
+    /// parallel runs: completed runs skipped, killed ones resumed, the tables printed at the end.
+    Grid(grid::GridArgs),
     /// The paper's metrics of runs: TPOT, final per-task eval, time to 75% of optimal,
     /// forward transfer against `--single-task` reference runs.
     Metrics(metrics::MetricsArgs),
@@ -96,6 +100,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Envs { command } => envs_cmd::run(command),
         Command::Run(args) => run::run(args),
+        Command::Grid(args) => grid::run(args),
         Command::Metrics(args) => metrics::run(args),
         Command::Report { command } => report::run(command),
         Command::Bench { command } => bench::run(command),

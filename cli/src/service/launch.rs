@@ -578,7 +578,7 @@ fn wait_or_kill(c: &mut Child, deadline: Instant) {
 
 /// A child gets SIGTERM when the launcher dies, even by SIGKILL, so that no learner or actor
 /// outlives it (Linux: `PR_SET_PDEATHSIG`; the launcher spawns from its main thread).
-fn die_with_launcher(cmd: &mut Command) {
+pub(crate) fn die_with_launcher(cmd: &mut Command) {
     #[cfg(target_os = "linux")]
     {
         use std::os::unix::process::CommandExt;

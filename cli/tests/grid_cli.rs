@@ -1,0 +1,60 @@
+//! `maskrl grid`: a small grid runs every lifelong run and reference to completion, prints
+//! the tables, and a second call finds nothing to do; a run left unfinished is resumed.
+
+mod common;
+
+use evaluator::store::{RunStatus, Store};
+
+#[test]
+fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
+    let out = tempfile::tempdir().unwrap();
+    let runs = out.path().join("runs");
+    let grid = out.path().join("tiny.toml");
+    std::fs::write(
+        &grid,
+        format!(
+            "out_dir = {:?}\nconfigs = [\"ct8\"]\nmethods = [\"ppo\", \"mask-lc\"]\nseeds = [3]\n\
+             scale = 0.01\nset = [\"train_tasks=[0, 1]\", \"eval.interval_iterations=1\"]\n",
+            runs.display().to_string()
+        ),
+    )
+    .unwrap();
+    let grid = grid.to_str().unwrap();
+    let first = common::maskrl(&["grid", grid, "--jobs", "2"]);
+    let log = common::text(&first);
+    assert!(first.status.success(), "{log}");
+    // Two lifelong runs and a reference per trained task.
+    let names = [
+        "ct8-ppo-s3",
+        "ct8-mask-lc-s3",
+        "ct8-ppo-s3-single0",
+        "ct8-ppo-s3-single1",
+    ];
+    for name in names {
+        let store = Store::open_read_only(runs.join(name).join("results.sqlite")).unwrap();
+        assert_eq!(
+            store.run(name).unwrap().status,
+            RunStatus::Completed,
+            "{name}"
+        );
+    }
+    assert!(log.contains("TPOT"), "no tables printed:\n{log}");
+    assert!(log.contains("4 runs (0 done)"), "{log}");
+
+    // Mark one run unfinished, as a kill leaves it: the grid resumes it and only it.
+    let name = "ct8-mask-lc-s3";
+    let mut store = Store::open(runs.join(name).join("results.sqlite")).unwrap();
+    store.finish_run(name, RunStatus::Running).unwrap();
+    drop(store);
+    let dry = common::maskrl(&["grid", grid, "--dry-run"]);
+    let dry_log = common::text(&dry);
+    assert!(dry_log.contains("4 runs (3 done)"), "{dry_log}");
+    assert!(dry_log.contains("Resume"), "{dry_log}");
+    let second = common::maskrl(&["grid", grid]);
+    let log = common::text(&second);
+    assert!(second.status.success(), "{log}");
+    assert!(log.contains(&format!("done   {name}")), "{log}");
+    assert!(!log.contains("done   ct8-ppo-s3 "), "{log}");
+    let store = Store::open_read_only(runs.join(name).join("results.sqlite")).unwrap();
+    assert_eq!(store.run(name).unwrap().status, RunStatus::Completed);
+}
