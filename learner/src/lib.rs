@@ -44,6 +44,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod ewc;
 pub mod gae;
 pub mod impala;
 pub mod lifelong;
