@@ -24,7 +24,7 @@ use evaluator::follow::EvalSettings;
 use evaluator::store::{RunInfo, RunStatus, Store};
 use learner::config::{Algorithm, Method, RunConfig};
 use learner::lifelong::{Engine, Links, Progress, RunPlan, Start, checkpoint};
-use learner::method::TrainerEvents;
+use learner::method::Method as LifelongMethod;
 use transport::link::ShardSink;
 
 use crate::service::learner::{ServiceOpts, serve_remote};
@@ -44,7 +44,7 @@ pub struct RunArgs {
     /// `--resume` it may be left out; given, it must be the run's own.
     #[arg(required_unless_present = "resume")]
     config: Option<String>,
-    /// Method, overriding the config's: ppo, mask-ri, mask-lc, mask-blc.
+    /// Method, overriding the config's: ppo, ewc-sh, ewc-mh, mask-ri, mask-lc, mask-blc.
     #[arg(long)]
     method: Option<String>,
     /// Run seed, overriding the config's.
@@ -91,9 +91,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
 pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::Result<()> {
     let (plan, resume) = plan_of(&args)?;
     let mut trainer = plan.build_trainer()?;
-    let mut method = TrainerEvents;
+    let mut method = learner::lifelong::method_for(&plan.cfg);
     let (mut store, start) = if resume {
-        resume_run(&plan, trainer.as_mut(), &mut method)?
+        resume_run(&plan, trainer.as_mut(), method.as_mut())?
     } else {
         (create_run(&plan, args.force)?, Start::default())
     };
@@ -120,7 +120,7 @@ pub(crate) fn execute(args: RunArgs, service: Option<&ServiceOpts>) -> anyhow::R
             plan: &plan,
             service,
         };
-        let outcome = run.train(trainer.as_mut(), &mut method, &mut store, start);
+        let outcome = run.train(trainer.as_mut(), method.as_mut(), &mut store, start);
         stop_events.store(true, Ordering::Relaxed);
         if let Some(events) = events {
             match events.join() {
@@ -184,7 +184,7 @@ fn create_run(plan: &RunPlan, force: bool) -> anyhow::Result<Store> {
 fn resume_run(
     plan: &RunPlan,
     trainer: &mut dyn learner::trainer::TrainablePolicy,
-    method: &mut TrainerEvents,
+    method: &mut dyn LifelongMethod,
 ) -> anyhow::Result<(Store, Start)> {
     let mut store = Store::open(plan.dir.join("results.sqlite"))?;
     let start = checkpoint::restore(&plan.dir, &plan.cfg, trainer, method)?;
@@ -215,7 +215,7 @@ impl Composed<'_> {
     fn train(
         &self,
         trainer: &mut dyn learner::trainer::TrainablePolicy,
-        method: &mut TrainerEvents,
+        method: &mut dyn LifelongMethod,
         store: &mut Store,
         start: Start,
     ) -> anyhow::Result<()> {
@@ -500,7 +500,9 @@ pub(crate) fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
         let de: serde::de::value::StrDeserializer<'_, serde::de::value::Error> =
             m.as_str().into_deserializer();
         cfg.method = Method::deserialize(de).map_err(|_| {
-            anyhow::anyhow!("--method {m}: expected one of ppo, mask-ri, mask-lc, mask-blc")
+            anyhow::anyhow!(
+                "--method {m}: expected one of ppo, ewc-sh, ewc-mh, mask-ri, mask-lc, mask-blc"
+            )
         })?;
     }
     if let Some(seed) = args.seed {
@@ -565,6 +567,8 @@ pub(crate) fn method_name(method: Method) -> &'static str {
         Method::MaskRi => "mask_ri",
         Method::MaskLc => "mask_lc",
         Method::MaskBlc => "mask_blc",
+        Method::EwcSh => "ewc_sh",
+        Method::EwcMh => "ewc_mh",
     }
 }
 

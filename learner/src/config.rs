@@ -16,6 +16,22 @@ pub enum Method {
     MaskLc,
     /// MASK BLC: LC with β biased towards the new task's own scores (SPEC §1.6).
     MaskBlc,
+    /// EWC, single head: the PPO baseline network with the penalty λ·ΣF⊙(θ−θ*)² after the
+    /// first task (SPEC §5.2; `[ewc]`).
+    EwcSh,
+    /// EWC, multi-head: as EWC_SH with one actor and one critic head per task.
+    EwcMh,
+}
+
+impl Method {
+    /// The plain network's head sets: one per task for EWC_MH, else one (mask methods have
+    /// none of their own).
+    pub fn heads(self, n_tasks: usize) -> usize {
+        match self {
+            Method::EwcMh => n_tasks,
+            _ => 1,
+        }
+    }
 }
 
 /// The learning algorithm (SPEC §3 PPO, §4 IMPALA).
@@ -108,6 +124,29 @@ pub struct RunConfig {
     pub impala: ImpalaRunConfig,
     #[serde(default)]
     pub eval: EvalConfig,
+    /// The EWC methods' consolidation (ignored by the others).
+    #[serde(default)]
+    pub ewc: EwcConfig,
+}
+
+/// EWC's consolidation (SPEC §5.2; mask-lrl `train_*_ewc.py`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EwcConfig {
+    /// α of the moving-average merge F ← α·F + (1−α)·F_new: 0.5 (CT, MG), 0.75 (CW).
+    pub alpha: f32,
+    /// λ of the penalty λ·ΣF⊙(θ−θ*)²: 1e2 (CT), 1e5 (MG10, as the code has it; the appendix
+    /// says 1e2), 1e4 (CW).
+    pub lambda: f32,
+}
+
+impl Default for EwcConfig {
+    fn default() -> Self {
+        EwcConfig {
+            alpha: 0.5,
+            lambda: 100.0,
+        }
+    }
 }
 
 /// PPO hyper-parameters (SPEC §3.8, appendix Table 14; CT/MG values as defaults).
@@ -417,6 +456,22 @@ impl RunConfig {
                     self.eval.interval_iterations, self.eval.episodes, self.eval.max_episode_steps
                 ),
                 "must be positive",
+            ));
+        }
+        let ewc = &self.ewc;
+        if !((0.0..=1.0).contains(&ewc.alpha) && ewc.lambda >= 0.0 && ewc.lambda.is_finite()) {
+            return Err(bad(
+                "ewc.alpha / ewc.lambda",
+                &format!("{} / {}", ewc.alpha, ewc.lambda),
+                "alpha must be in [0, 1] and lambda finite and >= 0",
+            ));
+        }
+        if matches!(self.method, Method::EwcSh | Method::EwcMh) && self.algorithm != Algorithm::Ppo
+        {
+            return Err(bad(
+                "method",
+                &"ewc-sh / ewc-mh",
+                "EWC is built for the PPO curricula; ProcGen's online EWC is another method",
             ));
         }
         Ok(())

@@ -3,6 +3,10 @@
 //! minibatch pays. Arrays in, arrays out, in the network's parameter order; the method that
 //! stores the task's rollouts and calls these at the right moments is built on them.
 //!
+//! [`Ewc`] is the lifelong method (EWC_SH, EWC_MH) built on them: it keeps the task's
+//! processed rollouts ([`Method::batch`]), adds the penalty's gradient to every minibatch's
+//! ([`Method::before_step`]) and consolidates at the task's end.
+//!
 //! ```text
 //! task end:   F_new = Σ_rollouts Σ_minibatches (∇θ L_ppo)² / |minibatch|   at θ_end
 //!             F ← α·F + (1 − α)·F_new,   θ* ← θ_end
@@ -13,8 +17,20 @@
 //! returns, its advantages standardised per rollout. The Fisher is a sum over every
 //! minibatch of every rollout of the task, never averaged; only one anchor θ* is kept.
 
-use ndarray::{ArrayD, Zip};
+use std::collections::BTreeMap;
 
+use ndarray::{Array1, Array2, ArrayD, IxDyn, Zip};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_pcg::Pcg64;
+
+use transport::Unroll;
+
+use crate::config::{PpoConfig, RunConfig};
+use crate::losses::{PpoCoefficients, ppo_categorical};
+use crate::method::Method;
+use crate::ppo::{gather_rows, rollout_targets};
+use crate::trainer::{ParamsAndGrads, TrainablePolicy};
 use crate::{Error, ErrorKind};
 
 /// What consolidation keeps between tasks: the merged Fisher and the anchor, both aligned
@@ -122,6 +138,283 @@ impl Consolidated {
         self.fisher = merge(&self.fisher, fisher_new, alpha)?;
         self.anchor = params.to_vec();
         Ok(())
+    }
+}
+
+/// EWC_SH / EWC_MH as a lifelong method: the penalty from the second task on, the Fisher pass
+/// over the task's rollouts at its end. The heads (one set, or one per task for EWC_MH) are
+/// the trainer's; every parameter is regularised, heads included, as the original does.
+pub struct Ewc {
+    alpha: f32,
+    lambda: f32,
+    ppo: PpoConfig,
+    seed: u64,
+    consolidated: Option<Consolidated>,
+    /// The current task's rollouts, in order: what the Fisher pass reads.
+    replay: Vec<Unroll>,
+    /// Task ends so far; each Fisher pass shuffles with its own stream, derived from it.
+    consolidations: u64,
+}
+
+impl Ewc {
+    pub fn new(cfg: &RunConfig) -> Self {
+        Self {
+            alpha: cfg.ewc.alpha,
+            lambda: cfg.ewc.lambda,
+            ppo: cfg.ppo.clone(),
+            seed: cfg.seed,
+            consolidated: None,
+            replay: Vec::new(),
+            consolidations: 0,
+        }
+    }
+
+    /// F_new over the replay at the trainer's current θ: one shuffled pass of minibatches
+    /// per rollout (the PPO update's size), Σ g²/|minibatch|.
+    fn fisher_pass(&self, trainer: &mut dyn TrainablePolicy) -> Result<Vec<ArrayD<f32>>, Error> {
+        let mut rng = Pcg64::seed_from_u64(envs::derive_seed(
+            self.seed ^ FISHER_STREAM,
+            self.consolidations,
+        ));
+        let coef = PpoCoefficients {
+            ratio_clip: self.ppo.ratio_clip,
+            entropy_weight: self.ppo.entropy_weight,
+        };
+        let mut fisher: Vec<ArrayD<f32>> = plain(trainer)?
+            .0
+            .iter()
+            .map(|p| ArrayD::zeros(p.raw_dim()))
+            .collect();
+        for unroll in &self.replay {
+            let (adv, ret) = rollout_targets(unroll, &self.ppo)?;
+            let n_samples = unroll.unroll_len * unroll.n_envs;
+            let mb_size = (n_samples / self.ppo.n_minibatches).max(1);
+            let mut indices: Vec<usize> = (0..n_samples).collect();
+            indices.shuffle(&mut rng);
+            for chunk in indices.chunks(mb_size) {
+                let mut rows = Array2::<f32>::zeros((chunk.len(), unroll.obs_len));
+                gather_rows(unroll, chunk, &mut rows);
+                let gather = |src: &[f32]| Array1::from_iter(chunk.iter().map(|&i| src[i]));
+                let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
+                let (logits, values) = trainer.forward_train(unroll.task, rows.view())?;
+                let (_, grads) = ppo_categorical(
+                    logits.view(),
+                    values.view(),
+                    &actions,
+                    gather(&unroll.log_probs).view(),
+                    gather(&adv).view(),
+                    gather(&ret).view(),
+                    coef,
+                );
+                trainer.backward(&grads)?;
+                accumulate_fisher(&mut fisher, plain(trainer)?.1, chunk.len())?;
+            }
+        }
+        Ok(fisher)
+    }
+}
+
+/// Seeds the Fisher passes' shuffling apart from every other stream of the run ("EWC").
+const FISHER_STREAM: u64 = 0x0045_5743;
+
+fn plain(trainer: &mut dyn TrainablePolicy) -> Result<ParamsAndGrads<'_>, Error> {
+    trainer.plain_params().ok_or_else(|| {
+        ErrorKind::Network("EWC needs a plain network (the PPO baseline's), not masks".into())
+            .into()
+    })
+}
+
+const FISHER_FILE: &str = "ewc_fisher.bin";
+const ANCHOR_FILE: &str = "ewc_anchor.bin";
+const REPLAY_FILE: &str = "ewc_replay.bin";
+const STATE_FILE: &str = "ewc.json";
+
+impl Method for Ewc {
+    fn start_task(&mut self, trainer: &mut dyn TrainablePolicy, task: usize) -> Result<(), Error> {
+        self.replay.clear();
+        trainer.start_task(task)
+    }
+
+    fn batch(&mut self, batch: Unroll) -> Result<Unroll, Error> {
+        self.replay.push(batch.clone());
+        Ok(batch)
+    }
+
+    fn before_step(&mut self, trainer: &mut dyn TrainablePolicy) -> Result<f32, Error> {
+        let Some(c) = &self.consolidated else {
+            return Ok(0.0);
+        };
+        let (params, grads) = plain(trainer)?;
+        let value = c.penalty(params, self.lambda)?;
+        c.add_penalty_grad(params, grads, self.lambda)?;
+        Ok(value as f32)
+    }
+
+    fn end_task(&mut self, trainer: &mut dyn TrainablePolicy) -> Result<(), Error> {
+        let fisher = self.fisher_pass(trainer)?;
+        let (params, _) = plain(trainer)?;
+        let c = self
+            .consolidated
+            .get_or_insert_with(|| Consolidated::empty(params));
+        c.consolidate(&fisher, params, self.alpha)?;
+        self.replay.clear();
+        self.consolidations += 1;
+        trainer.end_task()
+    }
+
+    fn state(&self) -> BTreeMap<String, Vec<u8>> {
+        let mut files = BTreeMap::new();
+        let json = serde_json::json!({ "consolidations": self.consolidations });
+        files.insert(STATE_FILE.into(), json.to_string().into_bytes());
+        if let Some(c) = &self.consolidated {
+            files.insert(FISHER_FILE.into(), tensors_to_bytes(&c.fisher));
+            files.insert(ANCHOR_FILE.into(), tensors_to_bytes(&c.anchor));
+        }
+        if !self.replay.is_empty() {
+            files.insert(REPLAY_FILE.into(), replay_to_bytes(&self.replay));
+        }
+        files
+    }
+
+    fn restore(&mut self, files: &BTreeMap<String, Vec<u8>>) -> Result<(), Error> {
+        let bad = |what: String| Error::from(ErrorKind::Network(format!("EWC checkpoint: {what}")));
+        let state: serde_json::Value = files
+            .get(STATE_FILE)
+            .map(|b| serde_json::from_slice(b))
+            .transpose()
+            .map_err(|e| bad(format!("{STATE_FILE} is corrupt: {e}")))?
+            .ok_or_else(|| bad(format!("{STATE_FILE} is missing")))?;
+        self.consolidations = state["consolidations"]
+            .as_u64()
+            .ok_or_else(|| bad(format!("{STATE_FILE}: no `consolidations`")))?;
+        self.consolidated = match (files.get(FISHER_FILE), files.get(ANCHOR_FILE)) {
+            (Some(f), Some(a)) => Some(Consolidated {
+                fisher: tensors_from_bytes(f).map_err(|e| bad(format!("{FISHER_FILE}: {e}")))?,
+                anchor: tensors_from_bytes(a).map_err(|e| bad(format!("{ANCHOR_FILE}: {e}")))?,
+            }),
+            (None, None) => None,
+            _ => return Err(bad("the Fisher and the anchor come as a pair".into())),
+        };
+        self.replay = match files.get(REPLAY_FILE) {
+            Some(b) => replay_from_bytes(b).map_err(|e| bad(format!("{REPLAY_FILE}: {e}")))?,
+            None => Vec::new(),
+        };
+        Ok(())
+    }
+}
+
+/// Tensors as `[n][ndim, dims…, f32 values…]`, little-endian.
+fn tensors_to_bytes(tensors: &[ArrayD<f32>]) -> Vec<u8> {
+    let mut out = Vec::new();
+    put(&mut out, tensors.len() as u64);
+    for t in tensors {
+        put(&mut out, t.ndim() as u64);
+        for &d in t.shape() {
+            put(&mut out, d as u64);
+        }
+        out.extend(t.iter().flat_map(|x| x.to_le_bytes()));
+    }
+    out
+}
+
+fn tensors_from_bytes(bytes: &[u8]) -> Result<Vec<ArrayD<f32>>, String> {
+    let mut r = Reader { bytes, at: 0 };
+    let n = r.u64()? as usize;
+    (0..n)
+        .map(|_| {
+            let ndim = r.u64()? as usize;
+            let shape: Vec<usize> = (0..ndim)
+                .map(|_| r.u64().map(|d| d as usize))
+                .collect::<Result<_, _>>()?;
+            let len = shape.iter().product();
+            let values = r.f32s(len)?;
+            ArrayD::from_shape_vec(IxDyn(&shape), values).map_err(|e| e.to_string())
+        })
+        .collect()
+}
+
+/// The fields of each rollout the Fisher pass reads.
+fn replay_to_bytes(replay: &[Unroll]) -> Vec<u8> {
+    let mut out = Vec::new();
+    put(&mut out, replay.len() as u64);
+    for u in replay {
+        for v in [
+            u.task,
+            u.policy_version as usize,
+            u.unroll_len,
+            u.n_envs,
+            u.obs_len,
+        ] {
+            put(&mut out, v as u64);
+        }
+        for xs in [&u.obs, &u.log_probs, &u.values, &u.rewards] {
+            out.extend(xs.iter().flat_map(|x| x.to_le_bytes()));
+        }
+        out.extend(u.actions.iter().flat_map(|&a| (a as u32).to_le_bytes()));
+        out.extend(u.dones.iter().map(|&d| u8::from(d)));
+    }
+    out
+}
+
+fn replay_from_bytes(bytes: &[u8]) -> Result<Vec<Unroll>, String> {
+    let mut r = Reader { bytes, at: 0 };
+    let n = r.u64()? as usize;
+    let mut replay = Vec::with_capacity(n);
+    for _ in 0..n {
+        let task = r.u64()? as usize;
+        let policy_version = r.u64()?;
+        let (t, envs, obs_len) = (r.u64()? as usize, r.u64()? as usize, r.u64()? as usize);
+        let mut u = Unroll::with_capacity(task, policy_version, t, envs, obs_len);
+        u.obs = r.f32s((t + 1) * envs * obs_len)?;
+        u.log_probs = r.f32s(t * envs)?;
+        u.values = r.f32s((t + 1) * envs)?;
+        u.rewards = r.f32s(t * envs)?;
+        u.actions = (0..t * envs)
+            .map(|_| r.u32().map(|a| a as usize))
+            .collect::<Result<_, _>>()?;
+        u.dones = r.take(t * envs)?.iter().map(|&d| d != 0).collect();
+        u.validate().map_err(|e| e.to_string())?;
+        replay.push(u);
+    }
+    if r.at != bytes.len() {
+        return Err(format!("{} trailing bytes", bytes.len() - r.at));
+    }
+    Ok(replay)
+}
+
+fn put(out: &mut Vec<u8>, v: u64) {
+    out.extend(v.to_le_bytes());
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn take(&mut self, n: usize) -> Result<&[u8], String> {
+        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len());
+        let end = end.ok_or_else(|| format!("truncated at byte {} (wanted {n} more)", self.at))?;
+        let out = &self.bytes[self.at..end];
+        self.at = end;
+        Ok(out)
+    }
+    fn u64(&mut self) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().expect("4 bytes"),
+        ))
+    }
+    fn f32s(&mut self, n: usize) -> Result<Vec<f32>, String> {
+        let bytes = self.take(n.checked_mul(4).ok_or("size overflow")?)?;
+        Ok(bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect())
     }
 }
 

@@ -45,26 +45,9 @@ pub fn ppo_update_with(
     cfg: &PpoConfig,
     rng: &mut impl Rng,
 ) -> Result<PpoUpdateStats, crate::Error> {
-    let (t_len, n_envs, obs_len) = (unroll.unroll_len, unroll.n_envs, unroll.obs_len);
-    let rewards =
-        ArrayView2::from_shape((t_len, n_envs), &unroll.rewards).expect("validated unroll");
-    let masks = Array2::from_shape_fn((t_len, n_envs), |(t, n)| {
-        if unroll.dones[t * n_envs + n] {
-            0.0f32
-        } else {
-            1.0
-        }
-    });
-    let values =
-        ArrayView2::from_shape((t_len + 1, n_envs), &unroll.values).expect("validated unroll");
-    let targets = returns_and_advantages(rewards, masks.view(), values, cfg.gamma, cfg.gae_tau)?;
-    let mut advantages = targets.advantages;
-    normalize_advantages(&mut advantages, MASK_LRL_ADVANTAGE_STD_EPS as f32)?;
-
-    // Flattened samples, index t·N + n (DeepRL's storage order).
-    let n_samples = t_len * n_envs;
-    let adv: Vec<f32> = advantages.iter().copied().collect();
-    let ret: Vec<f32> = targets.returns.iter().copied().collect();
+    let obs_len = unroll.obs_len;
+    let n_samples = unroll.unroll_len * unroll.n_envs;
+    let (adv, ret) = rollout_targets(unroll, cfg)?;
     let explained_variance = explained_variance(&ret, &unroll.values[..n_samples]);
 
     let coef = PpoCoefficients {
@@ -86,13 +69,7 @@ pub fn ppo_update_with(
             if mb_obs.nrows() != b {
                 mb_obs = Array2::zeros((b, obs_len));
             }
-            for (row, &i) in chunk.iter().enumerate() {
-                mb_obs
-                    .row_mut(row)
-                    .as_slice_mut()
-                    .expect("standard layout")
-                    .copy_from_slice(&unroll.obs[i * obs_len..(i + 1) * obs_len]);
-            }
+            gather_rows(unroll, chunk, &mut mb_obs);
             let gather = |src: &[f32]| Array1::from_iter(chunk.iter().map(|&i| src[i]));
             let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
             let (logits, v) = policy.forward_train(unroll.task, mb_obs.view())?;
@@ -117,6 +94,44 @@ pub fn ppo_update_with(
     stats.method_loss /= k;
     scale(&mut stats.loss, 1.0 / k);
     Ok(stats)
+}
+
+/// The rollout's standardised GAE advantages and its returns, flattened as DeepRL stores
+/// samples (index t·N + n).
+pub(crate) fn rollout_targets(
+    unroll: &Unroll,
+    cfg: &PpoConfig,
+) -> Result<(Vec<f32>, Vec<f32>), crate::Error> {
+    let (t_len, n_envs) = (unroll.unroll_len, unroll.n_envs);
+    let rewards =
+        ArrayView2::from_shape((t_len, n_envs), &unroll.rewards).expect("validated unroll");
+    let masks = Array2::from_shape_fn((t_len, n_envs), |(t, n)| {
+        if unroll.dones[t * n_envs + n] {
+            0.0f32
+        } else {
+            1.0
+        }
+    });
+    let values =
+        ArrayView2::from_shape((t_len + 1, n_envs), &unroll.values).expect("validated unroll");
+    let targets = returns_and_advantages(rewards, masks.view(), values, cfg.gamma, cfg.gae_tau)?;
+    let mut advantages = targets.advantages;
+    normalize_advantages(&mut advantages, MASK_LRL_ADVANTAGE_STD_EPS as f32)?;
+    Ok((
+        advantages.iter().copied().collect(),
+        targets.returns.iter().copied().collect(),
+    ))
+}
+
+/// Copies the observations of samples `chunk` into the rows of `rows` (`[chunk, obs_len]`).
+pub(crate) fn gather_rows(unroll: &Unroll, chunk: &[usize], rows: &mut Array2<f32>) {
+    let obs_len = unroll.obs_len;
+    for (row, &i) in chunk.iter().enumerate() {
+        rows.row_mut(row)
+            .as_slice_mut()
+            .expect("standard layout")
+            .copy_from_slice(&unroll.obs[i * obs_len..(i + 1) * obs_len]);
+    }
 }
 
 /// The epochs that take gradient steps: all of them, or only the first as in mask-lrl

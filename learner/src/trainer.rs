@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use ndarray::{Array1, Array2, ArrayView2, ArrayViewMutD};
+use ndarray::{Array1, Array2, ArrayD, ArrayView2, ArrayViewMutD};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
@@ -39,6 +39,11 @@ pub trait TrainablePolicy {
     fn start_task(&mut self, task: usize) -> Result<(), Error>;
     /// Task-end event (mask consolidation, SPEC §1.7).
     fn end_task(&mut self) -> Result<(), Error>;
+    /// A plain network's parameters and the gradients of its last backward (mutable), in
+    /// [`nn::arch::Network::params`] order, for a method's penalty (EWC); `None` in mask form.
+    fn plain_params(&mut self) -> Option<ParamsAndGrads<'_>> {
+        None
+    }
     /// An immutable copy for acting and evaluating curriculum `tasks` (of `0..n_tasks`; the
     /// others answer with an error). Mask methods compute each mask slot's effective weights
     /// once: actors need the trained task's after every learner step, the evaluator every
@@ -61,6 +66,9 @@ pub trait TrainablePolicy {
     /// Continues from a checkpoint's state (same method, shapes and optimiser).
     fn restore(&mut self, state: TrainerState) -> Result<(), Error>;
 }
+
+/// A plain network's parameters and, mutable, the gradients of its last backward.
+pub type ParamsAndGrads<'a> = (&'a [ArrayD<f32>], &'a mut [ArrayD<f32>]);
 
 /// The optimiser of a run.
 #[derive(Debug)]
@@ -181,12 +189,12 @@ impl Optimiser {
     }
 }
 
-/// Builds the network and optimiser for `method` on observations of width `obs_dim`.
+/// Builds the network and optimiser for `method` on observations of width `obs_dim` (a
+/// curriculum of `n_tasks` tasks: EWC_MH has a head set per task).
 pub fn for_method(
     method: Method,
     mask_kind: MaskKindConfig,
-    obs_dim: usize,
-    n_actions: usize,
+    (obs_dim, n_actions, n_tasks): (usize, usize, usize),
     seed: u64,
     optimiser: impl Into<OptimiserSpec>,
 ) -> Result<Box<dyn TrainablePolicy + Send>, Error> {
@@ -197,7 +205,7 @@ pub fn for_method(
     let optimiser = Optimiser::new(optimiser)?;
     let Some(mask_method) = mask_method(method) else {
         let mut rng = Pcg64::seed_from_u64(seed);
-        let net = MlpActorCritic::plain(config, 1, &mut rng)?;
+        let net = MlpActorCritic::plain(config, method.heads(n_tasks), &mut rng)?;
         return Ok(Box::new(Plain::new(net, optimiser)));
     };
     // mask-lrl's PPO code: unseen tasks use mask 0, new tasks initialise their β row.
@@ -246,6 +254,7 @@ fn mask_method(method: Method) -> Option<MaskMethod> {
         Method::MaskRi => Some(MaskMethod::Ri),
         Method::MaskLc => Some(MaskMethod::Lc),
         Method::MaskBlc => Some(MaskMethod::Blc),
+        Method::EwcSh | Method::EwcMh => None,
     }
 }
 
@@ -508,9 +517,13 @@ impl<N: RowNet> Plain<N> {
 impl<N: RowNet + Sync + 'static> TrainablePolicy for Plain<N> {
     fn forward_train(
         &mut self,
-        _task: usize,
+        task: usize,
         obs: ArrayView2<'_, f32>,
     ) -> Result<(Array2<f32>, Array1<f32>), Error> {
+        // EWC_MH trains the task's own heads (also right after a resume within the task).
+        if self.net.n_heads() > 1 {
+            self.net.select_head(task)?;
+        }
         Ok(self.net.forward_rows(&[], obs)?)
     }
 
@@ -550,6 +563,10 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Plain<N> {
 
     fn end_task(&mut self) -> Result<(), Error> {
         Ok(())
+    }
+
+    fn plain_params(&mut self) -> Option<ParamsAndGrads<'_>> {
+        Some(self.net.params_with_grads_mut())
     }
 
     fn snapshot(&self, n_tasks: usize, _tasks: &[usize]) -> Result<Arc<dyn Policy>, Error> {

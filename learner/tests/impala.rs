@@ -83,7 +83,7 @@ fn learner(method: Method) -> Box<dyn TrainablePolicy + Send> {
         eps: 0.01,
         ..PpoConfig::default()
     };
-    let mut p = for_method(method, MaskKindConfig::Binary, OBS, 3, 11, &ppo).unwrap();
+    let mut p = for_method(method, MaskKindConfig::Binary, (OBS, 3, 8), 11, &ppo).unwrap();
     p.start_task(0).unwrap();
     p
 }

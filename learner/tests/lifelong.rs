@@ -39,7 +39,12 @@ impl RunRecorder for Memory {
 /// CT8's first two tasks at 5% (10 iterations each), a checkpoint every 3 iterations, no
 /// eval point.
 fn plan(dir: &std::path::Path) -> RunPlan {
+    plan_of(dir, learner::config::Method::MaskLc)
+}
+
+fn plan_of(dir: &std::path::Path, method: learner::config::Method) -> RunPlan {
     let mut cfg = RunConfig::from_toml(include_str!("../../configs/ct8.toml")).unwrap();
+    cfg.method = method;
     cfg.scale = 0.05;
     cfg.train_tasks = Some(vec![0, 1]);
     cfg.ppo.checkpoint_interval_iterations = 60;
@@ -51,6 +56,16 @@ fn plan(dir: &std::path::Path) -> RunPlan {
 fn run(
     plan: &RunPlan,
     trainer: &mut dyn learner::trainer::TrainablePolicy,
+    start: Start,
+    recorder: &mut Memory,
+) -> Result<(), RunError> {
+    run_with(plan, trainer, &mut TrainerEvents, start, recorder)
+}
+
+fn run_with(
+    plan: &RunPlan,
+    trainer: &mut dyn learner::trainer::TrainablePolicy,
+    method: &mut dyn learner::method::Method,
     start: Start,
     recorder: &mut Memory,
 ) -> Result<(), RunError> {
@@ -83,7 +98,7 @@ fn run(
         let outcome = Engine {
             plan,
             trainer,
-            method: &mut TrainerEvents,
+            method,
             links: &links,
             recorder,
             progress: &mut Quiet,
@@ -168,4 +183,81 @@ fn a_sharded_run_resumed_within_a_task_trains_as_the_uninterrupted_one() {
     for (a, b) in cut.points.iter().zip(&whole.points) {
         assert_eq!((a.global_step, &a.losses), (b.global_step, &b.losses));
     }
+}
+
+/// EWC_MH (penalty from task 1 on, the task's rollouts in the method's checkpoint files):
+/// cut within task 1 and resumed, it trains as the uninterrupted run, penalty included.
+#[test]
+fn an_ewc_run_resumed_within_a_task_trains_as_the_uninterrupted_one() {
+    let ewc = learner::config::Method::EwcMh;
+    let whole_dir = tempfile::tempdir().unwrap();
+    let whole_plan = plan_of(whole_dir.path(), ewc);
+    let mut whole = Memory::default();
+    let mut method = learner::lifelong::method_for(&whole_plan.cfg);
+    let trainer = &mut *whole_plan.build_trainer().unwrap();
+    run_with(
+        &whole_plan,
+        trainer,
+        method.as_mut(),
+        Start::default(),
+        &mut whole,
+    )
+    .unwrap();
+    let penalty = |p: &TrainPoint| p.losses.get("method").copied();
+    assert!(whole.points[..10].iter().all(|p| penalty(p).is_none()));
+    assert!(
+        whole.points[10..]
+            .iter()
+            .all(|p| penalty(p).is_some_and(|v| v > 0.0))
+    );
+
+    let cut_dir = tempfile::tempdir().unwrap();
+    let cut_plan = plan_of(cut_dir.path(), ewc);
+    let mut cut = Memory {
+        fail_after: Some(15),
+        ..Memory::default()
+    };
+    let mut method = learner::lifelong::method_for(&cut_plan.cfg);
+    let trainer = &mut *cut_plan.build_trainer().unwrap();
+    let err = run_with(
+        &cut_plan,
+        trainer,
+        method.as_mut(),
+        Start::default(),
+        &mut cut,
+    );
+    assert!(matches!(err, Err(RunError::Record(_))));
+
+    let mut trainer = cut_plan.build_trainer().unwrap();
+    let mut method = learner::lifelong::method_for(&cut_plan.cfg);
+    let start = checkpoint::restore(
+        cut_dir.path(),
+        &cut_plan.cfg,
+        trainer.as_mut(),
+        method.as_mut(),
+    )
+    .unwrap();
+    assert_eq!(
+        (start.position.next_task, start.position.task_frames),
+        (1, 3 * 512)
+    );
+    let resumed_from = start.position.global_step;
+    let mut resumed = Memory::default();
+    run_with(
+        &cut_plan,
+        trainer.as_mut(),
+        method.as_mut(),
+        start,
+        &mut resumed,
+    )
+    .unwrap();
+    let after = |m: &Memory| -> Vec<(u64, String)> {
+        m.points
+            .iter()
+            .filter(|p| p.global_step > resumed_from)
+            .map(|p| (p.global_step, format!("{:?}", p.losses)))
+            .collect()
+    };
+    assert_eq!(after(&resumed).len(), 7);
+    assert_eq!(after(&resumed), after(&whole));
 }

@@ -89,7 +89,7 @@ fn an_update_takes_the_first_epoch_only_unless_the_batcher_resets() {
             ..small_ppo()
         };
         let mut policy =
-            for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 5, &cfg).unwrap();
+            for_method(Method::MaskLc, MaskKindConfig::Binary, (OBS, 3, 8), 5, &cfg).unwrap();
         policy.start_task(0).unwrap();
         let mut rng = Pcg64::seed_from_u64(3);
         let u = bandit_unroll(policy.as_mut(), 0, cfg.rollout_len, &mut rng);
@@ -106,7 +106,7 @@ fn an_update_takes_the_first_epoch_only_unless_the_batcher_resets() {
 fn ppo_raises_the_rewarded_action_for_every_method() {
     for method in [Method::Ppo, Method::MaskRi, Method::MaskLc, Method::MaskBlc] {
         let cfg = small_ppo();
-        let mut policy = for_method(method, MaskKindConfig::Binary, OBS, 3, 5, &cfg).unwrap();
+        let mut policy = for_method(method, MaskKindConfig::Binary, (OBS, 3, 8), 5, &cfg).unwrap();
         let mut rng = Pcg64::seed_from_u64(3);
         // Task 1 so that LC/BLC train through the β combination of slots 0 and 1.
         policy.start_task(0).unwrap();
@@ -131,7 +131,8 @@ fn ppo_raises_the_rewarded_action_for_every_method() {
 #[test]
 fn a_snapshot_of_some_tasks_matches_the_full_one_and_refuses_the_rest() {
     let cfg = small_ppo();
-    let mut policy = for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 9, &cfg).unwrap();
+    let mut policy =
+        for_method(Method::MaskLc, MaskKindConfig::Binary, (OBS, 3, 8), 9, &cfg).unwrap();
     let mut rng = Pcg64::seed_from_u64(5);
     policy.start_task(0).unwrap();
     let u = bandit_unroll(policy.as_mut(), 0, cfg.rollout_len, &mut rng);
@@ -151,7 +152,8 @@ fn a_snapshot_of_some_tasks_matches_the_full_one_and_refuses_the_rest() {
 #[test]
 fn snapshots_stay_pinned_while_training_goes_on() {
     let cfg = small_ppo();
-    let mut policy = for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 9, &cfg).unwrap();
+    let mut policy =
+        for_method(Method::MaskLc, MaskKindConfig::Binary, (OBS, 3, 8), 9, &cfg).unwrap();
     let mut rng = Pcg64::seed_from_u64(4);
     policy.start_task(0).unwrap();
     let pinned = policy.snapshot(3, &[0, 1, 2]).unwrap();
@@ -179,7 +181,8 @@ fn snapshots_stay_pinned_while_training_goes_on() {
 fn earlier_tasks_are_untouched_by_later_training() {
     let cfg = small_ppo();
     for method in [Method::MaskRi, Method::MaskLc, Method::MaskBlc] {
-        let mut policy = for_method(method, MaskKindConfig::Continuous, OBS, 3, 2, &cfg).unwrap();
+        let mut policy =
+            for_method(method, MaskKindConfig::Continuous, (OBS, 3, 8), 2, &cfg).unwrap();
         let mut rng = Pcg64::seed_from_u64(5);
         let obs = Array2::from_shape_fn((3, OBS), |(n, i)| (n * i) as f32 / 20.0);
         policy.start_task(0).unwrap();
@@ -211,7 +214,8 @@ fn earlier_tasks_are_untouched_by_later_training() {
 #[test]
 fn training_a_task_that_was_not_started_is_an_error() {
     let cfg = small_ppo();
-    let mut policy = for_method(Method::MaskLc, MaskKindConfig::Binary, OBS, 3, 1, &cfg).unwrap();
+    let mut policy =
+        for_method(Method::MaskLc, MaskKindConfig::Binary, (OBS, 3, 8), 1, &cfg).unwrap();
     let obs = Array2::<f32>::zeros((2, OBS));
     let e = policy.forward_train(0, obs.view()).unwrap_err();
     assert!(e.to_string().contains("start_task"), "{e}");
@@ -230,13 +234,14 @@ fn published_weights_rebuild_the_learners_snapshot_bit_for_bit() {
     let cfg = small_ppo();
     for (method, kind) in [
         (Method::Ppo, MaskKindConfig::Binary),
+        (Method::EwcMh, MaskKindConfig::Binary),
         (Method::MaskRi, MaskKindConfig::Binary),
         (Method::MaskLc, MaskKindConfig::Binary),
         (Method::MaskLc, MaskKindConfig::Continuous),
     ] {
-        let mut learner = for_method(method, kind, OBS, 3, 7, &cfg).unwrap();
+        let mut learner = for_method(method, kind, (OBS, 3, 8), 7, &cfg).unwrap();
         // The remote side builds its template from the same config and seed.
-        let remote = for_method(method, kind, OBS, 3, 7, &cfg).unwrap();
+        let remote = for_method(method, kind, (OBS, 3, 8), 7, &cfg).unwrap();
         let mut rng = Pcg64::seed_from_u64(8);
         learner.start_task(0).unwrap();
         let u = bandit_unroll(learner.as_mut(), 0, cfg.rollout_len, &mut rng);
@@ -259,8 +264,9 @@ fn published_weights_rebuild_the_learners_snapshot_bit_for_bit() {
                 "{method:?} {kind:?} task {k}"
             );
         }
-        // An actor gets only its task's weights; others are refused, not guessed.
-        if method != Method::Ppo {
+        // An actor gets only its task's weights; others are refused, not guessed (a plain
+        // network's weights are all of it: every task's heads travel).
+        if !matches!(method, Method::Ppo | Method::EwcMh) {
             let only = learner.publish(&[1]).unwrap();
             let actor = remote.snapshot_from(only, n_tasks).unwrap();
             assert_eq!(
@@ -313,4 +319,25 @@ fn procgen_weights_with_shared_mask_slots_travel_once_per_slot() {
             "task {k}"
         );
     }
+}
+
+/// EWC_MH: each task trains and acts with its own heads, over one shared body.
+#[test]
+fn a_multi_head_network_acts_with_each_tasks_own_heads() {
+    let cfg = small_ppo();
+    let mut mh = for_method(Method::EwcMh, MaskKindConfig::Binary, (OBS, 3, 3), 7, &cfg).unwrap();
+    let obs = Array2::from_shape_fn((2, OBS), |(n, i)| ((n + i) % 5) as f32 / 5.0);
+    let snapshot = mh.snapshot(3, &[0, 1, 2]).unwrap();
+    let (l0, v0) = snapshot.infer(0, obs.view()).unwrap();
+    let (l1, _) = snapshot.infer(1, obs.view()).unwrap();
+    assert_ne!(l0, l1, "tasks 0 and 1 share heads");
+    // Training task 1 leaves task 0's heads (and so its outputs, but for the body) alone.
+    let (train0, train_v0) = mh.forward_train(0, obs.view()).unwrap();
+    assert_eq!((train0, train_v0), (l0.clone(), v0.clone()));
+    let mut rng = Pcg64::seed_from_u64(3);
+    let u = bandit_unroll(mh.as_mut(), 1, cfg.rollout_len, &mut rng);
+    ppo_update(mh.as_mut(), &u, &cfg, &mut rng).unwrap();
+    let (params, grads) = mh.plain_params().unwrap();
+    assert_eq!(params.len(), grads.len());
+    assert!(params.len() > 8, "a body and three head sets");
 }

@@ -279,6 +279,10 @@ impl<N: RowNet> Policy for NetSnapshot<N> {
         // A poisoned lock only means another thread panicked mid-forward; the buffers are
         // overwritten by the next forward, so the network is still usable.
         let mut net = self.net.lock().unwrap_or_else(|e| e.into_inner());
+        // A multi-head plain network (EWC_MH) acts with the task's own heads.
+        if net.n_heads() > 1 {
+            net.select_head(task)?;
+        }
         net.forward_rows(&effective, obs)
     }
 }

@@ -120,8 +120,7 @@ fn measure(cfg: &RunConfig, task: usize, seconds: f64) -> anyhow::Result<Split> 
     let mut trainer = for_method(
         cfg.method,
         cfg.mask_kind,
-        probe.obs_spec().len(),
-        3,
+        (probe.obs_spec().len(), 3, n_tasks),
         cfg.seed,
         ppo,
     )?;

@@ -120,9 +120,13 @@ pub(crate) fn method_label(config: &RunConfig) -> String {
         Method::MaskRi => "mask-ri",
         Method::MaskLc => "mask-lc",
         Method::MaskBlc => "mask-blc",
+        Method::EwcSh => "ewc-sh",
+        Method::EwcMh => "ewc-mh",
     };
     match (config.method, config.mask_kind) {
-        (Method::Ppo, _) | (_, MaskKindConfig::Binary) => name.to_owned(),
+        (Method::Ppo | Method::EwcSh | Method::EwcMh, _) | (_, MaskKindConfig::Binary) => {
+            name.to_owned()
+        }
         (_, MaskKindConfig::Continuous) => format!("{name}-continuous"),
     }
 }

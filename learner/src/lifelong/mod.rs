@@ -154,12 +154,22 @@ pub fn build_trainer(
         for_method(
             cfg.method,
             cfg.mask_kind,
-            obs_len,
-            n_actions,
+            (obs_len, n_actions, n_tasks),
             cfg.seed,
             optimiser,
         )?
     })
+}
+
+/// The lifelong method of `cfg`: EWC for the EWC methods, else the trainer's own task events
+/// (the mask bank's, or none for plain PPO/IMPALA).
+pub fn method_for(cfg: &RunConfig) -> Box<dyn Method> {
+    match cfg.method {
+        crate::config::Method::EwcSh | crate::config::Method::EwcMh => {
+            Box::new(crate::ewc::Ewc::new(cfg))
+        }
+        _ => Box::new(crate::method::TrainerEvents),
+    }
 }
 
 /// The tasks trained, in order: `single_task` alone, else `train_tasks` (default all)

@@ -211,7 +211,7 @@ fn gather_rollouts(e: &Engine<'_>, version: u64, pos: usize) -> Result<Unroll, R
 /// The PPO update's diagnostics as train-point losses.
 fn ppo_losses(stats: &PpoUpdateStats) -> BTreeMap<String, f64> {
     let l = &stats.loss;
-    BTreeMap::from([
+    let mut losses = BTreeMap::from([
         ("policy".to_owned(), f64::from(l.pg)),
         ("value".to_owned(), f64::from(l.value)),
         ("entropy".to_owned(), f64::from(l.entropy)),
@@ -223,5 +223,10 @@ fn ppo_losses(stats: &PpoUpdateStats) -> BTreeMap<String, f64> {
             "explained_variance".to_owned(),
             f64::from(stats.explained_variance),
         ),
-    ])
+    ]);
+    // The method's own terms (EWC's penalty), where it has any.
+    if stats.method_loss != 0.0 {
+        losses.insert("method".to_owned(), f64::from(stats.method_loss));
+    }
+    losses
 }

@@ -54,6 +54,10 @@ pub trait Network {
     fn grads_mut(&mut self) -> &mut [ArrayD<f32>];
     /// Both at once, for an optimiser step.
     fn params_and_grads_mut(&mut self) -> (&mut [ArrayD<f32>], &[ArrayD<f32>]);
+    /// Both at once, the gradients mutable: for a penalty's gradient (EWC) at the parameters.
+    fn params_with_grads_mut(&mut self) -> (&[ArrayD<f32>], &mut [ArrayD<f32>]);
+    /// Head sets of the plain form (1 in mask form).
+    fn n_heads(&self) -> usize;
     /// Selects the output heads of task `task_idx` (plain multi-head form; otherwise only 0).
     fn select_head(&mut self, task_idx: usize) -> Result<()>;
     /// The selected head.
@@ -138,6 +142,14 @@ macro_rules! impl_network {
                 &mut self,
             ) -> (&mut [ndarray::ArrayD<f32>], &[ndarray::ArrayD<f32>]) {
                 self.store.params_and_grads_mut()
+            }
+            fn params_with_grads_mut(
+                &mut self,
+            ) -> (&[ndarray::ArrayD<f32>], &mut [ndarray::ArrayD<f32>]) {
+                self.store.params_with_grads_mut()
+            }
+            fn n_heads(&self) -> usize {
+                self.store.n_heads()
             }
             fn select_head(&mut self, task_idx: usize) -> $crate::error::Result<()> {
                 self.store.select_head(task_idx)

@@ -180,6 +180,18 @@ impl ParamStore {
         (&mut self.params, &self.grads)
     }
 
+    pub fn params_with_grads_mut(&mut self) -> (&[ArrayD<f32>], &mut [ArrayD<f32>]) {
+        (&self.params, &mut self.grads)
+    }
+
+    /// Head sets of the plain form (1 in mask form).
+    pub fn n_heads(&self) -> usize {
+        match self.form {
+            Form::Masked => 1,
+            Form::Plain { n_heads } => n_heads,
+        }
+    }
+
     pub fn head(&self) -> usize {
         self.head
     }
