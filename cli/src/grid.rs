@@ -111,7 +111,7 @@ pub fn run(args: GridArgs) -> anyhow::Result<()> {
     }
     let failed = run_all(&jobs, parallel, threads)?;
     if failed > 0 {
-        bail!("{failed} run(s) of the grid failed; their logs are beside their run folders");
+        bail!("{failed} run(s) of the grid failed; see their logs in OUT_DIR/logs");
     }
     let dirs: Vec<String> = jobs.iter().map(|j| j.dir.display().to_string()).collect();
     let lc_and_others = grid.methods.len() > 1 && grid.methods.iter().any(|m| m == "mask-lc");
@@ -291,18 +291,20 @@ fn say(bar: &ProgressBar, line: String) {
     }
 }
 
+/// `OUT_DIR/logs/<run>.log`: beside the run folders, not among them (`runs/*` globs stay
+/// run folders).
 fn log_of(job: &Job) -> PathBuf {
     let mut name = job.dir.file_name().unwrap_or_default().to_os_string();
     name.push(".log");
-    job.dir.with_file_name(name)
+    let out = job.dir.parent().unwrap_or(Path::new("."));
+    out.join("logs").join(name)
 }
 
 /// Starts `job` as a `maskrl run` process on `threads` cores, its output to its log file.
 fn spawn(job: &Job, threads: usize) -> anyhow::Result<Child> {
     let exe = std::env::current_exe().context("finding the maskrl binary")?;
-    if let Some(parent) = job.dir.parent() {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("creating {}", parent.display()))?;
+    if let Some(logs) = log_of(job).parent() {
+        std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
     }
     let log = std::fs::File::create(log_of(job))
         .with_context(|| format!("creating {}", log_of(job).display()))?;

@@ -13,7 +13,7 @@ fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
     std::fs::write(
         &grid,
         format!(
-            "out_dir = {:?}\nconfigs = [\"ct8\"]\nmethods = [\"ppo\", \"mask-lc\"]\nseeds = [3]\n\
+            "out_dir = {:?}\nconfigs = [\"ct8\"]\nmethods = [\"ppo\", \"mask-lc\"]\nseeds = [3, 4]\n\
              scale = 0.01\nset = [\"train_tasks=[0, 1]\", \"eval.interval_iterations=1\"]\n",
             runs.display().to_string()
         ),
@@ -23,12 +23,16 @@ fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
     let first = common::maskrl(&["grid", grid, "--jobs", "2"]);
     let log = common::text(&first);
     assert!(first.status.success(), "{log}");
-    // Two lifelong runs and a reference per trained task.
+    // Two lifelong runs and a reference per trained task, per seed.
     let names = [
         "ct8-ppo-s3",
         "ct8-mask-lc-s3",
         "ct8-ppo-s3-single0",
         "ct8-ppo-s3-single1",
+        "ct8-ppo-s4",
+        "ct8-mask-lc-s4",
+        "ct8-ppo-s4-single0",
+        "ct8-ppo-s4-single1",
     ];
     for name in names {
         let store = Store::open_read_only(runs.join(name).join("results.sqlite")).unwrap();
@@ -39,7 +43,21 @@ fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
         );
     }
     assert!(log.contains("TPOT"), "no tables printed:\n{log}");
-    assert!(log.contains("4 runs (0 done)"), "{log}");
+    assert!(log.contains("8 runs (0 done)"), "{log}");
+    // Two seeds a method: the significance tests run, and the paper report sets them beside
+    // the appendix's values.
+    let dirs: Vec<String> = names
+        .iter()
+        .map(|n| runs.join(n).display().to_string())
+        .collect();
+    let mut args = vec!["report", "paper"];
+    args.extend(dirs.iter().map(String::as_str));
+    let paper = common::maskrl(&args);
+    let report = common::text(&paper);
+    assert!(paper.status.success(), "{report}");
+    assert!(report.contains("| CT8 | ppo | 2, 2 |"), "{report}");
+    assert!(report.contains("[544.80, 563.00]"), "{report}");
+    assert!(report.contains("tested comparisons agree"), "{report}");
 
     // Mark one run unfinished, as a kill leaves it: the grid resumes it and only it.
     let name = "ct8-mask-lc-s3";
@@ -48,7 +66,7 @@ fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
     drop(store);
     let dry = common::maskrl(&["grid", grid, "--dry-run"]);
     let dry_log = common::text(&dry);
-    assert!(dry_log.contains("4 runs (3 done)"), "{dry_log}");
+    assert!(dry_log.contains("8 runs (7 done)"), "{dry_log}");
     assert!(dry_log.contains("Resume"), "{dry_log}");
     let second = common::maskrl(&["grid", grid]);
     let log = common::text(&second);

@@ -24,6 +24,7 @@
 pub(crate) mod cora;
 mod csv;
 mod masks;
+mod paper;
 mod plots;
 pub(crate) mod runs;
 mod significance;
@@ -60,6 +61,10 @@ pub enum ReportCommand {
     Tensorboard(tensorboard::TensorboardArgs),
     /// Each run's results store as CSV, one folder per run and one file per table.
     Csv(csv::CsvArgs),
+    /// Every appendix comparison the runs can fill (TPOT and forward-transfer significance
+    /// against MASK LC, average forward transfer) beside the paper's values, with whether
+    /// direction and significance agree. Markdown, or CSV.
+    Paper(paper::PaperArgs),
 }
 
 pub fn run(command: ReportCommand) -> anyhow::Result<()> {
@@ -69,6 +74,7 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         ReportCommand::Plots(args) => plots::run(args)?,
         ReportCommand::Tensorboard(args) => tensorboard::run(args)?,
         ReportCommand::Csv(args) => csv::run(args)?,
+        ReportCommand::Paper(args) => paper::run(args)?,
     };
     if skipped > 0 {
         bail!("{skipped} run folder(s) left out of the report (see the lines above)");
@@ -163,7 +169,7 @@ fn normalise_method(name: &str) -> String {
 
 /// Sort key of a method: the paper's order, then by name.
 fn method_rank(method: &str) -> (usize, String) {
-    let order = ["ppo", "mask-ri", "mask-lc", "mask-blc"];
+    let order = ["ppo", "ewc-sh", "ewc-mh", "mask-ri", "mask-lc", "mask-blc"];
     let base = method.strip_suffix("-continuous").unwrap_or(method);
     let rank = order.iter().position(|&m| m == base).unwrap_or(order.len());
     (rank, method.to_owned())

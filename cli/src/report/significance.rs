@@ -41,13 +41,13 @@ pub struct SignificanceArgs {
 
 /// The metrics the appendix tests.
 #[derive(Clone, Copy, PartialEq, Eq)]
-enum Metric {
+pub(super) enum Metric {
     Tpot,
     ForwardTransfer,
 }
 
 impl Metric {
-    fn title(self) -> &'static str {
+    pub(super) fn title(self) -> &'static str {
         match self {
             Metric::Tpot => "Total evaluation performance (TPOT, SPEC §8.3)",
             Metric::ForwardTransfer => "Forward transfer (SPEC §8.4)",
@@ -61,7 +61,7 @@ impl Metric {
         }
     }
 
-    fn samples_note(self) -> &'static str {
+    pub(super) fn samples_note(self) -> &'static str {
         match self {
             Metric::Tpot => "one value per seed run",
             Metric::ForwardTransfer => "seed × task values pooled",
@@ -82,7 +82,7 @@ impl Metric {
 }
 
 /// One cell pair of the table: baseline against one method on one curriculum.
-enum Comparison {
+pub(super) enum Comparison {
     /// The method has no run on this curriculum.
     Absent,
     /// The baseline has no run on this curriculum.
@@ -142,10 +142,10 @@ pub(super) fn run(args: SignificanceArgs) -> anyhow::Result<usize> {
     Ok(collection.n_skipped)
 }
 
-struct Report<'a> {
-    collection: &'a Collection,
-    baseline: &'a str,
-    config: BootstrapConfig,
+pub(super) struct Report<'a> {
+    pub(super) collection: &'a Collection,
+    pub(super) baseline: &'a str,
+    pub(super) config: BootstrapConfig,
 }
 
 impl Report<'_> {
@@ -177,7 +177,7 @@ impl Report<'_> {
         methods
     }
 
-    fn compare(
+    pub(super) fn compare(
         &self,
         c: &CurriculumRuns,
         method: &str,

@@ -1,0 +1,249 @@
+//! `maskrl report paper RUNS…`: every appendix comparison the runs can fill, beside the
+//! paper's values (SPEC §10, `cli/assets/paper_values.toml`), with whether the direction and
+//! the significance agree — what a reproduction is judged on:
+//! - μ_LC − μ_method of TPOT (Tables 7–10) and of forward transfer (Tables 11–13): Welch p
+//!   and the 95% bootstrap interval, ours and the paper's;
+//! - each method's average forward transfer (the Avg column of Tables 19–23).
+//!
+//! A comparison reads `+` (LC significantly higher: p < 0.05 and the interval above 0), `−`
+//! (significantly lower) or `~` (not significant); "agrees" means both readings are the same.
+
+use anyhow::Context;
+use serde::Deserialize;
+
+use stats::{BootstrapConfig, CiMethod, TepRule};
+
+use super::significance::{Comparison, Metric, Report};
+use super::table::{Cell, Format, Table};
+use super::{Collection, RunsArgs};
+
+const PAPER: &str = include_str!("../../assets/paper_values.toml");
+const BASELINE: &str = "mask-lc";
+
+#[derive(clap::Args)]
+pub struct PaperArgs {
+    #[command(flatten)]
+    runs: RunsArgs,
+    /// CSV instead of Markdown.
+    #[arg(long)]
+    csv: bool,
+    /// Seed of the bootstrap's resampling (10,000 resamples, 95%, pivotal as SPEC §9).
+    #[arg(long, default_value_t = 1)]
+    bootstrap_seed: u64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PaperValues {
+    tpot: Vec<Test>,
+    forward_transfer: Vec<Test>,
+    forward_transfer_avg: Vec<Avg>,
+}
+
+/// One of the paper's μ_LC − μ_method tests.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Test {
+    curriculum: String,
+    method: String,
+    p: f64,
+    ci: [f64; 2],
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Avg {
+    curriculum: String,
+    method: String,
+    value: f64,
+}
+
+pub(super) fn run(args: PaperArgs) -> anyhow::Result<usize> {
+    let paper: PaperValues = toml::from_str(PAPER).context("the embedded paper values")?;
+    let collection = super::collect(&args.runs, TepRule::Sum, 0.75)?;
+    let report = Report {
+        collection: &collection,
+        baseline: BASELINE,
+        config: BootstrapConfig::new(CiMethod::Pivotal, args.bootstrap_seed),
+    };
+    let format = if args.csv {
+        Format::Csv
+    } else {
+        Format::Markdown
+    };
+    let tables = [
+        tests_table(&report, Metric::Tpot, &paper.tpot)?,
+        tests_table(&report, Metric::ForwardTransfer, &paper.forward_transfer)?,
+        averages_table(&collection, &paper.forward_transfer_avg),
+    ];
+    for c in &collection.curricula {
+        println!("{}", c.summary());
+    }
+    for t in tables {
+        println!();
+        print!("{}", t.render(format));
+    }
+    Ok(collection.n_skipped)
+}
+
+/// `+`, `−` or `~` for a test of μ_LC − μ_method.
+fn reading(p: f64, low: f64, high: f64) -> &'static str {
+    if p < 0.05 && low > 0.0 {
+        "+"
+    } else if p < 0.05 && high < 0.0 {
+        "−"
+    } else {
+        "~"
+    }
+}
+
+fn tests_table(report: &Report<'_>, metric: Metric, paper: &[Test]) -> anyhow::Result<Table> {
+    let title = format!(
+        "{}: μ_LC − μ_method, ours beside the paper's",
+        metric.title()
+    );
+    let header = [
+        "curriculum",
+        "method",
+        "n (LC, method)",
+        "p",
+        "95% BCI",
+        "paper p",
+        "paper BCI",
+        "ours",
+        "paper",
+        "agrees",
+    ];
+    let mut table = Table::new(title, header.map(String::from).to_vec());
+    let (mut agree, mut compared) = (0, 0);
+    for c in &report.collection.curricula {
+        for t in paper.iter().filter(|t| t.curriculum == c.label) {
+            let theirs = reading(t.p, t.ci[0], t.ci[1]);
+            let paper_cells = [
+                Cell::plain(format!("{:.2e}", t.p)),
+                Cell::plain(format!("[{:.2}, {:.2}]", t.ci[0], t.ci[1])),
+            ];
+            let (ours, cells) = match report.compare(c, &t.method, metric)? {
+                Comparison::Tested { n1, n2, welch, ci } => {
+                    let p = welch.p_value().unwrap_or(1.0);
+                    let r = reading(p, ci.low, ci.high);
+                    let cells = [
+                        Cell::plain(format!("{n1}, {n2}")),
+                        Cell::marked(format!("{p:.2e}"), p < 0.05),
+                        Cell::plain(format!("[{:.2}, {:.2}]", ci.low, ci.high)),
+                    ];
+                    (Some(r), cells)
+                }
+                other => (None, [Cell::plain(untested(&other)), "".into(), "".into()]),
+            };
+            let verdict = match ours {
+                Some(r) => {
+                    compared += 1;
+                    agree += usize::from(r == theirs);
+                    if r == theirs { "yes" } else { "no" }
+                }
+                None => "-",
+            };
+            let mut row = vec![Cell::plain(c.label.clone()), Cell::plain(t.method.clone())];
+            row.extend(cells);
+            row.extend(paper_cells);
+            row.push(Cell::plain(ours.unwrap_or("-")));
+            row.push(Cell::plain(theirs));
+            row.push(Cell::plain(verdict));
+            table.rows.push(row);
+        }
+    }
+    table.notes.push(format!(
+        "{agree} of {compared} tested comparisons agree with the paper in direction and significance; \
+         + / − : LC significantly higher / lower (p < 0.05, interval excluding 0), ~ : not significant"
+    ));
+    table
+        .notes
+        .push(format!("samples: {}", metric.samples_note()));
+    Ok(table)
+}
+
+fn untested(c: &Comparison) -> String {
+    match c {
+        Comparison::Absent => "not run".into(),
+        Comparison::NoBaseline => "no mask-lc runs".into(),
+        Comparison::TooFew { n1, n2 } => format!("too few samples ({n1}, {n2})"),
+        Comparison::Tested { .. } => unreachable!("a tested comparison has cells"),
+    }
+}
+
+/// Each method's forward transfer averaged over tasks, then seeds, beside the paper's Avg.
+fn averages_table(collection: &Collection, paper: &[Avg]) -> Table {
+    let title =
+        "Forward transfer, the average over tasks (mean over seeds), ours beside the paper's";
+    let header = [
+        "curriculum",
+        "method",
+        "seeds",
+        "ours",
+        "paper",
+        "same sign",
+    ];
+    let mut table = Table::new(title, header.map(String::from).to_vec());
+    for c in &collection.curricula {
+        for a in paper.iter().filter(|a| a.curriculum == c.label) {
+            let per_seed: Vec<f64> = c
+                .method(&a.method)
+                .map(|m| {
+                    m.runs
+                        .iter()
+                        .filter_map(|r| r.metrics.forward_transfer_mean)
+                        .collect()
+                })
+                .unwrap_or_default();
+            let ours = (!per_seed.is_empty())
+                .then(|| per_seed.iter().sum::<f64>() / per_seed.len() as f64);
+            table.rows.push(vec![
+                Cell::plain(c.label.clone()),
+                Cell::plain(a.method.clone()),
+                Cell::plain(per_seed.len().to_string()),
+                Cell::plain(ours.map_or("-".into(), |v| format!("{v:.2}"))),
+                Cell::plain(format!("{:.2}", a.value)),
+                Cell::plain(ours.map_or("-", |v| {
+                    if (v >= 0.0) == (a.value >= 0.0) {
+                        "yes"
+                    } else {
+                        "no"
+                    }
+                })),
+            ]);
+        }
+    }
+    table.notes.push(
+        "FT_i = (AUC_i − AUC_i^ref) / (1 − AUC_i^ref) against the single-task references".into(),
+    );
+    table
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_embedded_paper_values_parse_and_cover_the_four_ppo_curricula() {
+        let paper: PaperValues = toml::from_str(PAPER).unwrap();
+        for c in ["CT8", "CT12", "CT8MD", "MG10"] {
+            assert_eq!(
+                paper.tpot.iter().filter(|t| t.curriculum == c).count(),
+                4,
+                "{c}"
+            );
+            let ft = paper.forward_transfer.iter().filter(|t| t.curriculum == c);
+            assert_eq!(ft.count(), 3, "{c}");
+        }
+        assert!(paper.tpot.iter().all(|t| t.ci[0] <= t.ci[1] && t.p > 0.0));
+    }
+
+    #[test]
+    fn readings_follow_significance_and_sign() {
+        assert_eq!(reading(1e-3, 1.0, 2.0), "+");
+        assert_eq!(reading(1e-3, -2.0, -1.0), "−");
+        assert_eq!(reading(0.2, 1.0, 2.0), "~");
+        assert_eq!(reading(1e-3, -1.0, 2.0), "~");
+    }
+}
