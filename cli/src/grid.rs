@@ -131,15 +131,16 @@ fn expand(grid: &GridFile, base: &Path) -> anyhow::Result<Vec<Job>> {
         } else {
             config.clone()
         };
+        let mut trained = Vec::new();
         for &seed in &grid.seeds {
             for method in &grid.methods {
-                jobs.push(job(grid, &config, seed, method, None)?);
+                let (j, tasks) = job(grid, &config, seed, method, None)?;
+                jobs.push(j);
+                trained = tasks;
             }
             if grid.references {
-                let probe = job(grid, &config, seed, "ppo", None)?;
-                let tasks = trained_tasks(&probe.args)?;
-                for k in tasks {
-                    jobs.push(job(grid, &config, seed, "ppo", Some(k))?);
+                for &k in &trained {
+                    jobs.push(job(grid, &config, seed, "ppo", Some(k))?.0);
                 }
             }
         }
@@ -147,14 +148,15 @@ fn expand(grid: &GridFile, base: &Path) -> anyhow::Result<Vec<Job>> {
     Ok(jobs)
 }
 
-/// The run of `config` with `method` and `seed` (task `single` alone, for a reference).
+/// The run of `config` with `method` and `seed` (task `single` alone, for a reference), and
+/// the curriculum tasks it trains, each once.
 fn job(
     grid: &GridFile,
     config: &str,
     seed: u64,
     method: &str,
     single: Option<usize>,
-) -> anyhow::Result<Job> {
+) -> anyhow::Result<(Job, Vec<usize>)> {
     let mut args: Vec<String> = vec!["run".into(), config.into()];
     args.extend(["--method".into(), method.into()]);
     args.extend(["--seed".into(), seed.to_string()]);
@@ -171,16 +173,17 @@ fn job(
     let run = parse_run(&args)?;
     let dir = run.run_dir()?;
     let cfg = crate::run::resolve_config(&run)?;
-    let visits = match single {
-        Some(_) => 1,
-        None => trained_tasks(&args)?.len() as u64 * u64::from(cfg.cycles.max(1)),
-    };
-    Ok(Job {
+    let plan = learner::lifelong::RunPlan::new(cfg, String::new(), dir.clone())?;
+    let mut trained = plan.tasks.clone();
+    trained.sort_unstable();
+    trained.dedup();
+    let job = Job {
         state: state_of(&dir),
         args,
         dir,
-        visits,
-    })
+        visits: plan.tasks.len() as u64,
+    };
+    Ok((job, trained))
 }
 
 /// `maskrl run ARGS` as the command line would parse it.
@@ -192,13 +195,6 @@ fn parse_run(args: &[String]) -> anyhow::Result<RunArgs> {
     }
     let one = One::try_parse_from(args.iter()).map_err(|e| anyhow::anyhow!("{e}"))?;
     Ok(one.run)
-}
-
-/// The curriculum tasks a run of `args` trains (`train_tasks`, default all).
-fn trained_tasks(args: &[String]) -> anyhow::Result<Vec<usize>> {
-    let cfg = crate::run::resolve_config(&parse_run(args)?)?;
-    let (n_tasks, _, _) = learner::lifelong::curriculum_sizes(&cfg)?;
-    Ok(cfg.train_tasks.unwrap_or_else(|| (0..n_tasks).collect()))
 }
 
 fn state_of(dir: &Path) -> State {

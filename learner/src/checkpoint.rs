@@ -217,12 +217,9 @@ pub fn caller_files(dir: &Path) -> Result<BTreeMap<String, Vec<u8>>, CheckpointE
     Ok(files)
 }
 
-/// Reads a checkpoint directory written by [`save`] (the one [`latest`] names); `extra`
-/// names the caller's files to return as bytes (each must be there).
-pub fn load(
-    dir: &Path,
-    extra: &[&str],
-) -> Result<(TrainerState, BTreeMap<String, Vec<u8>>), CheckpointError> {
+/// Reads the trainer's state from a checkpoint directory written by [`save`] (the one
+/// [`latest`] names); [`caller_files`] returns the rest.
+pub fn load(dir: &Path) -> Result<TrainerState, CheckpointError> {
     let bank_path = dir.join(BANK_FILE);
     let bank = if bank_path.is_file() {
         Some(
@@ -235,16 +232,7 @@ pub fn load(
     };
     let trainer_path = dir.join(TRAINER_FILE);
     let bytes = std::fs::read(&trainer_path).map_err(|e| error(&trainer_path, e))?;
-    let state = parse_trainer(&bytes, &trainer_path, bank)?;
-    let mut files = BTreeMap::new();
-    for name in extra {
-        let path = dir.join(name);
-        files.insert(
-            (*name).to_owned(),
-            std::fs::read(&path).map_err(|e| error(&path, e))?,
-        );
-    }
-    Ok((state, files))
+    parse_trainer(&bytes, &trainer_path, bank)
 }
 
 fn trainer_bytes(state: &TrainerState, dir: &Path) -> Result<Vec<u8>, CheckpointError> {
@@ -432,7 +420,7 @@ mod tests {
 
     fn read(dir: &Path) -> (TrainerState, String) {
         let at = latest(dir).expect("a complete checkpoint exists");
-        let (s, files) = load(&at, &["run_state.json"]).unwrap();
+        let (s, files) = (load(&at).unwrap(), caller_files(&at).unwrap());
         (
             s,
             String::from_utf8(files["run_state.json"].clone()).unwrap(),

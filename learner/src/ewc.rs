@@ -19,7 +19,7 @@
 
 use std::collections::BTreeMap;
 
-use ndarray::{Array1, Array2, ArrayD, IxDyn, Zip};
+use ndarray::{Array2, ArrayD, IxDyn, Zip};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_pcg::Pcg64;
@@ -27,9 +27,9 @@ use rand_pcg::Pcg64;
 use transport::Unroll;
 
 use crate::config::{PpoConfig, RunConfig};
-use crate::losses::{PpoCoefficients, ppo_categorical};
+use crate::losses::PpoCoefficients;
 use crate::method::Method;
-use crate::ppo::{gather_rows, rollout_targets};
+use crate::ppo::{Samples, minibatch_backward, rollout_targets};
 use crate::trainer::{ParamsAndGrads, TrainablePolicy};
 use crate::{Error, ErrorKind};
 
@@ -185,28 +185,20 @@ impl Ewc {
             .iter()
             .map(|p| ArrayD::zeros(p.raw_dim()))
             .collect();
+        let mut rows = Array2::<f32>::zeros((0, 0));
         for unroll in &self.replay {
             let (adv, ret) = rollout_targets(unroll, &self.ppo)?;
             let n_samples = unroll.unroll_len * unroll.n_envs;
             let mb_size = (n_samples / self.ppo.n_minibatches).max(1);
             let mut indices: Vec<usize> = (0..n_samples).collect();
             indices.shuffle(&mut rng);
+            let samples = Samples {
+                unroll,
+                advantages: &adv,
+                returns: &ret,
+            };
             for chunk in indices.chunks(mb_size) {
-                let mut rows = Array2::<f32>::zeros((chunk.len(), unroll.obs_len));
-                gather_rows(unroll, chunk, &mut rows);
-                let gather = |src: &[f32]| Array1::from_iter(chunk.iter().map(|&i| src[i]));
-                let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
-                let (logits, values) = trainer.forward_train(unroll.task, rows.view())?;
-                let (_, grads) = ppo_categorical(
-                    logits.view(),
-                    values.view(),
-                    &actions,
-                    gather(&unroll.log_probs).view(),
-                    gather(&adv).view(),
-                    gather(&ret).view(),
-                    coef,
-                );
-                trainer.backward(&grads)?;
+                minibatch_backward(trainer, samples, chunk, &mut rows, coef)?;
                 accumulate_fisher(&mut fisher, plain(trainer)?.1, chunk.len())?;
             }
         }

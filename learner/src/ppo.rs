@@ -65,24 +65,12 @@ pub fn ppo_update_with(
         indices.shuffle(rng);
         // DeepRL `random_sample`: full chunks, then the remainder as a last chunk.
         for chunk in indices.chunks(mb_size) {
-            let b = chunk.len();
-            if mb_obs.nrows() != b {
-                mb_obs = Array2::zeros((b, obs_len));
-            }
-            gather_rows(unroll, chunk, &mut mb_obs);
-            let gather = |src: &[f32]| Array1::from_iter(chunk.iter().map(|&i| src[i]));
-            let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
-            let (logits, v) = policy.forward_train(unroll.task, mb_obs.view())?;
-            let (loss, grads) = ppo_categorical(
-                logits.view(),
-                v.view(),
-                &actions,
-                gather(&unroll.log_probs).view(),
-                gather(&adv).view(),
-                gather(&ret).view(),
-                coef,
-            );
-            policy.backward(&grads)?;
+            let samples = Samples {
+                unroll,
+                advantages: &adv,
+                returns: &ret,
+            };
+            let loss = minibatch_backward(policy, samples, chunk, &mut mb_obs, coef)?;
             stats.method_loss += method.before_step(policy)?;
             stats.grad_norm += policy.step(cfg.grad_clip)?;
             accumulate(&mut stats.loss, &loss);
@@ -123,15 +111,48 @@ pub(crate) fn rollout_targets(
     ))
 }
 
-/// Copies the observations of samples `chunk` into the rows of `rows` (`[chunk, obs_len]`).
-pub(crate) fn gather_rows(unroll: &Unroll, chunk: &[usize], rows: &mut Array2<f32>) {
-    let obs_len = unroll.obs_len;
+/// A rollout's samples with the targets [`rollout_targets`] made for them.
+#[derive(Clone, Copy)]
+pub(crate) struct Samples<'a> {
+    pub(crate) unroll: &'a Unroll,
+    pub(crate) advantages: &'a [f32],
+    pub(crate) returns: &'a [f32],
+}
+
+/// The PPO loss of minibatch `chunk` (sample indices) at `policy`'s current parameters, and
+/// its backward pass: the gradients are the policy's until its next backward. `rows` is the
+/// observation buffer, resized to the chunk.
+pub(crate) fn minibatch_backward(
+    policy: &mut dyn TrainablePolicy,
+    s: Samples<'_>,
+    chunk: &[usize],
+    rows: &mut Array2<f32>,
+    coef: PpoCoefficients,
+) -> Result<PpoLoss, crate::Error> {
+    let (unroll, obs_len) = (s.unroll, s.unroll.obs_len);
+    if rows.dim() != (chunk.len(), obs_len) {
+        *rows = Array2::zeros((chunk.len(), obs_len));
+    }
     for (row, &i) in chunk.iter().enumerate() {
         rows.row_mut(row)
             .as_slice_mut()
             .expect("standard layout")
             .copy_from_slice(&unroll.obs[i * obs_len..(i + 1) * obs_len]);
     }
+    let gather = |src: &[f32]| Array1::from_iter(chunk.iter().map(|&i| src[i]));
+    let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
+    let (logits, v) = policy.forward_train(unroll.task, rows.view())?;
+    let (loss, grads) = ppo_categorical(
+        logits.view(),
+        v.view(),
+        &actions,
+        gather(&unroll.log_probs).view(),
+        gather(s.advantages).view(),
+        gather(s.returns).view(),
+        coef,
+    );
+    policy.backward(&grads)?;
+    Ok(loss)
 }
 
 /// The epochs that take gradient steps: all of them, or only the first as in mask-lrl

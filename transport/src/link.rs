@@ -58,11 +58,21 @@ pub trait EvalSource: Send {
 
 impl UnrollSink for Arc<UnrollQueue> {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
-        if self.push(unroll, position, WhenFull::Block) {
-            Ok(())
-        } else {
-            Err(TransportError::Closed("the learner's unroll queue"))
-        }
+        push_blocking(self, unroll, position, 0)
+    }
+}
+
+/// An in-process push: waits for room, fails only once the learner closed its queue.
+fn push_blocking(
+    queue: &UnrollQueue,
+    unroll: Unroll,
+    position: u32,
+    shard: u32,
+) -> Result<(), TransportError> {
+    if queue.push_from(unroll, position, shard, WhenFull::Block) {
+        Ok(())
+    } else {
+        Err(TransportError::Closed("the learner's unroll queue"))
     }
 }
 
@@ -75,14 +85,7 @@ pub struct ShardSink {
 
 impl UnrollSink for ShardSink {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
-        if self
-            .queue
-            .push_from(unroll, position, self.shard, WhenFull::Block)
-        {
-            Ok(())
-        } else {
-            Err(TransportError::Closed("the learner's unroll queue"))
-        }
+        push_blocking(&self.queue, unroll, position, self.shard)
     }
 }
 

@@ -48,16 +48,34 @@ impl TaskTape {
         obs_fingerprint: u64,
         checksum: u64,
     ) -> Result<Self, TransportError> {
-        let mut bytes = Self {
+        let tape = Self {
             position,
             shard,
             n_envs,
             actions,
             obs_fingerprint,
+        };
+        tape.check(checksum)?;
+        Ok(tape)
+    }
+
+    /// The actions against their recorded `checksum`, and whole steps of `n_envs`.
+    fn check(&self, checksum: u64) -> Result<(), TransportError> {
+        if fnv1a(self.actions.iter().copied()) != checksum {
+            return Err(invalid(
+                "tape",
+                format!("{} actions", self.actions.len()),
+                "the tape is corrupt (its checksum differs)".into(),
+            ));
         }
-        .to_bytes();
-        bytes[36..44].copy_from_slice(&checksum.to_le_bytes());
-        Self::from_bytes(&bytes)
+        if self.n_envs == 0 || !self.actions.len().is_multiple_of(self.n_envs as usize) {
+            return Err(invalid(
+                "tape.n_envs",
+                self.n_envs,
+                format!("{} actions are not whole steps", self.actions.len()),
+            ));
+        }
+        Ok(())
     }
 
     /// Appends one rollout of the shard: its actions, and where it left the environments.
@@ -126,27 +144,14 @@ impl TaskTape {
         let (position, shard, n_envs) = (u32_at(8), u32_at(12), u32_at(16));
         let (len, obs_fingerprint, checksum) = (u64_at(20), u64_at(28), u64_at(36));
         let actions = bytes[HEADER_LEN..].to_vec();
-        if actions.len() as u64 != len || fnv1a(actions.iter().copied()) != checksum {
+        if actions.len() as u64 != len {
             return Err(invalid(
                 "tape",
                 format!("{} actions, {len} recorded", actions.len()),
-                "the tape is corrupt (length or checksum differs)".into(),
+                "the tape is corrupt (its length differs)".into(),
             ));
         }
-        if n_envs == 0 || !actions.len().is_multiple_of(n_envs as usize) {
-            return Err(invalid(
-                "tape.n_envs",
-                n_envs,
-                format!("{} actions are not whole steps", actions.len()),
-            ));
-        }
-        Ok(Self {
-            position,
-            shard,
-            n_envs,
-            actions,
-            obs_fingerprint,
-        })
+        Self::from_parts(position, shard, n_envs, actions, obs_fingerprint, checksum)
     }
 }
 

@@ -124,7 +124,7 @@ fn bank_of(r: &Run) -> anyhow::Result<MaskBank> {
         .join(learner::lifelong::checkpoint::CHECKPOINT_DIR);
     let dir = learner::checkpoint::latest(&dir)
         .with_context(|| format!("{} holds no complete checkpoint", dir.display()))?;
-    let (state, _) = learner::checkpoint::load(&dir, &[])?;
+    let state = learner::checkpoint::load(&dir)?;
     state
         .bank
         .with_context(|| format!("{} holds no bank.safetensors", dir.display()))

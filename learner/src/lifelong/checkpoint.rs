@@ -114,7 +114,7 @@ pub fn restore(
         tracing::warn!(dir = %run_dir.display(), "no checkpoint yet; the run starts over");
         return Ok(Start::default());
     };
-    let (state, _) = trainer_checkpoint::load(&ckpt, &[RUN_STATE_FILE])?;
+    let state = trainer_checkpoint::load(&ckpt)?;
     let files = trainer_checkpoint::caller_files(&ckpt)?;
     let corrupt = |name: &str, e: &dyn std::fmt::Display| {
         RunError::Invalid(format!(
@@ -122,8 +122,11 @@ pub fn restore(
             ckpt.display()
         ))
     };
+    let run_state = files
+        .get(RUN_STATE_FILE)
+        .ok_or_else(|| corrupt(RUN_STATE_FILE, &"missing"))?;
     let position: Position =
-        serde_json::from_slice(&files[RUN_STATE_FILE]).map_err(|e| corrupt(RUN_STATE_FILE, &e))?;
+        serde_json::from_slice(run_state).map_err(|e| corrupt(RUN_STATE_FILE, &e))?;
     let within_task = (cfg.algorithm == Algorithm::Ppo && position.task_frames > 0)
         .then(|| read_within_task(&ckpt, &files, position.next_task))
         .transpose()?;

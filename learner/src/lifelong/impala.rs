@@ -11,7 +11,6 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use transport::Unroll;
-use transport::board::RunState;
 use transport::queue::PopError;
 
 use super::{Engine, Position, RunError};
@@ -56,8 +55,6 @@ pub(super) fn learn(e: &mut Engine<'_>, start: Position) -> Result<(), RunError>
             frames_per_task,
         };
         learn_task(e, visit, &mut at, (start.global_step, started))?;
-        e.links.board.set_state(RunState::Switching);
-        e.links.queue.clear();
         e.finish_task(pos, &mut at)?;
     }
     e.progress.finish();

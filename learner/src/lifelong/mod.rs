@@ -361,9 +361,12 @@ impl Engine<'_> {
         self.boundary(pos, BoundaryKind::Start, global_step)
     }
 
-    /// Closes the task visit at `pos`: consolidation, the end boundary, every eval point of
-    /// the task stored, then the checkpoint (which resumes at position `pos + 1`).
+    /// Closes the task visit at `pos`: actors told to wait and their queued unrolls dropped,
+    /// consolidation, the end boundary, every eval point of the task stored, then the
+    /// checkpoint (which resumes at position `pos + 1`).
     fn finish_task(&mut self, pos: usize, at: &mut Position) -> Result<(), RunError> {
+        self.links.board.set_state(RunState::Switching);
+        self.links.queue.clear();
         let task = self.plan.tasks[pos];
         self.method.end_task(self.trainer)?;
         self.boundary(pos, BoundaryKind::End, at.global_step)?;

@@ -14,7 +14,6 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
 use transport::Unroll;
-use transport::board::RunState;
 use transport::queue::PopError;
 
 use super::checkpoint::WithinTask;
@@ -44,8 +43,6 @@ pub(super) fn train(e: &mut Engine<'_>, start: Start) -> Result<(), RunError> {
         let resumed = within.take().filter(|_| pos == start.position.next_task);
         let visit = open_task(e, pos, &at, resumed)?;
         train_task(e, visit, &mut at, clock)?;
-        e.links.board.set_state(RunState::Switching);
-        e.links.queue.clear();
         e.finish_task(pos, &mut at)?;
     }
     e.progress.finish();
