@@ -3,7 +3,7 @@
 
 mod common;
 
-use evaluator::store::{RunStatus, Store};
+use evaluator::store::{Phase, RunStatus, Store};
 
 #[test]
 fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
@@ -43,21 +43,36 @@ fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
         );
     }
     assert!(log.contains("TPOT"), "no tables printed:\n{log}");
+    assert!(log.contains("Wall time per run"), "no cost split:\n{log}");
+    // Where each run's time went, learner and evaluator.
+    let store = Store::open_read_only(runs.join("ct8-mask-lc-s3").join("results.sqlite")).unwrap();
+    let phases = store.phase_seconds("ct8-mask-lc-s3").unwrap();
+    for p in [
+        Phase::Rollout,
+        Phase::Update,
+        Phase::Bookkeeping,
+        Phase::Eval,
+    ] {
+        assert!(
+            phases.iter().any(|(q, s)| *q == p && *s > 0.0),
+            "{p:?}: {phases:?}"
+        );
+    }
     assert!(log.contains("8 runs (0 done)"), "{log}");
     // Two seeds a method: the significance tests run, and the paper report sets them beside
     // the appendix's values.
-    let dirs: Vec<String> = names
-        .iter()
-        .map(|n| runs.join(n).display().to_string())
-        .collect();
-    let mut args = vec!["report", "paper"];
-    args.extend(dirs.iter().map(String::as_str));
-    let paper = common::maskrl(&args);
+    // The grid's out_dir stands for its run folders (its logs/ is passed over).
+    let paper = common::maskrl(&["report", "paper", runs.to_str().unwrap()]);
     let report = common::text(&paper);
     assert!(paper.status.success(), "{report}");
     assert!(report.contains("| CT8 | ppo | 2, 2 |"), "{report}");
     assert!(report.contains("[544.80, 563.00]"), "{report}");
     assert!(report.contains("tested comparisons agree"), "{report}");
+    assert!(
+        report.contains("CT8: forward transfer per task"),
+        "{report}"
+    );
+    assert!(report.contains("| mask-lc |"), "{report}");
 
     // Mark one run unfinished, as a kill leaves it: the grid resumes it and only it.
     let name = "ct8-mask-lc-s3";

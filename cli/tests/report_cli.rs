@@ -311,13 +311,21 @@ fn bad_input_gets_a_message_and_no_table_of_nan() {
     );
     assert!(stdout(&out).contains("mask-lc (1 seed: 1)"), "{t}");
 
+    let nothing = scratch.path().join("nothing");
+    std::fs::create_dir(&nothing).unwrap();
     let cases: Vec<(Vec<&Path>, &[&str], &str)> = vec![
         (
             vec![empty.as_path()],
             &["tables"],
             "none of the 1 run folder(s)",
         ),
-        (vec![scratch.path()], &["tables"], "no results.sqlite"),
+        (vec![nothing.as_path()], &["tables"], "no results.sqlite"),
+        // A folder of run folders stands for them: here the one empty store.
+        (
+            vec![scratch.path()],
+            &["tables"],
+            "none of the 1 run folder(s)",
+        ),
         (
             vec![runs[0], runs[0]],
             &["significance"],

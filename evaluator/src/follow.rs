@@ -17,7 +17,7 @@ use transport::board::{EvalBoard, EvalJob};
 use transport::link::{EvalSource, EvalWork};
 
 use crate::continual::{EvalError, evaluate_all};
-use crate::store::{EvalPoint, EvalRecord, Store, StoreError};
+use crate::store::{EvalPoint, EvalRecord, Phase, Store, StoreError};
 
 /// How long one ask for the next eval point waits on the learner.
 const ASK_WAIT: Duration = Duration::from_secs(5);
@@ -61,6 +61,7 @@ pub fn follow(
             EvalWork::NotYet => continue,
             EvalWork::Finished => break,
         };
+        let t0 = Instant::now();
         let returns = evaluate_all(
             policy.as_ref(),
             env,
@@ -85,6 +86,7 @@ pub fn follow(
             returns,
             started.elapsed().as_secs_f64(),
         )?;
+        store.add_phase_seconds(run_id, &[(Phase::Eval, t0.elapsed().as_secs_f64())])?;
         source.ack(job.eval_index)?;
         stored += 1;
         tracing::debug!(

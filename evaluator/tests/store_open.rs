@@ -171,3 +171,37 @@ fn reads_of_an_unknown_run_name_it() {
         assert!(err.to_string().contains("\"nope\""), "{err}");
     }
 }
+
+#[test]
+fn a_version_1_store_reads_read_only_and_gains_the_phase_times_when_opened() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v1.sqlite");
+    Store::open(&path)
+        .unwrap()
+        .create_run(&run_info("a"))
+        .unwrap();
+    // What the version-1 build wrote: no phase_times table, version 1.
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    conn.execute_batch("DROP TABLE phase_times; UPDATE schema_version SET version = 1;")
+        .unwrap();
+    drop(conn);
+    // Read-only, it reads as it is, with no phase times.
+    let old = Store::open_read_only(&path).unwrap();
+    assert_eq!(old.run("a").unwrap().info, run_info("a"));
+    assert_eq!(old.phase_seconds("a").unwrap(), []);
+    let csv = old.dump_csv(dir.path().join("csv")).unwrap();
+    assert!(
+        csv.iter().all(|f| !f.ends_with("phase_times.csv")),
+        "{csv:?}"
+    );
+    drop(old);
+    let mut store = Store::open(&path).unwrap();
+    assert_eq!(store.run("a").unwrap().info, run_info("a"));
+    store
+        .add_phase_seconds("a", &[(evaluator::store::Phase::Update, 1.5)])
+        .unwrap();
+    assert_eq!(
+        store.phase_seconds("a").unwrap(),
+        [(evaluator::store::Phase::Update, 1.5)]
+    );
+}

@@ -156,12 +156,13 @@ fn csv_dump_has_every_table_with_all_rows() {
             "eval_records.csv",
             "eval_episodes.csv",
             "train_points.csv",
-            "task_boundaries.csv"
+            "task_boundaries.csv",
+            "phase_times.csv"
         ]
     );
     let read = |name: &str| std::fs::read_to_string(out.join(name)).unwrap();
     let n_lines = |name: &str| read(name).lines().count();
-    assert_eq!(read("schema_version.csv"), "version\n1\n");
+    assert_eq!(read("schema_version.csv"), "version\n2\n");
     assert_eq!(n_lines("eval_points.csv"), 1 + 3);
     assert_eq!(n_lines("eval_records.csv"), 1 + 3 * N_TASKS as usize);
     assert_eq!(n_lines("eval_episodes.csv"), 1 + 3 * N_TASKS as usize * 2);

@@ -271,3 +271,34 @@ fn a_task_boundary_replay_is_a_no_op_and_another_step_a_conflict() {
     assert_eq!(store.insert_task_boundary(&end).unwrap(), Inserted::New);
     assert_eq!(store.task_boundaries("a").unwrap(), [start, end]);
 }
+
+#[test]
+fn phase_seconds_add_up_over_writes_and_bad_values_are_refused_by_name() {
+    use evaluator::store::Phase;
+    let (_dir, mut store) = store_with_run();
+    store
+        .add_phase_seconds("a", &[(Phase::Rollout, 1.0), (Phase::Update, 2.0)])
+        .unwrap();
+    store
+        .add_phase_seconds("a", &[(Phase::Update, 0.5), (Phase::Eval, 3.0)])
+        .unwrap();
+    assert_eq!(
+        store.phase_seconds("a").unwrap(),
+        [
+            (Phase::Rollout, 1.0),
+            (Phase::Update, 2.5),
+            (Phase::Eval, 3.0)
+        ]
+    );
+    for bad in [-1.0, f64::NAN, f64::INFINITY] {
+        let err = store
+            .add_phase_seconds("a", &[(Phase::Rollout, 1.0), (Phase::EvalWait, bad)])
+            .unwrap_err();
+        assert_eq!(invalid_field(err), "phase_times[eval_wait].seconds");
+    }
+    assert_eq!(store.phase_seconds("a").unwrap()[0], (Phase::Rollout, 1.0));
+    assert!(matches!(
+        store.add_phase_seconds("nobody", &[(Phase::Rollout, 1.0)]),
+        Err(StoreError::UnknownRun { .. })
+    ));
+}

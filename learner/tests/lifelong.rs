@@ -9,7 +9,7 @@ use learner::config::RunConfig;
 use learner::lifelong::{Engine, Links, Quiet, RunError, RunPlan, Start, checkpoint};
 use learner::method::TrainerEvents;
 use transport::link::ShardSink;
-use transport::record::{RecordError, RunRecorder, TaskBoundary, TrainPoint};
+use transport::record::{Phase, RecordError, RunRecorder, TaskBoundary, TrainPoint};
 
 const SHARDS: usize = 2;
 
@@ -18,6 +18,7 @@ const SHARDS: usize = 2;
 struct Memory {
     points: Vec<TrainPoint>,
     boundaries: Vec<TaskBoundary>,
+    phases: std::collections::BTreeMap<Phase, f64>,
     fail_after: Option<usize>,
 }
 
@@ -32,6 +33,17 @@ impl RunRecorder for Memory {
 
     fn task_boundary(&mut self, boundary: &TaskBoundary) -> Result<(), RecordError> {
         self.boundaries.push(boundary.clone());
+        Ok(())
+    }
+
+    fn phase_seconds(
+        &mut self,
+        _run_id: &str,
+        seconds: &[(Phase, f64)],
+    ) -> Result<(), RecordError> {
+        for (phase, s) in seconds {
+            *self.phases.entry(*phase).or_default() += s;
+        }
         Ok(())
     }
 }
@@ -117,15 +129,20 @@ fn a_sharded_run_resumed_within_a_task_trains_as_the_uninterrupted_one() {
     let whole_dir = tempfile::tempdir().unwrap();
     let whole_plan = plan(whole_dir.path());
     let mut whole = Memory::default();
-    run(
-        &whole_plan,
-        whole_plan.build_trainer().unwrap().as_mut(),
-        Start::default(),
-        &mut whole,
-    )
-    .unwrap();
+    let mut trainer = whole_plan.build_trainer().unwrap();
+    let t0 = std::time::Instant::now();
+    run(&whole_plan, trainer.as_mut(), Start::default(), &mut whole).unwrap();
+    let wall = t0.elapsed().as_secs_f64();
     assert_eq!(whole.points.len(), 20);
     assert_eq!(whole.boundaries.len(), 4);
+    // The learner's phases partition its clock up to the last checkpoint.
+    let learner: f64 = whole.phases.values().sum();
+    assert!(
+        learner <= wall && learner > 0.5 * wall,
+        "{:?} of {wall} s",
+        whole.phases
+    );
+    assert!(whole.phases[&Phase::Rollout] > 0.0 && whole.phases[&Phase::Update] > 0.0);
 
     // Cut short at the 15th iteration: the last checkpoint is task 1's third iteration.
     let cut_dir = tempfile::tempdir().unwrap();

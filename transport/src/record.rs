@@ -13,6 +13,51 @@ pub type RecordError = Box<dyn std::error::Error + Send + Sync>;
 pub trait RunRecorder: Send {
     fn train_points(&mut self, points: &[TrainPoint]) -> Result<(), RecordError>;
     fn task_boundary(&mut self, boundary: &TaskBoundary) -> Result<(), RecordError>;
+    /// Adds `seconds` to each phase's running total for the run (a resumed run adds on).
+    fn phase_seconds(&mut self, run_id: &str, seconds: &[(Phase, f64)]) -> Result<(), RecordError>;
+}
+
+/// Where a run's wall time goes. The learner's phases partition its own clock; `Eval` is
+/// the evaluator's busy time, which runs beside the learner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    /// Waiting for the actors' rollouts (PPO) or unrolls (IMPALA).
+    Rollout,
+    /// The method's batch, the gradient steps and the task-end work (EWC's Fisher pass).
+    Update,
+    /// Waiting at a task end for the evaluator to store the task's eval points.
+    EvalWait,
+    /// Everything else on the learner: publishing, snapshots, records, checkpoints.
+    Bookkeeping,
+    /// The evaluator evaluating eval points.
+    Eval,
+}
+
+impl Phase {
+    pub const ALL: [Phase; 5] = [
+        Phase::Rollout,
+        Phase::Update,
+        Phase::EvalWait,
+        Phase::Bookkeeping,
+        Phase::Eval,
+    ];
+
+    /// The on-disk spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::Rollout => "rollout",
+            Phase::Update => "update",
+            Phase::EvalWait => "eval_wait",
+            Phase::Bookkeeping => "bookkeeping",
+            Phase::Eval => "eval",
+        }
+    }
+
+    /// Parses the on-disk spelling.
+    pub fn parse(text: &str) -> Option<Phase> {
+        Phase::ALL.into_iter().find(|p| p.as_str() == text)
+    }
 }
 
 /// A point of the training curve (diagnostics, not a metric input).

@@ -35,7 +35,7 @@ pub(crate) mod tensorboard;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use anyhow::bail;
+use anyhow::{Context, bail};
 
 use evaluator::store::RunStatus;
 use learner::config::{Algorithm, RunConfig};
@@ -85,8 +85,9 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
 /// The run folders every report reads.
 #[derive(clap::Args)]
 struct RunsArgs {
-    /// Run folders (each holds `results.sqlite`). Lifelong runs are grouped by curriculum and
-    /// method; `--single-task` runs among them are the forward-transfer references.
+    /// Run folders (each holds `results.sqlite`), or folders of run folders (a grid's
+    /// `out_dir`). Lifelong runs are grouped by curriculum and method; `--single-task` runs
+    /// among them are the forward-transfer references.
     #[arg(required = true)]
     runs: Vec<PathBuf>,
     /// The curve forward transfer's AUCs come from: `eval` (continual evaluation) or `train`.
@@ -202,10 +203,10 @@ fn schedule(config: &RunConfig) -> String {
 
 /// Reads, filters, checks and groups the run folders (see the module doc).
 fn collect(runs_args: &RunsArgs, rule: TepRule, fraction: f64) -> anyhow::Result<Collection> {
-    let dirs = &runs_args.runs;
+    let dirs = run_folders(&runs_args.runs)?;
     let mut loaded = Vec::new();
     let mut n_skipped = 0;
-    for dir in dirs {
+    for dir in &dirs {
         let why = match runs::load(dir) {
             Err(e) => format!("{e:#}"),
             Ok(r) if r.stored.status != RunStatus::Completed => format!(
@@ -235,6 +236,29 @@ fn collect(runs_args: &RunsArgs, rule: TepRule, fraction: f64) -> anyhow::Result
         curricula: group(loaded, metrics),
         n_skipped,
     })
+}
+
+/// The run folders given, a folder that holds run folders (a grid's `out_dir`) standing for
+/// each of them, in name order.
+fn run_folders(given: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for dir in given {
+        if dir.join("results.sqlite").is_file() || !dir.is_dir() {
+            out.push(dir.clone());
+            continue;
+        }
+        let mut inner: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("listing {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join("results.sqlite").is_file())
+            .collect();
+        if inner.is_empty() {
+            out.push(dir.clone());
+        }
+        inner.sort();
+        out.extend(inner);
+    }
+    Ok(out)
 }
 
 /// The same run given twice (or one seed of a method from two folders) would be counted as two
@@ -480,6 +504,7 @@ pub(super) mod fixture {
             train: Vec::new(),
             windows: BTreeMap::new(),
             stints: Vec::new(),
+            phases: Vec::new(),
         };
         let metrics = RunMetrics {
             run: run_id,

@@ -3,7 +3,7 @@
 //! the significance agree — what a reproduction is judged on:
 //! - μ_LC − μ_method of TPOT (Tables 7–10) and of forward transfer (Tables 11–13): Welch p
 //!   and the 95% bootstrap interval, ours and the paper's;
-//! - each method's average forward transfer (the Avg column of Tables 19–23).
+//! - each method's forward transfer per task and its average (Tables 19–23).
 //!
 //! A comparison reads `+` (LC significantly higher: p < 0.05 and the interval above 0), `−`
 //! (significantly lower) or `~` (not significant); "agrees" means both readings are the same.
@@ -37,7 +37,7 @@ pub struct PaperArgs {
 struct PaperValues {
     tpot: Vec<Test>,
     forward_transfer: Vec<Test>,
-    forward_transfer_avg: Vec<Avg>,
+    forward_transfer_tasks: Vec<TaskFt>,
 }
 
 /// One of the paper's μ_LC − μ_method tests.
@@ -50,12 +50,15 @@ struct Test {
     ci: [f64; 2],
 }
 
+/// A row of Tables 19–23: a method's forward transfer per task (mean over seeds), and the
+/// average over tasks.
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct Avg {
+struct TaskFt {
     curriculum: String,
     method: String,
-    value: f64,
+    tasks: Vec<f64>,
+    avg: f64,
 }
 
 pub(super) fn run(args: PaperArgs) -> anyhow::Result<usize> {
@@ -71,11 +74,12 @@ pub(super) fn run(args: PaperArgs) -> anyhow::Result<usize> {
     } else {
         Format::Markdown
     };
-    let tables = [
+    let mut tables = vec![
         tests_table(&report, Metric::Tpot, &paper.tpot)?,
         tests_table(&report, Metric::ForwardTransfer, &paper.forward_transfer)?,
-        averages_table(&collection, &paper.forward_transfer_avg),
+        averages_table(&collection, &paper.forward_transfer_tasks),
     ];
+    tables.extend(per_task_tables(&collection, &paper.forward_transfer_tasks));
     for c in &collection.curricula {
         println!("{}", c.summary());
     }
@@ -173,7 +177,7 @@ fn untested(c: &Comparison) -> String {
 }
 
 /// Each method's forward transfer averaged over tasks, then seeds, beside the paper's Avg.
-fn averages_table(collection: &Collection, paper: &[Avg]) -> Table {
+fn averages_table(collection: &Collection, paper: &[TaskFt]) -> Table {
     let title =
         "Forward transfer, the average over tasks (mean over seeds), ours beside the paper's";
     let header = [
@@ -203,9 +207,9 @@ fn averages_table(collection: &Collection, paper: &[Avg]) -> Table {
                 Cell::plain(a.method.clone()),
                 Cell::plain(per_seed.len().to_string()),
                 Cell::plain(ours.map_or("-".into(), |v| format!("{v:.2}"))),
-                Cell::plain(format!("{:.2}", a.value)),
+                Cell::plain(format!("{:.2}", a.avg)),
                 Cell::plain(ours.map_or("-", |v| {
-                    if (v >= 0.0) == (a.value >= 0.0) {
+                    if (v >= 0.0) == (a.avg >= 0.0) {
                         "yes"
                     } else {
                         "no"
@@ -218,6 +222,92 @@ fn averages_table(collection: &Collection, paper: &[Avg]) -> Table {
         "FT_i = (AUC_i − AUC_i^ref) / (1 − AUC_i^ref) against the single-task references".into(),
     );
     table
+}
+
+/// Tables 19–23 cell by cell, one table per curriculum: each task's forward transfer (mean
+/// over seeds), ours beside the paper's, how many tasks agree in sign, and the correlation of
+/// the two over every method and task.
+fn per_task_tables(collection: &Collection, paper: &[TaskFt]) -> Vec<Table> {
+    let mut tables = Vec::new();
+    for c in &collection.curricula {
+        let rows: Vec<&TaskFt> = paper.iter().filter(|p| p.curriculum == c.label).collect();
+        let Some(n_tasks) = rows.first().map(|r| r.tasks.len()) else {
+            continue;
+        };
+        let title = format!(
+            "{}: forward transfer per task (mean over seeds), ours (paper's)",
+            c.label
+        );
+        let mut header = vec!["method".to_owned()];
+        header.extend((1..=n_tasks).map(|k| k.to_string()));
+        header.push("same sign".to_owned());
+        let mut table = Table::new(&title, header);
+        let mut pairs = Vec::new();
+        for row in rows {
+            let Some(m) = c.method(&row.method) else {
+                continue;
+            };
+            let ours = task_means(m, n_tasks);
+            let mut cells = vec![Cell::plain(row.method.clone())];
+            let mut same = (0, 0);
+            for (o, &p) in ours.iter().zip(&row.tasks) {
+                cells.push(Cell::plain(match o {
+                    Some(o) => {
+                        pairs.push((*o, p));
+                        same.1 += 1;
+                        same.0 += usize::from((*o >= 0.0) == (p >= 0.0));
+                        format!("{o:.2} ({p:.2})")
+                    }
+                    None => format!("- ({p:.2})"),
+                }));
+            }
+            cells.push(Cell::plain(format!("{} of {}", same.0, same.1)));
+            table.rows.push(cells);
+        }
+        if let Some(r) = pearson(&pairs) {
+            table.notes.push(format!(
+                "correlation of ours with the paper's over the {} method × task cells: r = {r:.2}",
+                pairs.len()
+            ));
+        }
+        table
+            .notes
+            .push("-: no single-task reference for that task, or FT undefined".into());
+        tables.push(table);
+    }
+    tables
+}
+
+/// Each task's forward transfer, the mean over the seeds that have it.
+fn task_means(m: &super::MethodRuns, n_tasks: usize) -> Vec<Option<f64>> {
+    (0..n_tasks)
+        .map(|k| {
+            let v: Vec<f64> = m
+                .runs
+                .iter()
+                .filter_map(|r| r.metrics.tasks.get(k).and_then(|t| t.forward_transfer))
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        })
+        .collect()
+}
+
+/// Pearson's r of the pairs; `None` for fewer than three or a constant side.
+fn pearson(pairs: &[(f64, f64)]) -> Option<f64> {
+    if pairs.len() < 3 {
+        return None;
+    }
+    let n = pairs.len() as f64;
+    let (mx, my) = pairs
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / n, b + y / n));
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (x, y) in pairs {
+        sxy += (x - mx) * (y - my);
+        sxx += (x - mx).powi(2);
+        syy += (y - my).powi(2);
+    }
+    (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
 }
 
 #[cfg(test)]
@@ -235,8 +325,39 @@ mod tests {
             );
             let ft = paper.forward_transfer.iter().filter(|t| t.curriculum == c);
             assert_eq!(ft.count(), 3, "{c}");
+            let k = match c.strip_prefix("CT") {
+                Some(n) => n.trim_end_matches("MD").parse().unwrap(),
+                None => 10,
+            };
+            let rows: Vec<_> = paper
+                .forward_transfer_tasks
+                .iter()
+                .filter(|t| t.curriculum == c)
+                .collect();
+            assert_eq!(rows.len(), 4, "{c}");
+            for r in rows {
+                assert_eq!(r.tasks.len(), k, "{c} {}", r.method);
+                // The appendix's Avg is the mean of its row, to its rounding.
+                let mean = r.tasks.iter().sum::<f64>() / k as f64;
+                assert!(
+                    (mean - r.avg).abs() <= 0.011,
+                    "{c} {}: {mean} vs {}",
+                    r.method,
+                    r.avg
+                );
+            }
         }
         assert!(paper.tpot.iter().all(|t| t.ci[0] <= t.ci[1] && t.p > 0.0));
+    }
+
+    #[test]
+    fn pearson_is_one_for_a_line_and_none_when_undefined() {
+        let line = [(1.0, 3.0), (2.0, 5.0), (4.0, 9.0)];
+        assert!((pearson(&line).unwrap() - 1.0).abs() < 1e-12);
+        let anti = [(1.0, 3.0), (2.0, 1.0), (3.0, -1.0)];
+        assert!((pearson(&anti).unwrap() + 1.0).abs() < 1e-12);
+        assert_eq!(pearson(&line[..2]), None);
+        assert_eq!(pearson(&[(1.0, 2.0), (1.0, 3.0), (1.0, 4.0)]), None);
     }
 
     #[test]

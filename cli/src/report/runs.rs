@@ -13,7 +13,9 @@ use ndarray::Array2;
 use serde::Serialize;
 
 use envs::{Action, Env, registry};
-use evaluator::store::{BoundaryKind, EvalMatrix, Store, StoredRun, TaskBoundary, TrainPoint};
+use evaluator::store::{
+    BoundaryKind, EvalMatrix, Phase, Store, StoredRun, TaskBoundary, TrainPoint,
+};
 use learner::config::{MaskKindConfig, Method, RunConfig};
 use stats::{CurvePoint, TepRule, Threshold};
 
@@ -73,6 +75,8 @@ pub(crate) struct LoadedRun {
     /// stint still going ending at `u64::MAX` (revisits in later cycles are stints of their
     /// own, unlike `windows`).
     pub(crate) stints: Vec<(usize, u64, u64)>,
+    /// Seconds of wall time per phase (learner and evaluator), empty for older stores.
+    pub(crate) phases: Vec<(Phase, f64)>,
 }
 
 /// (curriculum, task) → the reference AUC of that task: the mean over the single-task runs of
@@ -102,6 +106,7 @@ pub(crate) fn load(dir: &Path) -> anyhow::Result<LoadedRun> {
     let matrix = store.eval_matrix(&run_id)?;
     let train = store.train_points(&run_id)?;
     let boundaries = store.task_boundaries(&run_id)?;
+    let phases = store.phase_seconds(&run_id)?;
     Ok(LoadedRun {
         dir: dir.to_path_buf(),
         stored,
@@ -110,6 +115,7 @@ pub(crate) fn load(dir: &Path) -> anyhow::Result<LoadedRun> {
         train,
         windows: task_windows(&boundaries),
         stints: stints(&boundaries),
+        phases,
     })
 }
 

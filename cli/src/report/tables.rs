@@ -8,6 +8,7 @@ use anyhow::bail;
 use super::table::{Cell, Format, Table, mean_and_std, mean_std};
 use super::{CurriculumRuns, MethodRuns, RunsArgs};
 use crate::report::runs::TaskMetrics;
+use evaluator::store::Phase;
 
 #[derive(clap::Args)]
 pub struct TablesArgs {
@@ -58,6 +59,7 @@ pub(super) fn run(args: TablesArgs) -> anyhow::Result<usize> {
             .all(|r| r.metrics.tasks.iter().all(|t| t.optimal.is_some()));
         for table in [
             Some(tpot(c)),
+            wall_time(c),
             Some(final_performance(c)),
             has_optimal.then(|| time_to_target(c, args.threshold)),
         ]
@@ -139,6 +141,67 @@ fn tpot(c: &CurriculumRuns) -> Table {
     }
     one_seed_note(c, &mut table);
     table
+}
+
+/// Where the runs' time went: the learner's wall time split by phase, and the evaluator's
+/// busy time beside it; `None` when no run recorded its phases (stores before version 2).
+fn wall_time(c: &CurriculumRuns) -> Option<Table> {
+    let learner = [
+        Phase::Rollout,
+        Phase::Update,
+        Phase::EvalWait,
+        Phase::Bookkeeping,
+    ];
+    let mut header = vec!["method".to_owned(), "n".to_owned(), "learner s".to_owned()];
+    header.extend(learner.iter().map(|p| format!("{} %", p.as_str())));
+    header.push("evaluator s".to_owned());
+    let mut table = Table::new(
+        "Wall time per run: the learner's phases (% of its time) and the evaluator's busy \
+         time, mean over seeds",
+        header,
+    );
+    for m in &c.methods {
+        let runs: Vec<&[(Phase, f64)]> = m
+            .runs
+            .iter()
+            .map(|r| r.loaded.phases.as_slice())
+            .filter(|p| !p.is_empty())
+            .collect();
+        if runs.is_empty() {
+            continue;
+        }
+        let of = |phases: &[(Phase, f64)], p: Phase| {
+            phases
+                .iter()
+                .find(|(q, _)| *q == p)
+                .map_or(0.0, |(_, s)| *s)
+        };
+        let totals: Vec<f64> = runs
+            .iter()
+            .map(|r| learner.iter().map(|&p| of(r, p)).sum())
+            .collect();
+        let all: f64 = totals.iter().sum();
+        let mut row = vec![
+            Cell::plain(m.method.clone()),
+            Cell::plain(runs.len().to_string()),
+            Cell::plain(mean_std(&totals, 1)),
+        ];
+        for &p in &learner {
+            let share = runs.iter().map(|r| of(r, p)).sum::<f64>() / all.max(f64::MIN_POSITIVE);
+            row.push(Cell::plain(format!("{:.1}", 100.0 * share)));
+        }
+        let eval: Vec<f64> = runs.iter().map(|r| of(r, Phase::Eval)).collect();
+        row.push(Cell::plain(mean_std(&eval, 1)));
+        table.rows.push(row);
+    }
+    table.notes.push(
+        "rollout: waiting for the actors; update: batches, gradient steps and task-end work \
+         (EWC's Fisher pass); eval wait: a task end waiting for its eval points; bookkeeping: \
+         the rest (publishing, snapshots, records, checkpoints). The evaluator runs beside \
+         the learner, so its time overlaps the learner's"
+            .into(),
+    );
+    (!table.rows.is_empty()).then_some(table)
 }
 
 fn final_performance(c: &CurriculumRuns) -> Table {

@@ -14,9 +14,9 @@ use super::schema::TABLES;
 use super::{Store, StoreError};
 
 impl Store {
-    /// Writes `<dir>/<table>.csv` for every table (creating `dir` if needed) and returns the
-    /// files written. All tables are read in one read transaction, so the files agree with each
-    /// other even while another process writes.
+    /// Writes `<dir>/<table>.csv` for every table the file's version has (creating `dir` if
+    /// needed) and returns the files written. All tables are read in one read transaction, so
+    /// the files agree with each other even while another process writes.
     pub fn dump_csv(&self, dir: impl AsRef<Path>) -> Result<Vec<PathBuf>, StoreError> {
         let dir = dir.as_ref();
         let io_err = |file: &Path| {
@@ -31,7 +31,7 @@ impl Store {
         let op = "dumping CSV";
         let tx = self.conn.unchecked_transaction().map_err(self.err(op))?;
         let mut files = Vec::with_capacity(TABLES.len());
-        for (table, order_by) in TABLES {
+        for (table, order_by, _) in TABLES.iter().filter(|t| t.2 <= self.version) {
             let file = dir.join(format!("{table}.csv"));
             let mut out = BufWriter::new(fs::File::create(&file).map_err(io_err(&file))?);
             let mut stmt = tx

@@ -41,8 +41,8 @@ use rusqlite::{Connection, OpenFlags};
 pub use error::StoreError;
 pub use schema::SCHEMA_VERSION;
 pub use types::{
-    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, Inserted, RunInfo, RunStatus, StoredRun,
-    TaskBoundary, TrainPoint, Truncated,
+    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, Inserted, Phase, RunInfo, RunStatus,
+    StoredRun, TaskBoundary, TrainPoint, Truncated,
 };
 
 /// How long a connection waits for another process's write lock before giving up: long enough
@@ -55,6 +55,9 @@ const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 pub struct Store {
     conn: Connection,
     path: PathBuf,
+    /// The file's schema version: [`SCHEMA_VERSION`] once opened writable; a read-only open
+    /// of an older file reads the tables added since as empty.
+    version: i64,
 }
 
 impl Store {
@@ -73,6 +76,7 @@ impl Store {
         let mut store = Store {
             conn,
             path: path.to_path_buf(),
+            version: SCHEMA_VERSION,
         };
         store
             .configure()
@@ -92,10 +96,11 @@ impl Store {
         })?;
         conn.busy_timeout(BUSY_TIMEOUT)
             .map_err(|e| StoreError::sqlite(path, "configuring the connection", e))?;
-        schema::check_current(&conn, path)?;
+        let version = schema::check_readable(&conn, path)?;
         Ok(Store {
             conn,
             path: path.to_path_buf(),
+            version,
         })
     }
 

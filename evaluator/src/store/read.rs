@@ -13,6 +13,7 @@ use super::types::{
     TrainPoint,
 };
 use super::{Store, StoreError};
+use transport::record::Phase;
 
 impl Store {
     /// Every run, in the order they were created.
@@ -170,6 +171,29 @@ impl Store {
             })
             .map_err(self.err(op))?;
         rows.collect::<rusqlite::Result<_>>().map_err(self.err(op))
+    }
+
+    /// The run's seconds per phase, in [`Phase::ALL`] order; phases never recorded are absent.
+    pub fn phase_seconds(&self, run_id: &str) -> Result<Vec<(Phase, f64)>, StoreError> {
+        ensure_run(&self.conn, &self.path, run_id)?;
+        if self.version < 2 {
+            return Ok(Vec::new());
+        }
+        let op = "reading phase times";
+        let mut stmt = self
+            .conn
+            .prepare_cached("SELECT phase, seconds FROM phase_times WHERE run_id = ?1")
+            .map_err(self.err(op))?;
+        let rows = stmt
+            .query_map([run_id], |r| {
+                Ok((parse_column(r, 0, Phase::parse)?, r.get::<_, f64>(1)?))
+            })
+            .map_err(self.err(op))?;
+        let mut out: Vec<(Phase, f64)> = rows
+            .collect::<rusqlite::Result<_>>()
+            .map_err(self.err(op))?;
+        out.sort_by_key(|(p, _)| *p);
+        Ok(out)
     }
 
     fn inconsistent(&self, what: String) -> StoreError {

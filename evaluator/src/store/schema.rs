@@ -15,6 +15,9 @@
 //! - `train_points`: the training curve, keyed `(run_id, global_step)`; losses as JSON text.
 //! - `task_boundaries`: keyed `(run_id, task_k, cycle, kind)`.
 //!
+//! Version 2 adds `phase_times`: seconds of wall time per (run, phase) — rollout, update,
+//! eval wait, bookkeeping on the learner, eval on the evaluator — summed over resumes.
+//!
 //! Children reference their parents with `ON DELETE CASCADE`, so deleting an eval point deletes
 //! its records and episodes in the same statement.
 
@@ -25,10 +28,10 @@ use rusqlite::{Connection, OptionalExtension, TransactionBehavior};
 use super::StoreError;
 
 /// The newest schema version this build reads and writes.
-pub const SCHEMA_VERSION: i64 = 1;
+pub const SCHEMA_VERSION: i64 = 2;
 
 /// `MIGRATIONS[v]` takes a store from version `v` to `v + 1`; version 0 is an empty file.
-const MIGRATIONS: &[&str] = &[V1];
+const MIGRATIONS: &[&str] = &[V1, V2];
 const _: () = assert!(
     MIGRATIONS.len() as i64 == SCHEMA_VERSION,
     "one migration per version"
@@ -99,18 +102,35 @@ CREATE TABLE task_boundaries (
 INSERT INTO schema_version (version) VALUES (0);
 ";
 
-/// Every table with the `ORDER BY` that lists it in key order (used by the CSV dump).
-pub(crate) const TABLES: &[(&str, &str)] = &[
-    ("schema_version", "version"),
-    ("runs", "run_id"),
-    ("eval_points", "run_id, eval_index"),
-    ("eval_records", "run_id, eval_index, task_k"),
-    ("eval_episodes", "run_id, eval_index, task_k, episode_idx"),
-    ("train_points", "run_id, global_step"),
+const V2: &str = "
+CREATE TABLE phase_times (
+    run_id  TEXT NOT NULL REFERENCES runs (run_id),
+    phase   TEXT NOT NULL
+            CHECK (phase IN ('rollout', 'update', 'eval_wait', 'bookkeeping', 'eval')),
+    seconds REAL NOT NULL CHECK (seconds >= 0),
+    PRIMARY KEY (run_id, phase)
+);
+";
+
+/// Every table with the `ORDER BY` that lists it in key order and the schema version that
+/// added it (used by the CSV dump).
+pub(crate) const TABLES: &[(&str, &str, i64)] = &[
+    ("schema_version", "version", 1),
+    ("runs", "run_id", 1),
+    ("eval_points", "run_id, eval_index", 1),
+    ("eval_records", "run_id, eval_index, task_k", 1),
+    (
+        "eval_episodes",
+        "run_id, eval_index, task_k, episode_idx",
+        1,
+    ),
+    ("train_points", "run_id, global_step", 1),
     (
         "task_boundaries",
         "run_id, global_step, task_k, cycle, kind",
+        1,
     ),
+    ("phase_times", "run_id, phase", 2),
 ];
 
 /// What `read_version` found in a file.
@@ -184,8 +204,13 @@ pub(crate) fn ensure_current(conn: &mut Connection, path: &Path) -> Result<(), S
     tx.commit().map_err(sqlite)
 }
 
-/// Checks, without writing, that the store at `path` is at exactly [`SCHEMA_VERSION`].
-pub(crate) fn check_current(conn: &Connection, path: &Path) -> Result<(), StoreError> {
+/// The oldest version a read-only open reads: every migration since only adds tables, which
+/// read as empty in an older file.
+pub(crate) const OLDEST_READABLE: i64 = 1;
+
+/// Checks, without writing, that the store at `path` is one this build reads, and returns
+/// its version.
+pub(crate) fn check_readable(conn: &Connection, path: &Path) -> Result<i64, StoreError> {
     let found =
         read_version(conn).map_err(|e| StoreError::sqlite(path, "reading the schema", e))?;
     match found {
@@ -199,12 +224,12 @@ pub(crate) fn check_current(conn: &Connection, path: &Path) -> Result<(), StoreE
             found: v,
             supported: SCHEMA_VERSION,
         }),
-        FoundSchema::Version(v) if v < SCHEMA_VERSION => Err(StoreError::SchemaNeedsMigration {
+        FoundSchema::Version(v) if v < OLDEST_READABLE => Err(StoreError::SchemaNeedsMigration {
             path: path.to_path_buf(),
             found: v,
             supported: SCHEMA_VERSION,
         }),
-        FoundSchema::Version(_) => Ok(()),
+        FoundSchema::Version(v) => Ok(v),
     }
 }
 

@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-pub use transport::record::{BoundaryKind, TaskBoundary, TrainPoint};
+pub use transport::record::{BoundaryKind, Phase, TaskBoundary, TrainPoint};
 
 /// What a run is, written once by `create_run` (SPEC §8.2: the benchmark is part of every eval
 /// point's key and reaches it through the run).

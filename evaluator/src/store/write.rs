@@ -3,12 +3,13 @@
 
 use rusqlite::{Connection, OptionalExtension, Transaction, TransactionBehavior, params};
 
-use super::convert::{check_eval_point, check_run_id, check_train_point, to_sql_int};
+use super::convert::{check_eval_point, check_run_id, check_train_point, invalid, to_sql_int};
 use super::read::{ensure_run, find_run, query_eval_points, unknown_run};
 use super::types::{
     EvalPoint, EvalRecord, Inserted, RunInfo, RunStatus, TaskBoundary, TrainPoint, Truncated,
 };
 use super::{Store, StoreError};
+use transport::record::Phase;
 
 impl Store {
     /// Records a new run with status `Running`. Calling it again with identical metadata (a
@@ -229,6 +230,34 @@ impl Store {
     /// Starts a write transaction. `IMMEDIATE` takes the write lock up front, so the checks
     /// made inside still hold at commit. The public writes take `&mut self`, so no other
     /// transaction of this connection can be open (hence "unchecked" is sound).
+    /// Adds each phase's seconds to the run's totals (where the wall time went). A negative or non-finite value is refused, naming the phase.
+    pub fn add_phase_seconds(
+        &mut self,
+        run_id: &str,
+        seconds: &[(Phase, f64)],
+    ) -> Result<(), StoreError> {
+        check_run_id(&self.path, run_id)?;
+        if let Some((phase, s)) = seconds.iter().find(|(_, s)| !(s.is_finite() && *s >= 0.0)) {
+            return Err(invalid(
+                &self.path,
+                format!("phase_times[{}].seconds", phase.as_str()),
+                format!("{s} is not a finite non-negative number of seconds"),
+            ));
+        }
+        let op = "adding phase times";
+        let tx = self.begin(op)?;
+        ensure_run(&tx, &self.path, run_id)?;
+        for (phase, s) in seconds {
+            tx.execute(
+                "INSERT INTO phase_times (run_id, phase, seconds) VALUES (?1, ?2, ?3) \
+                 ON CONFLICT (run_id, phase) DO UPDATE SET seconds = seconds + excluded.seconds",
+                params![run_id, phase.as_str(), s],
+            )
+            .map_err(self.err(op))?;
+        }
+        tx.commit().map_err(self.err(op))
+    }
+
     fn begin(&self, op: &'static str) -> Result<Transaction<'_>, StoreError> {
         Transaction::new_unchecked(&self.conn, TransactionBehavior::Immediate).map_err(self.err(op))
     }
@@ -358,6 +387,15 @@ impl transport::record::RunRecorder for Store {
         boundary: &TaskBoundary,
     ) -> Result<(), transport::record::RecordError> {
         self.insert_task_boundary(boundary)?;
+        Ok(())
+    }
+
+    fn phase_seconds(
+        &mut self,
+        run_id: &str,
+        seconds: &[(Phase, f64)],
+    ) -> Result<(), transport::record::RecordError> {
+        self.add_phase_seconds(run_id, seconds)?;
         Ok(())
     }
 }

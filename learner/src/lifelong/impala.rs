@@ -12,13 +12,19 @@ use std::time::{Duration, Instant};
 
 use transport::Unroll;
 use transport::queue::PopError;
+use transport::record::Phase;
 
+use super::clock::PhaseClock;
 use super::{Engine, Position, RunError};
 use crate::config::ImpalaRunConfig;
 use crate::impala::{ImpalaConfig, ImpalaStepStats, impala_step_with, linear_decay_lr};
 use crate::vtrace::VtraceClip;
 
-pub(super) fn learn(e: &mut Engine<'_>, start: Position) -> Result<(), RunError> {
+pub(super) fn learn(
+    e: &mut Engine<'_>,
+    start: Position,
+    clock: &mut PhaseClock,
+) -> Result<(), RunError> {
     let plan = e.plan;
     let cfg = &plan.cfg;
     let frames_per_task = ((cfg.scale * cfg.steps_per_task as f64).ceil() as u64).max(1);
@@ -54,8 +60,8 @@ pub(super) fn learn(e: &mut Engine<'_>, start: Position) -> Result<(), RunError>
             last_eval_step,
             frames_per_task,
         };
-        learn_task(e, visit, &mut at, (start.global_step, started))?;
-        e.finish_task(pos, &mut at)?;
+        learn_task(e, visit, &mut at, (start.global_step, started), clock)?;
+        e.finish_task(pos, &mut at, clock)?;
     }
     e.progress.finish();
     Ok(())
@@ -75,6 +81,7 @@ fn learn_task(
     mut visit: Visit,
     at: &mut Position,
     (first_step, started): (u64, Instant),
+    clock: &mut PhaseClock,
 ) -> Result<(), RunError> {
     let (plan, task) = (e.plan, e.plan.tasks[visit.pos]);
     let im = &plan.cfg.impala;
@@ -85,11 +92,16 @@ fn learn_task(
     let mut last_checkpoint = visit.task_frames;
     while visit.task_frames < visit.frames_per_task {
         let t0 = Instant::now();
-        let unroll = next_batch(e, visit.pos, at.global_iteration)?;
-        let unroll = e.method.batch(unroll)?;
-        let lr = linear_decay_lr(im.lr, visit.task_frames, visit.frames_per_task);
-        e.trainer.set_lr(lr)?;
-        let stats = impala_step_with(e.trainer, e.method, &unroll, &step_cfg)?;
+        let unroll = clock.time(Phase::Rollout, || {
+            next_batch(e, visit.pos, at.global_iteration)
+        })?;
+        let (unroll, stats) = clock.time(Phase::Update, || {
+            let unroll = e.method.batch(unroll)?;
+            let lr = linear_decay_lr(im.lr, visit.task_frames, visit.frames_per_task);
+            e.trainer.set_lr(lr)?;
+            let stats = impala_step_with(e.trainer, e.method, &unroll, &step_cfg)?;
+            Ok::<_, RunError>((unroll, stats))
+        })?;
         visit.task_frames += frames_per_step;
         at.global_step += frames_per_step;
         at.global_iteration += 1;
@@ -139,7 +151,7 @@ fn learn_task(
             && visit.task_frames >= last_checkpoint + checkpoint_every
             && e.evals_stored()?
         {
-            checkpoint_within(e, &visit, at)?;
+            checkpoint_within(e, &visit, at, clock)?;
             last_checkpoint = visit.task_frames;
         }
     }
@@ -147,10 +159,15 @@ fn learn_task(
 }
 
 /// A checkpoint within the task visit (every eval point so far is stored).
-fn checkpoint_within(e: &Engine<'_>, visit: &Visit, at: &mut Position) -> Result<(), RunError> {
+fn checkpoint_within(
+    e: &mut Engine<'_>,
+    visit: &Visit,
+    at: &mut Position,
+    clock: &mut PhaseClock,
+) -> Result<(), RunError> {
     at.task_frames = visit.task_frames;
     at.last_eval_step = visit.last_eval_step;
-    e.checkpoint(at, None)?;
+    e.checkpoint(at, None, clock)?;
     tracing::info!(
         task = e.plan.tasks[visit.pos],
         task_frames = visit.task_frames,

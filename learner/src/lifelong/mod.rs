@@ -14,6 +14,7 @@
 //! ```
 
 pub mod checkpoint;
+mod clock;
 mod impala;
 mod ppo;
 
@@ -32,8 +33,10 @@ use transport::TransportError;
 use transport::board::{EvalBoard, EvalJob, Head, PolicyBoard, RunState};
 use transport::grpc::server::LearnerGauges;
 use transport::queue::UnrollQueue;
-use transport::record::{BoundaryKind, RecordError, RunRecorder, TaskBoundary, TrainPoint};
+use transport::record::{BoundaryKind, Phase, RecordError, RunRecorder, TaskBoundary, TrainPoint};
 use transport::tape::TaskTape;
+
+use clock::PhaseClock;
 
 use crate::checkpoint::CheckpointError;
 use crate::config::{Algorithm, RunConfig};
@@ -345,9 +348,10 @@ impl Engine<'_> {
     pub fn run(mut self, start: Start) -> Result<(), RunError> {
         // The learner thread's (and so its team's) subnormal handling, for this run only.
         let was = nn::fpenv::set_flush_denormals(self.plan.cfg.flush_denormals);
+        let mut clock = PhaseClock::start();
         let outcome = match self.plan.cfg.algorithm {
-            Algorithm::Ppo => ppo::train(&mut self, start),
-            Algorithm::Impala => impala::learn(&mut self, start.position),
+            Algorithm::Ppo => ppo::train(&mut self, start, &mut clock),
+            Algorithm::Impala => impala::learn(&mut self, start.position, &mut clock),
         };
         nn::fpenv::set_flush_denormals(was);
         self.links.finish();
@@ -364,17 +368,22 @@ impl Engine<'_> {
     /// Closes the task visit at `pos`: actors told to wait and their queued unrolls dropped,
     /// consolidation, the end boundary, every eval point of the task stored, then the
     /// checkpoint (which resumes at position `pos + 1`).
-    fn finish_task(&mut self, pos: usize, at: &mut Position) -> Result<(), RunError> {
+    fn finish_task(
+        &mut self,
+        pos: usize,
+        at: &mut Position,
+        clock: &mut PhaseClock,
+    ) -> Result<(), RunError> {
         self.links.board.set_state(RunState::Switching);
         self.links.queue.clear();
         let task = self.plan.tasks[pos];
-        self.method.end_task(self.trainer)?;
+        clock.time(Phase::Update, || self.method.end_task(self.trainer))?;
         self.boundary(pos, BoundaryKind::End, at.global_step)?;
-        self.drain_evals()?;
+        clock.time(Phase::EvalWait, || self.drain_evals())?;
         at.next_task = pos + 1;
         at.task_frames = 0;
         at.last_eval_step = 0;
-        self.checkpoint(at, None)?;
+        self.checkpoint(at, None, clock)?;
         tracing::info!(
             task,
             global_step = at.global_step,
@@ -400,12 +409,17 @@ impl Engine<'_> {
             .map_err(RunError::Record)
     }
 
+    /// Writes a checkpoint, then records where the time since the previous one went.
     fn checkpoint(
-        &self,
+        &mut self,
         at: &Position,
         within: Option<&checkpoint::WithinTask>,
+        clock: &mut PhaseClock,
     ) -> Result<(), RunError> {
-        checkpoint::save(&self.plan.dir, self.trainer, self.method, at, within)
+        checkpoint::save(&self.plan.dir, self.trainer, self.method, at, within)?;
+        self.recorder
+            .phase_seconds(&self.plan.run_id, &clock.take())
+            .map_err(RunError::Record)
     }
 
     /// Hands the eval point at `at` (pinned `snapshot`, taken while training the task at

@@ -15,12 +15,18 @@ use rand_pcg::Pcg64;
 
 use transport::Unroll;
 use transport::queue::PopError;
+use transport::record::Phase;
 
 use super::checkpoint::WithinTask;
+use super::clock::PhaseClock;
 use super::{Engine, Position, RunError, Start, check_tapes, derive_seed};
 use crate::ppo::{PpoUpdateStats, ppo_update_with};
 
-pub(super) fn train(e: &mut Engine<'_>, start: Start) -> Result<(), RunError> {
+pub(super) fn train(
+    e: &mut Engine<'_>,
+    start: Start,
+    clock: &mut PhaseClock,
+) -> Result<(), RunError> {
     let plan = e.plan;
     let ppo = &plan.cfg.ppo;
     let shards = e.links.ppo_shards;
@@ -36,14 +42,14 @@ pub(super) fn train(e: &mut Engine<'_>, start: Start) -> Result<(), RunError> {
         + start.position.task_frames / steps_per_iteration;
     e.progress
         .begin(iterations * plan.tasks.len() as u64, done_before);
-    let clock = (start.position.global_step, Instant::now());
+    let since = (start.position.global_step, Instant::now());
     let mut at = start.position;
     let mut within = start.within_task;
     for pos in at.next_task..plan.tasks.len() {
         let resumed = within.take().filter(|_| pos == start.position.next_task);
         let visit = open_task(e, pos, &at, resumed)?;
-        train_task(e, visit, &mut at, clock)?;
-        e.finish_task(pos, &mut at)?;
+        train_task(e, visit, &mut at, since, clock)?;
+        e.finish_task(pos, &mut at, clock)?;
     }
     e.progress.finish();
     Ok(())
@@ -102,6 +108,7 @@ fn train_task(
     mut visit: Visit,
     at: &mut Position,
     (first_step, started): (u64, Instant),
+    clock: &mut PhaseClock,
 ) -> Result<(), RunError> {
     let (plan, task) = (e.plan, e.plan.tasks[visit.pos]);
     let ppo = &plan.cfg.ppo;
@@ -112,9 +119,14 @@ fn train_task(
     let mut last_checkpoint = visit.done;
     while visit.done < iterations {
         let t0 = Instant::now();
-        let unroll = gather_rollouts(e, at.global_iteration, visit.pos)?;
-        let unroll = e.method.batch(unroll)?;
-        let stats = ppo_update_with(e.trainer, e.method, &unroll, ppo, &mut visit.shuffle_rng)?;
+        let unroll = clock.time(Phase::Rollout, || {
+            gather_rollouts(e, at.global_iteration, visit.pos)
+        })?;
+        let (unroll, stats) = clock.time(Phase::Update, || {
+            let unroll = e.method.batch(unroll)?;
+            let stats = ppo_update_with(e.trainer, e.method, &unroll, ppo, &mut visit.shuffle_rng)?;
+            Ok::<_, RunError>((unroll, stats))
+        })?;
         visit.done += 1;
         at.global_iteration += 1;
         at.global_step += steps_per_iteration;
@@ -152,7 +164,7 @@ fn train_task(
                 shuffle_rng: visit.shuffle_rng.clone(),
                 tapes: e.links.board.tapes(),
             };
-            e.checkpoint(at, Some(&within))?;
+            e.checkpoint(at, Some(&within), clock)?;
             last_checkpoint = visit.done;
             tracing::info!(task, iterations = visit.done, "checkpoint written");
         }
