@@ -116,8 +116,10 @@ fn rollout(
 ) -> anyhow::Result<()> {
     let mut env = registry::make(name)?;
     env.seed(seed);
-    let ActionSpec::Discrete(n_actions) = *env.action_spec() else {
-        bail!("`{name}` has a continuous action space; rollout supports discrete ones");
+    let space = env.action_spec().clone();
+    let mut continuous = match space {
+        ActionSpec::Continuous { dim, .. } => vec![0.0f32; dim],
+        ActionSpec::Discrete(_) => Vec::new(),
     };
     let tasks: Vec<usize> = match task {
         Some(t) => vec![t],
@@ -136,13 +138,20 @@ fn rollout(
             env.reset(&mut obs);
             let (mut ret, mut len) = (0.0f32, 0u32);
             loop {
-                let a = match policy {
-                    Policy::Random => rng.random_range(0..n_actions),
-                    Policy::Expert => env
-                        .expert_action()
-                        .with_context(|| format!("`{name}` has no expert policy"))?,
+                let action = match (policy, &space) {
+                    (Policy::Random, ActionSpec::Discrete(n)) => {
+                        Action::Discrete(rng.random_range(0..*n))
+                    }
+                    (Policy::Random, &ActionSpec::Continuous { low, high, .. }) => {
+                        continuous.fill_with(|| rng.random_range(low..=high));
+                        Action::Continuous(&continuous)
+                    }
+                    (Policy::Expert, _) => Action::Discrete(
+                        env.expert_action()
+                            .with_context(|| format!("`{name}` has no expert policy"))?,
+                    ),
                 };
-                let s = env.step(Action::Discrete(a), &mut obs);
+                let s = env.step(action, &mut obs);
                 ret += s.reward;
                 len += 1;
                 if s.done {

@@ -7,11 +7,14 @@
 //!
 //! The ports are exact: CT-graph ([`ctgraph`]) reproduces `soltoggio/CT-graph@dev`
 //! including its numpy MT19937 draws, Minigrid crossing ([`minigrid`]) reproduces
-//! `gym_minigrid==1.0.2` layouts for any seed through a numpy-compatible PCG64.
+//! `gym_minigrid==1.0.2` layouts for any seed through a numpy-compatible PCG64. ProcGen
+//! ([`procgen`]) runs procgen's own C library; Continual World ([`metaworld`]) runs the real
+//! Meta-World in Python worker processes.
 //! [`vectors`] replays the golden files produced with the Python originals.
 
 pub mod ctgraph;
 pub mod curriculum;
+pub mod metaworld;
 pub mod minigrid;
 pub mod procgen;
 pub mod registry;

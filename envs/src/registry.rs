@@ -4,8 +4,8 @@
 //! CT-graphs of the paper (`ctgraph-d2` … `ctgraph-d5`, tasks = leaves), any
 //! Minigrid crossing by gym id with an optional seed
 //! (`MiniGrid-LavaCrossingS9N2-v0@861`), a ProcGen game's paper train task
-//! (`procgen:starpilot`, needs `libenv.so`, see `scripts/fetch-procgen.sh`), or a path to a
-//! curriculum TOML file.
+//! (`procgen:starpilot`, needs `libenv.so`, see `scripts/fetch-procgen.sh`), Continual World
+//! (`cw10`, needs `scripts/setup-metaworld.sh`), or a path to a curriculum TOML file.
 
 use std::path::Path;
 
@@ -46,6 +46,10 @@ pub fn list() -> Vec<(String, String)> {
         "a ProcGen game's train task (easy, 200 levels from 0), e.g. procgen:starpilot; needs libenv.so (scripts/fetch-procgen.sh)".into(),
     ));
     out.push((
+        "cw10".into(),
+        "Continual World's ten Meta-World v3 robot tasks (hammer ... peg-unplug-side), 500-step episodes, 39 observations + the one-hot task label, 4 actions in [-1, 1]; needs scripts/setup-metaworld.sh".into(),
+    ));
+    out.push((
         "<file>.toml".into(),
         "a curriculum file (see configs/curricula/)".into(),
     ));
@@ -79,6 +83,9 @@ pub fn make(name: &str) -> Result<Box<dyn Env>, EnvError> {
     }
     if let Some(game) = name.strip_prefix("procgen:") {
         return Ok(Box::new(Procgen::from_name(game)?));
+    }
+    if name == "cw10" {
+        return Ok(Box::new(crate::metaworld::MetaWorld::cw10()?));
     }
     if name.ends_with(".toml") {
         return Ok(Box::new(CurriculumEnv::new(Curriculum::load(Path::new(

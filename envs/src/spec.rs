@@ -76,6 +76,8 @@ pub enum EnvError {
     },
     #[error("test-vector file {path}: {message}")]
     Vector { path: String, message: String },
+    #[error(transparent)]
+    Worker(#[from] crate::metaworld::WorkerError),
 }
 
 impl EnvError {

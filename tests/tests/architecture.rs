@@ -74,6 +74,10 @@ const FILE_ACCESS_ALLOWED: &[(&str, &[(&str, &str)])] = &[
             ),
             ("envs/src/procgen/ffi.rs", "loads procgen's libenv.so"),
             (
+                "envs/src/metaworld/mod.rs",
+                "finds the Python that scripts/setup-metaworld.sh set up for the workers",
+            ),
+            (
                 "envs/src/curriculum.rs",
                 "Curriculum::load reads a curriculum TOML by path",
             ),

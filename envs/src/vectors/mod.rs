@@ -76,7 +76,7 @@ impl ReplayReport {
 }
 
 /// The vector families this crate can replay, by file-name prefix.
-pub const FAMILIES: &[&str] = &["ctgraph_", "minigrid_", "procgen_"];
+pub const FAMILIES: &[&str] = &["ctgraph_", "minigrid_", "procgen_", "metaworld_"];
 
 /// Reads and parses a vector file.
 pub fn load(path: &Path) -> Result<Value, EnvError> {
@@ -115,6 +115,7 @@ pub fn replay(path: &Path) -> Result<ReplayReport, EnvError> {
         "ctgraph_" => crate::ctgraph::vectors::replay(&value),
         "minigrid_" => crate::minigrid::vectors::replay(&value),
         "procgen_" => crate::procgen::vectors::replay(&value),
+        "metaworld_" => crate::metaworld::vectors::replay(&value),
         _ => unreachable!("FAMILIES and this match list the same prefixes"),
     };
     report.map_err(|message| EnvError::Vector {
