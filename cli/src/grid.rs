@@ -2,8 +2,8 @@
 //! single-task-expert (STE) references that forward transfer is measured against — run as
 //! parallel `maskrl run` processes within the machine's cores. A completed run is skipped, a
 //! run killed part-way resumes from its checkpoint, progress shows with an ETA, and the grid
-//! ends by printing the appendix tables of its runs (`maskrl report tables` and
-//! `significance`).
+//! ends by printing the appendix tables of its runs (`maskrl report tables`, `significance`
+//! and, beside the appendix's values, `paper`).
 //!
 //! ```toml
 //! out_dir = "runs/grid-ct8"
@@ -325,6 +325,7 @@ fn report(dirs: &[String], lc_baseline: bool) -> anyhow::Result<()> {
     let mut reports = vec![vec!["report".to_owned(), "tables".to_owned()]];
     if lc_baseline {
         reports.push(vec!["report".to_owned(), "significance".to_owned()]);
+        reports.push(vec!["report".to_owned(), "paper".to_owned()]);
     }
     for mut r in reports {
         r.extend(dirs.iter().cloned());

@@ -44,6 +44,10 @@ fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
     }
     assert!(log.contains("TPOT"), "no tables printed:\n{log}");
     assert!(log.contains("Wall time per run"), "no cost split:\n{log}");
+    assert!(
+        log.contains("ours beside the paper's"),
+        "no paper tables:\n{log}"
+    );
     // Where each run's time went, learner and evaluator.
     let store = Store::open_read_only(runs.join("ct8-mask-lc-s3").join("results.sqlite")).unwrap();
     let phases = store.phase_seconds("ct8-mask-lc-s3").unwrap();
