@@ -65,6 +65,19 @@ pub trait Env: Send {
     /// Applies `action` and writes the next observation into `obs`.
     fn step(&mut self, action: Action<'_>, obs: &mut [f32]) -> Step;
 
+    /// Starts a step that [`Env::end_step`] finishes, for environments stepped by another
+    /// process: [`VecEnv`] begins every environment's step before it waits for any, so their
+    /// processes step at once. `false` (the default): this environment steps only in
+    /// [`Env::step`], and nothing was started.
+    fn begin_step(&mut self, _action: Action<'_>) -> bool {
+        false
+    }
+
+    /// Finishes the step [`Env::begin_step`] started, as [`Env::step`] would have.
+    fn end_step(&mut self, _obs: &mut [f32]) -> Step {
+        unreachable!("end_step without a step begun by begin_step")
+    }
+
     /// The action an optimal policy takes now, where the environment knows one
     /// (CT-graph: the high-reward path; Minigrid: a shortest path). Used for
     /// scripted rollouts and as a sanity baseline in benchmarks.

@@ -28,6 +28,8 @@ pub struct VecEnv {
     running_return: Vec<f32>,
     running_len: Vec<u32>,
     last: Vec<VecStep>,
+    /// Scratch: the environments whose step is in flight.
+    begun: Vec<usize>,
 }
 
 impl VecEnv {
@@ -58,6 +60,7 @@ impl VecEnv {
             running_return: vec![0.0; n],
             running_len: vec![0; n],
             last: vec![VecStep::default(); n],
+            begun: Vec::with_capacity(n),
         }
     }
 
@@ -106,9 +109,7 @@ impl VecEnv {
     /// Steps every environment with its discrete action.
     pub fn step_discrete(&mut self, actions: &[usize]) -> &[VecStep] {
         assert_eq!(actions.len(), self.envs.len(), "one action per environment");
-        for (i, &a) in actions.iter().enumerate() {
-            self.step_one(i, Action::Discrete(a));
-        }
+        self.step_all(|i| Action::Discrete(actions[i]));
         &self.last
     }
 
@@ -120,16 +121,36 @@ impl VecEnv {
             actions.len(),
             "one action per environment"
         );
-        for i in 0..self.envs.len() {
-            self.step_one(i, Action::Continuous(&actions[i * dim..(i + 1) * dim]));
-        }
+        self.step_all(|i| Action::Continuous(&actions[i * dim..(i + 1) * dim]));
         &self.last
     }
 
-    fn step_one(&mut self, i: usize, action: Action<'_>) {
+    /// Begins every environment's step that can run elsewhere ([`Env::begin_step`]), steps
+    /// the others, then finishes the begun ones in order.
+    fn step_all<'a>(&mut self, action: impl Fn(usize) -> Action<'a>) {
+        let mut begun = std::mem::take(&mut self.begun);
+        begun.clear();
+        for i in 0..self.envs.len() {
+            if self.envs[i].begin_step(action(i)) {
+                begun.push(i);
+            } else {
+                let o = &mut self.obs[i * self.obs_len..(i + 1) * self.obs_len];
+                let s = self.envs[i].step(action(i), o);
+                self.record(i, s);
+            }
+        }
+        for &i in &begun {
+            let o = &mut self.obs[i * self.obs_len..(i + 1) * self.obs_len];
+            let s = self.envs[i].end_step(o);
+            self.record(i, s);
+        }
+        self.begun = begun;
+    }
+
+    /// Books step `s` of environment `i`, resetting it at the end of an episode.
+    fn record(&mut self, i: usize, s: crate::Step) {
         let o = &mut self.obs[i * self.obs_len..(i + 1) * self.obs_len];
         let env = &mut self.envs[i];
-        let s = env.step(action, o);
         self.running_return[i] += s.reward;
         self.running_len[i] += 1;
         let mut out = VecStep {

@@ -109,3 +109,34 @@ fn worker_errors_name_the_request_and_say_why() {
     let err = worker.reset(&mut obs).unwrap_err().to_string();
     assert!(err.contains("reset") && err.contains("exited"), "{err}");
 }
+
+#[test]
+fn a_vec_env_steps_its_workers_at_once_and_each_as_alone() {
+    let Some(base) = command() else { return };
+    let mut alone: Vec<MetaWorld> = (0..2)
+        .map(|_| MetaWorld::new(base.clone()).unwrap())
+        .collect();
+    let mut venv = envs::VecEnv::new(
+        (0..2)
+            .map(|_| Box::new(MetaWorld::new(base.clone()).unwrap()) as Box<dyn Env>)
+            .collect(),
+        0,
+    );
+    venv.set_task(4).unwrap();
+    let mut obs = vec![vec![0.0f32; 49]; 2];
+    for (env, o) in alone.iter_mut().zip(&mut obs) {
+        env.set_task(4).unwrap();
+        env.reset(o);
+    }
+    for t in 0..20 {
+        let actions: Vec<f32> = (0..8)
+            .map(|i| ((t * 8 + i) % 7) as f32 / 3.0 - 1.0)
+            .collect();
+        let steps = venv.step_continuous(&actions).to_vec();
+        for (k, env) in alone.iter_mut().enumerate() {
+            let s = env.step(Action::Continuous(&actions[4 * k..4 * k + 4]), &mut obs[k]);
+            assert_eq!(steps[k].reward, s.reward, "step {t} env {k}");
+            assert_eq!(&venv.obs()[49 * k..49 * (k + 1)], obs[k].as_slice());
+        }
+    }
+}

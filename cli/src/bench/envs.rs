@@ -59,9 +59,27 @@ fn cases() -> Vec<(String, Option<f64>, Option<f64>)> {
 /// Environments per core in the vectorised case (the paper's PPO uses 4 workers).
 const ENVS_PER_CORE: usize = 16;
 
+/// One Meta-World env's steps/s in the Python original (SPEC §6.4: 1.5k–6.0k, mean 2.35k).
+const CW_PYTHON_STEPS_PER_S: f64 = 2_350.0;
+
 pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let mut figures = Vec::new();
+    match envs::metaworld::WorkerCommand::from_setup() {
+        Ok(_) => {
+            for n in [1, cores] {
+                figures.push(Figure {
+                    bench: "envs",
+                    case: format!("cw10 {n} worker(s) in one VecEnv, stepped at once"),
+                    value: measure_cw(n, opts.seconds)?,
+                    unit: "steps/s",
+                    target: None,
+                    anchor: Some(CW_PYTHON_STEPS_PER_S * n as f64),
+                });
+            }
+        }
+        Err(e) => tracing::warn!("CW10 cases skipped: {e}"),
+    }
     for (name, target, anchor) in cases() {
         let name = name.as_str();
         // Build once up front so a bad name fails before any measuring.
@@ -112,6 +130,31 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         });
     }
     Ok(figures)
+}
+
+/// Steps `n` CW10 envs (a worker process each) in one [`VecEnv`] with random actions for
+/// about `seconds`, cycling through the tasks, and returns steps per second; the workers'
+/// start-up is not counted.
+fn measure_cw(n: usize, seconds: f64) -> anyhow::Result<f64> {
+    let envs: Vec<Box<dyn Env>> = (0..n)
+        .map(|_| registry::make("cw10"))
+        .collect::<Result<_, _>>()?;
+    let mut venv = VecEnv::new(envs, 0);
+    let mut rng = Pcg64Mcg::seed_from_u64(0);
+    let actions: Vec<f32> = (0..4 * 500 * n)
+        .map(|_| rng.random_range(-1.0..=1.0))
+        .collect();
+    let (mut steps, mut task) = (0u64, 0);
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        venv.set_task(task % 10)?;
+        task += 1;
+        for t in 0..500 {
+            venv.step_continuous(&actions[t * 4 * n..(t + 1) * 4 * n]);
+        }
+        steps += 500 * n as u64;
+    }
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
 }
 
 /// Steps `n` environments of `name` with random actions for about `seconds`,

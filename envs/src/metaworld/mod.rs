@@ -131,6 +131,8 @@ pub struct MetaWorld {
     action_spec: ActionSpec,
     /// Workers replaced after a failure.
     restarts: u64,
+    /// A step begun by [`Env::begin_step`]: its clipped action and whether it was sent.
+    in_flight: Option<([f64; ACT_DIM], Result<(), WorkerError>)>,
 }
 
 impl MetaWorld {
@@ -168,6 +170,7 @@ impl MetaWorld {
                 high: 1.0,
             },
             restarts: 0,
+            in_flight: None,
         })
     }
 
@@ -201,14 +204,48 @@ impl MetaWorld {
 
     /// One step with `action`, clipped to [−1, 1]; `Err` only after the retries.
     pub fn try_step(&mut self, action: &[f32]) -> Result<StepReply, WorkerError> {
+        let (a, sent) = self.send_step(action);
+        self.finish_step(a, sent)
+    }
+
+    /// Clips `action` and sends it; a failure to send is dealt with by [`Self::finish_step`].
+    fn send_step(&mut self, action: &[f32]) -> ([f64; ACT_DIM], Result<(), WorkerError>) {
         let mut a = [0.0f64; ACT_DIM];
         for (dst, &src) in a.iter_mut().zip(action) {
             *dst = f64::from(src).clamp(-1.0, 1.0);
         }
-        let reply = self.with_recovery(|env| {
-            let worker = env.worker.as_mut().expect("a live worker");
-            worker.step(&a, &mut env.raw)
-        })?;
+        let sent = match self.worker.as_mut() {
+            Some(w) => w.send_step(&a),
+            None => Err(WorkerError::Protocol {
+                request: worker::Request::Step,
+                detail: "no live worker (the last one failed)".into(),
+            }),
+        };
+        (a, sent)
+    }
+
+    /// Reads the answer to the step `a` that was sent (or failed to be); recovers as
+    /// [`Self::with_recovery`] does.
+    fn finish_step(
+        &mut self,
+        a: [f64; ACT_DIM],
+        sent: Result<(), WorkerError>,
+    ) -> Result<StepReply, WorkerError> {
+        let first = sent.and_then(|()| {
+            let worker = self.worker.as_mut().expect("a live worker after a send");
+            worker.read_step(&mut self.raw)
+        });
+        let reply = match first {
+            Ok(r) => r,
+            Err(err) => {
+                self.failed(&err, 1);
+                self.restarts += 1;
+                self.recover_from(1, |env| {
+                    let worker = env.worker.as_mut().expect("a live worker");
+                    worker.step(&a, &mut env.raw)
+                })?
+            }
+        };
         self.episode.actions.push(a);
         self.episode.success |= reply.success > 0.0;
         Ok(reply)
@@ -227,9 +264,16 @@ impl MetaWorld {
     /// episode was, and runs `request` again, up to [`MAX_CONSECUTIVE_FAILURES`] times.
     fn with_recovery<T>(
         &mut self,
+        request: impl FnMut(&mut MetaWorld) -> Result<T, WorkerError>,
+    ) -> Result<T, WorkerError> {
+        self.recover_from(0, request)
+    }
+
+    fn recover_from<T>(
+        &mut self,
+        mut failures: u32,
         mut request: impl FnMut(&mut MetaWorld) -> Result<T, WorkerError>,
     ) -> Result<T, WorkerError> {
-        let mut failures = 0;
         loop {
             let attempt = match self.worker.is_some() {
                 true => request(self),
@@ -239,15 +283,7 @@ impl MetaWorld {
                 Ok(out) => return Ok(out),
                 Err(err) => {
                     failures += 1;
-                    self.worker = None;
-                    self.worker_task = None;
-                    tracing::warn!(
-                        task = TASKS[self.episode.task],
-                        step = self.episode.actions.len(),
-                        failures,
-                        error = %err,
-                        "Meta-World worker failed; starting a new one and replaying the episode"
-                    );
+                    self.failed(&err, failures);
                     if failures >= MAX_CONSECUTIVE_FAILURES {
                         return Err(err);
                     }
@@ -255,6 +291,19 @@ impl MetaWorld {
                 }
             }
         }
+    }
+
+    /// Drops the failed worker and says so.
+    fn failed(&mut self, err: &WorkerError, failures: u32) {
+        self.worker = None;
+        self.worker_task = None;
+        tracing::warn!(
+            task = TASKS[self.episode.task],
+            step = self.episode.actions.len(),
+            failures,
+            error = %err,
+            "Meta-World worker failed; starting a new one and replaying the episode"
+        );
     }
 
     /// A new worker, at the current episode's state (its reset and actions replayed).
@@ -277,6 +326,22 @@ impl MetaWorld {
         }
         label.fill(0.0);
         label[self.episode.task] = 1.0;
+    }
+}
+
+fn continuous(action: Action<'_>) -> &[f32] {
+    let Action::Continuous(a) = action else {
+        panic!("CW10 takes continuous actions of {ACT_DIM} values");
+    };
+    assert_eq!(a.len(), ACT_DIM, "CW10 takes {ACT_DIM} action values");
+    a
+}
+
+fn to_step(reply: StepReply) -> Step {
+    Step {
+        reward: reply.reward as f32,
+        done: reply.terminated || reply.truncated,
+        truncated: reply.truncated && !reply.terminated,
     }
 }
 
@@ -327,20 +392,29 @@ impl Env for MetaWorld {
     }
 
     fn step(&mut self, action: Action<'_>, obs: &mut [f32]) -> Step {
-        let Action::Continuous(a) = action else {
-            panic!("CW10 takes continuous actions of {ACT_DIM} values");
-        };
-        assert_eq!(a.len(), ACT_DIM, "CW10 takes {ACT_DIM} action values");
-        let reply = match self.try_step(a) {
+        let reply = match self.try_step(continuous(action)) {
             Ok(r) => r,
             Err(e) => panic!("CW10 task {}: {e}", TASKS[self.episode.task]),
         };
         self.write_obs(obs);
-        Step {
-            reward: reply.reward as f32,
-            done: reply.terminated || reply.truncated,
-            truncated: reply.truncated && !reply.terminated,
-        }
+        to_step(reply)
+    }
+
+    fn begin_step(&mut self, action: Action<'_>) -> bool {
+        let a = continuous(action);
+        let sent = self.send_step(a);
+        self.in_flight = Some(sent);
+        true
+    }
+
+    fn end_step(&mut self, obs: &mut [f32]) -> Step {
+        let (a, sent) = self.in_flight.take().expect("end_step after begin_step");
+        let reply = match self.finish_step(a, sent) {
+            Ok(r) => r,
+            Err(e) => panic!("CW10 task {}: {e}", TASKS[self.episode.task]),
+        };
+        self.write_obs(obs);
+        to_step(reply)
     }
 
     fn render_ascii(&self) -> String {

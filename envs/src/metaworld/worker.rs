@@ -204,12 +204,23 @@ impl Worker {
         action: &[f64; ACT_DIM],
         obs: &mut [f64; OBS_DIM],
     ) -> Result<StepReply, WorkerError> {
-        let mut msg = Vec::with_capacity(1 + 8 * ACT_DIM);
-        msg.push(b'S');
-        for a in action {
-            msg.extend_from_slice(&a.to_le_bytes());
+        self.send_step(action)?;
+        self.read_step(obs)
+    }
+
+    /// Sends a step request without waiting for its answer ([`Worker::read_step`]), so that
+    /// several workers can step at once.
+    pub fn send_step(&mut self, action: &[f64; ACT_DIM]) -> Result<(), WorkerError> {
+        let mut msg = [0u8; 1 + 8 * ACT_DIM];
+        msg[0] = b'S';
+        for (dst, a) in msg[1..].chunks_exact_mut(8).zip(action) {
+            dst.copy_from_slice(&a.to_le_bytes());
         }
-        self.send(Request::Step, &msg)?;
+        self.send(Request::Step, &msg)
+    }
+
+    /// Reads the answer to the step [`Worker::send_step`] sent.
+    pub fn read_step(&mut self, obs: &mut [f64; OBS_DIM]) -> Result<StepReply, WorkerError> {
         self.read_obs(Request::Step, obs)?;
         let mut tail = [0u8; 18];
         self.read(Request::Step, &mut tail)?;
