@@ -23,8 +23,8 @@ on a loaded 2-core machine, so the ten Task records are cached in `$MASKRL_CW_CA
 (`scripts/setup-metaworld.sh` does it at set-up).
 
 `MASKRL_CW_FAULT=<kind>:<n>[:<marker file>]` makes the worker misbehave at its n-th request
-(kind `die`, `garbage` or `hang`), so the client's recovery can be tested against the real
-worker; with a marker file, only the first worker to get there does (it creates the file).
+(kind `die`, `garbage`, `hang`, or `raise`/`raise-long` for an `E` report shorter/longer than
+the answer it replaces), so the client's handling can be tested against the real worker; with a marker file, only the first worker to get there does (it creates the file).
 """
 
 import json
@@ -120,6 +120,10 @@ class Fault:
             out.flush()
         if self.kind == "hang":
             time.sleep(3600)
+        if self.kind == "raise":
+            raise RuntimeError("injected fault")
+        if self.kind == "raise-long":
+            raise RuntimeError("injected fault " + "x" * 400)
 
 
 def read_exact(inp, n):
@@ -183,7 +187,9 @@ def main():
         msg = f"{type(e).__name__}: {e}".encode()
         out.write(b"E" + struct.pack("<I", len(msg)) + msg)
         out.flush()
-        return 1
+        # Exit at once: the client reads the end of stdout as the end of the report, and the
+        # interpreter's teardown (mujoco, gymnasium) can take seconds on a busy machine.
+        os._exit(1)
 
 
 if __name__ == "__main__":

@@ -99,7 +99,26 @@ fn worker_errors_name_the_request_and_say_why() {
     };
     let err = Worker::spawn(&missing).err().unwrap().to_string();
     assert!(err.contains("/nonexistent/python3"), "{err}");
-    // A worker that dies at start-up: its traceback is quoted.
+    // The worker's own reports, shorter and longer than the observation they replace.
+    for kind in ["raise", "raise-long"] {
+        let reporting = WorkerCommand {
+            fault: Some(format!("{kind}:2")),
+            ..base.clone()
+        };
+        let mut worker = Worker::spawn(&reporting).unwrap();
+        worker.set_task(0).unwrap();
+        let mut obs = [0.0; 39];
+        match worker.reset(&mut obs) {
+            Err(WorkerError::Reported { message, .. }) => {
+                assert!(
+                    message.starts_with("RuntimeError: injected fault"),
+                    "{message}"
+                )
+            }
+            other => panic!("{kind}: expected the worker's report, got {other:?}"),
+        }
+    }
+    // A worker that dies at its first request: it exited, and the request is named.
     let broken = WorkerCommand {
         fault: Some("die:1".into()),
         ..base

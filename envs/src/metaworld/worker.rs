@@ -308,7 +308,7 @@ impl Worker {
         self.read(request, &mut buf)?;
         if self.is_report(&buf) {
             let after: Vec<u8> = self.pending.drain(..).collect();
-            self.pending.extend(buf.iter().copied().chain(after));
+            self.pending.extend(buf[1..].iter().copied().chain(after));
             return Err(self.reported(request));
         }
         for (o, b) in obs.iter_mut().zip(buf.chunks_exact(8)) {
@@ -331,7 +331,7 @@ impl Worker {
 
     /// Whether a full-length answer is in fact the worker's `E` report: an `E`, a plausible
     /// length, UTF-8 text, then the end of its stdout. An observation whose first byte is
-    /// 0x45 passes the first three checks about once in 10⁷ and then waits a second.
+    /// 0x45 passes the first three checks about once in 10⁷ and then waits two seconds.
     fn is_report(&mut self, answer: &[u8]) -> bool {
         if answer[0] != b'E' {
             return false;
@@ -341,7 +341,7 @@ impl Worker {
         if n > 64 * 1024 || std::str::from_utf8(text).is_err() {
             return false;
         }
-        let deadline = Instant::now() + Duration::from_secs(1);
+        let deadline = Instant::now() + Duration::from_secs(2);
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.chunks.recv_timeout(left) {
@@ -415,7 +415,7 @@ impl Worker {
                         return Err(self.died(request));
                     }
                     // An error report shorter than the answer it replaces.
-                    self.pending.extend(buf[..filled].iter().copied());
+                    self.pending.extend(buf[1..filled].iter().copied());
                     return Err(self.reported(request));
                 }
             }
@@ -425,7 +425,6 @@ impl Worker {
 
     fn unexpected(&mut self, request: Request, first: u8) -> WorkerError {
         if first == b'E' {
-            self.pending.push_front(b'E');
             return self.reported(request);
         }
         self.kill_with(WorkerError::Protocol {
@@ -434,11 +433,8 @@ impl Worker {
         })
     }
 
-    /// The worker's `E` report (its `E` byte first in `pending`, or just read).
+    /// The worker's `E` report, its `E` byte consumed: the length and the message follow.
     fn reported(&mut self, request: Request) -> WorkerError {
-        if self.pending.front() == Some(&b'E') {
-            self.pending.pop_front();
-        }
         let quick = Duration::from_secs(2);
         let deadline = Instant::now() + quick;
         let mut len = [0u8; 4];
