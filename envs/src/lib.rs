@@ -25,6 +25,15 @@ mod vec_env;
 pub mod vectors;
 
 pub use seed::derive_seed;
+
+/// The cache the set-up scripts fill (`scripts/fetch-procgen.sh`, `scripts/setup-metaworld.sh`):
+/// `$MASKRL_CACHE`, else `$HOME/.cache/maskrl`; `None` without either.
+pub fn cache_root() -> Option<std::path::PathBuf> {
+    match std::env::var_os("MASKRL_CACHE") {
+        Some(dir) => Some(dir.into()),
+        None => Some(std::path::PathBuf::from(std::env::var_os("HOME")?).join(".cache/maskrl")),
+    }
+}
 pub use spec::{Action, ActionSpec, EnvError, ObsSpec, Step};
 pub use vec_env::{VecEnv, VecStep};
 

@@ -51,11 +51,7 @@ const HOW_TO_GET_IT: &str = "run scripts/setup-metaworld.sh (it creates a Python
 /// The set-up script's directory: `$MASKRL_CACHE/metaworld-3.1.1`, else
 /// `$HOME/.cache/maskrl/metaworld-3.1.1`.
 pub fn cache_dir() -> Option<PathBuf> {
-    let root = match std::env::var_os("MASKRL_CACHE") {
-        Some(dir) => PathBuf::from(dir),
-        None => PathBuf::from(std::env::var_os("HOME")?).join(".cache/maskrl"),
-    };
-    Some(root.join(format!("metaworld-{METAWORLD_VERSION}")))
+    Some(crate::cache_root()?.join(format!("metaworld-{METAWORLD_VERSION}")))
 }
 
 impl WorkerCommand {

@@ -41,7 +41,7 @@ pub struct WorkerCommand {
 }
 
 /// The header line a worker prints first.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
 pub struct Header {
     pub protocol: u32,
     pub obs_dim: usize,
@@ -162,14 +162,7 @@ impl Worker {
             chunks,
             pending: VecDeque::new(),
             stderr,
-            header: Header {
-                protocol: 0,
-                obs_dim: 0,
-                act_dim: 0,
-                dtype: String::new(),
-                max_path_length: 0,
-                tasks: Vec::new(),
-            },
+            header: Header::default(),
             request_timeout: cmd.request_timeout,
         };
         worker.header = worker.read_header(cmd.startup_timeout)?;

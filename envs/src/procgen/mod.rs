@@ -45,11 +45,7 @@ const HOW_TO_GET_IT: &str = "run scripts/fetch-procgen.sh (it downloads the proc
 /// The cache directory the fetch script fills: `$MASKRL_CACHE/procgen-0.10.7`, else
 /// `$HOME/.cache/maskrl/procgen-0.10.7`.
 pub fn cache_dir() -> Option<PathBuf> {
-    let root = match std::env::var_os("MASKRL_CACHE") {
-        Some(dir) => PathBuf::from(dir),
-        None => PathBuf::from(std::env::var_os("HOME")?).join(".cache/maskrl"),
-    };
-    Some(root.join(format!("procgen-{PROCGEN_VERSION}")))
+    Some(crate::cache_root()?.join(format!("procgen-{PROCGEN_VERSION}")))
 }
 
 /// Where `libenv.so` is: `$MASKRL_PROCGEN_LIB` if set, else the fetch script's cache.

@@ -227,10 +227,8 @@ impl Store {
         Ok(())
     }
 
-    /// Starts a write transaction. `IMMEDIATE` takes the write lock up front, so the checks
-    /// made inside still hold at commit. The public writes take `&mut self`, so no other
-    /// transaction of this connection can be open (hence "unchecked" is sound).
-    /// Adds each phase's seconds to the run's totals (where the wall time went). A negative or non-finite value is refused, naming the phase.
+    /// Adds each phase's seconds to the run's totals (where the wall time went). A negative
+    /// or non-finite value is refused, naming the phase.
     pub fn add_phase_seconds(
         &mut self,
         run_id: &str,
@@ -258,6 +256,9 @@ impl Store {
         tx.commit().map_err(self.err(op))
     }
 
+    /// Starts a write transaction. `IMMEDIATE` takes the write lock up front, so the checks
+    /// made inside still hold at commit. The public writes take `&mut self`, so no other
+    /// transaction of this connection can be open (hence "unchecked" is sound).
     fn begin(&self, op: &'static str) -> Result<Transaction<'_>, StoreError> {
         Transaction::new_unchecked(&self.conn, TransactionBehavior::Immediate).map_err(self.err(op))
     }

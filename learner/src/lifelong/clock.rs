@@ -15,8 +15,12 @@ pub(super) struct PhaseClock {
 
 impl PhaseClock {
     pub(super) fn start() -> Self {
+        PhaseClock::since(Instant::now())
+    }
+
+    fn since(since: Instant) -> Self {
         PhaseClock {
-            since: Instant::now(),
+            since,
             rollout: Duration::ZERO,
             update: Duration::ZERO,
             eval_wait: Duration::ZERO,
@@ -51,10 +55,7 @@ impl PhaseClock {
                 total.saturating_sub(measured).as_secs_f64(),
             ),
         ];
-        *self = PhaseClock {
-            since: now,
-            ..PhaseClock::start()
-        };
+        *self = PhaseClock::since(now);
         out
     }
 }
