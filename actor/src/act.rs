@@ -16,7 +16,7 @@ use transport::board::{Head, RunState};
 use transport::link::{PolicySource, UnrollSink};
 use transport::tape::{TaskTape, fingerprint};
 
-use crate::collect_unroll;
+use crate::{Inputs, collect_unroll};
 
 /// How long to wait on the learner while there is nothing to act on.
 const IDLE_WAIT: Duration = Duration::from_millis(500);
@@ -71,6 +71,7 @@ struct Visit {
     task: usize,
     venv: VecEnv,
     rng: Pcg64,
+    inputs: Inputs,
 }
 
 /// Runs until the learner says the curriculum is finished (Ok) or `stop` is set.
@@ -128,20 +129,28 @@ pub fn run_counting(
         if visit.as_ref().map(|v| v.position) != Some(head.position) {
             let mut v =
                 open_visit(spec, &head).map_err(|source| ActorError::Env { index, source })?;
+            let mut replayed = false;
             if let Some(shard) = spec.sync {
                 let tape = source.tape(head.position, shard.index).map_err(link)?;
                 if let Some(tape) = tape.filter(|t| t.steps() > 0) {
                     replay(&mut v, &tape).map_err(|reason| ActorError::Replay { index, reason })?;
+                    replayed = true;
                 }
             }
+            let inputs = if replayed {
+                Inputs::resumed(p.as_ref(), &v.venv)
+            } else {
+                Inputs::fresh(p.as_ref(), &v.venv)
+            };
+            v.inputs = inputs.map_err(|source| ActorError::Policy { index, source })?;
             visit = Some(v);
         }
         let v = visit.as_mut().expect("opened above");
         let unroll = collect_unroll(
             p.as_ref(),
             &mut v.venv,
-            v.task,
-            head.version,
+            &mut v.inputs,
+            (v.task, head.version),
             spec.unroll_len,
             &mut v.rng,
         )
@@ -187,6 +196,7 @@ fn open_visit(spec: &ActorSpec, head: &Head) -> Result<Visit, EnvError> {
         task: head.task,
         venv,
         rng: Pcg64::seed_from_u64(derive_seed(seed, 1)),
+        inputs: Inputs::default(),
     })
 }
 
@@ -317,7 +327,14 @@ mod tests {
         let mut acted = open_visit(&spec, &head).unwrap();
         let mut tape = TaskTape::new(3, 0, 2);
         for version in 0..4 {
-            let u = collect_unroll(&Uniform, &mut acted.venv, 1, version, 5, &mut acted.rng);
+            let u = collect_unroll(
+                &Uniform,
+                &mut acted.venv,
+                &mut Inputs::default(),
+                (1, version),
+                5,
+                &mut acted.rng,
+            );
             tape.record(&u.unwrap()).unwrap();
         }
         let mut replayed = open_visit(&spec, &head).unwrap();

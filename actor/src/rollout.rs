@@ -2,50 +2,147 @@ use ndarray::ArrayView2;
 use rand::Rng;
 
 use envs::VecEnv;
-use nn::Policy;
 use nn::heads::Categorical;
+use nn::heads::gaussian::DiagGaussian;
+use nn::{ActionDist, Normaliser, Policy};
 use transport::Unroll;
+
+/// What the policy sees of a visit's environments: their current observations, normalised
+/// with the visit's running statistics where the policy's inputs are (CW10, SPEC §3.6). The
+/// statistics start from the policy's (the learner keeps them across tasks), count every
+/// training observation and reward once, in order, and travel back with each unroll.
+#[derive(Clone, Debug, Default)]
+pub struct Inputs {
+    normaliser: Option<Normaliser>,
+    /// The current rows, normalised (empty without a normaliser: the rows are `venv.obs()`).
+    rows: Vec<f32>,
+}
+
+impl Inputs {
+    /// For environments just reset: their first observations are training observations,
+    /// counted before they are normalised.
+    pub fn fresh(policy: &dyn Policy, venv: &VecEnv) -> Result<Self, nn::Error> {
+        Self::start(policy, venv, true)
+    }
+
+    /// For environments brought back to where a run was (a replayed tape): their current
+    /// observations were counted when the run first saw them, and the policy's statistics
+    /// are those of that moment, so they are normalised without counting.
+    pub fn resumed(policy: &dyn Policy, venv: &VecEnv) -> Result<Self, nn::Error> {
+        Self::start(policy, venv, false)
+    }
+
+    fn start(policy: &dyn Policy, venv: &VecEnv, count: bool) -> Result<Self, nn::Error> {
+        let Some(mut normaliser) = policy.normaliser().cloned() else {
+            return Ok(Self::default());
+        };
+        let mut rows = venv.obs().to_vec();
+        for row in rows.chunks_mut(venv.obs_len()) {
+            if count {
+                normaliser.observe(row)?;
+            } else {
+                normaliser.standardise(row)?;
+            }
+        }
+        Ok(Self {
+            normaliser: Some(normaliser),
+            rows,
+        })
+    }
+
+    /// The rows the policy takes now.
+    fn rows<'a>(&'a self, venv: &'a VecEnv) -> &'a [f32] {
+        if self.normaliser.is_some() {
+            &self.rows
+        } else {
+            venv.obs()
+        }
+    }
+
+    /// The environments stepped: counts and normalises their new observations.
+    fn stepped(&mut self, venv: &VecEnv) -> Result<(), nn::Error> {
+        let Some(normaliser) = self.normaliser.as_mut() else {
+            return Ok(());
+        };
+        self.rows.copy_from_slice(venv.obs());
+        for row in self.rows.chunks_mut(venv.obs_len()) {
+            normaliser.observe(row)?;
+        }
+        Ok(())
+    }
+
+    /// A training reward as the learner trains on it.
+    fn reward(&mut self, r: f32) -> f32 {
+        match self.normaliser.as_mut() {
+            Some(n) => n.reward(r),
+            None => r,
+        }
+    }
+}
 
 /// Steps `venv` for `unroll_len` steps on `task` with actions sampled from
 /// `policy` (SPEC §3.1) and returns the unroll, including the observation and
-/// value after the last step for bootstrapping.
+/// value after the last step for bootstrapping. Categorical policies draw one uniform per
+/// action; Gaussian ones (CW10) store the unclipped sample, which the environment clips.
+/// Episode returns are raw; the unroll's rewards are normalised where `inputs` normalise.
 ///
 /// An error means the policy does not fit the environments (observation width, task).
 pub fn collect_unroll(
     policy: &dyn Policy,
     venv: &mut VecEnv,
-    task: usize,
-    policy_version: u64,
+    inputs: &mut Inputs,
+    (task, policy_version): (usize, u64),
     unroll_len: usize,
     rng: &mut impl Rng,
 ) -> Result<Unroll, nn::Error> {
     let (n_envs, obs_len) = (venv.len(), venv.obs_len());
+    let dist = policy.action_dist();
     let mut unroll = Unroll::with_capacity(task, policy_version, unroll_len, n_envs, obs_len);
+    if let ActionDist::Gaussian { dim } = dist {
+        unroll = unroll.with_action_dim(dim);
+    }
     for _ in 0..unroll_len {
-        let obs = ArrayView2::from_shape((n_envs, obs_len), venv.obs())
-            .expect("VecEnv obs are [N][obs_len]");
-        let (logits, values) = policy.infer(task, obs)?;
-        let dist = Categorical::from_logits(logits.view())?;
-        let actions = dist.sample(rng);
-        let log_probs = dist.log_prob(&actions)?;
-        unroll.obs.extend_from_slice(venv.obs());
+        let rows = inputs.rows(venv);
+        let obs = ArrayView2::from_shape((n_envs, obs_len), rows).expect("[N][obs_len] rows");
+        let (out, values) = policy.infer(task, obs)?;
+        unroll.obs.extend_from_slice(rows);
         unroll.values.extend(values.iter());
-        unroll.actions.extend_from_slice(&actions);
-        unroll.log_probs.extend(log_probs.iter());
-        for (n, s) in venv.step_discrete(&actions).iter().enumerate() {
-            unroll.rewards.push(s.reward);
+        let steps = match dist {
+            ActionDist::Categorical { .. } => {
+                let dist = Categorical::from_logits(out.view())?;
+                let actions = dist.sample(rng);
+                unroll.log_probs.extend(dist.log_prob(&actions)?.iter());
+                unroll.actions.extend_from_slice(&actions);
+                venv.step_discrete(&actions)
+            }
+            ActionDist::Gaussian { dim } => {
+                let (mean, log_std) = out.view().split_at(ndarray::Axis(1), dim);
+                let dist = DiagGaussian::new(mean, log_std)?;
+                let actions = dist.sample(rng);
+                unroll
+                    .log_probs
+                    .extend(dist.log_prob(actions.view())?.iter());
+                let flat = actions.as_slice().expect("standard layout");
+                unroll.continuous_actions.extend_from_slice(flat);
+                venv.step_continuous(flat)
+            }
+        };
+        for (n, s) in steps.iter().enumerate() {
+            unroll.rewards.push(inputs.reward(s.reward));
             unroll.dones.push(s.done);
             if let Some(ret) = s.episode_return {
                 unroll.episode_returns.push(ret);
                 unroll.episode_envs.push(n);
             }
         }
+        inputs.stepped(venv)?;
     }
-    let obs =
-        ArrayView2::from_shape((n_envs, obs_len), venv.obs()).expect("VecEnv obs are [N][obs_len]");
+    let rows = inputs.rows(venv);
+    let obs = ArrayView2::from_shape((n_envs, obs_len), rows).expect("[N][obs_len] rows");
     let (_, values) = policy.infer(task, obs)?;
-    unroll.obs.extend_from_slice(venv.obs());
+    unroll.obs.extend_from_slice(rows);
     unroll.values.extend(values.iter());
+    unroll.normaliser = inputs.normaliser.clone();
     Ok(unroll)
 }
 
@@ -67,7 +164,15 @@ mod tests {
         let net = MlpActorCritic::plain(MlpConfig::ctgraph_minigrid(venv.obs_len()), 1, &mut rng)
             .unwrap();
         let policy = MlpSnapshot::plain(&net, 8);
-        let unroll = collect_unroll(&policy, &mut venv, 2, 5, 16, &mut rng).unwrap();
+        let unroll = collect_unroll(
+            &policy,
+            &mut venv,
+            &mut Inputs::default(),
+            (2, 5),
+            16,
+            &mut rng,
+        )
+        .unwrap();
         unroll.validate().unwrap();
         assert_eq!(unroll.obs.len(), 17 * 3 * venv.obs_len());
         assert_eq!(unroll.values.len(), 17 * 3);
@@ -82,6 +187,16 @@ mod tests {
         let mut rng = Pcg64::seed_from_u64(1);
         let net = MlpActorCritic::plain(MlpConfig::ctgraph_minigrid(10), 1, &mut rng).unwrap();
         let policy = MlpSnapshot::plain(&net, 8);
-        assert!(collect_unroll(&policy, &mut venv, 0, 0, 4, &mut rng).is_err());
+        assert!(
+            collect_unroll(
+                &policy,
+                &mut venv,
+                &mut Inputs::default(),
+                (0, 0),
+                4,
+                &mut rng
+            )
+            .is_err()
+        );
     }
 }

@@ -51,7 +51,8 @@ struct GridFile {
     /// Run configs: shipped names (`ct8`, `ct12`, `ct8md`, `mg10`, `procgen`) or TOML paths
     /// (relative to the grid file).
     configs: Vec<String>,
-    /// Methods as `maskrl run --method` takes them.
+    /// Methods as `maskrl run --method` takes them, optionally with a mask kind:
+    /// `mask-ri:binary` (CW10's RI_D) runs `--method mask-ri --set mask_kind=binary`.
     methods: Vec<String>,
     seeds: Vec<u64>,
     /// Also run the STE references: the PPO baseline on each trained task alone, per seed.
@@ -158,7 +159,15 @@ fn job(
     single: Option<usize>,
 ) -> anyhow::Result<(Job, Vec<usize>)> {
     let mut args: Vec<String> = vec!["run".into(), config.into()];
+    // `mask-ri:binary`: the method on that mask kind (CW10's RI_D beside RI_C).
+    let (method, kind) = match method.split_once(':') {
+        Some((m, k)) => (m, Some(k)),
+        None => (method, None),
+    };
     args.extend(["--method".into(), method.into()]);
+    if let Some(kind) = kind {
+        args.extend(["--set".into(), format!("mask_kind={kind}")]);
+    }
     args.extend(["--seed".into(), seed.to_string()]);
     args.extend(["--out".into(), grid.out_dir.clone()]);
     if let Some(scale) = grid.scale {

@@ -20,9 +20,10 @@ use serde::Deserialize;
 use serde::de::IntoDeserializer;
 
 use actor::act::{ActorSpec, Shard};
+use evaluator::continual::EpisodeValue;
 use evaluator::follow::EvalSettings;
 use evaluator::store::{RunInfo, RunStatus, Store};
-use learner::config::{Algorithm, Method, RunConfig};
+use learner::config::{Algorithm, EvalMetric, Method, RunConfig};
 use learner::lifelong::{Engine, Links, Progress, RunPlan, Start, checkpoint};
 use learner::method::Method as LifelongMethod;
 use transport::link::ShardSink;
@@ -36,6 +37,7 @@ const BUILTIN: &[(&str, &str)] = &[
     ("ct8md", include_str!("../../configs/ct8md.toml")),
     ("mg10", include_str!("../../configs/mg10.toml")),
     ("procgen", include_str!("../../configs/procgen.toml")),
+    ("cw10", include_str!("../../configs/cw10.toml")),
 ];
 
 #[derive(clap::Args)]
@@ -229,10 +231,7 @@ impl Composed<'_> {
             None
         } else {
             let env = envs::registry::make(&plan.cfg.curriculum)?;
-            let settings = EvalSettings {
-                episodes: plan.cfg.eval.episodes,
-                max_episode_steps: plan.cfg.eval.max_episode_steps,
-            };
+            let settings = eval_settings(&plan.cfg);
             let eval_store = Store::open(plan.dir.join("results.sqlite"))?;
             Some(evaluator::follow::spawn_thread(
                 links.evals.clone(),
@@ -552,7 +551,7 @@ fn run_name(cfg: &RunConfig) -> String {
             .rsplit('/')
             .next()
             .unwrap_or("run"),
-        method_name(cfg.method).replace('_', "-"),
+        crate::report::runs::method_label(cfg),
         cfg.seed
     );
     if let Some(k) = cfg.single_task {
@@ -607,4 +606,18 @@ pub(crate) fn rfc3339_now() -> String {
         rem % 3600 / 60,
         rem % 60
     )
+}
+
+/// How the evaluator runs `cfg`'s episodes: the config's counts and metric, its seed for
+/// the samples of a stochastic policy.
+pub fn eval_settings(cfg: &RunConfig) -> EvalSettings {
+    EvalSettings {
+        episodes: cfg.eval.episodes,
+        max_steps: cfg.eval.max_episode_steps,
+        value: match cfg.eval.metric {
+            EvalMetric::Return => EpisodeValue::Return,
+            EvalMetric::Success => EpisodeValue::Success,
+        },
+        seed: cfg.seed,
+    }
 }

@@ -94,6 +94,13 @@ pub trait Env: Send {
         None
     }
 
+    /// How many leading observation features the original normalises with running
+    /// statistics, its rewards scaled alike (CW10's 39, SPEC §3.6); `None` (the default): the
+    /// observation comes scaled already and rewards pass unchanged.
+    fn running_stats_features(&self) -> Option<usize> {
+        None
+    }
+
     /// An ASCII picture of the current state, for `maskrl envs show`.
     fn render_ascii(&self) -> String;
 

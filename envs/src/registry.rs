@@ -56,6 +56,41 @@ pub fn list() -> Vec<(String, String)> {
     out
 }
 
+/// What an environment looks like to a network, without stepping it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Shape {
+    pub obs_len: usize,
+    pub action: crate::ActionSpec,
+    pub num_tasks: usize,
+    /// [`Env::running_stats_features`].
+    pub running_stats_features: Option<usize>,
+}
+
+/// The shape of `name`'s environments. For `cw10` it is known without starting a Meta-World
+/// worker (seconds each); the others are built and asked.
+pub fn shape(name: &str) -> Result<Shape, EnvError> {
+    if name == "cw10" {
+        use crate::metaworld::{ACT_DIM, OBS_DIM, TASKS};
+        return Ok(Shape {
+            obs_len: OBS_DIM + TASKS.len(),
+            action: crate::ActionSpec::Continuous {
+                dim: ACT_DIM,
+                low: -1.0,
+                high: 1.0,
+            },
+            num_tasks: TASKS.len(),
+            running_stats_features: Some(OBS_DIM),
+        });
+    }
+    let env = make(name)?;
+    Ok(Shape {
+        obs_len: env.obs_spec().len(),
+        action: env.action_spec().clone(),
+        num_tasks: env.num_tasks(),
+        running_stats_features: env.running_stats_features(),
+    })
+}
+
 /// Builds the environment called `name`.
 pub fn make(name: &str) -> Result<Box<dyn Env>, EnvError> {
     if let Some(c) = Curriculum::builtin(name) {

@@ -47,6 +47,9 @@ pub struct Step {
     pub done: bool,
     /// The episode ended only because of a time limit (the value should bootstrap).
     pub truncated: bool,
+    /// The step met the task's success criterion (Meta-World's `info['success']`); always
+    /// false for environments without one. An episode succeeds if any of its steps does.
+    pub success: bool,
 }
 
 /// Errors raised by environments and their configuration.

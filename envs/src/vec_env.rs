@@ -13,6 +13,8 @@ pub struct VecStep {
     pub episode_return: Option<f32>,
     /// On `done`: the length of the finished episode.
     pub episode_len: Option<u32>,
+    /// On `done`: whether any step of the finished episode succeeded ([`crate::Step::success`]).
+    pub episode_success: Option<bool>,
 }
 
 /// N environments stepped together, with automatic reset.
@@ -27,6 +29,7 @@ pub struct VecEnv {
     first: Vec<bool>,
     running_return: Vec<f32>,
     running_len: Vec<u32>,
+    running_success: Vec<bool>,
     last: Vec<VecStep>,
     /// Scratch: the environments whose step is in flight.
     begun: Vec<usize>,
@@ -59,6 +62,7 @@ impl VecEnv {
             first: vec![true; n],
             running_return: vec![0.0; n],
             running_len: vec![0; n],
+            running_success: vec![false; n],
             last: vec![VecStep::default(); n],
             begun: Vec::with_capacity(n),
         }
@@ -103,6 +107,7 @@ impl VecEnv {
         self.first.fill(true);
         self.running_return.fill(0.0);
         self.running_len.fill(0);
+        self.running_success.fill(false);
         Ok(())
     }
 
@@ -153,16 +158,19 @@ impl VecEnv {
         let env = &mut self.envs[i];
         self.running_return[i] += s.reward;
         self.running_len[i] += 1;
+        self.running_success[i] |= s.success;
         let mut out = VecStep {
             reward: s.reward,
             done: s.done,
             truncated: s.truncated,
             episode_return: None,
             episode_len: None,
+            episode_success: None,
         };
         if s.done {
             out.episode_return = Some(std::mem::take(&mut self.running_return[i]));
             out.episode_len = Some(std::mem::take(&mut self.running_len[i]));
+            out.episode_success = Some(std::mem::take(&mut self.running_success[i]));
             env.reset(o);
         }
         self.first[i] = s.done;

@@ -5,9 +5,12 @@
 //! evaluation can run beside training without changing any value.
 
 use ndarray::ArrayView2;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
 
 use envs::{Action, Env, EnvError};
-use nn::Policy;
+use nn::heads::gaussian::DiagGaussian;
+use nn::{ActionDist, Policy};
 
 /// Why an eval point could not be computed.
 #[derive(Debug, thiserror::Error)]
@@ -18,47 +21,99 @@ pub enum EvalError {
     Policy(#[from] nn::Error),
 }
 
-/// Greedy (argmax, first maximum) episodes of `task`; returns each episode's return.
-///
-/// `max_steps` bounds an episode that never ends under the greedy policy.
+/// What one evaluation episode is worth (SPEC §8.1).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum EpisodeValue {
+    /// The undiscounted return (CT-graph, Minigrid, ProcGen).
+    #[default]
+    Return,
+    /// 1 if any step succeeded, else 0 (Continual World).
+    Success,
+}
+
+/// How the episodes of a task are run and valued.
+#[derive(Clone, Copy, Debug)]
+pub struct EpisodeRule {
+    pub episodes: usize,
+    /// Bound on an episode that never ends (under a greedy policy, say).
+    pub max_steps: usize,
+    pub value: EpisodeValue,
+    /// Seeds the action samples of a stochastic policy; each eval point and task draws
+    /// from its own stream ([`episode_stream`]).
+    pub seed: u64,
+}
+
+/// The sampling stream of eval point `eval_index`'s episodes of `task`: reproducible, and
+/// the same whichever process evaluates.
+pub fn episode_stream(seed: u64, eval_index: u64, task: usize) -> Pcg64 {
+    let point = envs::derive_seed(envs::derive_seed(seed, 0xE7A1), eval_index);
+    Pcg64::seed_from_u64(envs::derive_seed(point, task as u64))
+}
+
+/// Episodes of `task`, each worth what `rule.value` says: greedy (argmax, first maximum) for
+/// a categorical policy, sampled for a Gaussian one as the original's
+/// `run_episode_metaworld(deterministic = False)` (SPEC §3.7). Observations are normalised
+/// with the policy's statistics, read-only (SPEC §3.6, §8.2).
 pub fn evaluate_task(
     policy: &dyn Policy,
     env: &mut dyn Env,
     task: usize,
-    episodes: usize,
-    max_steps: usize,
+    rule: &EpisodeRule,
+    rng: &mut Pcg64,
 ) -> Result<Vec<f64>, EvalError> {
     env.set_task(task)?;
     let obs_len = env.obs_spec().len();
     let mut obs = vec![0.0f32; obs_len];
-    let mut returns = Vec::with_capacity(episodes);
-    for _ in 0..episodes {
+    let mut input = vec![0.0f32; obs_len];
+    let mut values = Vec::with_capacity(rule.episodes);
+    for _ in 0..rule.episodes {
         env.reset(&mut obs);
-        let mut ret = 0.0f64;
-        for _ in 0..max_steps {
-            let view = ArrayView2::from_shape((1, obs_len), &obs).expect("one observation");
-            let (logits, _) = policy.infer(task, view)?;
-            let action = argmax(logits.row(0).as_slice().expect("contiguous logits"));
-            let s = env.step(Action::Discrete(action), &mut obs);
+        let (mut ret, mut success) = (0.0f64, false);
+        for _ in 0..rule.max_steps {
+            input.copy_from_slice(&obs);
+            if let Some(n) = policy.normaliser() {
+                n.standardise(&mut input)?;
+            }
+            let view = ArrayView2::from_shape((1, obs_len), &input).expect("one observation");
+            let (out, _) = policy.infer(task, view)?;
+            let s = match policy.action_dist() {
+                ActionDist::Categorical { .. } => {
+                    let action = argmax(out.row(0).as_slice().expect("contiguous logits"));
+                    env.step(Action::Discrete(action), &mut obs)
+                }
+                ActionDist::Gaussian { dim } => {
+                    let (mean, log_std) = out.view().split_at(ndarray::Axis(1), dim);
+                    let action = DiagGaussian::new(mean, log_std)?.sample(rng);
+                    let action = action.as_slice().expect("standard layout");
+                    env.step(Action::Continuous(action), &mut obs)
+                }
+            };
             ret += f64::from(s.reward);
+            success |= s.success;
             if s.done {
                 break;
             }
         }
-        returns.push(ret);
+        values.push(match rule.value {
+            EpisodeValue::Return => ret,
+            EpisodeValue::Success => f64::from(u8::from(success)),
+        });
     }
-    Ok(returns)
+    Ok(values)
 }
 
 /// One eval point: [`evaluate_task`] for every curriculum task of `env`, `[task][episode]`.
 pub fn evaluate_all(
     policy: &dyn Policy,
     env: &mut dyn Env,
-    episodes: usize,
-    max_steps: usize,
+    rule: &EpisodeRule,
+    eval_index: u64,
 ) -> Result<Vec<Vec<f64>>, EvalError> {
     (0..env.num_tasks())
-        .map(|task| evaluate_task(policy, env, task, episodes, max_steps))
+        .map(|task| {
+            let mut rng = episode_stream(rule.seed, eval_index, task);
+            evaluate_task(policy, env, task, rule, &mut rng)
+        })
         .collect()
 }
 

@@ -16,20 +16,14 @@ use transport::TransportError;
 use transport::board::{EvalBoard, EvalJob};
 use transport::link::{EvalSource, EvalWork};
 
-use crate::continual::{EvalError, evaluate_all};
+use crate::continual::{EpisodeRule, EvalError, evaluate_all};
 use crate::store::{EvalPoint, EvalRecord, Phase, Store, StoreError};
 
 /// How long one ask for the next eval point waits on the learner.
 const ASK_WAIT: Duration = Duration::from_secs(5);
 
-/// How the tasks are evaluated (SPEC §8.2).
-#[derive(Clone, Copy, Debug)]
-pub struct EvalSettings {
-    /// Greedy episodes per task.
-    pub episodes: usize,
-    /// Bound on an episode that never ends under the greedy policy.
-    pub max_episode_steps: usize,
-}
+/// How the tasks are evaluated (SPEC §8.2): every task's episodes at every point.
+pub type EvalSettings = EpisodeRule;
 
 /// Why the loop stopped early.
 #[derive(Debug, thiserror::Error)]
@@ -62,16 +56,13 @@ pub fn follow(
             EvalWork::Finished => break,
         };
         let t0 = Instant::now();
-        let returns = evaluate_all(
-            policy.as_ref(),
-            env,
-            settings.episodes,
-            settings.max_episode_steps,
-        )
-        .map_err(|source| FollowError::Eval {
-            eval_index: job.eval_index,
-            source,
-        })?;
+        let returns =
+            evaluate_all(policy.as_ref(), env, &settings, job.eval_index).map_err(|source| {
+                FollowError::Eval {
+                    eval_index: job.eval_index,
+                    source,
+                }
+            })?;
         if !source.still_current(&job)? {
             tracing::warn!(
                 eval_index = job.eval_index,

@@ -43,6 +43,8 @@ pub struct TrainerState {
     pub optimiser: OptimiserState,
     /// The mask-bank parameters that have had a gradient (PyTorch 1.12 zero-grad semantics).
     pub ever_had_grad: Vec<ParamKey>,
+    /// The observation and reward statistics of a normalised run (CW10), in the metadata.
+    pub normaliser: Option<nn::Normaliser>,
 }
 
 /// Per-parameter optimiser state, indexed by parameter id.
@@ -268,6 +270,12 @@ fn trainer_bytes(state: &TrainerState, dir: &Path) -> Result<Vec<u8>, Checkpoint
     }
     let keys: Vec<(usize, Option<usize>)> = state.ever_had_grad.iter().map(key_pair).collect();
     meta.insert("ever_had_grad".into(), json(&keys));
+    if let Some(n) = &state.normaliser {
+        meta.insert(
+            "normaliser".into(),
+            String::from_utf8(n.to_json()).expect("JSON is UTF-8"),
+        );
+    }
     nn::snapshot::tensors_to_bytes(&tensors, &meta).map_err(|e| error(&dir.join(TRAINER_FILE), e))
 }
 
@@ -350,11 +358,17 @@ fn parse_trainer(
             None => ParamKey::Beta { layer },
         })
         .collect();
+    let normaliser = meta
+        .get("normaliser")
+        .map(|j| nn::Normaliser::from_json(j.as_bytes()))
+        .transpose()
+        .map_err(|e| error(path, format!("metadata entry `normaliser`: {e}")))?;
     Ok(TrainerState {
         bank,
         net_params,
         optimiser,
         ever_had_grad,
+        normaliser,
     })
 }
 
@@ -411,6 +425,7 @@ mod tests {
             net_params: vec![ArrayD::from_elem(ndarray::IxDyn(&[3]), v)],
             optimiser: OptimiserState::Rmsprop(Vec::new()),
             ever_had_grad: Vec::new(),
+            normaliser: None,
         }
     }
 

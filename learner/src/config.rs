@@ -262,6 +262,18 @@ pub struct EvalConfig {
     /// their own (Minigrid within 4·S² steps) and ProcGen's within its time limit, so the
     /// default only guards against a broken environment; smoke runs lower it.
     pub max_episode_steps: usize,
+    /// What an eval episode is worth: its return (CT, MG, ProcGen) or, for Continual World,
+    /// `"success"`: 1 if any step succeeded (SPEC §8.1).
+    pub metric: EvalMetric,
+}
+
+/// The value of one evaluation episode (SPEC §8.1).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EvalMetric {
+    #[default]
+    Return,
+    Success,
 }
 
 mod defaults {
@@ -310,6 +322,7 @@ impl Default for EvalConfig {
             interval_iterations: 10,
             episodes: 10,
             max_episode_steps: 10_000,
+            metric: EvalMetric::Return,
         }
     }
 }
@@ -353,6 +366,16 @@ pub struct ConfigError {
 }
 
 impl RunConfig {
+    /// The mask kind the paper's runs of this curriculum use: continuous on CW10 (RI_C, LC,
+    /// BLC; `GaussianActorCriticNet_SS`), binary elsewhere.
+    pub fn paper_mask_kind(&self) -> MaskKindConfig {
+        if self.curriculum == "cw10" {
+            MaskKindConfig::Continuous
+        } else {
+            MaskKindConfig::Binary
+        }
+    }
+
     /// Parses TOML text and validates it.
     pub fn from_toml(text: &str) -> Result<Self, String> {
         Self::from_toml_with(text, &[])

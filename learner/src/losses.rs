@@ -108,6 +108,69 @@ pub fn ppo_categorical(
     (loss, OutputGrads { d_logits, d_values })
 }
 
+/// Clipped-surrogate PPO loss for a diagonal Gaussian policy (CW10, SPEC §3.3): as
+/// [`ppo_categorical`], with log π and H summed over the action dimensions. `rows` is the
+/// network's output row, μ then the clamped log σ (`[B, 2D]`); `actions` are the unclipped
+/// samples the actor stored, `[B, D]`. The output gradient row is ∂L/∂μ then ∂L/∂log σ.
+pub fn ppo_gaussian(
+    rows: ArrayView2<f32>,
+    values: ArrayView1<f32>,
+    actions: ArrayView2<f32>,
+    log_prob_old: ArrayView1<f32>,
+    advantages: ArrayView1<f32>,
+    returns: ArrayView1<f32>,
+    coef: PpoCoefficients,
+) -> (PpoLoss, OutputGrads) {
+    let (b, width) = rows.dim();
+    let dim = actions.ncols();
+    assert!(b > 0, "empty minibatch");
+    assert_eq!(width, 2 * dim, "the output row is μ then log σ");
+    assert_eq!(actions.nrows(), b, "actions: one row per sample");
+    let inv_b = 1.0 / b as f32;
+    let (lo, hi) = (1.0 - coef.ratio_clip, 1.0 + coef.ratio_clip);
+    let (mean, log_std) = rows.split_at(ndarray::Axis(1), dim);
+    let dist = nn::heads::gaussian::DiagGaussian::new(mean, log_std).expect("one shape");
+    let log_p = dist.log_prob(actions).expect("one shape");
+    let entropy = dist.entropy();
+
+    let mut d_log_p = Array1::<f32>::zeros(b);
+    let mut loss = PpoLoss::default();
+    let mut d_values = Array1::<f32>::zeros(b);
+    for i in 0..b {
+        let ratio = (log_p[i] - log_prob_old[i]).exp();
+        let adv = advantages[i];
+        let surr1 = ratio * adv;
+        let surr2 = ratio.clamp(lo, hi) * adv;
+        // As in `ppo_categorical`: the gradient goes to the smaller branch.
+        let d_obj_d_logp = if surr1 <= surr2 || (lo < ratio && ratio < hi) {
+            surr1
+        } else {
+            0.0
+        };
+        loss.pg -= surr1.min(surr2) * inv_b;
+        loss.approx_kl += (log_prob_old[i] - log_p[i]) * inv_b;
+        loss.clipfrac += f32::from(u8::from(ratio < lo || ratio > hi)) * inv_b;
+        loss.entropy += entropy[i] * inv_b;
+        d_log_p[i] = -d_obj_d_logp * inv_b;
+        let err = returns[i] - values[i];
+        loss.value += 0.5 * err * err * inv_b;
+        d_values[i] = -err * inv_b;
+    }
+    loss.total = loss.pg - coef.entropy_weight * loss.entropy + loss.value;
+    let d_entropy = Array1::from_elem(b, -coef.entropy_weight * inv_b);
+    let mut d_rows = Array2::<f32>::zeros((b, width));
+    let (d_mean, d_log_std) = d_rows.view_mut().split_at(ndarray::Axis(1), dim);
+    dist.backward(actions, d_log_p.view(), d_entropy.view(), d_mean, d_log_std)
+        .expect("one shape");
+    (
+        loss,
+        OutputGrads {
+            d_logits: d_rows,
+            d_values,
+        },
+    )
+}
+
 /// IMPALA loss terms (SPEC §4.5): **sums** over the T×B samples.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct ImpalaLoss {
@@ -257,6 +320,44 @@ mod tests {
         assert!(loss.clipfrac > 0.0, "the case must exercise clipping");
         let (dl, dv) = fd(&logits, &values, &f);
         close(&g.d_logits, &dl, 2e-3);
+        for (x, y) in g.d_values.iter().zip(&dv) {
+            assert!((f64::from(*x) - y).abs() < 2e-3);
+        }
+    }
+
+    #[test]
+    fn gaussian_ppo_gradients_match_finite_differences() {
+        // μ (2 dims) then log σ (2 dims) per row.
+        let rows = array![
+            [0.3f32, -0.2, -0.1, 0.2],
+            [1.0, 0.5, 0.3, -0.4],
+            [0.0, 0.2, -0.6, 0.0],
+        ];
+        let values = array![0.5f32, -0.3, 0.2];
+        let actions = array![[0.5f32, -0.1], [0.2, 1.4], [-0.3, 0.1]];
+        let log_prob_old = array![-1.9f32, -3.5, -0.9];
+        let adv = array![1.0f32, -0.7, 0.3];
+        let ret = array![1.0f32, 0.0, 0.5];
+        let coef = PpoCoefficients {
+            ratio_clip: 0.2,
+            entropy_weight: 0.005,
+        };
+        let run = |r: &Array2<f32>, v: &Array1<f32>| {
+            ppo_gaussian(
+                r.view(),
+                v.view(),
+                actions.view(),
+                log_prob_old.view(),
+                adv.view(),
+                ret.view(),
+                coef,
+            )
+        };
+        let (loss, g) = run(&rows, &values);
+        assert!(loss.clipfrac > 0.0, "the case must exercise clipping");
+        assert!(loss.clipfrac < 1.0, "and the unclipped branch");
+        let (dr, dv) = fd(&rows, &values, &|r, v| run(r, v).0.total);
+        close(&g.d_logits, &dr, 2e-3);
         for (x, y) in g.d_values.iter().zip(&dv) {
             assert!((f64::from(*x) - y).abs() < 2e-3);
         }

@@ -8,7 +8,7 @@ use rand::seq::SliceRandom;
 
 use crate::config::PpoConfig;
 use crate::gae::{MASK_LRL_ADVANTAGE_STD_EPS, normalize_advantages, returns_and_advantages};
-use crate::losses::{PpoCoefficients, PpoLoss, ppo_categorical};
+use crate::losses::{PpoCoefficients, PpoLoss, ppo_categorical, ppo_gaussian};
 use crate::method::{Method, TrainerEvents};
 use crate::trainer::TrainablePolicy;
 use transport::Unroll;
@@ -140,17 +140,40 @@ pub(crate) fn minibatch_backward(
             .copy_from_slice(&unroll.obs[i * obs_len..(i + 1) * obs_len]);
     }
     let gather = |src: &[f32]| Array1::from_iter(chunk.iter().map(|&i| src[i]));
-    let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
-    let (logits, v) = policy.forward_train(unroll.task, rows.view())?;
-    let (loss, grads) = ppo_categorical(
-        logits.view(),
-        v.view(),
-        &actions,
-        gather(&unroll.log_probs).view(),
-        gather(s.advantages).view(),
-        gather(s.returns).view(),
-        coef,
-    );
+    let (out, v) = policy.forward_train(unroll.task, rows.view())?;
+    let (loss, grads) = if unroll.action_dim == 0 {
+        let actions: Vec<usize> = chunk.iter().map(|&i| unroll.actions[i]).collect();
+        ppo_categorical(
+            out.view(),
+            v.view(),
+            &actions,
+            gather(&unroll.log_probs).view(),
+            gather(s.advantages).view(),
+            gather(s.returns).view(),
+            coef,
+        )
+    } else {
+        let d = unroll.action_dim;
+        let actions = Array2::from_shape_fn((chunk.len(), d), |(row, j)| {
+            unroll.continuous_action(chunk[row])[j]
+        });
+        if out.ncols() != 2 * d {
+            return Err(crate::ErrorKind::Network(format!(
+                "the unroll has {d} continuous action values; the policy's output row has {}",
+                out.ncols()
+            ))
+            .into());
+        }
+        ppo_gaussian(
+            out.view(),
+            v.view(),
+            actions.view(),
+            gather(&unroll.log_probs).view(),
+            gather(s.advantages).view(),
+            gather(s.returns).view(),
+            coef,
+        )
+    };
     policy.backward(&grads)?;
     Ok(loss)
 }

@@ -9,12 +9,14 @@ use ndarray::{Array1, Array2, ArrayD, ArrayView2, ArrayViewMutD};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
-use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig};
+use nn::arch::{
+    CwConfig, GaussianActorCritic, MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig,
+};
 use nn::maskbank::{MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
 use nn::optim::{Adam, AdamConfig, ParamGrad, Rmsprop, RmspropConfig, all_params, clip_grad_norm};
 use nn::policy::{MaskedPolicy, ZeroGrad};
 use nn::wire::PolicyWeights;
-use nn::{NetSnapshot, Policy, RowNet, Threads};
+use nn::{NetSnapshot, NormalisedPolicy, Normaliser, Policy, RowNet, Threads};
 
 use crate::checkpoint::{OptimiserState, TrainerState};
 use crate::config::{ImpalaRunConfig, MaskKindConfig, Method, OptimizerKind, PpoConfig};
@@ -65,6 +67,18 @@ pub trait TrainablePolicy {
     fn state(&self) -> TrainerState;
     /// Continues from a checkpoint's state (same method, shapes and optimiser).
     fn restore(&mut self, state: TrainerState) -> Result<(), Error>;
+    /// The observation and reward statistics of a normalised run ([`Normalised`]).
+    fn normaliser(&self) -> Option<&Normaliser> {
+        None
+    }
+    /// Adopts the statistics an actor counted with its rollout: published with the next
+    /// policy, checkpointed. Only a normalised run takes them.
+    fn set_normaliser(&mut self, _normaliser: Normaliser) -> Result<(), Error> {
+        Err(ErrorKind::Network(
+            "an unroll carries normaliser statistics, but the run does not normalise".into(),
+        )
+        .into())
+    }
 }
 
 /// A plain network's parameters and, mutable, the gradients of its last backward.
@@ -246,6 +260,168 @@ pub fn for_procgen(
     };
     let net = NatureCnn::masked(config)?;
     Ok(Box::new(Masked::new(net, bank, optimiser, slots)?))
+}
+
+/// Builds the Continual World Gaussian actor-critic (SPEC §2.2) and optimiser for `method`
+/// on observations of width `obs_dim` (39 features and the one-hot label) with `action_dim`
+/// actions; EWC_MH has a mean, log-std and value head per task. As mask-lrl's PPO code,
+/// unseen tasks use mask 0 and new tasks initialise their β row.
+pub fn for_cw(
+    method: Method,
+    mask_kind: MaskKindConfig,
+    (obs_dim, action_dim, n_tasks): (usize, usize, usize),
+    seed: u64,
+    optimiser: impl Into<OptimiserSpec>,
+) -> Result<Box<dyn TrainablePolicy + Send>, Error> {
+    let config = CwConfig {
+        input_dim: obs_dim,
+        action_dim,
+        ..CwConfig::cw10()
+    };
+    let optimiser = Optimiser::new(optimiser)?;
+    let Some(mask_method) = mask_method(method) else {
+        let mut rng = Pcg64::seed_from_u64(seed);
+        let net = GaussianActorCritic::plain(config, method.heads(n_tasks), &mut rng)?;
+        return Ok(Box::new(Plain::new(net, optimiser)));
+    };
+    let bank = MaskBankConfig {
+        method: mask_method,
+        kind: mask_kind_of(mask_kind),
+        seed,
+        unseen_task_policy: UnseenTaskPolicy::MaskZero,
+        init_beta_on_new_task: true,
+    };
+    let net = GaussianActorCritic::masked(config)?;
+    Ok(Box::new(Masked::new(net, bank, optimiser, Vec::new())?))
+}
+
+/// A trainer whose inputs are normalised with running statistics (CW10, SPEC §3.6): the
+/// statistics the actors count come back with their unrolls, and travel with every snapshot,
+/// publication and checkpoint of the policy; the network is `inner`'s.
+pub struct Normalised {
+    inner: Box<dyn TrainablePolicy + Send>,
+    normaliser: Normaliser,
+}
+
+impl Normalised {
+    /// `inner` with fresh statistics over the first `features` observation values.
+    pub fn new(inner: Box<dyn TrainablePolicy + Send>, features: usize) -> Self {
+        Self {
+            inner,
+            normaliser: Normaliser::new(features),
+        }
+    }
+}
+
+impl TrainablePolicy for Normalised {
+    fn forward_train(
+        &mut self,
+        task: usize,
+        obs: ArrayView2<'_, f32>,
+    ) -> Result<(Array2<f32>, Array1<f32>), Error> {
+        self.inner.forward_train(task, obs)
+    }
+
+    fn backward(&mut self, grads: &OutputGrads) -> Result<(), Error> {
+        self.inner.backward(grads)
+    }
+
+    fn step(&mut self, max_grad_norm: f32) -> Result<f32, Error> {
+        self.inner.step(max_grad_norm)
+    }
+
+    fn start_task(&mut self, task: usize) -> Result<(), Error> {
+        self.inner.start_task(task)
+    }
+
+    fn end_task(&mut self) -> Result<(), Error> {
+        self.inner.end_task()
+    }
+
+    fn plain_params(&mut self) -> Option<ParamsAndGrads<'_>> {
+        self.inner.plain_params()
+    }
+
+    fn snapshot(&self, n_tasks: usize, tasks: &[usize]) -> Result<Arc<dyn Policy>, Error> {
+        Ok(Arc::new(NormalisedPolicy {
+            inner: self.inner.snapshot(n_tasks, tasks)?,
+            normaliser: self.normaliser.clone(),
+        }))
+    }
+
+    fn publish(&self, tasks: &[usize]) -> Result<PolicyWeights, Error> {
+        Ok(self
+            .inner
+            .publish(tasks)?
+            .with_normaliser(Some(self.normaliser.clone())))
+    }
+
+    fn snapshot_from(
+        &self,
+        weights: PolicyWeights,
+        n_tasks: usize,
+    ) -> Result<Arc<dyn Policy>, Error> {
+        let (weights, normaliser) = weights.split_normaliser();
+        let Some(normaliser) = normaliser else {
+            return Err(ErrorKind::Network(
+                "weights without normaliser statistics were sent to a normalised run".into(),
+            )
+            .into());
+        };
+        self.check_width(&normaliser)?;
+        Ok(Arc::new(NormalisedPolicy {
+            inner: self.inner.snapshot_from(weights, n_tasks)?,
+            normaliser,
+        }))
+    }
+
+    fn set_lr(&mut self, lr: f32) -> Result<(), Error> {
+        self.inner.set_lr(lr)
+    }
+
+    fn state(&self) -> TrainerState {
+        TrainerState {
+            normaliser: Some(self.normaliser.clone()),
+            ..self.inner.state()
+        }
+    }
+
+    fn restore(&mut self, mut state: TrainerState) -> Result<(), Error> {
+        let Some(normaliser) = state.normaliser.take() else {
+            return Err(ErrorKind::Network(
+                "the checkpoint holds no normaliser statistics, but the run normalises".into(),
+            )
+            .into());
+        };
+        self.check_width(&normaliser)?;
+        self.inner.restore(state)?;
+        self.normaliser = normaliser;
+        Ok(())
+    }
+
+    fn normaliser(&self) -> Option<&Normaliser> {
+        Some(&self.normaliser)
+    }
+
+    fn set_normaliser(&mut self, normaliser: Normaliser) -> Result<(), Error> {
+        self.check_width(&normaliser)?;
+        self.normaliser = normaliser;
+        Ok(())
+    }
+}
+
+impl Normalised {
+    fn check_width(&self, n: &Normaliser) -> Result<(), Error> {
+        let want = self.normaliser.obs.width();
+        if n.obs.width() != want {
+            return Err(ErrorKind::Network(format!(
+                "normaliser statistics over {} features; the run normalises {want}",
+                n.obs.width()
+            ))
+            .into());
+        }
+        Ok(())
+    }
 }
 
 fn mask_method(method: Method) -> Option<MaskMethod> {
@@ -464,6 +640,7 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
             net_params: Vec::new(),
             optimiser: self.optimiser.state(),
             ever_had_grad: self.policy.ever_had_grad().iter().copied().collect(),
+            normaliser: None,
         }
     }
 
@@ -603,6 +780,7 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Plain<N> {
             net_params: self.net.params().to_vec(),
             optimiser: self.optimiser.state(),
             ever_had_grad: Vec::new(),
+            normaliser: None,
         }
     }
 

@@ -341,3 +341,104 @@ fn a_multi_head_network_acts_with_each_tasks_own_heads() {
     assert_eq!(params.len(), grads.len());
     assert!(params.len() > 8, "a body and three head sets");
 }
+
+/// A continuous bandit for the CW10 Gaussian actor-critic: reward −Σ(a − 0.5)², every step
+/// an episode; actions are sampled from the snapshot as the actors sample them.
+fn gaussian_bandit_unroll(
+    policy: &mut dyn TrainablePolicy,
+    task: usize,
+    steps: usize,
+    rng: &mut Pcg64,
+) -> Unroll {
+    use nn::heads::gaussian::DiagGaussian;
+    let (n_envs, obs_dim, dim) = (2, 49, 4);
+    let mut u = Unroll::with_capacity(task, 0, steps, n_envs, obs_dim).with_action_dim(dim);
+    let snapshot = policy.snapshot(10, &[task]).unwrap();
+    let obs = Array2::from_shape_fn((n_envs, obs_dim), |(n, i)| {
+        if i >= 39 {
+            f32::from(u8::from(i - 39 == task))
+        } else {
+            ((n * 5 + i) % 7) as f32 / 7.0 - 0.4
+        }
+    });
+    for t in 0..=steps {
+        let (rows, values) = snapshot.infer(task, obs.view()).unwrap();
+        u.obs.extend(obs.iter());
+        u.values.extend(values.iter());
+        if t == steps {
+            break;
+        }
+        let (mean, log_std) = rows.view().split_at(ndarray::Axis(1), dim);
+        let dist = DiagGaussian::new(mean, log_std).unwrap();
+        let a = dist.sample(rng);
+        u.log_probs.extend(dist.log_prob(a.view()).unwrap().iter());
+        for row in a.rows() {
+            u.rewards.push(
+                -row.iter()
+                    .map(|&x| (x.clamp(-1.0, 1.0) - 0.5).powi(2))
+                    .sum::<f32>(),
+            );
+            u.dones.push(true);
+        }
+        u.continuous_actions.extend(a.iter());
+    }
+    u.validate().unwrap();
+    u
+}
+
+fn mean_action(policy: &dyn TrainablePolicy, task: usize) -> f32 {
+    let snap = policy.snapshot(10, &[task]).unwrap();
+    let obs = Array2::from_shape_fn((1, 49), |(_, i)| {
+        if i >= 39 {
+            f32::from(u8::from(i - 39 == task))
+        } else {
+            (i % 7) as f32 / 7.0 - 0.4
+        }
+    });
+    let (rows, _) = snap.infer(task, obs.view()).unwrap();
+    rows.row(0).iter().take(4).sum::<f32>() / 4.0
+}
+
+/// Gaussian PPO (SPEC §3.3, CW10's Adam) moves the mean action towards the reward for the
+/// plain network, EWC_MH's task heads and the continuous masks.
+#[test]
+fn gaussian_ppo_moves_the_mean_action_towards_the_reward() {
+    use learner::config::OptimizerKind;
+    use learner::trainer::for_cw;
+    for (method, kind) in [
+        (Method::Ppo, MaskKindConfig::Binary),
+        (Method::EwcMh, MaskKindConfig::Binary),
+        (Method::MaskRi, MaskKindConfig::Binary),
+        (Method::MaskLc, MaskKindConfig::Continuous),
+    ] {
+        let cfg = PpoConfig {
+            lr: 1e-3,
+            optimizer: OptimizerKind::Adam,
+            gae_tau: 0.97,
+            entropy_weight: 0.005,
+            ratio_clip: 0.2,
+            rollout_len: 32,
+            n_workers: 2,
+            epochs: 4,
+            n_minibatches: 4,
+            batcher_resets_each_epoch: true,
+            ..PpoConfig::default()
+        };
+        let mut policy = for_cw(method, kind, (49, 4, 10), 7, &cfg).unwrap();
+        let mut rng = Pcg64::seed_from_u64(11);
+        policy.start_task(0).unwrap();
+        policy.end_task().unwrap();
+        policy.start_task(1).unwrap();
+        let before = mean_action(policy.as_ref(), 1);
+        for _ in 0..30 {
+            let u = gaussian_bandit_unroll(policy.as_mut(), 1, cfg.rollout_len, &mut rng);
+            let stats = ppo_update(policy.as_mut(), &u, &cfg, &mut rng).unwrap();
+            assert!(stats.grad_norm.is_finite() && stats.loss.total.is_finite());
+        }
+        let after = mean_action(policy.as_ref(), 1);
+        assert!(
+            (after - 0.5).abs() < (before - 0.5).abs() - 0.1,
+            "{method:?} {kind:?}: mean action {before} → {after} (target 0.5)"
+        );
+    }
+}

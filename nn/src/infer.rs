@@ -12,18 +12,51 @@ use std::sync::Mutex;
 
 use ndarray::{Array1, Array2, ArrayD, ArrayView1, ArrayView2, ArrayViewD};
 
-use crate::arch::{MlpActorCritic, NatureCnn, Network};
+use crate::arch::{GaussianActorCritic, MlpActorCritic, NatureCnn, Network};
 use crate::error::{Error, Result};
 use crate::maskbank::{MaskBank, MaskBankError};
 use crate::matmul::Threads;
+use crate::normalise::Normaliser;
+
+/// What a policy's output row parameterises.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ActionDist {
+    /// Logits of `n` discrete actions.
+    Categorical { n: usize },
+    /// A diagonal Gaussian over `dim` continuous actions: the row is μ (`dim` values) then the
+    /// clamped log σ (`dim` values), SPEC §2.2.
+    Gaussian { dim: usize },
+}
+
+impl ActionDist {
+    /// Width of the output row.
+    pub fn width(self) -> usize {
+        match self {
+            ActionDist::Categorical { n } => n,
+            ActionDist::Gaussian { dim } => 2 * dim,
+        }
+    }
+}
 
 /// A policy that maps observations to action logits and state values.
 pub trait Policy: Send + Sync {
     /// Width of one observation row.
     fn obs_dim(&self) -> usize;
-    /// Number of discrete actions (the logits' width).
+    /// Width of the output row (the number of discrete actions for a categorical policy).
     fn n_actions(&self) -> usize;
-    /// Logits `[B, A]` and values `[B]` of `obs` (`[B, obs_dim]`) for `task`.
+    /// What the output row parameterises.
+    fn action_dist(&self) -> ActionDist {
+        ActionDist::Categorical {
+            n: self.n_actions(),
+        }
+    }
+    /// The observation and reward statistics the policy was trained with, where its inputs
+    /// are normalised (CW10, SPEC §3.6); callers standardise observations with them.
+    fn normaliser(&self) -> Option<&Normaliser> {
+        None
+    }
+    /// Output rows `[B, width]` (logits, or μ and log σ) and values `[B]` of `obs`
+    /// (`[B, obs_dim]`, normalised where [`Policy::normaliser`] says) for `task`.
     fn infer(&self, task: usize, obs: ArrayView2<'_, f32>) -> Result<(Array2<f32>, Array1<f32>)>;
 }
 
@@ -31,8 +64,15 @@ pub trait Policy: Send + Sync {
 pub trait RowNet: Network + Clone + Send + fmt::Debug {
     /// Width of one observation row.
     fn obs_dim(&self) -> usize;
+    /// Width of the output row.
     fn n_actions(&self) -> usize;
-    /// Logits `[B, A]` and values `[B]`, keeping what `backward_rows` needs.
+    /// What the output row parameterises.
+    fn action_dist(&self) -> ActionDist {
+        ActionDist::Categorical {
+            n: self.n_actions(),
+        }
+    }
+    /// Output rows `[B, width]` and values `[B]`, keeping what `backward_rows` needs.
     fn forward_rows(
         &mut self,
         effective: &[ArrayViewD<'_, f32>],
@@ -135,6 +175,80 @@ impl RowNet for NatureCnn {
     }
 }
 
+/// Continual World rows: normalised observation ++ one-hot task label (SPEC §2.2); the output
+/// row is μ then the clamped log σ, and its gradient row is ∂L/∂μ then ∂L/∂log σ.
+impl RowNet for GaussianActorCritic {
+    fn obs_dim(&self) -> usize {
+        self.config().input_dim
+    }
+
+    fn n_actions(&self) -> usize {
+        2 * self.config().action_dim
+    }
+
+    fn action_dist(&self) -> ActionDist {
+        ActionDist::Gaussian {
+            dim: self.config().action_dim,
+        }
+    }
+
+    fn forward_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        obs: ArrayView2<'_, f32>,
+    ) -> Result<(Array2<f32>, Array1<f32>)> {
+        let out = self.forward(effective, obs)?;
+        let dist = ndarray::concatenate(ndarray::Axis(1), &[out.mean, out.log_std])
+            .expect("mean and log-std have one shape");
+        Ok((dist, out.value.to_owned()))
+    }
+
+    fn backward_rows(
+        &mut self,
+        effective: &[ArrayViewD<'_, f32>],
+        d_rows: ArrayView2<'_, f32>,
+        d_values: ArrayView1<'_, f32>,
+    ) -> Result<()> {
+        let dim = self.config().action_dim;
+        crate::error::check_shape(
+            "gaussian output gradients",
+            d_rows.shape(),
+            &[d_rows.nrows(), 2 * dim],
+        )?;
+        let (d_mean, d_log_std) = d_rows.split_at(ndarray::Axis(1), dim);
+        self.backward(effective, d_mean, d_log_std, d_values)
+            .map(|_| ())
+    }
+}
+
+/// A policy whose inputs are normalised with `normaliser`'s statistics (pinned with it).
+pub struct NormalisedPolicy {
+    pub inner: std::sync::Arc<dyn Policy>,
+    pub normaliser: Normaliser,
+}
+
+impl Policy for NormalisedPolicy {
+    fn obs_dim(&self) -> usize {
+        self.inner.obs_dim()
+    }
+
+    fn n_actions(&self) -> usize {
+        self.inner.n_actions()
+    }
+
+    fn action_dist(&self) -> ActionDist {
+        self.inner.action_dist()
+    }
+
+    fn normaliser(&self) -> Option<&Normaliser> {
+        Some(&self.normaliser)
+    }
+
+    fn infer(&self, task: usize, obs: ArrayView2<'_, f32>) -> Result<(Array2<f32>, Array1<f32>)> {
+        self.inner.infer(task, obs)
+    }
+}
+
 /// A frozen copy of a [`RowNet`].
 ///
 /// Mask form: one list of effective weights per curriculum task, taken from the bank at
@@ -149,6 +263,8 @@ pub struct NetSnapshot<N: RowNet> {
     n_tasks: usize,
     obs_dim: usize,
     n_actions: usize,
+    action_dist: ActionDist,
+    normaliser: Option<Normaliser>,
     /// The forward pass keeps activations in the network's buffers, hence the lock; actors
     /// and the evaluator each hold their own snapshot, so it is rarely contended.
     net: Mutex<N>,
@@ -238,6 +354,8 @@ impl<N: RowNet> NetSnapshot<N> {
             n_tasks,
             obs_dim: RowNet::obs_dim(&net),
             n_actions: RowNet::n_actions(&net),
+            action_dist: RowNet::action_dist(&net),
+            normaliser: None,
             net: Mutex::new(net),
         }
     }
@@ -245,6 +363,12 @@ impl<N: RowNet> NetSnapshot<N> {
     /// Number of tasks the snapshot answers for.
     pub fn n_tasks(&self) -> usize {
         self.n_tasks
+    }
+
+    /// The snapshot with the observation statistics its inputs are normalised with.
+    pub fn with_normaliser(mut self, normaliser: Option<Normaliser>) -> Self {
+        self.normaliser = normaliser;
+        self
     }
 }
 
@@ -255,6 +379,14 @@ impl<N: RowNet> Policy for NetSnapshot<N> {
 
     fn n_actions(&self) -> usize {
         self.n_actions
+    }
+
+    fn action_dist(&self) -> ActionDist {
+        self.action_dist
+    }
+
+    fn normaliser(&self) -> Option<&Normaliser> {
+        self.normaliser.as_ref()
     }
 
     fn infer(&self, task: usize, obs: ArrayView2<'_, f32>) -> Result<(Array2<f32>, Array1<f32>)> {

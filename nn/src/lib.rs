@@ -32,6 +32,7 @@ pub mod init;
 pub mod layers;
 pub mod maskbank;
 pub mod matmul;
+pub mod normalise;
 pub mod optim;
 pub mod policy;
 pub mod snapshot;
@@ -45,5 +46,6 @@ pub(crate) mod gradcheck;
 
 pub use buffer::Buffer;
 pub use error::{Error, ErrorKind, Result};
-pub use infer::{MlpSnapshot, NetSnapshot, Policy, RowNet};
+pub use infer::{ActionDist, MlpSnapshot, NetSnapshot, NormalisedPolicy, Policy, RowNet};
 pub use matmul::{Threads, set_thread_budget};
+pub use normalise::Normaliser;

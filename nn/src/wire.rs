@@ -19,6 +19,7 @@ use crate::bitpack::BitMasks;
 use crate::error::{Error, Result};
 use crate::infer::{NetSnapshot, RowNet};
 use crate::maskbank::{MaskBank, MaskKind};
+use crate::normalise::Normaliser;
 use crate::snapshot::{tensors_from_bytes, tensors_to_bytes};
 
 /// A policy's weights for some curriculum tasks.
@@ -37,6 +38,11 @@ pub enum PolicyWeights {
     },
     /// The plain network's parameters (one network for every task).
     Plain { params: Vec<ArrayD<f32>> },
+    /// Weights whose inputs are normalised with `normaliser`'s statistics (CW10).
+    Normalised {
+        normaliser: Normaliser,
+        weights: Box<PolicyWeights>,
+    },
 }
 
 #[derive(Serialize, Deserialize)]
@@ -80,8 +86,45 @@ impl PolicyWeights {
         })
     }
 
+    /// The weights without their normaliser, and it.
+    pub fn split_normaliser(self) -> (PolicyWeights, Option<Normaliser>) {
+        match self {
+            PolicyWeights::Normalised {
+                normaliser,
+                weights,
+            } => (*weights, Some(normaliser)),
+            w => (w, None),
+        }
+    }
+
+    /// `self` with `normaliser` (replacing any it had), or without one.
+    pub fn with_normaliser(self, normaliser: Option<Normaliser>) -> PolicyWeights {
+        let (weights, _) = self.split_normaliser();
+        match normaliser {
+            Some(normaliser) => PolicyWeights::Normalised {
+                normaliser,
+                weights: Box::new(weights),
+            },
+            None => weights,
+        }
+    }
+
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let (tag, header, payload) = match self {
+            // `N`, the statistics' JSON length (u32 LE) and JSON, then the inner encoding.
+            PolicyWeights::Normalised {
+                normaliser,
+                weights,
+            } => {
+                let json = normaliser.to_json();
+                let inner = weights.to_bytes()?;
+                let mut out = Vec::with_capacity(5 + json.len() + inner.len());
+                out.push(b'N');
+                out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+                out.extend_from_slice(&json);
+                out.extend_from_slice(&inner);
+                return Ok(out);
+            }
             PolicyWeights::Bits { tasks, slots, bits } => (
                 b'B',
                 Header {
@@ -147,6 +190,14 @@ impl PolicyWeights {
             .get(5..)
             .filter(|b| b.len() >= len)
             .ok_or_else(|| bad(format!("the header claims {len} bytes")))?;
+        if bytes[0] == b'N' {
+            let normaliser = Normaliser::from_json(&body[..len])?;
+            let weights = PolicyWeights::from_bytes(&body[len..])?;
+            if matches!(weights, PolicyWeights::Normalised { .. }) {
+                return Err(bad("a normaliser inside a normaliser".into()));
+            }
+            return Ok(weights.with_normaliser(Some(normaliser)));
+        }
         let header: Header =
             serde_json::from_slice(&body[..len]).map_err(|e| bad(format!("header: {e}")))?;
         let payload = &body[len..];
@@ -206,6 +257,12 @@ impl PolicyWeights {
     /// the sender's), answering for curriculum tasks `0..n_tasks`.
     pub fn into_snapshot<N: RowNet>(self, net: &N, n_tasks: usize) -> Result<NetSnapshot<N>> {
         match self {
+            PolicyWeights::Normalised {
+                normaliser,
+                weights,
+            } => Ok(weights
+                .into_snapshot(net, n_tasks)?
+                .with_normaliser(Some(normaliser))),
             PolicyWeights::Bits { tasks, slots, bits } => {
                 let weights = slots
                     .iter()

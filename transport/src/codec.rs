@@ -66,7 +66,10 @@ pub struct UnrollShape {
     pub n_envs: usize,
     pub obs_len: usize,
     pub n_tasks: usize,
+    /// Discrete actions `0..n_actions` (when `action_dim` is 0).
     pub n_actions: usize,
+    /// 0: discrete actions; D > 0: continuous actions of D values.
+    pub action_dim: usize,
 }
 
 /// The wire form of `unroll`. Its float blocks become the message's bytes without a copy (on
@@ -90,6 +93,12 @@ pub fn encode(unroll: Unroll, origin: Origin) -> v1::Unroll {
             None => f32_bytes(unroll.obs),
         },
         actions: u32_bytes(unroll.actions.iter().map(|&a| a as u32)),
+        action_dim: unroll.action_dim as u32,
+        continuous_actions: f32_bytes(unroll.continuous_actions),
+        normaliser: unroll
+            .normaliser
+            .map(|n| n.to_json().into())
+            .unwrap_or_default(),
         log_probs: f32_bytes(unroll.log_probs),
         values: f32_bytes(unroll.values),
         rewards: f32_bytes(unroll.rewards),
@@ -142,10 +151,31 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
             ));
         }
     };
-    let actions: Vec<usize> = u32s("actions", &msg.actions, t * n)?
+    check("action_dim", msg.action_dim as usize, shape.action_dim)?;
+    let discrete_steps = if shape.action_dim == 0 { t * n } else { 0 };
+    let actions: Vec<usize> = u32s("actions", &msg.actions, discrete_steps)?
         .into_iter()
         .map(|a| a as usize)
         .collect();
+    let continuous_actions = f32s(
+        "continuous_actions",
+        &msg.continuous_actions,
+        t * n * shape.action_dim,
+    )?;
+    let normaliser = if msg.normaliser.is_empty() {
+        None
+    } else {
+        let n = nn::Normaliser::from_json(&msg.normaliser)
+            .map_err(|e| TransportError::invalid("normaliser", "<json>", e.to_string()))?;
+        if n.obs.width() > d {
+            return Err(TransportError::invalid(
+                "normaliser",
+                n.obs.width(),
+                format!("normalises more features than the {d} of an observation"),
+            ));
+        }
+        Some(n)
+    };
     if let Some(&bad) = actions.iter().find(|&&a| a >= shape.n_actions) {
         return Err(TransportError::invalid(
             "actions",
@@ -188,6 +218,7 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
         ("log_probs", &log_probs),
         ("values", &values),
         ("rewards", &rewards),
+        ("continuous_actions", &continuous_actions),
     ]) {
         if !all_finite(xs) {
             let bad = xs
@@ -205,6 +236,9 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
         obs_len: d,
         obs,
         actions,
+        action_dim: shape.action_dim,
+        continuous_actions,
+        normaliser,
         log_probs,
         values,
         rewards,
@@ -364,6 +398,7 @@ mod tests {
             obs_len: 4,
             n_tasks: 8,
             n_actions: 3,
+            action_dim: 0,
         }
     }
 
@@ -377,6 +412,9 @@ mod tests {
             obs_len: d,
             obs: (0..(t + 1) * n * d).map(|i| i as f32 * 0.5).collect(),
             actions: vec![0, 1, 2, 2, 1, 0],
+            action_dim: 0,
+            continuous_actions: Vec::new(),
+            normaliser: None,
             log_probs: vec![-0.1, -0.2, -0.3, -0.4, -0.5, -0.6],
             values: (0..(t + 1) * n).map(|i| i as f32).collect(),
             rewards: vec![0.0, 1.0, 0.0, 0.0, 0.0, 1.0],

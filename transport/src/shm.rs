@@ -540,6 +540,7 @@ mod tests {
                 obs_len: 3,
                 n_tasks: 2,
                 n_actions: 3,
+                action_dim: 0,
             },
             room_patience: Duration::ZERO,
         };

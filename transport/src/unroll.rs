@@ -18,8 +18,16 @@ pub struct Unroll {
     pub obs_len: usize,
     /// `[T + 1][N][obs_len]`.
     pub obs: Vec<f32>,
-    /// `[T][N]`.
+    /// Discrete action indices, `[T][N]` (empty when `action_dim > 0`).
     pub actions: Vec<usize>,
+    /// 0: discrete actions (`actions`). D > 0: continuous actions of D values each, in
+    /// `continuous_actions`.
+    pub action_dim: usize,
+    /// The sampled (unclipped) continuous actions, `[T][N][D]` (empty when discrete).
+    pub continuous_actions: Vec<f32>,
+    /// The actor's observation and reward statistics after the unroll, where the run
+    /// normalises them (CW10, SPEC §3.6): the learner publishes them with its next policy.
+    pub normaliser: Option<nn::Normaliser>,
     /// log μ(a_t|s_t) of the acting policy, `[T][N]`.
     pub log_probs: Vec<f32>,
     /// V(s_t) of the acting policy, `[T + 1][N]`.
@@ -52,6 +60,9 @@ impl Unroll {
             obs_len,
             obs: Vec::with_capacity((steps + n_envs) * obs_len),
             actions: Vec::with_capacity(steps),
+            action_dim: 0,
+            continuous_actions: Vec::new(),
+            normaliser: None,
             log_probs: Vec::with_capacity(steps),
             values: Vec::with_capacity(steps + n_envs),
             rewards: Vec::with_capacity(steps),
@@ -61,13 +72,40 @@ impl Unroll {
         }
     }
 
+    /// The unroll for continuous actions of `dim` values each.
+    pub fn with_action_dim(mut self, dim: usize) -> Self {
+        let steps = self.unroll_len * self.n_envs;
+        self.action_dim = dim;
+        self.actions = Vec::new();
+        self.continuous_actions = Vec::with_capacity(steps * dim);
+        self
+    }
+
+    /// The D continuous values of sample `i` (index t·N + n).
+    pub fn continuous_action(&self, i: usize) -> &[f32] {
+        let d = self.action_dim;
+        &self.continuous_actions[i * d..(i + 1) * d]
+    }
+
     /// The unrolls side by side: one unroll whose env columns are theirs, in order (the
-    /// IMPALA learner's batch of B columns). They must share task, length and observation
-    /// width; the policy version is the oldest.
+    /// IMPALA learner's batch of B columns). They must share task, length, observation
+    /// width and action kind; the policy version is the oldest. Unrolls with normaliser
+    /// statistics cannot be joined: each actor counted its own observations.
     pub fn concat_envs(parts: &[Unroll]) -> Result<Unroll, String> {
         let first = parts.first().ok_or("no unrolls to concatenate")?;
         for (i, u) in parts.iter().enumerate() {
             u.validate().map_err(|e| format!("unroll {i}: {e}"))?;
+            if u.normaliser.is_some() && parts.len() > 1 {
+                return Err(format!(
+                    "unroll {i} carries normaliser statistics; a normalised run has one actor shard"
+                ));
+            }
+            if u.action_dim != first.action_dim {
+                return Err(format!(
+                    "unroll {i} has action_dim {}, unroll 0 {}",
+                    u.action_dim, first.action_dim
+                ));
+            }
             if (u.task, u.unroll_len, u.obs_len) != (first.task, first.unroll_len, first.obs_len) {
                 return Err(format!(
                     "unroll {i} has (task, T, obs_len) = {:?}, unroll 0 {:?}",
@@ -80,6 +118,9 @@ impl Unroll {
         let version = parts.iter().map(|u| u.policy_version).min().unwrap_or(0);
         let mut out =
             Unroll::with_capacity(first.task, version, first.unroll_len, n_envs, first.obs_len);
+        if first.action_dim > 0 {
+            out = out.with_action_dim(first.action_dim);
+        }
         let t_len = first.unroll_len;
         for t in 0..=t_len {
             for u in parts {
@@ -88,8 +129,14 @@ impl Unroll {
                     .extend_from_slice(&u.obs[t * n * d..(t + 1) * n * d]);
                 out.values.extend_from_slice(&u.values[t * n..(t + 1) * n]);
                 if t < t_len {
-                    out.actions
-                        .extend_from_slice(&u.actions[t * n..(t + 1) * n]);
+                    if u.action_dim == 0 {
+                        out.actions
+                            .extend_from_slice(&u.actions[t * n..(t + 1) * n]);
+                    } else {
+                        let d = u.action_dim;
+                        out.continuous_actions
+                            .extend_from_slice(&u.continuous_actions[t * n * d..(t + 1) * n * d]);
+                    }
                     out.log_probs
                         .extend_from_slice(&u.log_probs[t * n..(t + 1) * n]);
                     out.rewards
@@ -98,6 +145,7 @@ impl Unroll {
                 }
             }
         }
+        out.normaliser = first.normaliser.clone();
         let mut offset = 0;
         for u in parts {
             out.episode_returns.extend_from_slice(&u.episode_returns);
@@ -130,7 +178,16 @@ impl Unroll {
         let steps = self.unroll_len * self.n_envs;
         let checks = [
             ("obs", self.obs.len(), (steps + self.n_envs) * self.obs_len),
-            ("actions", self.actions.len(), steps),
+            (
+                "actions",
+                self.actions.len(),
+                if self.action_dim == 0 { steps } else { 0 },
+            ),
+            (
+                "continuous_actions",
+                self.continuous_actions.len(),
+                steps * self.action_dim,
+            ),
             ("log_probs", self.log_probs.len(), steps),
             ("values", self.values.len(), steps + self.n_envs),
             ("rewards", self.rewards.len(), steps),

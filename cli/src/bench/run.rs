@@ -136,6 +136,7 @@ fn measure(cfg: &RunConfig, task: usize, seconds: f64) -> anyhow::Result<Split> 
     venv.set_task(task)?;
     let mut rng = Pcg64::seed_from_u64(cfg.seed);
     let (mut snapshot, mut rollout, mut update) = (Vec::new(), Vec::new(), Vec::new());
+    let mut inputs = actor::Inputs::fresh(trainer.snapshot(n_tasks, &[task])?.as_ref(), &venv)?;
     let start = Instant::now();
     while snapshot.len() < 3 || start.elapsed().as_secs_f64() < seconds {
         let t = Instant::now();
@@ -145,11 +146,14 @@ fn measure(cfg: &RunConfig, task: usize, seconds: f64) -> anyhow::Result<Split> 
         let unroll = actor::collect_unroll(
             acting.as_ref(),
             &mut venv,
-            task,
-            0,
+            &mut inputs,
+            (task, 0),
             ppo.rollout_len,
             &mut rng,
         )?;
+        if let Some(n) = unroll.normaliser.clone() {
+            trainer.set_normaliser(n)?;
+        }
         rollout.push(ms(t));
         let t = Instant::now();
         ppo_update(trainer.as_mut(), &unroll, ppo, &mut rng)?;
@@ -159,14 +163,10 @@ fn measure(cfg: &RunConfig, task: usize, seconds: f64) -> anyhow::Result<Split> 
     let snap = trainer.snapshot(n_tasks, &all)?;
     let mut eval_env = registry::make(&cfg.curriculum)?;
     let t = Instant::now();
+    let rule = crate::run::eval_settings(cfg);
     for k in 0..n_tasks {
-        evaluate_task(
-            snap.as_ref(),
-            eval_env.as_mut(),
-            k,
-            cfg.eval.episodes,
-            10_000,
-        )?;
+        let mut rng = evaluator::continual::episode_stream(cfg.seed, 0, k);
+        evaluate_task(snap.as_ref(), eval_env.as_mut(), k, &rule, &mut rng)?;
     }
     let eval = ms(t);
     Ok(Split {

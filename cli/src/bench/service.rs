@@ -40,7 +40,7 @@ use transport::queue::UnrollQueue;
 use transport::shm::{Ingress, IngressTarget, ShmUnrollSink};
 
 use super::{BenchOpts, Figure, Target};
-use learner::lifelong::{build_trainer, step_config};
+use learner::lifelong::{CurriculumShape, build_trainer, step_config};
 
 const CT8: &str = include_str!("../../../configs/ct8.toml");
 const PROCGEN: &str = include_str!("../../../configs/procgen.toml");
@@ -79,7 +79,7 @@ fn transport_cases(opts: BenchOpts, figures: &mut Vec<Figure>) -> anyhow::Result
     let im = cfg.impala.clone();
     let probe = registry::make(&cfg.curriculum)?;
     let (n_tasks, obs_len) = (probe.num_tasks(), probe.obs_spec().len());
-    let mut trainer = build_trainer(&cfg, n_tasks, 3, obs_len)?;
+    let mut trainer = build_trainer(&cfg, &CurriculumShape::discrete(n_tasks, 3, obs_len))?;
     trainer.start_task(0)?;
     // One real unroll per actor slot of a batch, collected with the initial policy.
     let envs: Vec<Box<dyn envs::Env>> = (0..im.envs_per_actor)
@@ -89,13 +89,21 @@ fn transport_cases(opts: BenchOpts, figures: &mut Vec<Figure>) -> anyhow::Result
     venv.set_task(0)?;
     let mut rng = Pcg64::seed_from_u64(cfg.seed);
     let acting = trainer.snapshot(n_tasks, &[0])?;
-    let unroll = actor::collect_unroll(acting.as_ref(), &mut venv, 0, 0, im.unroll_len, &mut rng)?;
+    let unroll = actor::collect_unroll(
+        acting.as_ref(),
+        &mut venv,
+        &mut actor::Inputs::default(),
+        (0, 0),
+        im.unroll_len,
+        &mut rng,
+    )?;
     let shape = UnrollShape {
         unroll_len: im.unroll_len,
         n_envs: im.envs_per_actor,
         obs_len,
         n_tasks,
         n_actions: 3,
+        action_dim: 0,
     };
     let ct8 = Learner {
         name: "ct8",
@@ -112,7 +120,7 @@ fn transport_cases(opts: BenchOpts, figures: &mut Vec<Figure>) -> anyhow::Result
     pg.method = Method::MaskLc;
     // A 64×64×3 frame, then the previous reward and action (`procgen::curriculum`).
     let procgen_obs = 64 * 64 * 3 + 2;
-    let mut pg_trainer = build_trainer(&pg, 12, 15, procgen_obs)?;
+    let mut pg_trainer = build_trainer(&pg, &CurriculumShape::discrete(12, 15, procgen_obs))?;
     pg_trainer.start_task(0)?;
     let mut pg_unroll = synthetic(pg.impala.unroll_len, pg.impala.envs_per_actor, procgen_obs);
     for (i, row) in pg_unroll.obs.chunks_mut(procgen_obs).enumerate() {
@@ -130,6 +138,7 @@ fn transport_cases(opts: BenchOpts, figures: &mut Vec<Figure>) -> anyhow::Result
             obs_len: procgen_obs,
             n_tasks: 12,
             n_actions: 15,
+            action_dim: 0,
         },
         im: &pg.impala,
     };
@@ -536,6 +545,9 @@ fn synthetic(unroll_len: usize, n_envs: usize, obs_len: usize) -> Unroll {
             .map(|i| (i % 256) as f32)
             .collect(),
         actions: (0..steps).map(|i| i % 3).collect(),
+        action_dim: 0,
+        continuous_actions: Vec::new(),
+        normaliser: None,
         log_probs: vec![-1.1; steps],
         values: vec![0.0; (unroll_len + 1) * n_envs],
         rewards: vec![0.0; steps],

@@ -119,7 +119,8 @@ pub(crate) fn load(dir: &Path) -> anyhow::Result<LoadedRun> {
     })
 }
 
-/// A method as `--method` spells it, with `-continuous` for continuous masks.
+/// A method as `--method` spells it, with its mask kind where that is not the paper's for the
+/// curriculum (`-continuous` on CT/MG/ProcGen, `-binary` on CW10: its MASK RI_D).
 pub(crate) fn method_label(config: &RunConfig) -> String {
     let name = match config.method {
         Method::Ppo => "ppo",
@@ -130,10 +131,10 @@ pub(crate) fn method_label(config: &RunConfig) -> String {
         Method::EwcMh => "ewc-mh",
     };
     match (config.method, config.mask_kind) {
-        (Method::Ppo | Method::EwcSh | Method::EwcMh, _) | (_, MaskKindConfig::Binary) => {
-            name.to_owned()
-        }
+        (Method::Ppo | Method::EwcSh | Method::EwcMh, _) => name.to_owned(),
+        (_, kind) if kind == config.paper_mask_kind() => name.to_owned(),
         (_, MaskKindConfig::Continuous) => format!("{name}-continuous"),
+        (_, MaskKindConfig::Binary) => format!("{name}-binary"),
     }
 }
 

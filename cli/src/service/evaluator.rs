@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use evaluator::follow::{EvalSettings, follow};
+use evaluator::follow::follow;
 use evaluator::service::QueryTarget;
 use evaluator::store::{RunInfo, Store};
 use transport::grpc::client::LearnerLink;
@@ -82,10 +82,7 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
         std::fs::write(dir.join(EVALUATOR_ADDR_FILE), server.addr().to_string())
             .with_context(|| format!("writing {}", dir.join(EVALUATOR_ADDR_FILE).display()))?;
     }
-    let settings = EvalSettings {
-        episodes: cfg.eval.episodes,
-        max_episode_steps: cfg.eval.max_episode_steps,
-    };
+    let settings = crate::run::eval_settings(&cfg);
     let mut source = link.eval_source(template.decode);
     let stored = follow(
         &mut source,

@@ -125,6 +125,7 @@ pub(crate) fn serve_remote(
         obs_len: plan.obs_len,
         n_tasks: plan.n_tasks,
         n_actions: plan.n_actions,
+        action_dim: plan.action_dim,
     };
     // Before the server: a joining shm actor must find the subscriber there.
     let ingress = opts

@@ -16,7 +16,7 @@ use nn::wire::PolicyWeights;
 use transport::grpc::client::DecodePolicy;
 use transport::grpc::security::{ClientSecurity, ClientTls, ServerTls};
 
-use ::learner::lifelong::{build_trainer, curriculum_sizes};
+use ::learner::lifelong::{build_trainer, curriculum_shape};
 
 /// What a remote actor or evaluator needs to act like the learner: the curriculum's sizes
 /// and a decoder of published weights on a template network built from the same config.
@@ -27,8 +27,9 @@ pub(crate) struct Template {
 
 impl Template {
     pub(crate) fn new(cfg: &RunConfig) -> anyhow::Result<Self> {
-        let (n_tasks, n_actions, obs_len) = curriculum_sizes(cfg)?;
-        let net = Mutex::new(build_trainer(cfg, n_tasks, n_actions, obs_len)?);
+        let shape = curriculum_shape(cfg)?;
+        let n_tasks = shape.n_tasks;
+        let net = Mutex::new(build_trainer(cfg, &shape)?);
         let decode: DecodePolicy = Box::new(move |bytes: &[u8]| {
             let weights = PolicyWeights::from_bytes(bytes).map_err(|e| e.to_string())?;
             let net = net.lock().unwrap_or_else(|e| e.into_inner());

@@ -495,6 +495,7 @@ impl crate::Env for CtGraph {
             reward: raw.reward as f32,
             done: raw.done,
             truncated: false,
+            success: false,
         }
     }
 

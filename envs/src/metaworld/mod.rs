@@ -338,6 +338,7 @@ fn to_step(reply: StepReply) -> Step {
         reward: reply.reward as f32,
         done: reply.terminated || reply.truncated,
         truncated: reply.truncated && !reply.terminated,
+        success: reply.success > 0.0,
     }
 }
 
@@ -348,6 +349,11 @@ impl Env for MetaWorld {
 
     fn action_spec(&self) -> &ActionSpec {
         &self.action_spec
+    }
+
+    /// The 39 Meta-World features; the one-hot label after them is not normalised.
+    fn running_stats_features(&self) -> Option<usize> {
+        Some(OBS_DIM)
     }
 
     fn num_tasks(&self) -> usize {

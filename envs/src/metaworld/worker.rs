@@ -7,7 +7,6 @@ use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::PathBuf;
 use std::process::{Child, ChildStdin, Command, Stdio};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -107,8 +106,7 @@ pub enum WorkerError {
 pub struct Worker {
     child: Child,
     stdin: ChildStdin,
-    /// Bytes of stdout, in chunks, from the reader thread; disconnected at EOF.
-    chunks: Receiver<Vec<u8>>,
+    chunks: Stdout,
     pending: VecDeque<u8>,
     stderr: Arc<Mutex<VecDeque<u8>>>,
     header: Header,
@@ -140,22 +138,7 @@ impl Worker {
         let stderr_pipe = child.stderr.take().expect("piped stderr");
         let stderr = Arc::new(Mutex::new(VecDeque::new()));
         spawn_stderr_tail(stderr_pipe, stderr.clone());
-        let (tx, chunks) = channel();
-        std::thread::Builder::new()
-            .name("cw-worker-stdout".into())
-            .spawn(move || {
-                let mut stdout = stdout;
-                let mut buf = vec![0u8; 4096];
-                while let Ok(n) = stdout.read(&mut buf) {
-                    if n == 0 || tx.send(buf[..n].to_vec()).is_err() {
-                        break;
-                    }
-                }
-            })
-            .map_err(|source| WorkerError::Spawn {
-                python: cmd.python.display().to_string(),
-                source,
-            })?;
+        let chunks = Stdout::new(stdout);
         let mut worker = Worker {
             child,
             stdin,
@@ -339,8 +322,8 @@ impl Worker {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.chunks.recv_timeout(left) {
                 Ok(chunk) => self.pending.extend(chunk),
-                Err(RecvTimeoutError::Disconnected) => return true,
-                Err(RecvTimeoutError::Timeout) => return false,
+                Err(NoBytes::Closed) => return true,
+                Err(NoBytes::Timeout) => return false,
             }
         }
     }
@@ -348,7 +331,7 @@ impl Worker {
     /// A worker only writes what it is asked for, so bytes beyond an answer (or before a
     /// request) mean the stream is out of step: garbage, or an answer of the wrong length.
     fn check_in_step(&mut self, request: Request) -> Result<(), WorkerError> {
-        while let Ok(chunk) = self.chunks.try_recv() {
+        while let Some(chunk) = self.chunks.try_recv() {
             self.pending.extend(chunk);
         }
         if self.pending.is_empty() {
@@ -397,13 +380,13 @@ impl Worker {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.chunks.recv_timeout(left) {
                 Ok(chunk) => self.pending.extend(chunk),
-                Err(RecvTimeoutError::Timeout) => {
+                Err(NoBytes::Timeout) => {
                     return Err(self.kill_with(WorkerError::Timeout {
                         request,
                         seconds: timeout.as_secs_f64(),
                     }));
                 }
-                Err(RecvTimeoutError::Disconnected) => {
+                Err(NoBytes::Closed) => {
                     if filled == 0 || buf[0] != b'E' {
                         return Err(self.died(request));
                     }
@@ -499,6 +482,73 @@ impl Drop for Worker {
 }
 
 /// Keeps the last [`STDERR_TAIL`] bytes of the worker's stderr for error messages.
+/// The worker's stdout, read on the calling thread: `poll(2)` waits for bytes up to a
+/// deadline, so an answer wakes the thread that asked for it without a hand-over from a
+/// reader thread (one wake-up per step instead of two: on a shared 2-core host the second
+/// one cost a quarter of the step).
+struct Stdout {
+    pipe: std::process::ChildStdout,
+    buf: Box<[u8; 4096]>,
+}
+
+/// Why [`Stdout::recv_timeout`] returned no bytes.
+#[derive(Debug, PartialEq, Eq)]
+enum NoBytes {
+    Timeout,
+    /// The worker closed its stdout (it exited).
+    Closed,
+}
+
+impl Stdout {
+    fn new(pipe: std::process::ChildStdout) -> Self {
+        Self {
+            pipe,
+            buf: Box::new([0u8; 4096]),
+        }
+    }
+
+    /// The next bytes, waiting up to `wait` for them.
+    fn recv_timeout(&mut self, wait: Duration) -> Result<&[u8], NoBytes> {
+        use std::os::fd::AsRawFd;
+        let deadline = Instant::now() + wait;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let mut fd = libc::pollfd {
+                fd: self.pipe.as_raw_fd(),
+                events: libc::POLLIN,
+                revents: 0,
+            };
+            // Rounded up, so that a wait never ends before its deadline.
+            let ms = left.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
+            // SAFETY: one valid pollfd, for the duration of the call.
+            let ready = unsafe { libc::poll(&mut fd, 1, ms) };
+            if ready < 0 {
+                if std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {
+                    continue;
+                }
+                return Err(NoBytes::Closed);
+            }
+            if ready == 0 {
+                if Instant::now() >= deadline {
+                    return Err(NoBytes::Timeout);
+                }
+                continue;
+            }
+            return match self.pipe.read(&mut self.buf[..]) {
+                Ok(0) => Err(NoBytes::Closed),
+                Ok(n) => Ok(&self.buf[..n]),
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(_) => Err(NoBytes::Closed),
+            };
+        }
+    }
+
+    /// Bytes already waiting, without blocking.
+    fn try_recv(&mut self) -> Option<&[u8]> {
+        self.recv_timeout(Duration::ZERO).ok()
+    }
+}
+
 fn spawn_stderr_tail(pipe: std::process::ChildStderr, tail: Arc<Mutex<VecDeque<u8>>>) {
     let _ = std::thread::Builder::new()
         .name("cw-worker-stderr".into())

@@ -320,6 +320,7 @@ impl Env for Crossing {
             reward: s.reward as f32,
             done: s.done(),
             truncated: s.time_out && !s.terminated,
+            success: false,
         }
     }
 

@@ -67,7 +67,8 @@ fn lava_terminates_without_reward() {
         Step {
             reward: 0.0,
             done: true,
-            truncated: false
+            truncated: false,
+            success: false,
         }
     );
     assert_eq!(e.agent_pos(), [2, 1]);

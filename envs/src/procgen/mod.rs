@@ -427,6 +427,7 @@ impl Env for Procgen {
             done: o.first[0] != 0,
             // libenv does not say whether the game's own time limit ended the episode.
             truncated: false,
+            success: false,
         }
     }
 

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use actor::act::{ActorSpec, Shard};
+use evaluator::continual::EpisodeValue;
 use evaluator::follow::EvalSettings;
 use evaluator::store::{RunInfo, Store};
 use learner::config::RunConfig;
@@ -46,7 +47,9 @@ fn main() -> Result<(), Box<dyn Error>> {
         envs::registry::make("ct8")?,
         EvalSettings {
             episodes: plan.cfg.eval.episodes,
-            max_episode_steps: plan.cfg.eval.max_episode_steps,
+            max_steps: plan.cfg.eval.max_episode_steps,
+            value: EpisodeValue::Return,
+            seed: plan.cfg.seed,
         },
         Store::open(&store_path)?,
         plan.run_id.clone(),

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use actor::act::{ActorSpec, Shard};
 use learner::config::RunConfig;
-use learner::lifelong::{build_trainer, curriculum_sizes};
+use learner::lifelong::{build_trainer, curriculum_shape};
 use nn::wire::PolicyWeights;
 use transport::grpc::client::{DecodePolicy, LearnerLink};
 use transport::grpc::security::ClientSecurity;
@@ -26,8 +26,9 @@ fn main() -> Result<(), Box<dyn Error>> {
     let join = link.join("remote-actor-example", "grpc")?;
     let cfg = RunConfig::from_toml(&join.config_toml)?;
     // Published weights are decoded on a network built from the learner's own config.
-    let (n_tasks, n_actions, obs_len) = curriculum_sizes(&cfg)?;
-    let template = Mutex::new(build_trainer(&cfg, n_tasks, n_actions, obs_len)?);
+    let shape = curriculum_shape(&cfg)?;
+    let n_tasks = shape.n_tasks;
+    let template = Mutex::new(build_trainer(&cfg, &shape)?);
     let decode: DecodePolicy = Box::new(move |bytes: &[u8]| {
         let weights = PolicyWeights::from_bytes(bytes).map_err(|e| e.to_string())?;
         let net = template.lock().map_err(|e| e.to_string())?;

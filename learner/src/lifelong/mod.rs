@@ -41,7 +41,7 @@ use clock::PhaseClock;
 use crate::checkpoint::CheckpointError;
 use crate::config::{Algorithm, RunConfig};
 use crate::method::Method;
-use crate::trainer::{OptimiserSpec, TrainablePolicy, for_method, for_procgen};
+use crate::trainer::{Normalised, OptimiserSpec, TrainablePolicy, for_cw, for_method, for_procgen};
 
 pub use envs::derive_seed;
 
@@ -78,23 +78,37 @@ pub struct RunPlan {
     /// The curriculum tasks trained, in order (cycles included).
     pub tasks: Vec<usize>,
     pub n_tasks: usize,
+    /// Discrete actions, or the values of a continuous action.
     pub n_actions: usize,
+    /// 0: discrete actions; D: continuous actions of D values (CW10).
+    pub action_dim: usize,
     pub obs_len: usize,
+    /// Leading observation features normalised with running statistics (CW10's 39).
+    pub normalised_features: Option<usize>,
 }
 
 impl RunPlan {
     /// The plan of `cfg` (validated) for the run `run_id` in `dir`.
     pub fn new(cfg: RunConfig, run_id: String, dir: PathBuf) -> Result<Self, RunError> {
-        let (n_tasks, n_actions, obs_len) = curriculum_sizes(&cfg)?;
-        let tasks = task_schedule(&cfg, n_tasks)?;
+        let shape = curriculum_shape(&cfg)?;
+        let tasks = task_schedule(&cfg, shape.n_tasks)?;
+        if cfg.algorithm == Algorithm::Impala && shape.action_dim > 0 {
+            return Err(RunError::Invalid(format!(
+                "config field `algorithm` = \"impala\": curriculum `{}` has continuous actions; \
+                 the IMPALA learner trains categorical policies (use \"ppo\")",
+                cfg.curriculum
+            )));
+        }
         Ok(Self {
             cfg,
             run_id,
             dir,
             tasks,
-            n_tasks,
-            n_actions,
-            obs_len,
+            n_tasks: shape.n_tasks,
+            n_actions: shape.n_actions,
+            action_dim: shape.action_dim,
+            obs_len: shape.obs_len,
+            normalised_features: shape.normalised_features,
         })
     }
 
@@ -104,43 +118,89 @@ impl RunPlan {
         (pos / per_cycle) as u32
     }
 
+    /// The curriculum's shape.
+    pub fn shape(&self) -> CurriculumShape {
+        CurriculumShape {
+            n_tasks: self.n_tasks,
+            n_actions: self.n_actions,
+            action_dim: self.action_dim,
+            obs_len: self.obs_len,
+            normalised_features: self.normalised_features,
+        }
+    }
+
     /// The network and optimiser of the plan: the learner's, and the template every remote
     /// actor and evaluator rebuilds published weights on (same config and seed, same network).
     pub fn build_trainer(&self) -> Result<Box<dyn TrainablePolicy + Send>, RunError> {
-        build_trainer(&self.cfg, self.n_tasks, self.n_actions, self.obs_len)
+        build_trainer(&self.cfg, &self.shape())
     }
 }
 
-/// The curriculum's number of tasks, of (discrete) actions, and its observation width.
-pub fn curriculum_sizes(cfg: &RunConfig) -> Result<(usize, usize, usize), RunError> {
-    let probe = registry::make(&cfg.curriculum).map_err(|e| {
+/// What a curriculum's environments look like to a network.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CurriculumShape {
+    pub n_tasks: usize,
+    /// Discrete actions, or the values of a continuous action.
+    pub n_actions: usize,
+    /// 0: discrete actions; D: continuous actions of D values.
+    pub action_dim: usize,
+    pub obs_len: usize,
+    /// Leading observation features the original normalises with running statistics.
+    pub normalised_features: Option<usize>,
+}
+
+impl CurriculumShape {
+    /// A discrete-action curriculum without normalisers.
+    pub fn discrete(n_tasks: usize, n_actions: usize, obs_len: usize) -> Self {
+        Self {
+            n_tasks,
+            n_actions,
+            action_dim: 0,
+            obs_len,
+            normalised_features: None,
+        }
+    }
+}
+
+/// The shape of `cfg`'s curriculum (`envs::registry::shape`).
+pub fn curriculum_shape(cfg: &RunConfig) -> Result<CurriculumShape, RunError> {
+    let probe = registry::shape(&cfg.curriculum).map_err(|e| {
         RunError::Invalid(format!(
             "config field `curriculum` = {:?}: {e}",
             cfg.curriculum
         ))
     })?;
-    let envs::ActionSpec::Discrete(n_actions) = *probe.action_spec() else {
-        return Err(RunError::Invalid(format!(
-            "curriculum `{}` has continuous actions; the engine trains discrete-action curricula",
-            cfg.curriculum
-        )));
+    let (n_actions, action_dim) = match probe.action {
+        envs::ActionSpec::Discrete(n) => (n, 0),
+        envs::ActionSpec::Continuous { dim, .. } => (dim, dim),
     };
-    Ok((probe.num_tasks(), n_actions, probe.obs_spec().len()))
+    Ok(CurriculumShape {
+        n_tasks: probe.num_tasks,
+        n_actions,
+        action_dim,
+        obs_len: probe.obs_len,
+        normalised_features: probe.running_stats_features,
+    })
 }
 
 /// See [`RunPlan::build_trainer`].
 pub fn build_trainer(
     cfg: &RunConfig,
-    n_tasks: usize,
-    n_actions: usize,
-    obs_len: usize,
+    shape: &CurriculumShape,
 ) -> Result<Box<dyn TrainablePolicy + Send>, RunError> {
     let mut optimiser: OptimiserSpec = match cfg.algorithm {
         Algorithm::Ppo => (&cfg.ppo).into(),
         Algorithm::Impala => (&cfg.impala).into(),
     };
     optimiser.revisits = cfg.cycles > 1 && cfg.single_task.is_none();
-    Ok(if cfg.curriculum == "procgen" {
+    let (n_tasks, n_actions, obs_len) = (shape.n_tasks, shape.n_actions, shape.obs_len);
+    if cfg.mask_slots.is_some() && cfg.curriculum != "procgen" {
+        return Err(RunError::Invalid(format!(
+            "config field `mask_slots` = {:?}: only the procgen curriculum shares masks",
+            cfg.mask_slots
+        )));
+    }
+    let trainer = if cfg.curriculum == "procgen" {
         let slots = match &cfg.mask_slots {
             Some(s) => s.clone(),
             None => (0..n_tasks)
@@ -148,12 +208,15 @@ pub fn build_trainer(
                 .collect(),
         };
         for_procgen(cfg.method, cfg.mask_kind, cfg.seed, optimiser, slots)?
+    } else if shape.action_dim > 0 {
+        for_cw(
+            cfg.method,
+            cfg.mask_kind,
+            (obs_len, shape.action_dim, n_tasks),
+            cfg.seed,
+            optimiser,
+        )?
     } else {
-        if let Some(slots) = &cfg.mask_slots {
-            return Err(RunError::Invalid(format!(
-                "config field `mask_slots` = {slots:?}: only the procgen curriculum shares masks"
-            )));
-        }
         for_method(
             cfg.method,
             cfg.mask_kind,
@@ -161,6 +224,10 @@ pub fn build_trainer(
             cfg.seed,
             optimiser,
         )?
+    };
+    Ok(match shape.normalised_features {
+        Some(features) => Box::new(Normalised::new(trainer, features)),
+        None => trainer,
     })
 }
 

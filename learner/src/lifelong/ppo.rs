@@ -114,14 +114,19 @@ fn train_task(
     let ppo = &plan.cfg.ppo;
     let iterations = plan.cfg.iterations_per_task();
     let steps_per_iteration = (ppo.rollout_len * ppo.n_workers) as u64;
-    let checkpoint_every =
-        (plan.cfg.scale * ppo.checkpoint_interval_iterations as f64).ceil() as u64;
+    // Task tapes hold discrete actions: a continuous-action run checkpoints at task ends.
+    let checkpoint_every = if plan.action_dim > 0 {
+        0
+    } else {
+        (plan.cfg.scale * ppo.checkpoint_interval_iterations as f64).ceil() as u64
+    };
     let mut last_checkpoint = visit.done;
     while visit.done < iterations {
         let t0 = Instant::now();
         let unroll = clock.time(Phase::Rollout, || {
             gather_rollouts(e, at.global_iteration, visit.pos)
         })?;
+        adopt_normaliser(e, &unroll)?;
         let (unroll, stats) = clock.time(Phase::Update, || {
             let unroll = e.method.batch(unroll)?;
             let stats = ppo_update_with(e.trainer, e.method, &unroll, ppo, &mut visit.shuffle_rng)?;
@@ -208,13 +213,28 @@ fn gather_rollouts(e: &Engine<'_>, version: u64, pos: usize) -> Result<Unroll, R
         }
     }
     let rollouts: Vec<Unroll> = got.into_iter().flatten().collect();
-    for (shard, unroll) in rollouts.iter().enumerate() {
+    for (shard, unroll) in rollouts.iter().filter(|u| u.action_dim == 0).enumerate() {
         links.board.record_tape(pos as u32, shard as u32, unroll)?;
     }
     if rollouts.len() == 1 {
         return Ok(rollouts.into_iter().next().expect("one rollout"));
     }
     Unroll::concat_envs(&rollouts).map_err(RunError::Invalid)
+}
+
+/// A normalised run (CW10) takes the statistics its actor counted over the rollout: the
+/// next policy and checkpoint carry them (SPEC §3.6).
+fn adopt_normaliser(e: &mut Engine<'_>, unroll: &Unroll) -> Result<(), RunError> {
+    match (&unroll.normaliser, e.plan.normalised_features) {
+        (Some(n), Some(_)) => Ok(e.trainer.set_normaliser(n.clone())?),
+        (None, None) => Ok(()),
+        (None, Some(k)) => Err(RunError::Invalid(format!(
+            "a rollout came without normaliser statistics; the run normalises {k} features"
+        ))),
+        (Some(_), None) => Err(RunError::Invalid(
+            "a rollout carries normaliser statistics; the run does not normalise".into(),
+        )),
+    }
 }
 
 /// The PPO update's diagnostics as train-point losses.

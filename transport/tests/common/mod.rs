@@ -19,6 +19,7 @@ pub const SHAPE: UnrollShape = UnrollShape {
     obs_len: 3,
     n_tasks: 4,
     n_actions: 3,
+    action_dim: 0,
 };
 
 pub fn endpoint(capacity: usize, token: Option<&str>) -> LearnerEndpoint {
@@ -66,6 +67,9 @@ pub fn unroll(version: u64) -> Unroll {
         obs_len: d,
         obs: vec![0.5; (t + 1) * n * d],
         actions: vec![0, 1, 2, 1],
+        action_dim: 0,
+        continuous_actions: Vec::new(),
+        normaliser: None,
         log_probs: vec![-1.0; t * n],
         values: vec![0.0; (t + 1) * n],
         rewards: vec![0.0, 1.0, 0.0, 0.0],
