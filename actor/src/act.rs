@@ -71,6 +71,8 @@ struct Visit {
     task: usize,
     venv: VecEnv,
     rng: Pcg64,
+    /// Seeds the noise of a Gaussian policy's steps ([`Inputs`]).
+    noise_seed: u64,
     inputs: Inputs,
 }
 
@@ -129,20 +131,22 @@ pub fn run_counting(
         if visit.as_ref().map(|v| v.position) != Some(head.position) {
             let mut v =
                 open_visit(spec, &head).map_err(|source| ActorError::Env { index, source })?;
-            let mut replayed = false;
+            let mut replayed = None;
             if let Some(shard) = spec.sync {
                 let tape = source.tape(head.position, shard.index).map_err(link)?;
                 if let Some(tape) = tape.filter(|t| t.steps() > 0) {
                     replay(&mut v, &tape).map_err(|reason| ActorError::Replay { index, reason })?;
-                    replayed = true;
+                    replayed = Some(tape);
                 }
             }
-            let inputs = if replayed {
-                Inputs::resumed(p.as_ref(), &v.venv)
-            } else {
-                Inputs::fresh(p.as_ref(), &v.venv)
+            let inputs = match &replayed {
+                Some(tape) => Inputs::resumed(p.as_ref(), &v.venv, v.noise_seed, tape.steps()),
+                None => Inputs::fresh(p.as_ref(), &v.venv, v.noise_seed),
             };
             v.inputs = inputs.map_err(|source| ActorError::Policy { index, source })?;
+            if let Some(tape) = &replayed {
+                landed(&v, tape).map_err(|reason| ActorError::Replay { index, reason })?;
+            }
             visit = Some(v);
         }
         let v = visit.as_mut().expect("opened above");
@@ -196,13 +200,15 @@ fn open_visit(spec: &ActorSpec, head: &Head) -> Result<Visit, EnvError> {
         task: head.task,
         venv,
         rng: Pcg64::seed_from_u64(derive_seed(seed, 1)),
+        noise_seed: derive_seed(seed, 3),
         inputs: Inputs::default(),
     })
 }
 
 /// Steps a fresh visit's environments through `tape` (the shard's actions so far) and
-/// advances its sampling stream as acting did: one uniform draw per action
-/// (`Categorical::sample`). The environments must land where the tape says they were.
+/// advances its sampling stream as acting did: one uniform draw per discrete action
+/// (`Categorical::sample`), none for continuous ones. [`landed`] then checks that the
+/// environments are where the tape says they were.
 fn replay(visit: &mut Visit, tape: &TaskTape) -> Result<(), String> {
     let n = visit.venv.len();
     if tape.n_envs as usize != n {
@@ -219,7 +225,19 @@ fn replay(visit: &mut Visit, tape: &TaskTape) -> Result<(), String> {
         }
         visit.venv.step_discrete(&step);
     }
-    if fingerprint(visit.venv.obs(), visit.venv.first()) != tape.obs_fingerprint() {
+    // Continuous actions since the environments last all started afresh (their noise is
+    // drawn per step, so no stream advances).
+    let (values, dim) = tape.continuous_actions();
+    for chunk in values.chunks_exact((n * dim).max(1)) {
+        visit.venv.step_continuous(chunk);
+    }
+    Ok(())
+}
+
+/// Whether a replayed visit is where the learner's was: its observations as the policy
+/// takes them (normalised where they are: the tape's fingerprint is of the unroll's rows).
+fn landed(visit: &Visit, tape: &TaskTape) -> Result<(), String> {
+    if fingerprint(visit.inputs.rows(&visit.venv), visit.venv.first()) != tape.obs_fingerprint() {
         return Err(format!(
             "{} steps did not reach the learner's environments (the environments are not \
              deterministic, or this build steps them differently)",
@@ -343,9 +361,12 @@ mod tests {
         assert_eq!(replayed.venv.first(), acted.venv.first());
         assert_eq!(replayed.rng, acted.rng);
 
+        landed(&replayed, &tape).unwrap();
+
         let other_task = Head { task: 2, ..head };
         let mut wrong = open_visit(&spec, &other_task).unwrap();
-        let err = replay(&mut wrong, &tape).unwrap_err();
+        replay(&mut wrong, &tape).unwrap();
+        let err = landed(&wrong, &tape).unwrap_err();
         assert!(err.contains("did not reach"), "{err}");
         let mut narrow = open_visit(
             &ActorSpec {

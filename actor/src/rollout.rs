@@ -1,5 +1,6 @@
 use ndarray::ArrayView2;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
 
 use envs::VecEnv;
 use nn::heads::Categorical;
@@ -11,30 +12,53 @@ use transport::Unroll;
 /// with the visit's running statistics where the policy's inputs are (CW10, SPEC §3.6). The
 /// statistics start from the policy's (the learner keeps them across tasks), count every
 /// training observation and reward once, in order, and travel back with each unroll.
+///
+/// It also numbers the visit's steps: a Gaussian policy's noise at step s is drawn from a
+/// stream of its own, seeded by (`noise_seed`, s), so that a visit rebuilt at any step
+/// (`transport::tape`) samples on exactly as it would have.
 #[derive(Clone, Debug, Default)]
 pub struct Inputs {
     normaliser: Option<Normaliser>,
     /// The current rows, normalised (empty without a normaliser: the rows are `venv.obs()`).
     rows: Vec<f32>,
+    noise_seed: u64,
+    /// Steps of the visit so far.
+    steps: u64,
 }
 
 impl Inputs {
     /// For environments just reset: their first observations are training observations,
     /// counted before they are normalised.
-    pub fn fresh(policy: &dyn Policy, venv: &VecEnv) -> Result<Self, nn::Error> {
-        Self::start(policy, venv, true)
+    pub fn fresh(policy: &dyn Policy, venv: &VecEnv, noise_seed: u64) -> Result<Self, nn::Error> {
+        Self::start(policy, venv, None, noise_seed)
     }
 
     /// For environments brought back to where a run was (a replayed tape): their current
     /// observations were counted when the run first saw them, and the policy's statistics
-    /// are those of that moment, so they are normalised without counting.
-    pub fn resumed(policy: &dyn Policy, venv: &VecEnv) -> Result<Self, nn::Error> {
-        Self::start(policy, venv, false)
+    /// are those of that moment, so they are normalised without counting. `steps`: the
+    /// visit's steps so far.
+    pub fn resumed(
+        policy: &dyn Policy,
+        venv: &VecEnv,
+        noise_seed: u64,
+        steps: u64,
+    ) -> Result<Self, nn::Error> {
+        Self::start(policy, venv, Some(steps), noise_seed)
     }
 
-    fn start(policy: &dyn Policy, venv: &VecEnv, count: bool) -> Result<Self, nn::Error> {
+    fn start(
+        policy: &dyn Policy,
+        venv: &VecEnv,
+        resumed_at: Option<u64>,
+        noise_seed: u64,
+    ) -> Result<Self, nn::Error> {
+        let (count, steps) = (resumed_at.is_none(), resumed_at.unwrap_or(0));
         let Some(mut normaliser) = policy.normaliser().cloned() else {
-            return Ok(Self::default());
+            return Ok(Self {
+                noise_seed,
+                steps,
+                ..Self::default()
+            });
         };
         let mut rows = venv.obs().to_vec();
         for row in rows.chunks_mut(venv.obs_len()) {
@@ -47,11 +71,13 @@ impl Inputs {
         Ok(Self {
             normaliser: Some(normaliser),
             rows,
+            noise_seed,
+            steps,
         })
     }
 
     /// The rows the policy takes now.
-    fn rows<'a>(&'a self, venv: &'a VecEnv) -> &'a [f32] {
+    pub fn rows<'a>(&'a self, venv: &'a VecEnv) -> &'a [f32] {
         if self.normaliser.is_some() {
             &self.rows
         } else {
@@ -59,8 +85,14 @@ impl Inputs {
         }
     }
 
+    /// This step's own noise stream (Gaussian policies).
+    fn noise(&self) -> Pcg64 {
+        Pcg64::seed_from_u64(envs::derive_seed(self.noise_seed, self.steps))
+    }
+
     /// The environments stepped: counts and normalises their new observations.
     fn stepped(&mut self, venv: &VecEnv) -> Result<(), nn::Error> {
+        self.steps += 1;
         let Some(normaliser) = self.normaliser.as_mut() else {
             return Ok(());
         };
@@ -83,7 +115,8 @@ impl Inputs {
 /// Steps `venv` for `unroll_len` steps on `task` with actions sampled from
 /// `policy` (SPEC §3.1) and returns the unroll, including the observation and
 /// value after the last step for bootstrapping. Categorical policies draw one uniform per
-/// action; Gaussian ones (CW10) store the unclipped sample, which the environment clips.
+/// action from `rng`; Gaussian ones (CW10) draw from each step's own stream ([`Inputs`]) and
+/// store the unclipped sample, which the environment clips.
 /// Episode returns are raw; the unroll's rewards are normalised where `inputs` normalise.
 ///
 /// An error means the policy does not fit the environments (observation width, task).
@@ -118,7 +151,7 @@ pub fn collect_unroll(
             ActionDist::Gaussian { dim } => {
                 let (mean, log_std) = out.view().split_at(ndarray::Axis(1), dim);
                 let dist = DiagGaussian::new(mean, log_std)?;
-                let actions = dist.sample(rng);
+                let actions = dist.sample(&mut inputs.noise());
                 unroll
                     .log_probs
                     .extend(dist.log_prob(actions.view())?.iter());

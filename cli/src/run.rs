@@ -250,9 +250,20 @@ impl Composed<'_> {
                     let mut source = links.board.clone();
                     let shard = spec.sync.map_or(0, |s| s.index);
                     let queue = links.queue.clone();
-                    let mut sink = ShardSink { queue, shard };
+                    let mut sink = ShardSink {
+                        queue: queue.clone(),
+                        shard,
+                    };
                     let stop = &stop;
-                    scope.spawn(move || actor::act::run(&spec, &mut source, &mut sink, stop))
+                    scope.spawn(move || {
+                        let out = actor::act::run(&spec, &mut source, &mut sink, stop);
+                        if let Err(e) = &out {
+                            // The learner would wait for this actor's rollouts for ever.
+                            tracing::error!(actor = spec.index, "the actor stopped: {e}");
+                            queue.close();
+                        }
+                        out
+                    })
                 })
                 .collect();
             let mut progress = Bar::new();

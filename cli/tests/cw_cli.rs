@@ -100,3 +100,53 @@ fn mask_ri_with_binary_masks_is_ri_d_and_runs_beside_ri_c() {
         Store::open_read_only(out_dir.path().join("cw10-ewc-mh-s5/results.sqlite")).unwrap();
     assert_eq!(store.eval_matrix("cw10-ewc-mh-s5").unwrap().means.len(), 2);
 }
+
+/// A CW10 run killed within a task (past an episode's end, so the task tape has cut what
+/// came before) resumes to the uninterrupted run's numbers: the same eval points, bit for bit
+/// the same network, optimiser and statistics.
+#[test]
+fn a_cw10_run_killed_within_a_task_resumes_to_the_uninterrupted_result() {
+    if skip() {
+        return;
+    }
+    // Two tasks of four 256-step iterations (episodes end at steps 500 and 1000), a
+    // checkpoint after every iteration, one eval point per task.
+    let with = |out: &str| -> Vec<String> {
+        let mut a: Vec<String> = args(out, "mask-lc", "mask_kind=continuous")
+            .into_iter()
+            .map(String::from)
+            .collect();
+        for set in [
+            "steps_per_task=1024",
+            "eval.interval_iterations=4",
+            "ppo.checkpoint_interval_iterations=1",
+        ] {
+            a.extend(["--set".into(), set.into()]);
+        }
+        a
+    };
+    let (whole, killed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let id = "cw10-mask-lc-s5";
+    let args_whole = with(whole.path().to_str().unwrap());
+    let run = maskrl(&args_whole.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(run.status.success(), "{}", text(&run));
+    let args_killed = with(killed.path().to_str().unwrap());
+    let dir = killed.path().join(id);
+    let (at, log) = common::kill_and_resume(
+        &args_killed.iter().map(String::as_str).collect::<Vec<_>>(),
+        &dir,
+        |v| v["next_task"].as_u64() == Some(0) && v["task_frames"].as_u64() >= Some(768),
+    );
+    assert!(log.contains("resumed within the task"), "{at}: {log}");
+    let rows = |d: &std::path::Path| {
+        let store = Store::open_read_only(d.join("results.sqlite")).unwrap();
+        let m = store.eval_matrix(id).unwrap();
+        (m.global_steps, m.means)
+    };
+    assert_eq!(rows(&dir), rows(&whole.path().join(id)));
+    for file in ["bank.safetensors", "trainer.safetensors", "run_state.json"] {
+        let a = std::fs::read(whole.path().join(id).join("checkpoint").join(file)).unwrap();
+        let b = std::fs::read(dir.join("checkpoint").join(file)).unwrap();
+        assert!(a == b, "{file} differs after the resume");
+    }
+}

@@ -3,9 +3,7 @@
 
 mod common;
 
-use std::process::Command;
-
-use common::{maskrl, text};
+use common::{kill_and_resume, maskrl, text};
 use evaluator::store::{BoundaryKind, RunStatus, Store};
 
 #[test]
@@ -181,50 +179,6 @@ fn eval_rows(dir: &std::path::Path) -> Vec<(u64, Vec<f64>)> {
     let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
     let m = store.eval_matrix("ct8-mask-lc-s5").unwrap();
     m.global_steps.into_iter().zip(m.means).collect()
-}
-
-/// Starts `maskrl run ARGS` (which writes the run folder `dir`), SIGKILLs it once the run
-/// state of its checkpoint satisfies `kill_at`, and resumes `dir` to the end. Returns the run
-/// state it was killed at and the resume's log.
-fn kill_and_resume(
-    args: &[&str],
-    dir: &std::path::Path,
-    kill_at: impl Fn(&serde_json::Value) -> bool,
-) -> (serde_json::Value, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_maskrl"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .spawn()
-        .unwrap();
-    let state = dir.join("checkpoint/run_state.json");
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(600);
-    let at = loop {
-        let at = std::fs::read_to_string(&state)
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .filter(&kill_at);
-        if let Some(at) = at {
-            break at;
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "no such checkpoint appeared"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    };
-    child.kill().unwrap();
-    assert!(
-        !child.wait().unwrap().success(),
-        "the run finished before it could be killed (at {at})"
-    );
-    let resumed = Command::new(env!("CARGO_BIN_EXE_maskrl"))
-        .args(["run", "--resume", dir.to_str().unwrap()])
-        .env("RUST_LOG", "info")
-        .output()
-        .unwrap();
-    let log = text(&resumed);
-    assert!(resumed.status.success(), "{log}");
-    (at, log)
 }
 
 #[test]

@@ -136,7 +136,11 @@ fn measure(cfg: &RunConfig, task: usize, seconds: f64) -> anyhow::Result<Split> 
     venv.set_task(task)?;
     let mut rng = Pcg64::seed_from_u64(cfg.seed);
     let (mut snapshot, mut rollout, mut update) = (Vec::new(), Vec::new(), Vec::new());
-    let mut inputs = actor::Inputs::fresh(trainer.snapshot(n_tasks, &[task])?.as_ref(), &venv)?;
+    let mut inputs = actor::Inputs::fresh(
+        trainer.snapshot(n_tasks, &[task])?.as_ref(),
+        &venv,
+        cfg.seed,
+    )?;
     let start = Instant::now();
     while snapshot.len() < 3 || start.elapsed().as_secs_f64() < seconds {
         let t = Instant::now();

@@ -315,12 +315,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_embedded_paper_values_parse_and_cover_the_four_ppo_curricula() {
+    fn the_embedded_paper_values_parse_and_cover_the_five_ppo_curricula() {
         let paper: PaperValues = toml::from_str(PAPER).unwrap();
-        for c in ["CT8", "CT12", "CT8MD", "MG10"] {
+        for c in ["CT8", "CT12", "CT8MD", "MG10", "CW10"] {
+            // CW10 compares RI_D and RI_C.
+            let methods = if c == "CW10" { 5 } else { 4 };
             assert_eq!(
                 paper.tpot.iter().filter(|t| t.curriculum == c).count(),
-                4,
+                methods,
                 "{c}"
             );
             let ft = paper.forward_transfer.iter().filter(|t| t.curriculum == c);

@@ -114,12 +114,8 @@ fn train_task(
     let ppo = &plan.cfg.ppo;
     let iterations = plan.cfg.iterations_per_task();
     let steps_per_iteration = (ppo.rollout_len * ppo.n_workers) as u64;
-    // Task tapes hold discrete actions: a continuous-action run checkpoints at task ends.
-    let checkpoint_every = if plan.action_dim > 0 {
-        0
-    } else {
-        (plan.cfg.scale * ppo.checkpoint_interval_iterations as f64).ceil() as u64
-    };
+    let checkpoint_every =
+        (plan.cfg.scale * ppo.checkpoint_interval_iterations as f64).ceil() as u64;
     let mut last_checkpoint = visit.done;
     while visit.done < iterations {
         let t0 = Instant::now();
@@ -213,7 +209,7 @@ fn gather_rollouts(e: &Engine<'_>, version: u64, pos: usize) -> Result<Unroll, R
         }
     }
     let rollouts: Vec<Unroll> = got.into_iter().flatten().collect();
-    for (shard, unroll) in rollouts.iter().filter(|u| u.action_dim == 0).enumerate() {
+    for (shard, unroll) in rollouts.iter().enumerate() {
         links.board.record_tape(pos as u32, shard as u32, unroll)?;
     }
     if rollouts.len() == 1 {
