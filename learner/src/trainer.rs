@@ -222,14 +222,7 @@ pub fn for_method(
         let net = MlpActorCritic::plain(config, method.heads(n_tasks), &mut rng)?;
         return Ok(Box::new(Plain::new(net, optimiser)));
     };
-    // mask-lrl's PPO code: unseen tasks use mask 0, new tasks initialise their β row.
-    let bank = MaskBankConfig {
-        method: mask_method,
-        kind: mask_kind_of(mask_kind),
-        seed,
-        unseen_task_policy: UnseenTaskPolicy::MaskZero,
-        init_beta_on_new_task: true,
-    };
+    let bank = ppo_code_bank(mask_method, mask_kind, seed);
     let net = MlpActorCritic::masked(config)?;
     Ok(Box::new(Masked::new(net, bank, optimiser, Vec::new())?))
 }
@@ -284,13 +277,7 @@ pub fn for_cw(
         let net = GaussianActorCritic::plain(config, method.heads(n_tasks), &mut rng)?;
         return Ok(Box::new(Plain::new(net, optimiser)));
     };
-    let bank = MaskBankConfig {
-        method: mask_method,
-        kind: mask_kind_of(mask_kind),
-        seed,
-        unseen_task_policy: UnseenTaskPolicy::MaskZero,
-        init_beta_on_new_task: true,
-    };
+    let bank = ppo_code_bank(mask_method, mask_kind, seed);
     let net = GaussianActorCritic::masked(config)?;
     Ok(Box::new(Masked::new(net, bank, optimiser, Vec::new())?))
 }
@@ -421,6 +408,18 @@ impl Normalised {
             .into());
         }
         Ok(())
+    }
+}
+
+/// The bank of mask-lrl's PPO code (CT, MG, CW10): unseen tasks use mask 0, new tasks
+/// initialise their β row.
+fn ppo_code_bank(method: MaskMethod, kind: MaskKindConfig, seed: u64) -> MaskBankConfig {
+    MaskBankConfig {
+        method,
+        kind: mask_kind_of(kind),
+        seed,
+        unseen_task_policy: UnseenTaskPolicy::MaskZero,
+        init_beta_on_new_task: true,
     }
 }
 
