@@ -210,7 +210,8 @@ mod tests {
     #[test]
     fn rewards_are_scaled_without_their_mean() {
         let mut n = Normaliser::new(1);
-        assert_eq!(n.reward(2.0), 2.0 / (1e-6f64).sqrt() as f32);
+        // One reward: variance 0, so r̂ = r/√ε, rounded once from f64.
+        assert_eq!(n.reward(2.0), (2.0 / VAR_EPS.sqrt()) as f32);
         let r = n.reward(4.0);
         // variance of {2, 4} is 1.
         assert!((r - (4.0 / (1.0f64 + 1e-6).sqrt()) as f32).abs() < 1e-6);
