@@ -21,6 +21,10 @@ pub enum Method {
     EwcSh,
     /// EWC, multi-head: as EWC_SH with one actor and one critic head per task.
     EwcMh,
+    /// Online EWC for IMPALA (SPEC §5.3; CORA `ewc_monobeast.py`): the plain IMPALA network
+    /// with the penalty λ·½·ΣF⊙(θ−θ*)², the Fisher taken from a replay at every task change
+    /// and merged online (`[online_ewc]`).
+    OnlineEwc,
 }
 
 impl Method {
@@ -127,6 +131,60 @@ pub struct RunConfig {
     /// The EWC methods' consolidation (ignored by the others).
     #[serde(default)]
     pub ewc: EwcConfig,
+    /// Online EWC's replay, Fisher and penalty (method `online-ewc` only).
+    #[serde(default)]
+    pub online_ewc: OnlineEwcConfig,
+}
+
+/// Online EWC for IMPALA (SPEC §5.3; CORA `online_ewc_procgen.json` and
+/// `OnlineEWCPolicyConfig`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnlineEwcConfig {
+    /// λ of the penalty λ·½·ΣF⊙(θ−θ*)²: 175.
+    pub lambda: f32,
+    /// γ of the online merge F ← γ·F_old + F_new (Progress & Compress eq. 9): 0.99.
+    pub gamma: f32,
+    /// Batches of `impala.batch_size` replayed unrolls the Fisher averages g² over: 100.
+    pub fisher_samples: usize,
+    /// Frames the replay holds, split evenly into one ring per env column of the run
+    /// (`impala.n_actors × envs_per_actor`): 1e6. ProcGen frames are stored as bytes, so
+    /// a full replay takes about 12.3 kB a frame (12.3 GB at 1e6).
+    pub replay_frames: u64,
+    /// How the merged Fisher is normalised before it is stored: "row" (the ProcGen config),
+    /// "full" (F/‖F‖), or "none".
+    pub normalise: FisherNorm,
+    /// The dimension "row" normalises along, for tensors of two or more dimensions: 0, as
+    /// CORA's code does (it takes the dimension from its last loop variable, the 1-D
+    /// `baseline.bias`, so every column of a weight is normalised over the outputs); 1 is
+    /// what its comment intends. Biases are always normalised as a whole.
+    pub fisher_row_dim: usize,
+}
+
+impl Default for OnlineEwcConfig {
+    fn default() -> Self {
+        Self {
+            lambda: 175.0,
+            gamma: 0.99,
+            fisher_samples: 100,
+            replay_frames: 1_000_000,
+            normalise: FisherNorm::Row,
+            fisher_row_dim: 0,
+        }
+    }
+}
+
+/// The normalisation of online EWC's Fisher (CORA `normalize_fisher_method`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FisherNorm {
+    /// `torch.nn.functional.normalize(F, dim = d)`: F / max(‖F‖₂ along d, 1e-12).
+    #[default]
+    Row,
+    /// F / ‖F‖₂ over the whole tensor.
+    Full,
+    /// Stored as merged.
+    None,
 }
 
 /// EWC's consolidation (SPEC §5.2; mask-lrl `train_*_ewc.py`).
@@ -489,12 +547,58 @@ impl RunConfig {
                 "alpha must be in [0, 1] and lambda finite and >= 0",
             ));
         }
+        self.validate_online_ewc()?;
         if matches!(self.method, Method::EwcSh | Method::EwcMh) && self.algorithm != Algorithm::Ppo
         {
             return Err(bad(
                 "method",
                 &"ewc-sh / ewc-mh",
                 "EWC is built for the PPO curricula; ProcGen's online EWC is another method",
+            ));
+        }
+        Ok(())
+    }
+
+    fn validate_online_ewc(&self) -> Result<(), ConfigError> {
+        let bad = |field, value: &dyn std::fmt::Display, reason| ConfigError {
+            field,
+            value: value.to_string(),
+            reason,
+        };
+        let o = &self.online_ewc;
+        if !(o.lambda >= 0.0 && o.lambda.is_finite() && (0.0..=1.0).contains(&o.gamma)) {
+            return Err(bad(
+                "online_ewc.lambda / online_ewc.gamma",
+                &format!("{} / {}", o.lambda, o.gamma),
+                "lambda must be finite and >= 0, gamma in [0, 1]",
+            ));
+        }
+        if o.fisher_samples == 0 || o.fisher_row_dim > 3 {
+            return Err(bad(
+                "online_ewc.fisher_samples / fisher_row_dim",
+                &format!("{} / {}", o.fisher_samples, o.fisher_row_dim),
+                "needs at least one Fisher sample and a row dimension of 0..=3",
+            ));
+        }
+        if self.method != Method::OnlineEwc {
+            return Ok(());
+        }
+        if self.algorithm != Algorithm::Impala {
+            return Err(bad(
+                "method",
+                &"online-ewc",
+                "online EWC is built for the IMPALA learner (algorithm = \"impala\"); the PPO \
+                 curricula have ewc-sh / ewc-mh",
+            ));
+        }
+        let im = &self.impala;
+        let rings = (im.n_actors * im.envs_per_actor) as u64;
+        if o.replay_frames < im.unroll_len as u64 * rings {
+            return Err(bad(
+                "online_ewc.replay_frames",
+                &o.replay_frames,
+                "must hold at least one unroll (impala.unroll_len frames) for each of the \
+                 run's env columns (impala.n_actors × envs_per_actor)",
             ));
         }
         Ok(())

@@ -19,13 +19,14 @@
 
 use std::collections::BTreeMap;
 
-use ndarray::{Array2, ArrayD, IxDyn, Zip};
+use ndarray::{Array2, ArrayD, Zip};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_pcg::Pcg64;
 
 use transport::Unroll;
 
+use crate::bytes::{Reader, put, tensors_from_bytes, tensors_to_bytes};
 use crate::config::{PpoConfig, RunConfig};
 use crate::losses::PpoCoefficients;
 use crate::method::Method;
@@ -295,36 +296,6 @@ impl Method for Ewc {
     }
 }
 
-/// Tensors as `[n][ndim, dims…, f32 values…]`, little-endian.
-fn tensors_to_bytes(tensors: &[ArrayD<f32>]) -> Vec<u8> {
-    let mut out = Vec::new();
-    put(&mut out, tensors.len() as u64);
-    for t in tensors {
-        put(&mut out, t.ndim() as u64);
-        for &d in t.shape() {
-            put(&mut out, d as u64);
-        }
-        out.extend(t.iter().flat_map(|x| x.to_le_bytes()));
-    }
-    out
-}
-
-fn tensors_from_bytes(bytes: &[u8]) -> Result<Vec<ArrayD<f32>>, String> {
-    let mut r = Reader { bytes, at: 0 };
-    let n = r.u64()? as usize;
-    (0..n)
-        .map(|_| {
-            let ndim = r.u64()? as usize;
-            let shape: Vec<usize> = (0..ndim)
-                .map(|_| r.u64().map(|d| d as usize))
-                .collect::<Result<_, _>>()?;
-            let len = shape.iter().product();
-            let values = r.f32s(len)?;
-            ArrayD::from_shape_vec(IxDyn(&shape), values).map_err(|e| e.to_string())
-        })
-        .collect()
-}
-
 /// The fields of each rollout the Fisher pass reads.
 fn replay_to_bytes(replay: &[Unroll]) -> Vec<u8> {
     let mut out = Vec::new();
@@ -349,7 +320,7 @@ fn replay_to_bytes(replay: &[Unroll]) -> Vec<u8> {
 }
 
 fn replay_from_bytes(bytes: &[u8]) -> Result<Vec<Unroll>, String> {
-    let mut r = Reader { bytes, at: 0 };
+    let mut r = Reader::new(bytes);
     let n = r.u64()? as usize;
     let mut replay = Vec::with_capacity(n);
     for _ in 0..n {
@@ -368,46 +339,8 @@ fn replay_from_bytes(bytes: &[u8]) -> Result<Vec<Unroll>, String> {
         u.validate().map_err(|e| e.to_string())?;
         replay.push(u);
     }
-    if r.at != bytes.len() {
-        return Err(format!("{} trailing bytes", bytes.len() - r.at));
-    }
+    r.finish()?;
     Ok(replay)
-}
-
-fn put(out: &mut Vec<u8>, v: u64) {
-    out.extend(v.to_le_bytes());
-}
-
-struct Reader<'a> {
-    bytes: &'a [u8],
-    at: usize,
-}
-
-impl Reader<'_> {
-    fn take(&mut self, n: usize) -> Result<&[u8], String> {
-        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len());
-        let end = end.ok_or_else(|| format!("truncated at byte {} (wanted {n} more)", self.at))?;
-        let out = &self.bytes[self.at..end];
-        self.at = end;
-        Ok(out)
-    }
-    fn u64(&mut self) -> Result<u64, String> {
-        Ok(u64::from_le_bytes(
-            self.take(8)?.try_into().expect("8 bytes"),
-        ))
-    }
-    fn u32(&mut self) -> Result<u32, String> {
-        Ok(u32::from_le_bytes(
-            self.take(4)?.try_into().expect("4 bytes"),
-        ))
-    }
-    fn f32s(&mut self, n: usize) -> Result<Vec<f32>, String> {
-        let bytes = self.take(n.checked_mul(4).ok_or("size overflow")?)?;
-        Ok(bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-            .collect())
-    }
 }
 
 fn check_aligned(

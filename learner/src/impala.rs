@@ -76,6 +76,26 @@ pub fn impala_step_with(
     unroll: &Unroll,
     cfg: &ImpalaConfig,
 ) -> Result<ImpalaStepStats, Error> {
+    let (loss, mean_rho) = impala_backward(policy, unroll, cfg)?;
+    let method_loss = method.before_step(policy)?;
+    let grad_norm = policy.step(cfg.grad_clip)?;
+    Ok(ImpalaStepStats {
+        loss,
+        grad_norm,
+        method_loss,
+        mean_rho,
+    })
+}
+
+/// The forward and backward pass of one learner step on `unroll`, without stepping: the
+/// losses of SPEC §4.5 (the entropy term weighted by `cfg.entropy_cost`, so 0 leaves it out
+/// as the online-EWC Fisher does) and the mean ρ at the taken actions. The gradients are
+/// the policy's until its next backward or step.
+pub fn impala_backward(
+    policy: &mut dyn TrainablePolicy,
+    unroll: &Unroll,
+    cfg: &ImpalaConfig,
+) -> Result<(ImpalaLoss, f32), Error> {
     unroll
         .validate()
         .map_err(|e| ErrorKind::Network(format!("unroll rejected: {e}")))?;
@@ -143,14 +163,7 @@ pub fn impala_step_with(
     let mut d_values = Array1::<f32>::zeros(rows);
     d_values.slice_mut(s![..steps]).assign(&grads.d_values);
     policy.backward(&OutputGrads { d_logits, d_values })?;
-    let method_loss = method.before_step(policy)?;
-    let grad_norm = policy.step(cfg.grad_clip)?;
-    Ok(ImpalaStepStats {
-        loss,
-        grad_norm,
-        method_loss,
-        mean_rho: log_rhos.mapv(f32::exp).mean().unwrap_or(1.0),
-    })
+    Ok((loss, log_rhos.mapv(f32::exp).mean().unwrap_or(1.0)))
 }
 
 /// torchbeast's per-task linear schedule (SPEC §4.6): `lr0 · (1 − min(step, total)/total)`,

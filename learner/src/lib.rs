@@ -42,6 +42,7 @@
 //! # Ok::<(), learner::Error>(())
 //! ```
 
+mod bytes;
 pub mod checkpoint;
 pub mod config;
 pub mod ewc;
@@ -50,7 +51,9 @@ pub mod impala;
 pub mod lifelong;
 pub mod losses;
 pub mod method;
+pub mod online_ewc;
 pub mod ppo;
+pub mod replay;
 pub mod trainer;
 pub mod vtrace;
 

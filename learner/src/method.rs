@@ -13,16 +13,18 @@
 //!
 //! Today's methods: [`TrainerEvents`], which hands the task events to the trainer — the mask
 //! bank's (MASK RI / LC / BLC: new scores, β initialisation, consolidation, SPEC §1.5–1.7)
-//! or nothing (plain PPO / IMPALA). The paper's baselines fit it as follows:
+//! or nothing (plain PPO / IMPALA) —, [`crate::ewc::Ewc`] and
+//! [`crate::online_ewc::OnlineEwc`]. The paper's baselines fit it as follows:
 //!
 //! - **EWC (PPO, SPEC §5.2)**: `batch` keeps the task's processed rollouts; `end_task`
 //!   runs the Fisher pass over them (full PPO loss, one shuffled pass per rollout, g²/|mb|
 //!   summed), merges it with the moving average (α) and stores θ*; `before_step` adds
 //!   λ·2F⊙(θ−θ*) to every parameter gradient and returns λ·ΣF⊙(θ−θ*)²; `state` holds F and
 //!   θ*. EWC_MH's per-task heads are extra parameters it steps in `before_step`.
-//! - **Online EWC (IMPALA, SPEC §5.3)**: `batch` fills per-actor FIFO rings; the Fisher is
-//!   taken in `batch` at a new task's first step (100 × 32 replayed unrolls), merged with
-//!   γ = 0.99 and row-normalised; `before_step` adds the penalty (λ = 175).
+//! - **Online EWC (IMPALA, SPEC §5.3)**: [`crate::online_ewc::OnlineEwc`]. `batch` fills
+//!   FIFO rings ([`crate::replay`]); `start_task` of a new task id takes the Fisher (100 ×
+//!   32 replayed unrolls), merges it with γ = 0.99 and row-normalises it; `before_step`
+//!   adds the penalty (λ = 175).
 //! - **Progress & Compress (SPEC §5.4)**: the knowledge base and the active column with its
 //!   adaptors are the method's own state; `start_task` resets the column, `before_step`
 //!   steps the column in the progress phase, `end_task` runs the compress phase (KL

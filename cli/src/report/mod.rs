@@ -170,7 +170,15 @@ fn normalise_method(name: &str) -> String {
 
 /// Sort key of a method: the paper's order, then by name.
 fn method_rank(method: &str) -> (usize, String) {
-    let order = ["ppo", "ewc-sh", "ewc-mh", "mask-ri", "mask-lc", "mask-blc"];
+    let order = [
+        "ppo",
+        "ewc-sh",
+        "ewc-mh",
+        "online-ewc",
+        "mask-ri",
+        "mask-lc",
+        "mask-blc",
+    ];
     let base = method.strip_suffix("-continuous").unwrap_or(method);
     let rank = order.iter().position(|&m| m == base).unwrap_or(order.len());
     (rank, method.to_owned())

@@ -129,9 +129,10 @@ pub(crate) fn method_label(config: &RunConfig) -> String {
         Method::MaskBlc => "mask-blc",
         Method::EwcSh => "ewc-sh",
         Method::EwcMh => "ewc-mh",
+        Method::OnlineEwc => "online-ewc",
     };
     match (config.method, config.mask_kind) {
-        (Method::Ppo | Method::EwcSh | Method::EwcMh, _) => name.to_owned(),
+        (Method::Ppo | Method::EwcSh | Method::EwcMh | Method::OnlineEwc, _) => name.to_owned(),
         (_, kind) if kind == config.paper_mask_kind() => name.to_owned(),
         (_, MaskKindConfig::Continuous) => format!("{name}-continuous"),
         (_, MaskKindConfig::Binary) => format!("{name}-binary"),

@@ -232,5 +232,7 @@ fn impala_losses(stats: &ImpalaStepStats, lag: u64) -> BTreeMap<String, f64> {
         ("grad_norm".to_owned(), f64::from(stats.grad_norm)),
         ("mean_rho".to_owned(), f64::from(stats.mean_rho)),
         ("policy_lag".to_owned(), lag as f64),
+        // The lifelong method's own terms (online EWC's penalty); 0 for the others.
+        ("method".to_owned(), f64::from(stats.method_loss)),
     ])
 }

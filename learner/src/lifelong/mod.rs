@@ -231,13 +231,14 @@ pub fn build_trainer(
     })
 }
 
-/// The lifelong method of `cfg`: EWC for the EWC methods, else the trainer's own task events
-/// (the mask bank's, or none for plain PPO/IMPALA).
+/// The lifelong method of `cfg`: EWC for the EWC methods, online EWC for IMPALA's, else the
+/// trainer's own task events (the mask bank's, or none for plain PPO/IMPALA).
 pub fn method_for(cfg: &RunConfig) -> Box<dyn Method> {
     match cfg.method {
         crate::config::Method::EwcSh | crate::config::Method::EwcMh => {
             Box::new(crate::ewc::Ewc::new(cfg))
         }
+        crate::config::Method::OnlineEwc => Box::new(crate::online_ewc::OnlineEwc::new(cfg)),
         _ => Box::new(crate::method::TrainerEvents),
     }
 }

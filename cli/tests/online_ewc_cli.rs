@@ -1,0 +1,130 @@
+//! Online EWC on the IMPALA learner, as a user runs it (`maskrl run … --method online-ewc`):
+//! the penalty appears after the first task change, a run killed within a task resumes with
+//! its replay and Fisher, ProcGen frames are replayed as bytes, and a PPO config is refused.
+
+mod common;
+
+use common::{kill_and_resume, maskrl, text};
+use evaluator::store::{RunStatus, Store};
+
+#[test]
+fn an_online_ewc_run_penalises_after_the_first_task_and_resumes_with_its_replay() {
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("ct8-online-ewc.toml");
+    // CT8 on the IMPALA learner, 20,480 frames (32 learner steps) a task, a checkpoint every
+    // 4,096 frames; a Fisher of 10 replayed batches from a replay of 20,480 frames.
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'online-ewc'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
+         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n\
+         checkpoint_interval_steps = 20480\n\
+         [online_ewc]\nfisher_samples = 10\nreplay_frames = 20480\n",
+    )
+    .unwrap();
+    let run = "ct8-online-ewc-s86";
+    let dir = out.path().join(run);
+    let (at, log) = kill_and_resume(
+        &[
+            "run",
+            config.to_str().unwrap(),
+            "--scale",
+            "0.2",
+            "--out",
+            out.path().to_str().unwrap(),
+        ],
+        &dir,
+        |v| v["next_task"].as_u64() >= Some(2) && v["task_frames"].as_u64() > Some(0),
+    );
+    // The resume found the replay and the Fisher in the checkpoint and took the later ones.
+    assert!(log.contains("online EWC: Fisher taken"), "{at}: {log}");
+    assert!(!log.contains("no Fisher"), "{log}");
+    let ckpt = dir.join("checkpoint");
+    for f in [
+        "method.online_ewc.json",
+        "method.online_ewc_fisher.bin",
+        "method.online_ewc_replay.bin",
+    ] {
+        assert!(ckpt.join(f).is_file(), "{f} missing from the checkpoint");
+    }
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ckpt.join("method.online_ewc.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        state["boundaries"], 7,
+        "one Fisher per task change: {state}"
+    );
+
+    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    assert_eq!(store.run(run).unwrap().status, RunStatus::Completed);
+    let train = store.train_points(run).unwrap();
+    assert_eq!(train.len(), 8 * 32);
+    let penalty: Vec<f64> = train.iter().map(|p| p.losses["method"]).collect();
+    assert!(
+        penalty[..32].iter().all(|&p| p == 0.0),
+        "no penalty before a Fisher"
+    );
+    assert!(
+        penalty[32..].iter().all(|&p| p.is_finite() && p >= 0.0)
+            && penalty[32..].iter().filter(|&&p| p > 0.0).count() > 200,
+        "{penalty:?}"
+    );
+}
+
+#[test]
+fn online_ewc_is_refused_on_the_ppo_learner() {
+    let out = maskrl(&["run", "ct8", "--method", "online-ewc", "--scale", "0.01"]);
+    assert!(!out.status.success());
+    let t = text(&out);
+    assert!(t.contains("`method`") && t.contains("IMPALA"), "{t}");
+}
+
+#[test]
+fn a_procgen_online_ewc_run_replays_its_frames_as_bytes() {
+    if envs::procgen::library_path().is_err()
+        && std::env::var("MASKRL_SKIP_PROCGEN").as_deref() == Ok("1")
+    {
+        eprintln!("SKIP (MASKRL_SKIP_PROCGEN=1): no libenv.so");
+        return;
+    }
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("procgen-online-ewc.toml");
+    // Two train tasks of 40 frames (four learner steps of 5 × 2 frames); the change between
+    // them takes a Fisher of 4 replayed batches.
+    std::fs::write(
+        &config,
+        "curriculum = 'procgen'\nmethod = 'online-ewc'\nalgorithm = 'impala'\n\
+         steps_per_task = 5000000\ntrain_tasks = [0, 2]\n\
+         [impala]\nn_actors = 1\nenvs_per_actor = 2\nunroll_len = 5\nbatch_size = 2\n\
+         eval_interval_steps = 5000000\n[eval]\nepisodes = 1\nmax_episode_steps = 20\n\
+         [online_ewc]\nfisher_samples = 4\nreplay_frames = 1000\n",
+    )
+    .unwrap();
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_maskrl"))
+        .args([
+            "run",
+            config.to_str().unwrap(),
+            "--scale",
+            "0.000008",
+            "--out",
+            out.path().to_str().unwrap(),
+        ])
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let log = text(&run);
+    assert!(run.status.success(), "{log}");
+    // At the change the replay held task 0's 40 frames: 8 env columns of 5 steps.
+    assert!(log.contains("replay_frames=40"), "{log}");
+    // At the end, 16 columns of 6 rows (5 steps and the bootstrap) of 64·64·3 frame bytes,
+    // and a few hundred bytes each of rewards, actions and the rows' two floats; as f32 the
+    // frames alone would take four times as much.
+    let ckpt = out.path().join("procgen-online-ewc-s86/checkpoint");
+    let replay = std::fs::metadata(ckpt.join("method.online_ewc_replay.bin"))
+        .unwrap()
+        .len() as usize;
+    let frames = 16 * 6 * 64 * 64 * 3;
+    assert!(
+        (frames..frames + 16 * 400).contains(&replay),
+        "{replay} bytes for 16 columns of 5 steps"
+    );
+}

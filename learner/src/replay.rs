@@ -1,0 +1,500 @@
+//! Replay memory of single-env unrolls for the IMPALA baselines (SPEC §5.3–5.5; CORA's
+//! file-backed per-actor buffers): rings sized in frames, filled first-in-first-out
+//! (online EWC, P&C), sampled as CORA samples them — a uniformly random ring, then a
+//! uniformly random filled entry of it.
+//!
+//! CORA keys its rings by the actor that wrote the unroll. Here the learner fills them
+//! with the env columns it consumes, in turn (column c of the run's n goes to ring
+//! c mod n): with actors that produce at the same rate, as the original's do, every ring
+//! holds the same stretch of recent experience and the sampled distribution is the same.
+//!
+//! Observations are stored compactly: the leading `u8_prefix` values of every row (a
+//! ProcGen frame, integers 0..255 held as f32) as bytes when every one of them is such an
+//! integer, the rest of the row (previous reward and action) as f32. The packing is
+//! lossless; an unroll that does not fit it is stored as f32 and counted.
+
+use rand::Rng;
+
+use transport::Unroll;
+
+use crate::bytes::{Reader, put};
+
+/// One env column's unroll, `T` steps and `T + 1` observation rows.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Stored {
+    pub task: usize,
+    pub policy_version: u64,
+    obs: Frames,
+    pub actions: Vec<usize>,
+    pub log_probs: Vec<f32>,
+    pub values: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub dones: Vec<bool>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+enum Frames {
+    /// Row prefixes as bytes (`[T + 1][prefix]`), the rest of each row as f32.
+    Packed { prefix: Vec<u8>, rest: Vec<f32> },
+    /// Rows as they came.
+    Plain(Vec<f32>),
+}
+
+impl Stored {
+    /// Column `b` of `u`, its rows' first `u8_prefix` values packed as bytes where lossless.
+    pub fn column(u: &Unroll, b: usize, u8_prefix: usize) -> Self {
+        let (n, d, t_len) = (u.n_envs, u.obs_len, u.unroll_len);
+        let rows = || (0..=t_len).map(move |t| &u.obs[(t * n + b) * d..(t * n + b + 1) * d]);
+        let prefix = u8_prefix.min(d);
+        let packable = prefix > 0
+            && rows().all(|row| {
+                row[..prefix]
+                    .iter()
+                    .all(|&x| (0.0..=255.0).contains(&x) && x.fract() == 0.0)
+            });
+        let obs = if packable {
+            Frames::Packed {
+                prefix: rows()
+                    .flat_map(|row| row[..prefix].iter().map(|&x| x as u8))
+                    .collect(),
+                rest: rows()
+                    .flat_map(|row| row[prefix..].iter().copied())
+                    .collect(),
+            }
+        } else {
+            Frames::Plain(rows().flatten().copied().collect())
+        };
+        let steps = |xs: &[f32]| (0..t_len).map(|t| xs[t * n + b]).collect::<Vec<_>>();
+        Self {
+            task: u.task,
+            policy_version: u.policy_version,
+            obs,
+            actions: (0..t_len).map(|t| u.actions[t * n + b]).collect(),
+            log_probs: steps(&u.log_probs),
+            values: (0..=t_len).map(|t| u.values[t * n + b]).collect(),
+            rewards: steps(&u.rewards),
+            dones: (0..t_len).map(|t| u.dones[t * n + b]).collect(),
+        }
+    }
+
+    pub fn unroll_len(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// Whether the observations are held as bytes.
+    pub fn is_packed(&self) -> bool {
+        matches!(self.obs, Frames::Packed { .. })
+    }
+
+    /// Bytes of memory the entry's arrays take.
+    pub fn bytes(&self) -> usize {
+        let obs = match &self.obs {
+            Frames::Packed { prefix, rest } => prefix.len() + 4 * rest.len(),
+            Frames::Plain(x) => 4 * x.len(),
+        };
+        obs + 8 * self.actions.len()
+            + 4 * (self.log_probs.len() + self.values.len() + self.rewards.len())
+            + self.dones.len()
+    }
+
+    /// Observation row `t` appended to `out`.
+    fn push_row(&self, t: usize, obs_len: usize, out: &mut Vec<f32>) {
+        match &self.obs {
+            Frames::Packed { prefix, rest } => {
+                let p = prefix.len() / (self.unroll_len() + 1);
+                let r = obs_len - p;
+                out.extend(prefix[t * p..(t + 1) * p].iter().map(|&x| f32::from(x)));
+                out.extend_from_slice(&rest[t * r..(t + 1) * r]);
+            }
+            Frames::Plain(x) => out.extend_from_slice(&x[t * obs_len..(t + 1) * obs_len]),
+        }
+    }
+}
+
+/// Unrolls `picks` of `entries`, as one unroll with a column each (time-major, as the
+/// learner's batches), on the task and policy version of the first.
+pub fn gather(entries: &[&Stored], obs_len: usize) -> Result<Unroll, String> {
+    let first = entries.first().ok_or("no replayed unrolls to gather")?;
+    let (t_len, n) = (first.unroll_len(), entries.len());
+    if let Some(bad) = entries.iter().find(|e| e.unroll_len() != t_len) {
+        return Err(format!(
+            "replayed unrolls of T = {} and {t_len} cannot share a batch",
+            bad.unroll_len()
+        ));
+    }
+    let mut u = Unroll::with_capacity(first.task, first.policy_version, t_len, n, obs_len);
+    for t in 0..=t_len {
+        for e in entries {
+            e.push_row(t, obs_len, &mut u.obs);
+            u.values.push(e.values[t]);
+            if t < t_len {
+                u.actions.push(e.actions[t]);
+                u.log_probs.push(e.log_probs[t]);
+                u.rewards.push(e.rewards[t]);
+                u.dones.push(e.dones[t]);
+            }
+        }
+    }
+    u.validate()?;
+    Ok(u)
+}
+
+/// First-in-first-out rings of [`Stored`] unrolls, sized in frames.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rings {
+    per_ring: usize,
+    obs_len: usize,
+    u8_prefix: usize,
+    rings: Vec<Vec<Stored>>,
+    /// Unrolls ever written to each ring; the next one goes to `written % per_ring`.
+    written: Vec<u64>,
+    /// The ring the next column goes to.
+    next: usize,
+    /// Unrolls that could not be packed as bytes.
+    pub unpacked: u64,
+}
+
+impl Rings {
+    /// `n_rings` rings of `frames / (unroll_len · n_rings)` unrolls each (CORA's
+    /// `replay_buffer_frames // (unroll_length · num_actors)`).
+    pub fn new(
+        frames: u64,
+        unroll_len: usize,
+        n_rings: usize,
+        obs_len: usize,
+        u8_prefix: usize,
+    ) -> Result<Self, String> {
+        let per_ring = (frames / (unroll_len.max(1) * n_rings.max(1)) as u64) as usize;
+        if per_ring == 0 || n_rings == 0 {
+            return Err(format!(
+                "a replay of {frames} frames holds no unroll of {unroll_len} steps in each of \
+                 {n_rings} rings"
+            ));
+        }
+        Ok(Self {
+            per_ring,
+            obs_len,
+            u8_prefix,
+            rings: vec![Vec::new(); n_rings],
+            written: vec![0; n_rings],
+            next: 0,
+            unpacked: 0,
+        })
+    }
+
+    pub fn n_rings(&self) -> usize {
+        self.rings.len()
+    }
+
+    pub fn per_ring(&self) -> usize {
+        self.per_ring
+    }
+
+    /// Frames held (steps of the stored unrolls).
+    pub fn frames(&self) -> u64 {
+        self.rings
+            .iter()
+            .flatten()
+            .map(|e| e.unroll_len() as u64)
+            .sum()
+    }
+
+    /// Bytes of memory the stored arrays take.
+    pub fn bytes(&self) -> usize {
+        self.rings.iter().flatten().map(Stored::bytes).sum()
+    }
+
+    /// Writes every env column of `u`, each into the next ring in turn.
+    pub fn push(&mut self, u: &Unroll) -> Result<(), String> {
+        if u.obs_len != self.obs_len || u.action_dim != 0 {
+            return Err(format!(
+                "the replay holds discrete-action unrolls of obs_len {}; this one has obs_len \
+                 {} and action_dim {}",
+                self.obs_len, u.obs_len, u.action_dim
+            ));
+        }
+        for b in 0..u.n_envs {
+            let entry = Stored::column(u, b, self.u8_prefix);
+            self.unpacked += u64::from(self.u8_prefix > 0 && !entry.is_packed());
+            let r = self.next;
+            let slot = (self.written[r] % self.per_ring as u64) as usize;
+            match self.rings[r].get_mut(slot) {
+                Some(old) => *old = entry,
+                None => self.rings[r].push(entry),
+            }
+            self.written[r] += 1;
+            self.next = (r + 1) % self.rings.len();
+        }
+        Ok(())
+    }
+
+    /// CORA's draw (`_sample_from_task_replay_buffer`): `n` times a uniformly random ring
+    /// and, where it holds anything, a uniformly random entry of it. Empty rings give
+    /// nothing, so fewer than `n` picks come back while the rings fill.
+    pub fn sample(&self, n: usize, rng: &mut impl Rng) -> Vec<(usize, usize)> {
+        (0..n)
+            .filter_map(|_| {
+                let r = rng.random_range(0..self.rings.len());
+                let held = self.rings[r].len();
+                (held > 0).then(|| (r, rng.random_range(0..held)))
+            })
+            .collect()
+    }
+
+    /// The entries `picks` (ring, entry) as one batch.
+    pub fn batch(&self, picks: &[(usize, usize)]) -> Result<Unroll, String> {
+        let entries = picks
+            .iter()
+            .map(|&(r, i)| {
+                self.rings
+                    .get(r)
+                    .and_then(|ring| ring.get(i))
+                    .ok_or_else(|| format!("replay entry ({r}, {i}) is not filled"))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        gather(&entries, self.obs_len)
+    }
+
+    /// For a checkpoint.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        for v in [
+            self.per_ring,
+            self.obs_len,
+            self.u8_prefix,
+            self.rings.len(),
+            self.next,
+        ] {
+            put(&mut out, v as u64);
+        }
+        put(&mut out, self.unpacked);
+        for (ring, &written) in self.rings.iter().zip(&self.written) {
+            put(&mut out, written);
+            put(&mut out, ring.len() as u64);
+            for e in ring {
+                write_entry(e, &mut out);
+            }
+        }
+        out
+    }
+
+    /// From [`Rings::to_bytes`], every length checked.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
+        let mut r = Reader::new(bytes);
+        let mut next_usize = || r.u64().map(|v| v as usize);
+        let (per_ring, obs_len, u8_prefix, n_rings, next) = (
+            next_usize()?,
+            next_usize()?,
+            next_usize()?,
+            next_usize()?,
+            next_usize()?,
+        );
+        if per_ring == 0 || n_rings == 0 || next >= n_rings {
+            return Err(format!(
+                "replay header: {per_ring} entries per ring, {n_rings} rings, next {next}"
+            ));
+        }
+        let unpacked = r.u64()?;
+        let mut rings = Vec::with_capacity(n_rings);
+        let mut written = Vec::with_capacity(n_rings);
+        for _ in 0..n_rings {
+            written.push(r.u64()?);
+            let len = r.u64()? as usize;
+            if len > per_ring {
+                return Err(format!("a ring holds {len} entries, more than {per_ring}"));
+            }
+            let ring = (0..len)
+                .map(|_| read_entry(&mut r, obs_len))
+                .collect::<Result<Vec<_>, _>>()?;
+            rings.push(ring);
+        }
+        r.finish()?;
+        Ok(Self {
+            per_ring,
+            obs_len,
+            u8_prefix,
+            rings,
+            written,
+            next,
+            unpacked,
+        })
+    }
+}
+
+fn write_entry(e: &Stored, out: &mut Vec<u8>) {
+    put(out, e.task as u64);
+    put(out, e.policy_version);
+    put(out, e.unroll_len() as u64);
+    match &e.obs {
+        Frames::Packed { prefix, rest } => {
+            out.push(1);
+            put(out, prefix.len() as u64);
+            out.extend_from_slice(prefix);
+            put(out, rest.len() as u64);
+            out.extend(rest.iter().flat_map(|x| x.to_le_bytes()));
+        }
+        Frames::Plain(x) => {
+            out.push(0);
+            put(out, x.len() as u64);
+            out.extend(x.iter().flat_map(|x| x.to_le_bytes()));
+        }
+    }
+    out.extend(e.actions.iter().flat_map(|&a| (a as u32).to_le_bytes()));
+    for xs in [&e.log_probs, &e.values, &e.rewards] {
+        out.extend(xs.iter().flat_map(|x| x.to_le_bytes()));
+    }
+    out.extend(e.dones.iter().map(|&d| u8::from(d)));
+}
+
+fn read_entry(r: &mut Reader<'_>, obs_len: usize) -> Result<Stored, String> {
+    let task = r.u64()? as usize;
+    let policy_version = r.u64()?;
+    let t = r.u64()? as usize;
+    let rows = t + 1;
+    let obs = match r.take(1)?[0] {
+        1 => {
+            let n = r.u64()? as usize;
+            let prefix = r.take(n)?.to_vec();
+            let m = r.u64()? as usize;
+            let rest = r.f32s(m)?;
+            if !n.is_multiple_of(rows) || !m.is_multiple_of(rows) || n / rows + m / rows != obs_len
+            {
+                return Err(format!("a packed entry's rows are not {obs_len} values"));
+            }
+            Frames::Packed { prefix, rest }
+        }
+        0 => {
+            let n = r.u64()? as usize;
+            if n != rows * obs_len {
+                return Err(format!(
+                    "an entry holds {n} observation values, not {rows}·{obs_len}"
+                ));
+            }
+            Frames::Plain(r.f32s(n)?)
+        }
+        tag => return Err(format!("unknown observation tag {tag}")),
+    };
+    let actions = (0..t)
+        .map(|_| r.u32().map(|a| a as usize))
+        .collect::<Result<_, _>>()?;
+    Ok(Stored {
+        task,
+        policy_version,
+        obs,
+        actions,
+        log_probs: r.f32s(t)?,
+        values: r.f32s(rows)?,
+        rewards: r.f32s(t)?,
+        dones: r.take(t)?.iter().map(|&d| d != 0).collect(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64;
+
+    /// An unroll of `n` env columns, T = 2, rows of 3 frame bytes and 2 floats.
+    fn unroll(n: usize, tag: usize) -> Unroll {
+        let mut u = Unroll::with_capacity(tag % 3, tag as u64, 2, n, 5);
+        for t in 0..=2 {
+            for b in 0..n {
+                let x = (tag * 7 + t * 3 + b) as f32;
+                u.obs.extend([x % 256.0, 255.0, 0.0, -0.5 * x, 3.0]);
+                u.values.push(x);
+                if t < 2 {
+                    u.actions.push(b);
+                    u.log_probs.push(-x);
+                    u.rewards.push(x * 0.25);
+                    u.dones.push(b == 1);
+                }
+            }
+        }
+        u
+    }
+
+    #[test]
+    fn a_gathered_column_is_the_column_it_stored() {
+        let u = unroll(3, 4);
+        let mut rings = Rings::new(100, 2, 1, 5, 3).unwrap();
+        rings.push(&u).unwrap();
+        assert_eq!(rings.unpacked, 0);
+        let back = rings.batch(&[(0, 1)]).unwrap();
+        let n = u.n_envs;
+        for t in 0..=2 {
+            assert_eq!(
+                back.obs[t * 5..(t + 1) * 5],
+                u.obs[(t * n + 1) * 5..(t * n + 2) * 5]
+            );
+            assert_eq!(back.values[t], u.values[t * n + 1]);
+        }
+        for t in 0..2 {
+            assert_eq!(back.actions[t], u.actions[t * n + 1]);
+            assert_eq!(back.log_probs[t], u.log_probs[t * n + 1]);
+            assert_eq!(back.rewards[t], u.rewards[t * n + 1]);
+            assert_eq!(back.dones[t], u.dones[t * n + 1]);
+        }
+    }
+
+    #[test]
+    fn frames_that_are_not_bytes_are_kept_as_floats_and_counted() {
+        let mut u = unroll(1, 0);
+        u.obs[1] = 0.5;
+        let mut rings = Rings::new(100, 2, 1, 5, 3).unwrap();
+        rings.push(&u).unwrap();
+        assert_eq!(rings.unpacked, 1);
+        assert_eq!(rings.batch(&[(0, 0)]).unwrap().obs, u.obs);
+    }
+
+    #[test]
+    fn rings_fill_in_turn_and_overwrite_their_oldest_entry() {
+        // 12 frames, T = 2, 2 rings: 3 entries each.
+        let mut rings = Rings::new(12, 2, 2, 5, 3).unwrap();
+        assert_eq!(rings.per_ring(), 3);
+        for tag in 0..4 {
+            rings.push(&unroll(2, tag)).unwrap();
+        }
+        // 8 columns over 2 rings of 3: the last write of ring 0 replaced its first entry.
+        assert_eq!(rings.frames(), 12);
+        let versions: Vec<u64> = rings.rings[0].iter().map(|e| e.policy_version).collect();
+        assert_eq!(versions, [3, 1, 2]);
+        let packed = Rings::from_bytes(&rings.to_bytes()).unwrap();
+        assert_eq!(packed, rings);
+        let mut bytes = rings.to_bytes();
+        bytes.pop();
+        assert!(Rings::from_bytes(&bytes).is_err());
+    }
+
+    #[test]
+    fn procgen_frames_take_a_byte_a_value() {
+        // T = 20 steps of 64·64·3 frames and the two floats: 21 rows per 20 frames held.
+        let (t_len, frame) = (20, 64 * 64 * 3);
+        let mut u = Unroll::with_capacity(0, 0, t_len, 2, frame + 2);
+        for i in 0..(t_len + 1) * 2 {
+            u.obs
+                .extend((0..frame).map(|k| ((k * 31 + i) % 256) as f32));
+            u.obs.extend([0.5, 3.0]);
+            u.values.push(0.0);
+        }
+        u.actions = vec![1; t_len * 2];
+        u.log_probs = vec![-1.0; t_len * 2];
+        u.rewards = vec![0.0; t_len * 2];
+        u.dones = vec![false; t_len * 2];
+        let mut rings = Rings::new(1_000_000, t_len, 2, frame + 2, frame).unwrap();
+        rings.push(&u).unwrap();
+        assert_eq!((rings.frames(), rings.unpacked), (40, 0));
+        let ratio = rings.bytes() as f64 / (rings.frames() as f64 * frame as f64);
+        assert!((1.05..1.06).contains(&ratio), "{ratio}");
+    }
+
+    #[test]
+    fn samples_skip_empty_rings() {
+        let mut rings = Rings::new(1000, 2, 4, 5, 3).unwrap();
+        rings.push(&unroll(1, 0)).unwrap();
+        let picks = rings.sample(64, &mut Pcg64::seed_from_u64(1));
+        assert!(!picks.is_empty() && picks.len() < 64);
+        assert!(picks.iter().all(|&p| p == (0, 0)));
+        assert!(Rings::new(3, 2, 2, 5, 3).is_err());
+    }
+}
