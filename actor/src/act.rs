@@ -144,6 +144,8 @@ pub fn run_counting(
                 None => Inputs::fresh(p.as_ref(), &v.venv, v.noise_seed),
             };
             v.inputs = inputs.map_err(|source| ActorError::Policy { index, source })?;
+            // IMPALA learners may replay the whole behaviour policy (CLEAR's cloning).
+            v.inputs.keep_logits = spec.sync.is_none();
             if let Some(tape) = &replayed {
                 landed(&v, tape).map_err(|reason| ActorError::Replay { index, reason })?;
             }

@@ -24,6 +24,12 @@ pub struct Inputs {
     noise_seed: u64,
     /// Steps of the visit so far.
     steps: u64,
+    /// Keep each step's behaviour logits in the unroll (categorical IMPALA actors, for
+    /// learners that replay the whole behaviour policy: CLEAR).
+    pub keep_logits: bool,
+    /// The behaviour logits `[N][A]` and values `[N]` of the last step acted, the next
+    /// unroll's lead (torchbeast's buffer index 0).
+    lead: Option<(Vec<f32>, Vec<f32>)>,
 }
 
 impl Inputs {
@@ -73,6 +79,7 @@ impl Inputs {
             rows,
             noise_seed,
             steps,
+            ..Self::default()
         })
     }
 
@@ -142,6 +149,22 @@ pub fn collect_unroll(
         unroll.values.extend(values.iter());
         let steps = match dist {
             ActionDist::Categorical { .. } => {
+                if inputs.keep_logits {
+                    let logits = out.as_slice().expect("standard layout");
+                    let values = values.as_slice().expect("standard layout");
+                    // An env's first unroll leads with its own first step (torchbeast's
+                    // `initial()` output); later ones with the step before.
+                    let (lead_logits, lead_values) = inputs
+                        .lead
+                        .take()
+                        .unwrap_or_else(|| (logits.to_vec(), values.to_vec()));
+                    if unroll.logits.is_empty() {
+                        unroll.lead_logits = lead_logits;
+                        unroll.lead_values = lead_values;
+                    }
+                    unroll.logits.extend_from_slice(logits);
+                    inputs.lead = Some((logits.to_vec(), values.to_vec()));
+                }
                 let dist = Categorical::from_logits(out.view())?;
                 let actions = dist.sample(rng);
                 unroll.log_probs.extend(dist.log_prob(&actions)?.iter());
@@ -211,6 +234,41 @@ mod tests {
         assert_eq!(unroll.values.len(), 17 * 3);
         assert_eq!((unroll.task, unroll.policy_version), (2, 5));
         assert!(unroll.log_probs.iter().all(|&l| l <= 0.0 && l.is_finite()));
+    }
+
+    #[test]
+    fn kept_logits_lead_with_the_step_before_the_unroll() {
+        let envs: Vec<Box<dyn envs::Env>> = (0..2)
+            .map(|_| envs::registry::make("ct8").unwrap())
+            .collect();
+        let mut venv = VecEnv::new(envs, 7);
+        let mut rng = Pcg64::seed_from_u64(1);
+        let net = MlpActorCritic::plain(MlpConfig::ctgraph_minigrid(venv.obs_len()), 1, &mut rng)
+            .unwrap();
+        let policy = MlpSnapshot::plain(&net, 8);
+        let mut inputs = Inputs {
+            keep_logits: true,
+            ..Inputs::default()
+        };
+        let first = collect_unroll(&policy, &mut venv, &mut inputs, (2, 0), 4, &mut rng).unwrap();
+        let second = collect_unroll(&policy, &mut venv, &mut inputs, (2, 0), 4, &mut rng).unwrap();
+        for u in [&first, &second] {
+            u.validate().unwrap();
+            assert_eq!(u.logit_width(), 3);
+        }
+        // The first leads with its own first step; the second with the first's last step.
+        let (n, a) = (2, 3);
+        assert_eq!(first.lead_logits, first.logits[..n * a]);
+        assert_eq!(first.lead_values, first.values[..n]);
+        assert_eq!(second.lead_logits, first.logits[3 * n * a..]);
+        assert_eq!(second.lead_values, first.values[3 * n..4 * n]);
+        // Each step's log-probability is its kept logits' at the action taken.
+        for (i, &act) in second.actions.iter().enumerate() {
+            let z = &second.logits[i * a..(i + 1) * a];
+            let max = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let lse = max + z.iter().map(|&x| (x - max).exp()).sum::<f32>().ln();
+            assert!((z[act] - lse - second.log_probs[i]).abs() < 1e-5);
+        }
     }
 
     #[test]

@@ -46,8 +46,8 @@ pub struct RunArgs {
     /// `--resume` it may be left out; given, it must be the run's own.
     #[arg(required_unless_present = "resume")]
     config: Option<String>,
-    /// Method, overriding the config's: ppo, ewc-sh, ewc-mh, online-ewc (IMPALA), mask-ri,
-    /// mask-lc, mask-blc.
+    /// Method, overriding the config's: ppo, ewc-sh, ewc-mh, online-ewc, clear (IMPALA),
+    /// mask-ri, mask-lc, mask-blc.
     #[arg(long)]
     method: Option<String>,
     /// Run seed, overriding the config's.
@@ -512,8 +512,8 @@ pub(crate) fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
             m.as_str().into_deserializer();
         cfg.method = Method::deserialize(de).map_err(|_| {
             anyhow::anyhow!(
-                "--method {m}: expected one of ppo, ewc-sh, ewc-mh, online-ewc, mask-ri, mask-lc, \
-                 mask-blc"
+                "--method {m}: expected one of ppo, ewc-sh, ewc-mh, online-ewc, clear, mask-ri, \
+                 mask-lc, mask-blc"
             )
         })?;
     }
@@ -582,6 +582,7 @@ pub(crate) fn method_name(method: Method) -> &'static str {
         Method::EwcSh => "ewc_sh",
         Method::EwcMh => "ewc_mh",
         Method::OnlineEwc => "online_ewc",
+        Method::Clear => "clear",
     }
 }
 

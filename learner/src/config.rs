@@ -25,6 +25,10 @@ pub enum Method {
     /// with the penalty λ·½·ΣF⊙(θ−θ*)², the Fisher taken from a replay at every task change
     /// and merged online (`[online_ewc]`).
     OnlineEwc,
+    /// CLEAR for IMPALA (SPEC §5.5; CORA `clear_monobeast.py`): the plain IMPALA network
+    /// trained on every batch plus as many replayed unrolls from a reservoir, with policy-
+    /// and value-cloning losses on the replayed ones (`[clear]`).
+    Clear,
 }
 
 impl Method {
@@ -134,6 +138,49 @@ pub struct RunConfig {
     /// Online EWC's replay, Fisher and penalty (method `online-ewc` only).
     #[serde(default)]
     pub online_ewc: OnlineEwcConfig,
+    /// CLEAR's replay and cloning losses (method `clear` only).
+    #[serde(default)]
+    pub clear: ClearConfig,
+}
+
+/// CLEAR for IMPALA (SPEC §5.5; CORA `clear_procgen.json` and `ClearPolicyConfig`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClearConfig {
+    /// Frames the reservoir holds, split evenly into one ring per env column of the run:
+    /// 5e6 (about 61 GB of ProcGen frames as bytes at full size: shorten it to the machine).
+    pub replay_frames: u64,
+    /// Replayed unrolls per batch, as a fraction of `impala.batch_size`: 1.0.
+    pub batch_replay_ratio: f64,
+    /// Weight of Σ KL(π_stored ‖ π_θ) over the replayed unrolls: 0.01.
+    pub policy_cloning_cost: f32,
+    /// Weight of Σ (V_θ − V_stored)² over the replayed unrolls: 0.005.
+    pub value_cloning_cost: f32,
+    /// Which stored outputs each replayed observation is cloned towards: "cora" (CORA's
+    /// code: the outputs kept at the observation's buffer index, those of the step before,
+    /// over all T + 1 observations) or "aligned" (the observation's own, over the T steps).
+    pub cloning_targets: CloningTargets,
+}
+
+impl Default for ClearConfig {
+    fn default() -> Self {
+        Self {
+            replay_frames: 5_000_000,
+            batch_replay_ratio: 1.0,
+            policy_cloning_cost: 0.01,
+            value_cloning_cost: 0.005,
+            cloning_targets: CloningTargets::Cora,
+        }
+    }
+}
+
+/// See [`ClearConfig::cloning_targets`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CloningTargets {
+    #[default]
+    Cora,
+    Aligned,
 }
 
 /// Online EWC for IMPALA (SPEC §5.3; CORA `online_ewc_procgen.json` and
@@ -580,6 +627,9 @@ impl RunConfig {
                 "needs at least one Fisher sample and a row dimension of 0..=3",
             ));
         }
+        if self.method == Method::Clear {
+            return self.validate_clear();
+        }
         if self.method != Method::OnlineEwc {
             return Ok(());
         }
@@ -599,6 +649,49 @@ impl RunConfig {
                 &o.replay_frames,
                 "must hold at least one unroll (impala.unroll_len frames) for each of the \
                  run's env columns (impala.n_actors × envs_per_actor)",
+            ));
+        }
+        Ok(())
+    }
+
+    fn validate_clear(&self) -> Result<(), ConfigError> {
+        let bad = |field, value: &dyn std::fmt::Display, reason| ConfigError {
+            field,
+            value: value.to_string(),
+            reason,
+        };
+        if self.algorithm != Algorithm::Impala {
+            return Err(bad(
+                "method",
+                &"clear",
+                "CLEAR is built for the IMPALA learner (algorithm = \"impala\")",
+            ));
+        }
+        let (c, im) = (&self.clear, &self.impala);
+        let rings = im.n_actors * im.envs_per_actor;
+        let replayed = (im.batch_size as f64 * c.batch_replay_ratio) as usize;
+        if c.batch_replay_ratio.is_nan() || replayed == 0 || replayed > rings {
+            return Err(bad(
+                "clear.batch_replay_ratio",
+                &c.batch_replay_ratio,
+                "must replay at least one unroll a batch, and no more than the run has env \
+                 columns (impala.n_actors × envs_per_actor): each comes from another one",
+            ));
+        }
+        if c.replay_frames < (im.unroll_len * rings) as u64 {
+            return Err(bad(
+                "clear.replay_frames",
+                &c.replay_frames,
+                "must hold at least one unroll (impala.unroll_len frames) for each of the \
+                 run's env columns (impala.n_actors × envs_per_actor)",
+            ));
+        }
+        let costs = [c.policy_cloning_cost, c.value_cloning_cost];
+        if costs.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
+            return Err(bad(
+                "clear.policy_cloning_cost / value_cloning_cost",
+                &format!("{} / {}", costs[0], costs[1]),
+                "must be finite and >= 0",
             ));
         }
         Ok(())

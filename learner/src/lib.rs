@@ -44,6 +44,7 @@
 
 mod bytes;
 pub mod checkpoint;
+pub mod clear;
 pub mod config;
 pub mod ewc;
 pub mod gae;

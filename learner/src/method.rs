@@ -13,8 +13,8 @@
 //!
 //! Today's methods: [`TrainerEvents`], which hands the task events to the trainer — the mask
 //! bank's (MASK RI / LC / BLC: new scores, β initialisation, consolidation, SPEC §1.5–1.7)
-//! or nothing (plain PPO / IMPALA) —, [`crate::ewc::Ewc`] and
-//! [`crate::online_ewc::OnlineEwc`]. The paper's baselines fit it as follows:
+//! or nothing (plain PPO / IMPALA) —, [`crate::ewc::Ewc`], [`crate::online_ewc::OnlineEwc`]
+//! and [`crate::clear::Clear`]. The paper's baselines fit it as follows:
 //!
 //! - **EWC (PPO, SPEC §5.2)**: `batch` keeps the task's processed rollouts; `end_task`
 //!   runs the Fisher pass over them (full PPO loss, one shuffled pass per rollout, g²/|mb|
@@ -29,9 +29,10 @@
 //!   adaptors are the method's own state; `start_task` resets the column, `before_step`
 //!   steps the column in the progress phase, `end_task` runs the compress phase (KL
 //!   distillation from the replay + online EWC on the KB).
-//! - **CLEAR (SPEC §5.5)**: `batch` adds 32 reservoir-sampled replayed unrolls to the 32 new
-//!   ones (V-trace over all 64 with their stored logits as μ); `before_step` adds the
-//!   policy- and value-cloning gradients of the replayed half; `state` holds the reservoir.
+//! - **CLEAR (SPEC §5.5)**: [`crate::clear::Clear`]. `batch` adds 32 reservoir-sampled
+//!   replayed unrolls to the 32 new ones (V-trace over all 64 with their stored μ);
+//!   `before_step` adds the policy- and value-cloning gradients of the replayed half;
+//!   `state` holds the reservoir.
 
 use std::collections::BTreeMap;
 

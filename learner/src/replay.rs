@@ -30,6 +30,11 @@ pub struct Stored {
     pub values: Vec<f32>,
     pub rewards: Vec<f32>,
     pub dones: Vec<bool>,
+    /// The behaviour logits `[T][A]` and the lead's logits `[A]` and value (`[1]`), where the
+    /// unroll kept them ([`Unroll::logits`]); empty otherwise.
+    pub logits: Vec<f32>,
+    pub lead_logits: Vec<f32>,
+    pub lead_value: Vec<f32>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -43,7 +48,7 @@ enum Frames {
 impl Stored {
     /// Column `b` of `u`, its rows' first `u8_prefix` values packed as bytes where lossless.
     pub fn column(u: &Unroll, b: usize, u8_prefix: usize) -> Self {
-        let (n, d, t_len) = (u.n_envs, u.obs_len, u.unroll_len);
+        let (n, d, t_len, a) = (u.n_envs, u.obs_len, u.unroll_len, u.logit_width());
         let rows = || (0..=t_len).map(move |t| &u.obs[(t * n + b) * d..(t * n + b + 1) * d]);
         let prefix = u8_prefix.min(d);
         let packable = prefix > 0
@@ -74,7 +79,18 @@ impl Stored {
             values: (0..=t_len).map(|t| u.values[t * n + b]).collect(),
             rewards: steps(&u.rewards),
             dones: (0..t_len).map(|t| u.dones[t * n + b]).collect(),
+            logits: (0..t_len)
+                .flat_map(|t| &u.logits[(t * n + b) * a..(t * n + b + 1) * a])
+                .copied()
+                .collect(),
+            lead_logits: u.lead_logits[b * a..(b + 1) * a].to_vec(),
+            lead_value: u.lead_values.get(b).copied().into_iter().collect(),
         }
+    }
+
+    /// Actions of the kept behaviour logits (0: none kept).
+    pub fn logit_width(&self) -> usize {
+        self.lead_logits.len()
     }
 
     pub fn unroll_len(&self) -> usize {
@@ -94,6 +110,7 @@ impl Stored {
         };
         obs + 8 * self.actions.len()
             + 4 * (self.log_probs.len() + self.values.len() + self.rewards.len())
+            + 4 * (self.logits.len() + self.lead_logits.len() + self.lead_value.len())
             + self.dones.len()
     }
 
@@ -122,7 +139,17 @@ pub fn gather(entries: &[&Stored], obs_len: usize) -> Result<Unroll, String> {
             bad.unroll_len()
         ));
     }
+    let a = first.logit_width();
+    if entries.iter().any(|e| e.logit_width() != a) {
+        return Err(
+            "replayed unrolls with and without behaviour logits cannot share a batch".into(),
+        );
+    }
     let mut u = Unroll::with_capacity(first.task, first.policy_version, t_len, n, obs_len);
+    for e in entries {
+        u.lead_logits.extend_from_slice(&e.lead_logits);
+        u.lead_values.extend_from_slice(&e.lead_value);
+    }
     for t in 0..=t_len {
         for e in entries {
             e.push_row(t, obs_len, &mut u.obs);
@@ -132,6 +159,7 @@ pub fn gather(entries: &[&Stored], obs_len: usize) -> Result<Unroll, String> {
                 u.log_probs.push(e.log_probs[t]);
                 u.rewards.push(e.rewards[t]);
                 u.dones.push(e.dones[t]);
+                u.logits.extend_from_slice(&e.logits[t * a..(t + 1) * a]);
             }
         }
     }
@@ -148,6 +176,8 @@ pub struct Rings {
     rings: Vec<Vec<Stored>>,
     /// Unrolls ever written to each ring; the next one goes to `written % per_ring`.
     written: Vec<u64>,
+    /// Reservoir rings: each entry's key u (CORA's `reservoir_val`); empty for FIFO rings.
+    keys: Vec<Vec<f32>>,
     /// The ring the next column goes to.
     next: usize,
     /// Unrolls that could not be packed as bytes.
@@ -177,9 +207,74 @@ impl Rings {
             u8_prefix,
             rings: vec![Vec::new(); n_rings],
             written: vec![0; n_rings],
+            keys: vec![Vec::new(); n_rings],
             next: 0,
             unpacked: 0,
         })
+    }
+
+    /// CLEAR's reservoir step (CORA `on_act_unroll_complete`) for an entry of key `u`
+    /// (drawn from U(0.001, 1)): the ring's first free slot while it has one, else the slot
+    /// of the smallest key if `u` is larger, else nowhere. Returns the slot.
+    pub fn insert_reservoir(&mut self, ring: usize, entry: Stored, u: f64) -> Option<usize> {
+        let (entries, keys) = (&mut self.rings[ring], &mut self.keys[ring]);
+        self.written[ring] += 1;
+        if entries.len() < self.per_ring {
+            entries.push(entry);
+            keys.push(u as f32);
+            return Some(entries.len() - 1);
+        }
+        // The first smallest key, as numpy's argmin; u is compared unrounded, as torch does.
+        let (slot, &min) = keys
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.total_cmp(b.1).then(a.0.cmp(&b.0)))
+            .expect("a full ring has entries");
+        if u <= f64::from(min) {
+            return None;
+        }
+        entries[slot] = entry;
+        keys[slot] = u as f32;
+        Some(slot)
+    }
+
+    /// Every env column of `u` into the next ring in turn by the reservoir rule, each with a
+    /// key drawn from `rng` (U(0.001, 1), numpy's `uniform`).
+    pub fn push_reservoir(&mut self, u: &Unroll, rng: &mut impl Rng) -> Result<(), String> {
+        self.check(u)?;
+        for b in 0..u.n_envs {
+            let entry = Stored::column(u, b, self.u8_prefix);
+            self.unpacked += u64::from(self.u8_prefix > 0 && !entry.is_packed());
+            let key = 0.001 + (1.0 - 0.001) * rng.random::<f64>();
+            let r = self.next;
+            self.insert_reservoir(r, entry, key);
+            self.next = (r + 1) % self.rings.len();
+        }
+        Ok(())
+    }
+
+    /// CLEAR's draw (`get_batch_for_training`): `n` distinct random rings and a random entry
+    /// of each that holds any.
+    pub fn sample_distinct(&self, n: usize, rng: &mut impl Rng) -> Vec<(usize, usize)> {
+        let mut rings: Vec<usize> = (0..self.rings.len()).collect();
+        (0..n.min(rings.len()))
+            .filter_map(|_| {
+                let r = rings.remove(rng.random_range(0..rings.len()));
+                let held = self.rings[r].len();
+                (held > 0).then(|| (r, rng.random_range(0..held)))
+            })
+            .collect()
+    }
+
+    fn check(&self, u: &Unroll) -> Result<(), String> {
+        if u.obs_len != self.obs_len || u.action_dim != 0 {
+            return Err(format!(
+                "the replay holds discrete-action unrolls of obs_len {}; this one has obs_len \
+                 {} and action_dim {}",
+                self.obs_len, u.obs_len, u.action_dim
+            ));
+        }
+        Ok(())
     }
 
     pub fn n_rings(&self) -> usize {
@@ -188,6 +283,11 @@ impl Rings {
 
     pub fn per_ring(&self) -> usize {
         self.per_ring
+    }
+
+    /// Ring `ring`'s reservoir keys, by slot (empty for a FIFO ring).
+    pub fn keys(&self, ring: usize) -> &[f32] {
+        &self.keys[ring]
     }
 
     /// Frames held (steps of the stored unrolls).
@@ -206,13 +306,7 @@ impl Rings {
 
     /// Writes every env column of `u`, each into the next ring in turn.
     pub fn push(&mut self, u: &Unroll) -> Result<(), String> {
-        if u.obs_len != self.obs_len || u.action_dim != 0 {
-            return Err(format!(
-                "the replay holds discrete-action unrolls of obs_len {}; this one has obs_len \
-                 {} and action_dim {}",
-                self.obs_len, u.obs_len, u.action_dim
-            ));
-        }
+        self.check(u)?;
         for b in 0..u.n_envs {
             let entry = Stored::column(u, b, self.u8_prefix);
             self.unpacked += u64::from(self.u8_prefix > 0 && !entry.is_packed());
@@ -268,12 +362,14 @@ impl Rings {
             put(&mut out, v as u64);
         }
         put(&mut out, self.unpacked);
-        for (ring, &written) in self.rings.iter().zip(&self.written) {
+        for ((ring, &written), keys) in self.rings.iter().zip(&self.written).zip(&self.keys) {
             put(&mut out, written);
             put(&mut out, ring.len() as u64);
             for e in ring {
                 write_entry(e, &mut out);
             }
+            put(&mut out, keys.len() as u64);
+            out.extend(keys.iter().flat_map(|k| k.to_le_bytes()));
         }
         out
     }
@@ -297,6 +393,7 @@ impl Rings {
         let unpacked = r.u64()?;
         let mut rings = Vec::with_capacity(n_rings);
         let mut written = Vec::with_capacity(n_rings);
+        let mut keys = Vec::with_capacity(n_rings);
         for _ in 0..n_rings {
             written.push(r.u64()?);
             let len = r.u64()? as usize;
@@ -306,6 +403,14 @@ impl Rings {
             let ring = (0..len)
                 .map(|_| read_entry(&mut r, obs_len))
                 .collect::<Result<Vec<_>, _>>()?;
+            let n_keys = r.u64()? as usize;
+            if n_keys != 0 && n_keys != ring.len() {
+                return Err(format!(
+                    "a ring of {} entries has {n_keys} keys",
+                    ring.len()
+                ));
+            }
+            keys.push(r.f32s(n_keys)?);
             rings.push(ring);
         }
         r.finish()?;
@@ -315,6 +420,7 @@ impl Rings {
             u8_prefix,
             rings,
             written,
+            keys,
             next,
             unpacked,
         })
@@ -344,6 +450,10 @@ fn write_entry(e: &Stored, out: &mut Vec<u8>) {
         out.extend(xs.iter().flat_map(|x| x.to_le_bytes()));
     }
     out.extend(e.dones.iter().map(|&d| u8::from(d)));
+    put(out, e.logit_width() as u64);
+    for xs in [&e.logits, &e.lead_logits, &e.lead_value] {
+        out.extend(xs.iter().flat_map(|x| x.to_le_bytes()));
+    }
 }
 
 fn read_entry(r: &mut Reader<'_>, obs_len: usize) -> Result<Stored, String> {
@@ -377,15 +487,21 @@ fn read_entry(r: &mut Reader<'_>, obs_len: usize) -> Result<Stored, String> {
     let actions = (0..t)
         .map(|_| r.u32().map(|a| a as usize))
         .collect::<Result<_, _>>()?;
+    let (log_probs, values, rewards) = (r.f32s(t)?, r.f32s(rows)?, r.f32s(t)?);
+    let dones = r.take(t)?.iter().map(|&d| d != 0).collect();
+    let a = r.u64()? as usize;
     Ok(Stored {
         task,
         policy_version,
         obs,
         actions,
-        log_probs: r.f32s(t)?,
-        values: r.f32s(rows)?,
-        rewards: r.f32s(t)?,
-        dones: r.take(t)?.iter().map(|&d| d != 0).collect(),
+        log_probs,
+        values,
+        rewards,
+        dones,
+        logits: r.f32s(t.checked_mul(a).ok_or("size overflow")?)?,
+        lead_logits: r.f32s(a)?,
+        lead_value: r.f32s(usize::from(a > 0))?,
     })
 }
 
@@ -486,6 +602,30 @@ mod tests {
         assert_eq!((rings.frames(), rings.unpacked), (40, 0));
         let ratio = rings.bytes() as f64 / (rings.frames() as f64 * frame as f64);
         assert!((1.05..1.06).contains(&ratio), "{ratio}");
+    }
+
+    #[test]
+    fn the_reservoir_fills_then_replaces_its_smallest_key_with_a_larger_one() {
+        let mut rings = Rings::new(4, 2, 1, 5, 3).unwrap();
+        let entry = |tag| Stored::column(&unroll(1, tag), 0, 3);
+        assert_eq!(rings.insert_reservoir(0, entry(0), 0.5), Some(0));
+        assert_eq!(rings.insert_reservoir(0, entry(1), 0.2), Some(1));
+        assert_eq!(rings.insert_reservoir(0, entry(2), 0.1), None);
+        assert_eq!(rings.insert_reservoir(0, entry(3), 0.3), Some(1));
+        assert_eq!(rings.insert_reservoir(0, entry(4), 0.9), Some(1));
+        assert_eq!(rings.keys[0], [0.5, 0.9]);
+        let versions: Vec<u64> = rings.rings[0].iter().map(|e| e.policy_version).collect();
+        assert_eq!(versions, [0, 4]);
+        assert_eq!(Rings::from_bytes(&rings.to_bytes()).unwrap(), rings);
+        let mut rng = Pcg64::seed_from_u64(3);
+        let mut many = Rings::new(100, 2, 4, 5, 3).unwrap();
+        many.push_reservoir(&unroll(3, 0), &mut rng).unwrap();
+        let picks = many.sample_distinct(4, &mut rng);
+        assert_eq!(picks.len(), 3, "one ring is empty");
+        let mut seen: Vec<usize> = picks.iter().map(|p| p.0).collect();
+        seen.sort_unstable();
+        seen.dedup();
+        assert_eq!(seen.len(), 3);
     }
 
     #[test]

@@ -429,7 +429,7 @@ fn mask_method(method: Method) -> Option<MaskMethod> {
         Method::MaskRi => Some(MaskMethod::Ri),
         Method::MaskLc => Some(MaskMethod::Lc),
         Method::MaskBlc => Some(MaskMethod::Blc),
-        Method::EwcSh | Method::EwcMh | Method::OnlineEwc => None,
+        Method::EwcSh | Method::EwcMh | Method::OnlineEwc | Method::Clear => None,
     }
 }
 

@@ -110,6 +110,9 @@ pub fn encode(unroll: Unroll, origin: Origin) -> v1::Unroll {
             .into(),
         episode_returns: f32_bytes(unroll.episode_returns),
         episode_envs: u32_bytes(unroll.episode_envs.iter().map(|&e| e as u32)),
+        logits: f32_bytes(unroll.logits),
+        lead_logits: f32_bytes(unroll.lead_logits),
+        lead_values: f32_bytes(unroll.lead_values),
     }
 }
 
@@ -212,6 +215,15 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
             format!("the unroll has envs 0..{n}"),
         ));
     }
+    // Behaviour logits come whole or not at all.
+    let a = if msg.logits.is_empty() && msg.lead_logits.is_empty() && msg.lead_values.is_empty() {
+        0
+    } else {
+        shape.n_actions
+    };
+    let logits = f32s("logits", &msg.logits, t * n * a)?;
+    let lead_logits = f32s("lead_logits", &msg.lead_logits, n * a)?;
+    let lead_values = f32s("lead_values", &msg.lead_values, if a > 0 { n } else { 0 })?;
     // Frames sent as bytes are finite by construction.
     let float_obs = (msg.obs_encoding == 0).then_some(("obs", &obs));
     for (field, xs) in float_obs.into_iter().chain([
@@ -219,6 +231,9 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
         ("values", &values),
         ("rewards", &rewards),
         ("continuous_actions", &continuous_actions),
+        ("logits", &logits),
+        ("lead_logits", &lead_logits),
+        ("lead_values", &lead_values),
     ]) {
         if !all_finite(xs) {
             let bad = xs
@@ -245,6 +260,9 @@ pub fn decode(msg: &v1::Unroll, shape: &UnrollShape) -> Result<(Unroll, Origin),
         dones,
         episode_returns,
         episode_envs,
+        logits,
+        lead_logits,
+        lead_values,
     };
     let origin = Origin {
         actor_id: msg.actor_id,
@@ -421,6 +439,9 @@ mod tests {
             dones: vec![false, true, false, false, false, true],
             episode_returns: vec![1.0, 1.0],
             episode_envs: vec![1, 2],
+            logits: Vec::new(),
+            lead_logits: Vec::new(),
+            lead_values: Vec::new(),
         }
     }
 
@@ -459,6 +480,25 @@ mod tests {
         let (back, origin) = decode(&encode(u.clone(), ORIGIN), &shape()).unwrap();
         assert_eq!(back, u);
         assert_eq!(origin, ORIGIN);
+    }
+
+    #[test]
+    fn behaviour_logits_round_trip_whole_or_not_at_all() {
+        let mut u = unroll();
+        u.logits = (0..2 * 3 * 3).map(|i| i as f32 * 0.25 - 1.0).collect();
+        u.lead_logits = vec![0.5; 3 * 3];
+        u.lead_values = vec![-1.0, 0.0, 1.0];
+        u.validate().unwrap();
+        let msg = encode(u.clone(), ORIGIN);
+        assert_eq!(decode(&msg, &shape()).unwrap().0, u);
+        let mut partial = msg.clone();
+        partial.lead_values = Default::default();
+        let err = decode(&partial, &shape()).unwrap_err().to_string();
+        assert!(err.contains("lead_values"), "{err}");
+        let mut short = msg;
+        short.logits = short.logits.slice(4..);
+        let err = decode(&short, &shape()).unwrap_err().to_string();
+        assert!(err.contains("logits"), "{err}");
     }
 
     #[test]

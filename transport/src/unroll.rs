@@ -40,6 +40,14 @@ pub struct Unroll {
     pub episode_returns: Vec<f32>,
     /// The env (worker) index of each entry of `episode_returns`.
     pub episode_envs: Vec<usize>,
+    /// The behaviour logits of each step, `[T][N][A]`: kept where a learner needs the whole
+    /// behaviour policy (CLEAR's policy cloning); empty otherwise.
+    pub logits: Vec<f32>,
+    /// With `logits`: the behaviour logits `[N][A]` and value `[N]` of the step before the
+    /// unroll's first, as torchbeast's buffers keep them in index 0 (an env's first unroll
+    /// repeats its own first step's).
+    pub lead_logits: Vec<f32>,
+    pub lead_values: Vec<f32>,
 }
 
 impl Unroll {
@@ -69,7 +77,18 @@ impl Unroll {
             dones: Vec::with_capacity(steps),
             episode_returns: Vec::new(),
             episode_envs: Vec::new(),
+            logits: Vec::new(),
+            lead_logits: Vec::new(),
+            lead_values: Vec::new(),
         }
+    }
+
+    /// Actions of the stored behaviour logits (0 when there are none).
+    pub fn logit_width(&self) -> usize {
+        self.logits
+            .len()
+            .checked_div(self.unroll_len * self.n_envs)
+            .unwrap_or(0)
     }
 
     /// The unroll for continuous actions of `dim` values each.
@@ -98,6 +117,13 @@ impl Unroll {
             if u.normaliser.is_some() && parts.len() > 1 {
                 return Err(format!(
                     "unroll {i} carries normaliser statistics; a normalised run has one actor shard"
+                ));
+            }
+            if u.logit_width() != first.logit_width() {
+                return Err(format!(
+                    "unroll {i} keeps behaviour logits of {} actions, unroll 0 of {}",
+                    u.logit_width(),
+                    first.logit_width()
                 ));
             }
             if u.action_dim != first.action_dim {
@@ -139,6 +165,9 @@ impl Unroll {
                     }
                     out.log_probs
                         .extend_from_slice(&u.log_probs[t * n..(t + 1) * n]);
+                    let a = u.logit_width();
+                    out.logits
+                        .extend_from_slice(&u.logits[t * n * a..(t + 1) * n * a]);
                     out.rewards
                         .extend_from_slice(&u.rewards[t * n..(t + 1) * n]);
                     out.dones.extend_from_slice(&u.dones[t * n..(t + 1) * n]);
@@ -148,6 +177,8 @@ impl Unroll {
         out.normaliser = first.normaliser.clone();
         let mut offset = 0;
         for u in parts {
+            out.lead_logits.extend_from_slice(&u.lead_logits);
+            out.lead_values.extend_from_slice(&u.lead_values);
             out.episode_returns.extend_from_slice(&u.episode_returns);
             out.episode_envs
                 .extend(u.episode_envs.iter().map(|&e| e + offset));
@@ -198,7 +229,17 @@ impl Unroll {
                 self.episode_returns.len(),
             ),
         ];
-        for (field, actual, expected) in checks {
+        let a = self.logit_width();
+        let logit_checks = [
+            ("logits", self.logits.len(), steps * a),
+            ("lead_logits", self.lead_logits.len(), self.n_envs * a),
+            (
+                "lead_values",
+                self.lead_values.len(),
+                if a > 0 { self.n_envs } else { 0 },
+            ),
+        ];
+        for (field, actual, expected) in checks.into_iter().chain(logit_checks) {
             if actual != expected {
                 return Err(format!(
                     "unroll field `{field}` has {actual} values, expected {expected} \

@@ -554,5 +554,8 @@ fn synthetic(unroll_len: usize, n_envs: usize, obs_len: usize) -> Unroll {
         dones: vec![false; steps],
         episode_returns: Vec::new(),
         episode_envs: Vec::new(),
+        logits: Vec::new(),
+        lead_logits: Vec::new(),
+        lead_values: Vec::new(),
     }
 }

@@ -175,6 +175,7 @@ fn method_rank(method: &str) -> (usize, String) {
         "ewc-sh",
         "ewc-mh",
         "online-ewc",
+        "clear",
         "mask-ri",
         "mask-lc",
         "mask-blc",

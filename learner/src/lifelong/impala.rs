@@ -15,7 +15,7 @@ use transport::queue::PopError;
 use transport::record::Phase;
 
 use super::clock::PhaseClock;
-use super::{Engine, Position, RunError};
+use super::{Engine, Position, RunError, TrainCurve};
 use crate::config::ImpalaRunConfig;
 use crate::impala::{ImpalaConfig, ImpalaStepStats, impala_step_with, linear_decay_lr};
 use crate::vtrace::VtraceClip;
@@ -95,12 +95,12 @@ fn learn_task(
         let unroll = clock.time(Phase::Rollout, || {
             next_batch(e, visit.pos, at.global_iteration)
         })?;
-        let (unroll, stats) = clock.time(Phase::Update, || {
-            let unroll = e.method.batch(unroll)?;
+        let curve = TrainCurve::of(&unroll);
+        let stats = clock.time(Phase::Update, || {
+            let batch = e.method.batch(unroll)?;
             let lr = linear_decay_lr(im.lr, visit.task_frames, visit.frames_per_task);
             e.trainer.set_lr(lr)?;
-            let stats = impala_step_with(e.trainer, e.method, &unroll, &step_cfg)?;
-            Ok::<_, RunError>((unroll, stats))
+            Ok::<_, RunError>(impala_step_with(e.trainer, e.method, &batch, &step_cfg)?)
         })?;
         visit.task_frames += frames_per_step;
         at.global_step += frames_per_step;
@@ -117,14 +117,8 @@ fn learn_task(
             eval_due,
         )?;
         let fps = frames_per_step as f64 / t0.elapsed().as_secs_f64();
-        let lag = at.global_iteration - 1 - unroll.policy_version;
-        e.record_train_point(
-            task,
-            at.global_step,
-            &unroll,
-            impala_losses(&stats, lag),
-            fps,
-        )?;
+        let lag = at.global_iteration - 1 - curve.policy_version;
+        e.record_train_point(task, at.global_step, curve, impala_losses(&stats, lag), fps)?;
         if eval_due {
             visit.last_eval_step = at.global_step;
             e.submit_eval(at, visit.pos, snapshot)?;
@@ -136,7 +130,7 @@ fn learn_task(
                     "{:.0}",
                     (at.global_step - first_step) as f64 / started.elapsed().as_secs_f64()
                 ),
-                train_return = format!("{:.3}", unroll.iteration_return()),
+                train_return = format!("{:.3}", curve.episode_return_mean),
                 policy_lag = lag,
                 queue_dropped_stale = e.links.queue.counters.dropped_stale.load(Ordering::Relaxed),
                 "eval point queued"

@@ -231,7 +231,7 @@ pub fn build_trainer(
     })
 }
 
-/// The lifelong method of `cfg`: EWC for the EWC methods, online EWC for IMPALA's, else the
+/// The lifelong method of `cfg`: EWC for the EWC methods, online EWC and CLEAR for IMPALA's, else the
 /// trainer's own task events (the mask bank's, or none for plain PPO/IMPALA).
 pub fn method_for(cfg: &RunConfig) -> Box<dyn Method> {
     match cfg.method {
@@ -239,6 +239,7 @@ pub fn method_for(cfg: &RunConfig) -> Box<dyn Method> {
             Box::new(crate::ewc::Ewc::new(cfg))
         }
         crate::config::Method::OnlineEwc => Box::new(crate::online_ewc::OnlineEwc::new(cfg)),
+        crate::config::Method::Clear => Box::new(crate::clear::Clear::new(cfg)),
         _ => Box::new(crate::method::TrainerEvents),
     }
 }
@@ -559,7 +560,7 @@ impl Engine<'_> {
         &mut self,
         task: usize,
         global_step: u64,
-        unroll: &transport::Unroll,
+        curve: TrainCurve,
         losses: BTreeMap<String, f64>,
         fps: f64,
     ) -> Result<(), RunError> {
@@ -572,15 +573,34 @@ impl Engine<'_> {
             run_id: self.plan.run_id.clone(),
             global_step,
             task_k: task as u32,
-            // The §8.5 training curve: 0 for workers whose episodes did not end here.
-            episode_return_mean: Some(unroll.iteration_return()),
-            episodes: unroll.episode_returns.len() as u64,
+            episode_return_mean: Some(curve.episode_return_mean),
+            episodes: curve.episodes,
             fps,
             losses,
         };
         self.recorder
             .train_points(&[point])
             .map_err(RunError::Record)
+    }
+}
+
+/// What the training curve takes from a batch of new experience, before a method adds to it
+/// (CLEAR's replayed unrolls are not part of it).
+#[derive(Clone, Copy, Debug)]
+struct TrainCurve {
+    /// The §8.5 training curve: 0 for workers whose episodes did not end here.
+    episode_return_mean: f64,
+    episodes: u64,
+    policy_version: u64,
+}
+
+impl TrainCurve {
+    fn of(u: &transport::Unroll) -> Self {
+        Self {
+            episode_return_mean: u.iteration_return(),
+            episodes: u.episode_returns.len() as u64,
+            policy_version: u.policy_version,
+        }
     }
 }
 

@@ -132,7 +132,13 @@ fn train_task(
         at.global_iteration += 1;
         at.global_step += steps_per_iteration;
         let fps = steps_per_iteration as f64 / t0.elapsed().as_secs_f64();
-        e.record_train_point(task, at.global_step, &unroll, ppo_losses(&stats), fps)?;
+        e.record_train_point(
+            task,
+            at.global_step,
+            super::TrainCurve::of(&unroll),
+            ppo_losses(&stats),
+            fps,
+        )?;
         if at
             .global_iteration
             .is_multiple_of(plan.cfg.eval.interval_iterations)

@@ -76,6 +76,12 @@ pub fn unroll(version: u64) -> Unroll {
         dones: vec![false, true, false, false],
         episode_returns: vec![1.0],
         episode_envs: vec![1],
+        // Behaviour logits travel as IMPALA actors send them.
+        logits: (0..t * n * SHAPE.n_actions)
+            .map(|i| i as f32 * 0.1)
+            .collect(),
+        lead_logits: vec![0.0; n * SHAPE.n_actions],
+        lead_values: vec![0.0; n],
     }
 }
 

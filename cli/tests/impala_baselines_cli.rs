@@ -1,6 +1,7 @@
-//! Online EWC on the IMPALA learner, as a user runs it (`maskrl run … --method online-ewc`):
-//! the penalty appears after the first task change, a run killed within a task resumes with
-//! its replay and Fisher, ProcGen frames are replayed as bytes, and a PPO config is refused.
+//! The IMPALA baselines as a user runs them (`maskrl run … --method online-ewc|clear`): online
+//! EWC's penalty appears after the first task change and CLEAR's cloning losses once its
+//! reservoir holds unrolls; runs killed within a task resume with their replay; ProcGen
+//! frames are replayed as bytes; a PPO config is refused.
 
 mod common;
 
@@ -71,11 +72,64 @@ fn an_online_ewc_run_penalises_after_the_first_task_and_resumes_with_its_replay(
 }
 
 #[test]
-fn online_ewc_is_refused_on_the_ppo_learner() {
-    let out = maskrl(&["run", "ct8", "--method", "online-ewc", "--scale", "0.01"]);
-    assert!(!out.status.success());
-    let t = text(&out);
-    assert!(t.contains("`method`") && t.contains("IMPALA"), "{t}");
+fn a_clear_run_clones_its_replay_and_resumes_with_its_reservoir() {
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("ct8-clear.toml");
+    // As above, with 32 env columns (one ring each) for the 32 replayed unrolls a batch.
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'clear'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
+         [impala]\nn_actors = 4\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n\
+         checkpoint_interval_steps = 20480\n\
+         [clear]\nreplay_frames = 40960\n",
+    )
+    .unwrap();
+    let run = "ct8-clear-s86";
+    let dir = out.path().join(run);
+    kill_and_resume(
+        &[
+            "run",
+            config.to_str().unwrap(),
+            "--scale",
+            "0.1",
+            "--out",
+            out.path().to_str().unwrap(),
+        ],
+        &dir,
+        |v| v["next_task"].as_u64() >= Some(1) && v["task_frames"].as_u64() > Some(0),
+    );
+    let ckpt = dir.join("checkpoint");
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ckpt.join("method.clear.json")).unwrap()).unwrap();
+    // 8 tasks of 10,240 frames: 16 learner batches each.
+    assert_eq!(state["batches"], 8 * 16, "{state}");
+    assert!(ckpt.join("method.clear_replay.bin").is_file());
+    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    assert_eq!(store.run(run).unwrap().status, RunStatus::Completed);
+    let train = store.train_points(run).unwrap();
+    // Only the new frames count: 16 points a task, 640 frames apart.
+    let steps: Vec<u64> = train.iter().map(|p| p.global_step).collect();
+    assert_eq!(steps, (1..=8 * 16).map(|i| i * 640).collect::<Vec<u64>>());
+    let cloning: Vec<f64> = train.iter().map(|p| p.losses["method"]).collect();
+    assert!(
+        // The first batch replays itself: its KL is 0 up to f32 rounding.
+        cloning.iter().all(|&c| c.is_finite() && c > -1e-6)
+            && cloning[1..].iter().all(|&c| c > 0.0),
+        "{cloning:?}"
+    );
+    // The training curve is the new unrolls' alone: the policy lag is an actor's, not a
+    // replayed unroll's age.
+    assert!(train.iter().all(|p| p.losses["policy_lag"] < 50.0));
+}
+
+#[test]
+fn the_impala_baselines_are_refused_on_the_ppo_learner() {
+    for method in ["online-ewc", "clear"] {
+        let out = maskrl(&["run", "ct8", "--method", method, "--scale", "0.01"]);
+        assert!(!out.status.success());
+        let t = text(&out);
+        assert!(t.contains("`method`") && t.contains("IMPALA"), "{t}");
+    }
 }
 
 #[test]
@@ -116,15 +170,15 @@ fn a_procgen_online_ewc_run_replays_its_frames_as_bytes() {
     // At the change the replay held task 0's 40 frames: 8 env columns of 5 steps.
     assert!(log.contains("replay_frames=40"), "{log}");
     // At the end, 16 columns of 6 rows (5 steps and the bootstrap) of 64·64·3 frame bytes,
-    // and a few hundred bytes each of rewards, actions and the rows' two floats; as f32 the
-    // frames alone would take four times as much.
+    // and some 600 bytes each of rewards, actions, behaviour logits and the rows' two floats;
+    // as f32 the frames alone would take four times as much.
     let ckpt = out.path().join("procgen-online-ewc-s86/checkpoint");
     let replay = std::fs::metadata(ckpt.join("method.online_ewc_replay.bin"))
         .unwrap()
         .len() as usize;
     let frames = 16 * 6 * 64 * 64 * 3;
     assert!(
-        (frames..frames + 16 * 400).contains(&replay),
+        (frames..frames + 16 * 800).contains(&replay),
         "{replay} bytes for 16 columns of 5 steps"
     );
 }
