@@ -348,6 +348,14 @@ fn an_impala_run_trains_every_task_with_async_actors() {
         );
     }
     assert!(matrix.means.iter().all(|row| row.len() == 8));
+    // Every task, and so the run, ends on an eval point.
+    for k in 1..=8u64 {
+        assert!(
+            matrix.global_steps.contains(&(5120 * k)),
+            "{:?}",
+            matrix.global_steps
+        );
+    }
 }
 
 #[test]
@@ -383,8 +391,8 @@ fn a_procgen_smoke_run_evaluates_all_twelve_tasks() {
     let store =
         Store::open_read_only(out.path().join("procgen-mask-lc-s86/results.sqlite")).unwrap();
     let matrix = store.eval_matrix("procgen-mask-lc-s86").unwrap();
-    // One eval point at the first learner step of each visit, over all 12 tasks.
-    assert_eq!(matrix.global_steps, vec![10, 30]);
+    // An eval point at the first and the last learner step of each visit, over all 12 tasks.
+    assert_eq!(matrix.global_steps, vec![10, 20, 30, 40]);
     assert!(matrix.means.iter().all(|row| row.len() == 12));
     let boundaries = store.task_boundaries("procgen-mask-lc-s86").unwrap();
     let trained: Vec<u32> = boundaries.iter().map(|b| b.task_k).collect();
@@ -404,7 +412,8 @@ fn a_procgen_smoke_run_evaluates_all_twelve_tasks() {
         "{}",
         text(&metrics)
     );
-    // CORA's cells on the test tasks: stints (0, 20) and (20, 40), eval points 10 and 30.
+    // CORA's cells on the test tasks: stints (0, 20) and (20, 40), eval points 10 to 40; the
+    // regions' bounds are strict, so the task-end points at 20 and 40 fall in neither stint.
     // Z(dodgeball ← climber) reads the point at 10 both during climber and as the first
     // point: exactly 0. F(climber ← dodgeball) = point 10 − point 30: a number.
     let json = maskrl(&["metrics", dir.to_str().unwrap(), "--json"]);

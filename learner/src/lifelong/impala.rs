@@ -106,9 +106,11 @@ fn learn_task(
         at.global_step += frames_per_step;
         at.global_iteration += 1;
         // ProcGen's rule (SPEC §8.1): the first check of a visit, then whenever more than
-        // the interval has passed since the last eval.
+        // the interval has passed since the last eval; and the visit's last step, so that
+        // every task (and the run) ends on an eval point.
         let first = visit.task_frames == frames_per_step;
-        let eval_due = first || at.global_step > visit.last_eval_step + eval_every;
+        let last = visit.task_frames >= visit.frames_per_task;
+        let eval_due = first || last || at.global_step > visit.last_eval_step + eval_every;
         let snapshot = e.links.publish(
             e.trainer,
             plan.n_tasks,
@@ -122,14 +124,15 @@ fn learn_task(
         if eval_due {
             visit.last_eval_step = at.global_step;
             e.submit_eval(at, visit.pos, snapshot)?;
+            let rate = (at.global_step - first_step) as f64 / started.elapsed().as_secs_f64();
+            let left =
+                visit.frames_per_task * (plan.tasks.len() - visit.pos) as u64 - visit.task_frames;
             tracing::info!(
                 task,
                 learner_step = at.global_iteration,
                 global_step = at.global_step,
-                frames_per_s = format!(
-                    "{:.0}",
-                    (at.global_step - first_step) as f64 / started.elapsed().as_secs_f64()
-                ),
+                frames_per_s = format!("{rate:.0}"),
+                eta = super::eta(left, rate),
                 train_return = format!("{:.3}", curve.episode_return_mean),
                 policy_lag = lag,
                 queue_dropped_stale = e.links.queue.counters.dropped_stale.load(Ordering::Relaxed),

@@ -584,6 +584,18 @@ impl Engine<'_> {
     }
 }
 
+/// The time `left` more steps take at `rate` steps a second, as `1h02m` or `3m05s`.
+fn eta(left: u64, rate: f64) -> String {
+    if !(rate.is_finite() && rate > 0.0) {
+        return "?".into();
+    }
+    let s = (left as f64 / rate).round() as u64;
+    match (s / 3600, s % 3600 / 60, s % 60) {
+        (0, m, s) => format!("{m}m{s:02}s"),
+        (h, m, _) => format!("{h}h{m:02}m"),
+    }
+}
+
 /// What the training curve takes from a batch of new experience, before a method adds to it
 /// (CLEAR's replayed unrolls are not part of it).
 #[derive(Clone, Copy, Debug)]
@@ -627,4 +639,14 @@ fn check_tapes(
          envs at {steps} steps (resume with the `--ppo-shards` the run had)",
         found.join(", ")
     )))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn an_eta_reads_in_hours_or_minutes() {
+        assert_eq!(super::eta(3_725, 1.0), "1h02m");
+        assert_eq!(super::eta(185, 1.0), "3m05s");
+        assert_eq!(super::eta(10, 0.0), "?");
+    }
 }

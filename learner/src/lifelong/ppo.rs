@@ -147,14 +147,15 @@ fn train_task(
             let snapshot = e.trainer.snapshot(plan.n_tasks, &all)?;
             e.submit_eval(at, visit.pos, snapshot)?;
             // A progress bar is hidden when stderr is not a terminal; logs carry it then.
+            let rate = (at.global_step - first_step) as f64 / started.elapsed().as_secs_f64();
+            let left = (iterations * (plan.tasks.len() - visit.pos) as u64 - visit.done)
+                * steps_per_iteration;
             tracing::info!(
                 task,
                 iteration = at.global_iteration,
                 global_step = at.global_step,
-                steps_per_s = format!(
-                    "{:.0}",
-                    (at.global_step - first_step) as f64 / started.elapsed().as_secs_f64()
-                ),
+                steps_per_s = format!("{rate:.0}"),
+                eta = super::eta(left, rate),
                 train_return = format!("{:.3}", unroll.iteration_return()),
                 "eval point queued"
             );
