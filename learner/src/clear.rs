@@ -14,7 +14,9 @@
 //! CORA clones each replayed observation x_j towards the outputs its buffer keeps at index
 //! j, which torchbeast's actors computed from x_{j−1} (index 0: the previous unroll's last
 //! step), over all T + 1 observations: [`CloningTargets::Cora`]. The unrolls carry those
-//! outputs as their `logits` and `lead_*` fields.
+//! outputs as their `logits` and `lead_*` fields. CORA computes the cloning terms from a
+//! second forward and backward pass over the replayed half; here they are taken from the
+//! step's own pass, which holds the same outputs, and their gradients join its backward.
 //!
 //! Only the new frames count towards a task's frames, and only the new unrolls make the
 //! training curve. The replayed columns train on the new batch's task index: CLEAR's
@@ -22,7 +24,7 @@
 
 use std::collections::BTreeMap;
 
-use ndarray::{Array1, Array2, ArrayD, ArrayView2};
+use ndarray::{Array1, Array2, ArrayView2};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
@@ -30,9 +32,9 @@ use transport::Unroll;
 
 use crate::config::{ClearConfig, CloningTargets, RunConfig};
 use crate::losses::OutputGrads;
-use crate::method::Method;
+use crate::method::{Method, Outputs};
 use crate::replay::Rings;
-use crate::trainer::{ParamsAndGrads, TrainablePolicy};
+use crate::trainer::TrainablePolicy;
 use crate::{Error, ErrorKind};
 
 /// The cloning losses of a replayed batch.
@@ -94,23 +96,22 @@ fn targets(replay: &Unroll, how: CloningTargets) -> Result<Targets, Error> {
     })
 }
 
-/// The cloning losses on `replay` at the trainer's θ, with their gradients left in the
-/// trainer (a forward and a backward pass over the replayed observations).
-pub fn cloning_backward(
-    trainer: &mut dyn TrainablePolicy,
+/// The cloning losses of `replay` on a forward pass's outputs, their gradients added to
+/// `out.d_logits` / `out.d_values`: `replay`'s env column b is the pass's column
+/// `offset + b` of `columns` (time-major rows; CLEAR's step puts the replayed half after the
+/// new one).
+pub fn cloning_loss(
     replay: &Unroll,
     cfg: &ClearConfig,
+    out: Outputs<'_>,
+    (offset, columns): (usize, usize),
 ) -> Result<CloningLoss, Error> {
     let Targets {
         rows,
         logits: stored_logits,
         values: stored_values,
     } = targets(replay, cfg.cloning_targets)?;
-    let all = (replay.unroll_len + 1) * replay.n_envs;
-    let obs = ArrayView2::from_shape((all, replay.obs_len), &replay.obs)
-        .map_err(|e| ErrorKind::Network(format!("replayed unroll: {e}")))?;
-    let (z, v) = trainer.forward_train(replay.task, obs)?;
-    let a = z.ncols();
+    let a = out.logits.ncols();
     if a != stored_logits.ncols() {
         return Err(ErrorKind::Network(format!(
             "the stored behaviour logits have {} actions, the network {a}",
@@ -118,29 +119,54 @@ pub fn cloning_backward(
         ))
         .into());
     }
-    let mut d_logits = Array2::<f32>::zeros((all, a));
-    let mut d_values = Array1::<f32>::zeros(all);
+    let n = replay.n_envs;
     let (mut kl, mut sq) = (0.0f64, 0.0f64);
-    for (k, &row) in rows.iter().enumerate() {
+    for (k, &r) in rows.iter().enumerate() {
+        let row = (r / n) * columns + offset + r % n;
         let p = softmax(stored_logits.row(k).as_slice().expect("standard layout"));
-        let log_q = log_softmax(z.row(row).as_slice().expect("standard layout"));
+        let z = out.logits.row(row);
+        let log_q = log_softmax(&z.to_vec());
         let p_sum: f32 = p.iter().sum();
         for i in 0..a {
             // torch's xlogy(p, p) − p·log q: 0 where p is 0.
             if p[i] > 0.0 {
                 kl += f64::from(p[i] * (p[i].ln() - log_q[i]));
             }
-            d_logits[[row, i]] = cfg.policy_cloning_cost * (log_q[i].exp() * p_sum - p[i]);
+            out.d_logits[[row, i]] += cfg.policy_cloning_cost * (log_q[i].exp() * p_sum - p[i]);
         }
-        let diff = v[row] - stored_values[k];
+        let diff = out.values[row] - stored_values[k];
         sq += f64::from(diff * diff);
-        d_values[row] = cfg.value_cloning_cost * 2.0 * diff;
+        out.d_values[row] += cfg.value_cloning_cost * 2.0 * diff;
     }
-    trainer.backward(&OutputGrads { d_logits, d_values })?;
     Ok(CloningLoss {
         policy: cfg.policy_cloning_cost * kl as f32,
         value: cfg.value_cloning_cost * sq as f32,
     })
+}
+
+/// The cloning losses on `replay` alone at the trainer's θ, from a forward and a backward
+/// pass of their own (as CORA's `custom_loss` runs them), their gradients left in the
+/// trainer.
+pub fn cloning_backward(
+    trainer: &mut dyn TrainablePolicy,
+    replay: &Unroll,
+    cfg: &ClearConfig,
+) -> Result<CloningLoss, Error> {
+    let all = (replay.unroll_len + 1) * replay.n_envs;
+    let obs = ArrayView2::from_shape((all, replay.obs_len), &replay.obs)
+        .map_err(|e| ErrorKind::Network(format!("replayed unroll: {e}")))?;
+    let (z, v) = trainer.forward_train(replay.task, obs)?;
+    let mut d_logits = Array2::<f32>::zeros(z.raw_dim());
+    let mut d_values = Array1::<f32>::zeros(all);
+    let outputs = Outputs {
+        logits: z.view(),
+        values: v.view(),
+        d_logits: &mut d_logits,
+        d_values: &mut d_values,
+    };
+    let loss = cloning_loss(replay, cfg, outputs, (0, replay.n_envs))?;
+    trainer.backward(&OutputGrads { d_logits, d_values })?;
+    Ok(loss)
 }
 
 fn log_softmax(z: &[f32]) -> Vec<f32> {
@@ -165,8 +191,9 @@ pub struct Clear {
     frames_are_bytes: bool,
     seed: u64,
     rings: Option<Rings>,
-    /// The replayed entries of the batch being trained, for its cloning pass.
-    pending: Option<(usize, Vec<(usize, usize)>)>,
+    /// The replayed half of the batch being trained, its first column there and the
+    /// batch's columns: what the step's cloning terms read.
+    pending: Option<(Unroll, usize, usize)>,
     /// Batches seen: each draws from its own stream.
     batches: u64,
 }
@@ -216,12 +243,6 @@ impl Clear {
 /// Seeds the reservoir keys and replay draws apart from every other stream ("CLR").
 const CLEAR_STREAM: u64 = 0x0043_4c52;
 
-fn plain(trainer: &mut dyn TrainablePolicy) -> Result<ParamsAndGrads<'_>, Error> {
-    trainer.plain_params().ok_or_else(|| {
-        ErrorKind::Network("CLEAR needs the plain IMPALA network, not masks".into()).into()
-    })
-}
-
 const STATE_FILE: &str = "clear.json";
 const REPLAY_FILE: &str = "clear_replay.bin";
 
@@ -247,26 +268,22 @@ impl Method for Clear {
         let mut replay = rings.batch(&picks).map_err(bad)?;
         replay.task = batch.task;
         replay.policy_version = batch.policy_version;
-        let combined = Unroll::concat_envs(&[batch, replay]).map_err(bad)?;
-        self.pending = Some((combined.task, picks));
+        let offset = batch.n_envs;
+        let parts = [batch, replay];
+        let combined = Unroll::concat_envs(&parts).map_err(bad)?;
+        let [_, replay] = parts;
+        self.pending = Some((replay, offset, combined.n_envs));
         Ok(combined)
     }
 
-    fn before_step(&mut self, trainer: &mut dyn TrainablePolicy) -> Result<f32, Error> {
-        let Some((task, picks)) = self.pending.take() else {
+    fn output_loss(&mut self, outputs: Outputs<'_>) -> Result<f32, Error> {
+        let Some((replay, offset, columns)) = self.pending.take() else {
             return Ok(0.0);
         };
-        let rings = self.rings.as_ref().expect("a batch made the rings");
-        let mut replay = rings
-            .batch(&picks)
-            .map_err(|e| ErrorKind::Network(format!("CLEAR replay: {e}")))?;
-        replay.task = task;
-        // The cloning pass's backward replaces the trainer's gradients: keep the step's.
-        let step_grads: Vec<ArrayD<f32>> = plain(trainer)?.1.to_vec();
-        let loss = cloning_backward(trainer, &replay, &self.cfg)?;
-        for (g, s) in plain(trainer)?.1.iter_mut().zip(&step_grads) {
-            *g += s;
-        }
+        // The replayed columns' outputs are in the step's own forward pass: cloning them
+        // there costs no pass of its own (CORA runs a second forward and backward, whose
+        // gradients sum to the same).
+        let loss = cloning_loss(&replay, &self.cfg, outputs, (offset, columns))?;
         Ok(loss.policy + loss.value)
     }
 

@@ -12,7 +12,7 @@ use ndarray::{Array1, Array2, ArrayView2, s};
 use transport::Unroll;
 
 use crate::losses::{ImpalaCoefficients, ImpalaLoss, OutputGrads, impala_categorical};
-use crate::method::{Method, TrainerEvents};
+use crate::method::{Method, Outputs, TrainerEvents};
 use crate::trainer::TrainablePolicy;
 use crate::vtrace::{VtraceClip, from_importance_weights};
 use crate::{Error, ErrorKind};
@@ -76,8 +76,8 @@ pub fn impala_step_with(
     unroll: &Unroll,
     cfg: &ImpalaConfig,
 ) -> Result<ImpalaStepStats, Error> {
-    let (loss, mean_rho) = impala_backward(policy, unroll, cfg)?;
-    let method_loss = method.before_step(policy)?;
+    let (loss, mean_rho, output_loss) = backward(policy, method, unroll, cfg)?;
+    let method_loss = output_loss + method.before_step(policy)?;
     let grad_norm = policy.step(cfg.grad_clip)?;
     Ok(ImpalaStepStats {
         loss,
@@ -96,6 +96,27 @@ pub fn impala_backward(
     unroll: &Unroll,
     cfg: &ImpalaConfig,
 ) -> Result<(ImpalaLoss, f32), Error> {
+    let (loss, mean_rho, _) = backward(policy, &mut TrainerEvents, unroll, cfg)?;
+    Ok((loss, mean_rho))
+}
+
+/// [`impala_backward`] with `method`'s [`Method::output_loss`] terms in the backward pass;
+/// also returns their value.
+pub fn impala_backward_with(
+    policy: &mut dyn TrainablePolicy,
+    method: &mut dyn Method,
+    unroll: &Unroll,
+    cfg: &ImpalaConfig,
+) -> Result<(ImpalaLoss, f32, f32), Error> {
+    backward(policy, method, unroll, cfg)
+}
+
+fn backward(
+    policy: &mut dyn TrainablePolicy,
+    method: &mut dyn Method,
+    unroll: &Unroll,
+    cfg: &ImpalaConfig,
+) -> Result<(ImpalaLoss, f32, f32), Error> {
     unroll
         .validate()
         .map_err(|e| ErrorKind::Network(format!("unroll rejected: {e}")))?;
@@ -162,8 +183,18 @@ pub fn impala_backward(
     d_logits.slice_mut(s![..steps, ..]).assign(&grads.d_logits);
     let mut d_values = Array1::<f32>::zeros(rows);
     d_values.slice_mut(s![..steps]).assign(&grads.d_values);
+    let output_loss = method.output_loss(Outputs {
+        logits: logits.view(),
+        values: values.view(),
+        d_logits: &mut d_logits,
+        d_values: &mut d_values,
+    })?;
     policy.backward(&OutputGrads { d_logits, d_values })?;
-    Ok((loss, log_rhos.mapv(f32::exp).mean().unwrap_or(1.0)))
+    Ok((
+        loss,
+        log_rhos.mapv(f32::exp).mean().unwrap_or(1.0),
+        output_loss,
+    ))
 }
 
 /// torchbeast's per-task linear schedule (SPEC §4.6): `lr0 · (1 − min(step, total)/total)`,

@@ -7,6 +7,7 @@
 //! |---|---|
 //! | a task visit opens | [`Method::start_task`] |
 //! | a batch arrives, before the update | [`Method::batch`] (see it, keep it, extend it) |
+//! | an IMPALA step's forward pass, before its backward | [`Method::output_loss`] |
 //! | every gradient step, after backward, before the optimiser | [`Method::before_step`] |
 //! | a task visit closes | [`Method::end_task`] (consolidation) |
 //! | a checkpoint | [`Method::state`] / [`Method::restore`] |
@@ -31,14 +32,23 @@
 //!   distillation from the replay + online EWC on the KB).
 //! - **CLEAR (SPEC §5.5)**: [`crate::clear::Clear`]. `batch` adds 32 reservoir-sampled
 //!   replayed unrolls to the 32 new ones (V-trace over all 64 with their stored μ);
-//!   `before_step` adds the policy- and value-cloning gradients of the replayed half;
-//!   `state` holds the reservoir.
+//!   `output_loss` adds the policy- and value-cloning gradients of the replayed half on the
+//!   step's own forward pass; `state` holds the reservoir.
 
 use std::collections::BTreeMap;
 
 use crate::Error;
 use crate::trainer::TrainablePolicy;
 use transport::Unroll;
+
+/// A forward pass's outputs and the gradients the backward pass will take
+/// ([`Method::output_loss`]).
+pub struct Outputs<'a> {
+    pub logits: ndarray::ArrayView2<'a, f32>,
+    pub values: ndarray::ArrayView1<'a, f32>,
+    pub d_logits: &'a mut ndarray::Array2<f32>,
+    pub d_values: &'a mut ndarray::Array1<f32>,
+}
 
 /// A lifelong method's hooks (see the module documentation).
 pub trait Method: Send {
@@ -49,6 +59,14 @@ pub trait Method: Send {
     /// (replay methods keep it, CLEAR appends replayed unrolls). The default trains on it.
     fn batch(&mut self, batch: Unroll) -> Result<Unroll, Error> {
         Ok(batch)
+    }
+
+    /// Loss terms on the step's own forward pass (IMPALA): given its logits `[rows][A]` and
+    /// values `[rows]` over the rows of the batch [`Self::batch`] returned, adds their
+    /// gradients to `d_logits` and `d_values` before the backward pass and returns their
+    /// value (CLEAR's cloning of its replayed columns). The default adds nothing.
+    fn output_loss(&mut self, _outputs: Outputs<'_>) -> Result<f32, Error> {
+        Ok(0.0)
     }
 
     /// After a gradient step's backward pass, before the optimiser steps: adds the method's

@@ -48,44 +48,78 @@ enum Frames {
 impl Stored {
     /// Column `b` of `u`, its rows' first `u8_prefix` values packed as bytes where lossless.
     pub fn column(u: &Unroll, b: usize, u8_prefix: usize) -> Self {
+        let mut entry = Self {
+            task: 0,
+            policy_version: 0,
+            obs: Frames::Plain(Vec::new()),
+            actions: Vec::new(),
+            log_probs: Vec::new(),
+            values: Vec::new(),
+            rewards: Vec::new(),
+            dones: Vec::new(),
+            logits: Vec::new(),
+            lead_logits: Vec::new(),
+            lead_value: Vec::new(),
+        };
+        entry.refill(u, b, u8_prefix);
+        entry
+    }
+
+    /// [`Stored::column`] into this entry's own buffers: a full ring replaces its entries
+    /// without allocating (a ProcGen entry is a quarter of a megabyte).
+    pub fn refill(&mut self, u: &Unroll, b: usize, u8_prefix: usize) {
         let (n, d, t_len, a) = (u.n_envs, u.obs_len, u.unroll_len, u.logit_width());
         let rows = || (0..=t_len).map(move |t| &u.obs[(t * n + b) * d..(t * n + b + 1) * d]);
         let prefix = u8_prefix.min(d);
-        let packable = prefix > 0
+        let old = std::mem::replace(&mut self.obs, Frames::Plain(Vec::new()));
+        let (mut bytes, mut rest) = match old {
+            Frames::Packed { prefix, rest } => (prefix, rest),
+            Frames::Plain(x) => (Vec::new(), x),
+        };
+        bytes.clear();
+        rest.clear();
+        // Packed as it goes; the first value a byte cannot hold sends the rows to f32.
+        let packed = prefix > 0
             && rows().all(|row| {
-                row[..prefix]
-                    .iter()
-                    .all(|&x| (0.0..=255.0).contains(&x) && x.fract() == 0.0)
+                rest.extend_from_slice(&row[prefix..]);
+                transport::codec::extend_as_bytes(&mut bytes, &row[..prefix])
             });
-        let obs = if packable {
+        self.obs = if packed {
             Frames::Packed {
-                prefix: rows()
-                    .flat_map(|row| row[..prefix].iter().map(|&x| x as u8))
-                    .collect(),
-                rest: rows()
-                    .flat_map(|row| row[prefix..].iter().copied())
-                    .collect(),
+                prefix: bytes,
+                rest,
             }
         } else {
-            Frames::Plain(rows().flatten().copied().collect())
+            let mut plain = rest;
+            plain.clear();
+            rows().for_each(|row| plain.extend_from_slice(row));
+            Frames::Plain(plain)
         };
-        let steps = |xs: &[f32]| (0..t_len).map(|t| xs[t * n + b]).collect::<Vec<_>>();
-        Self {
-            task: u.task,
-            policy_version: u.policy_version,
-            obs,
-            actions: (0..t_len).map(|t| u.actions[t * n + b]).collect(),
-            log_probs: steps(&u.log_probs),
-            values: (0..=t_len).map(|t| u.values[t * n + b]).collect(),
-            rewards: steps(&u.rewards),
-            dones: (0..t_len).map(|t| u.dones[t * n + b]).collect(),
-            logits: (0..t_len)
-                .flat_map(|t| &u.logits[(t * n + b) * a..(t * n + b + 1) * a])
-                .copied()
-                .collect(),
-            lead_logits: u.lead_logits[b * a..(b + 1) * a].to_vec(),
-            lead_value: u.lead_values.get(b).copied().into_iter().collect(),
+        let steps = |xs: &[f32], out: &mut Vec<f32>| {
+            out.clear();
+            out.extend((0..t_len).map(|t| xs[t * n + b]));
+        };
+        self.task = u.task;
+        self.policy_version = u.policy_version;
+        self.actions.clear();
+        self.actions
+            .extend((0..t_len).map(|t| u.actions[t * n + b]));
+        steps(&u.log_probs, &mut self.log_probs);
+        steps(&u.rewards, &mut self.rewards);
+        self.values.clear();
+        self.values.extend((0..=t_len).map(|t| u.values[t * n + b]));
+        self.dones.clear();
+        self.dones.extend((0..t_len).map(|t| u.dones[t * n + b]));
+        self.logits.clear();
+        for t in 0..t_len {
+            self.logits
+                .extend_from_slice(&u.logits[(t * n + b) * a..(t * n + b + 1) * a]);
         }
+        self.lead_logits.clear();
+        self.lead_logits
+            .extend_from_slice(&u.lead_logits[b * a..(b + 1) * a]);
+        self.lead_value.clear();
+        self.lead_value.extend(u.lead_values.get(b).copied());
     }
 
     /// Actions of the kept behaviour logits (0: none kept).
@@ -217,12 +251,23 @@ impl Rings {
     /// (drawn from U(0.001, 1)): the ring's first free slot while it has one, else the slot
     /// of the smallest key if `u` is larger, else nowhere. Returns the slot.
     pub fn insert_reservoir(&mut self, ring: usize, entry: Stored, u: f64) -> Option<usize> {
-        let (entries, keys) = (&mut self.rings[ring], &mut self.keys[ring]);
         self.written[ring] += 1;
-        if entries.len() < self.per_ring {
-            entries.push(entry);
-            keys.push(u as f32);
-            return Some(entries.len() - 1);
+        let slot = self.reservoir_slot(ring, u)?;
+        if slot == self.rings[ring].len() {
+            self.rings[ring].push(entry);
+            self.keys[ring].push(u as f32);
+        } else {
+            self.rings[ring][slot] = entry;
+            self.keys[ring][slot] = u as f32;
+        }
+        Some(slot)
+    }
+
+    /// Where the reservoir rule puts an entry of key `u` in `ring` (its length: appended).
+    fn reservoir_slot(&self, ring: usize, u: f64) -> Option<usize> {
+        let keys = &self.keys[ring];
+        if keys.len() < self.per_ring {
+            return Some(keys.len());
         }
         // The first smallest key, as numpy's argmin; u is compared unrounded, as torch does.
         let (slot, &min) = keys
@@ -230,12 +275,7 @@ impl Rings {
             .enumerate()
             .min_by(|a, b| a.1.total_cmp(b.1).then(a.0.cmp(&b.0)))
             .expect("a full ring has entries");
-        if u <= f64::from(min) {
-            return None;
-        }
-        entries[slot] = entry;
-        keys[slot] = u as f32;
-        Some(slot)
+        (u > f64::from(min)).then_some(slot)
     }
 
     /// Every env column of `u` into the next ring in turn by the reservoir rule, each with a
@@ -243,12 +283,24 @@ impl Rings {
     pub fn push_reservoir(&mut self, u: &Unroll, rng: &mut impl Rng) -> Result<(), String> {
         self.check(u)?;
         for b in 0..u.n_envs {
-            let entry = Stored::column(u, b, self.u8_prefix);
-            self.unpacked += u64::from(self.u8_prefix > 0 && !entry.is_packed());
             let key = 0.001 + (1.0 - 0.001) * rng.random::<f64>();
             let r = self.next;
-            self.insert_reservoir(r, entry, key);
             self.next = (r + 1) % self.rings.len();
+            self.written[r] += 1;
+            let Some(slot) = self.reservoir_slot(r, key) else {
+                continue;
+            };
+            let entry = if slot == self.rings[r].len() {
+                self.rings[r].push(Stored::column(u, b, self.u8_prefix));
+                self.keys[r].push(key as f32);
+                &self.rings[r][slot]
+            } else {
+                self.keys[r][slot] = key as f32;
+                let old = &mut self.rings[r][slot];
+                old.refill(u, b, self.u8_prefix);
+                old
+            };
+            self.unpacked += u64::from(self.u8_prefix > 0 && !entry.is_packed());
         }
         Ok(())
     }
@@ -308,14 +360,19 @@ impl Rings {
     pub fn push(&mut self, u: &Unroll) -> Result<(), String> {
         self.check(u)?;
         for b in 0..u.n_envs {
-            let entry = Stored::column(u, b, self.u8_prefix);
-            self.unpacked += u64::from(self.u8_prefix > 0 && !entry.is_packed());
             let r = self.next;
             let slot = (self.written[r] % self.per_ring as u64) as usize;
-            match self.rings[r].get_mut(slot) {
-                Some(old) => *old = entry,
-                None => self.rings[r].push(entry),
-            }
+            let entry = match self.rings[r].get_mut(slot) {
+                Some(old) => {
+                    old.refill(u, b, self.u8_prefix);
+                    old
+                }
+                None => {
+                    self.rings[r].push(Stored::column(u, b, self.u8_prefix));
+                    self.rings[r].last().expect("pushed")
+                }
+            };
+            self.unpacked += u64::from(self.u8_prefix > 0 && !entry.is_packed());
             self.written[r] += 1;
             self.next = (r + 1) % self.rings.len();
         }

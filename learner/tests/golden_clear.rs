@@ -6,8 +6,9 @@
 //! - the 2B-column batch's V-trace losses and the replayed half's policy- and value-cloning
 //!   losses (CORA's index pairing: each observation towards the outputs stored beside it),
 //!   within 1e-4 relative;
-//! - the gradient of the cloning losses alone and of the whole loss, within 1e-4 relative
-//!   (+1e-5 of the tensor's largest sampled value), as the online-EWC test.
+//! - the gradient of the cloning losses alone (a pass of their own, as CORA) and of the whole
+//!   loss (the cloning terms on the step's own pass, as CLEAR's step takes them), within 1e-4
+//!   relative (+1e-5 of the tensor's largest sampled value), as the online-EWC test.
 
 mod cora;
 
@@ -15,15 +16,38 @@ use ndarray::ArrayD;
 use serde_json::Value;
 
 use cora::{CoraEntry, FRAME, base64, check_dict, formula_params, network, trainer};
-use learner::clear::cloning_backward;
+use learner::clear::{cloning_backward, cloning_loss};
 use learner::config::{ClearConfig, ImpalaRunConfig};
-use learner::impala::{ImpalaConfig, impala_backward};
+use learner::impala::{ImpalaConfig, impala_backward_with};
 use learner::lifelong::step_config;
+use learner::method::{Method, Outputs};
 use learner::replay::{Rings, Stored};
 use learner::trainer::TrainablePolicy;
 use transport::Unroll;
 
 const REL: f64 = 1e-4;
+
+/// The cloning terms of `replay`, columns `columns.0..` of `columns.1`, on the step's pass.
+struct Cloned<'a> {
+    replay: &'a Unroll,
+    cfg: &'a ClearConfig,
+    columns: (usize, usize),
+}
+
+impl Method for Cloned<'_> {
+    fn start_task(&mut self, _: &mut dyn TrainablePolicy, _: usize) -> Result<(), learner::Error> {
+        Ok(())
+    }
+
+    fn output_loss(&mut self, outputs: Outputs<'_>) -> Result<f32, learner::Error> {
+        let l = cloning_loss(self.replay, self.cfg, outputs, self.columns)?;
+        Ok(l.policy + l.value)
+    }
+
+    fn end_task(&mut self, _: &mut dyn TrainablePolicy) -> Result<(), learner::Error> {
+        Ok(())
+    }
+}
 
 fn close(what: &str, got: f32, want: &Value) {
     let want = want.as_f64().unwrap();
@@ -158,16 +182,20 @@ fn clear_matches_the_original() {
             REL,
         );
 
-        // V-trace over the 2B columns, then the whole loss's gradient.
+        // V-trace over the 2B columns with the cloning terms on the same pass's outputs of
+        // the replayed half, as CLEAR's step takes them: the whole loss's gradient.
         let mut net = trainer(&params);
-        let (loss, _) = impala_backward(&mut net, &combined, &step).unwrap();
+        let mut cloned = Cloned {
+            replay: &replay,
+            cfg: &clear,
+            columns: (b, 2 * b),
+        };
+        let (loss, _, cloning) =
+            impala_backward_with(&mut net, &mut cloned, &combined, &step).unwrap();
         close("pg_loss", loss.pg, &losses["pg_loss"]);
         close("baseline_loss", loss.baseline, &losses["baseline_loss"]);
         close("entropy_loss", loss.entropy, &losses["entropy_loss"]);
-        let mut total = grads(&mut net);
-        for (t, c) in total.iter_mut().zip(&cloning_grads) {
-            *t += c;
-        }
-        check_dict("grad", &total, &v["grad"], &names, REL);
+        close("cloning_loss (one pass)", cloning, &losses["cloning_loss"]);
+        check_dict("grad", &grads(&mut net), &v["grad"], &names, REL);
     }
 }

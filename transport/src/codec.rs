@@ -280,12 +280,20 @@ const BLOCK: usize = 1024;
 
 /// `xs` as bytes, where one byte each carries every value bit for bit (integers 0..=255,
 /// not -0.0: ProcGen's frames), else None.
+fn as_bytes(xs: &[f32]) -> Option<Vec<u8>> {
+    let mut out = Vec::with_capacity(xs.len());
+    extend_as_bytes(&mut out, xs).then_some(out)
+}
+
+/// Appends `xs` to `out` as bytes where one byte each carries every value bit for bit
+/// (integers 0..=255, not -0.0); false (and `out` holding part of them) where one does not.
 /// The check rides along the conversion, branch-free within a block so that both
 /// vectorise: a short-circuiting check took twice as long as the conversion.
-fn as_bytes(xs: &[f32]) -> Option<Vec<u8>> {
+pub fn extend_as_bytes(out: &mut Vec<u8>, xs: &[f32]) -> bool {
     const TWO_POW_23: f32 = 8_388_608.0;
-    let mut out = vec![0u8; xs.len()];
-    for (o, x) in out.chunks_mut(BLOCK).zip(xs.chunks(BLOCK)) {
+    let start = out.len();
+    out.resize(start + xs.len(), 0);
+    for (o, x) in out[start..].chunks_mut(BLOCK).zip(xs.chunks(BLOCK)) {
         let mut exact = true;
         for (o, &x) in o.iter_mut().zip(x) {
             // Adding 2^23 puts an integer 0..=255 in the low mantissa byte of a float
@@ -299,10 +307,10 @@ fn as_bytes(xs: &[f32]) -> Option<Vec<u8>> {
             *o = bits as u8;
         }
         if !exact {
-            return None;
+            return false;
         }
     }
-    Some(out)
+    true
 }
 
 /// Whether every value of `xs` is finite; branch-free within a block, so that it

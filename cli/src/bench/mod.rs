@@ -2,6 +2,7 @@
 //! (`{"bench":..,"case":..,"value":..,"unit":..}`).
 
 mod envs;
+mod methods;
 mod nn;
 mod run;
 mod service;
@@ -40,6 +41,13 @@ pub enum BenchCommand {
         /// CPU-bound process), or both.
         #[arg(long, value_enum, default_value_t = service::ServiceCases::All)]
         cases: service::ServiceCases,
+    },
+    /// The ProcGen IMPALA learner's frames/s under each lifelong method (plain IMPALA, MASK
+    /// LC, online EWC, CLEAR) on unrolls in memory, each baseline's ratio to plain IMPALA,
+    /// online EWC's Fisher time and the replays' memory per frame.
+    Methods {
+        #[command(flatten)]
+        opts: BenchOpts,
     },
 }
 
@@ -130,13 +138,15 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     let (BenchCommand::Envs { opts }
     | BenchCommand::Nn { opts }
     | BenchCommand::Run { opts }
-    | BenchCommand::Service { opts, .. }) = &command;
+    | BenchCommand::Service { opts, .. }
+    | BenchCommand::Methods { opts }) = &command;
     ::nn::simd::set_isa_cap(opts.isa.level());
     let (opts, figures) = match command {
         BenchCommand::Envs { opts } => (opts, envs::run(opts)?),
         BenchCommand::Nn { opts } => (opts, nn::run(opts)?),
         BenchCommand::Run { opts } => (opts, run::run(opts)?),
         BenchCommand::Service { opts, cases } => (opts, service::run(opts, cases)?),
+        BenchCommand::Methods { opts } => (opts, methods::run(opts)?),
     };
     report(&figures, opts.json);
     Ok(())

@@ -1,0 +1,178 @@
+//! `maskrl bench methods`: the ProcGen IMPALA learner's frames/s under each lifelong method
+//! (plain IMPALA, MASK LC, online EWC, CLEAR), on ProcGen-sized unrolls already in memory, so
+//! the figures are the learner's own cost; each baseline's ratio to plain IMPALA (issue
+//! target ≥ 0.7), online EWC's Fisher at a task change, and the replay memory per frame held
+//! against the frames as bytes (target ≤ 1.2).
+//!
+//! Frames are new frames: CLEAR trains on twice as many columns per step (its replayed half)
+//! and runs one more forward and backward pass, as the original does.
+
+use std::time::Instant;
+
+use learner::clear::Clear;
+use learner::config::{Method, RunConfig};
+use learner::impala::impala_step_with;
+use learner::lifelong::{CurriculumShape, build_trainer, method_for, step_config};
+use learner::method::Method as _;
+use learner::online_ewc::OnlineEwc;
+use learner::replay::Rings;
+use learner::trainer::TrainablePolicy;
+use transport::Unroll;
+
+use super::{BenchOpts, Figure, Target};
+
+const PROCGEN: &str = include_str!("../../../configs/procgen.toml");
+/// A 64×64×3 frame, then the previous reward and action (`procgen::curriculum`).
+const FRAME: usize = 64 * 64 * 3;
+const OBS: usize = FRAME + 2;
+const ACTIONS: usize = 15;
+/// The replays hold 50 learner batches: enough to fill every ring and sample from them all,
+/// small enough for a bench (about 400 MB of frames).
+const REPLAY_FRAMES: u64 = 32_000;
+
+pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
+    let mut figures = Vec::new();
+    let mut plain_fps = None;
+    for method in [
+        Method::Ppo,
+        Method::MaskLc,
+        Method::OnlineEwc,
+        Method::Clear,
+    ] {
+        let mut cfg = RunConfig::from_toml(PROCGEN).map_err(anyhow::Error::msg)?;
+        cfg.method = method;
+        cfg.online_ewc.replay_frames = REPLAY_FRAMES;
+        cfg.clear.replay_frames = REPLAY_FRAMES;
+        cfg.validate()?;
+        let mut trainer = build_trainer(&cfg, &CurriculumShape::discrete(12, ACTIONS, OBS))?;
+        let name = crate::report::runs::method_label(&cfg);
+        let fps = match method {
+            Method::OnlineEwc => {
+                let mut m = OnlineEwc::new(&cfg);
+                let fps = steady(&cfg, trainer.as_mut(), &mut m, opts)?;
+                // The task change: the Fisher over 100 replayed batches, then the penalty.
+                let t0 = Instant::now();
+                m.start_task(trainer.as_mut(), 2)?;
+                figures.push(Figure {
+                    bench: "methods",
+                    case: "online-ewc Fisher at a task change (100 × 32 unrolls)".into(),
+                    value: t0.elapsed().as_secs_f64(),
+                    unit: "s",
+                    target: None,
+                    anchor: None,
+                });
+                let with_penalty = steady(&cfg, trainer.as_mut(), &mut m, opts)?;
+                figures.push(learner_fps("online-ewc, penalty on", with_penalty));
+                figures.push(replay_memory(&name, m.rings()));
+                fps.min(with_penalty)
+            }
+            Method::Clear => {
+                let mut m = Clear::new(&cfg);
+                let fps = steady(&cfg, trainer.as_mut(), &mut m, opts)?;
+                figures.push(replay_memory(&name, m.rings()));
+                fps
+            }
+            _ => {
+                let mut m = method_for(&cfg);
+                steady(&cfg, trainer.as_mut(), m.as_mut(), opts)?
+            }
+        };
+        figures.push(learner_fps(&name, fps));
+        match plain_fps {
+            None => plain_fps = Some(fps),
+            Some(plain) => figures.push(Figure {
+                bench: "methods",
+                case: format!("{name} frames/s ÷ plain IMPALA's"),
+                value: fps / plain,
+                unit: "x",
+                target: matches!(method, Method::OnlineEwc | Method::Clear)
+                    .then_some(Target::AtLeast(0.7)),
+                anchor: None,
+            }),
+        }
+    }
+    Ok(figures)
+}
+
+/// New frames per second of learner steps (batch, the method's hooks, one optimiser step)
+/// once the replay has filled, the median of three rounds of `opts.seconds`.
+fn steady(
+    cfg: &RunConfig,
+    trainer: &mut (dyn TrainablePolicy + Send),
+    method: &mut dyn learner::method::Method,
+    opts: BenchOpts,
+) -> anyhow::Result<f64> {
+    let im = &cfg.impala;
+    let step_cfg = step_config(im);
+    let columns: Vec<Unroll> = (0..im.batch_size / im.envs_per_actor)
+        .map(|i| synthetic(im.unroll_len, im.envs_per_actor, i))
+        .collect();
+    let frames = (im.unroll_len * im.batch_size) as f64;
+    method.start_task(trainer, 0)?;
+    let mut step = |trainer: &mut (dyn TrainablePolicy + Send)| -> anyhow::Result<()> {
+        let batch = method.batch(Unroll::concat_envs(&columns).map_err(anyhow::Error::msg)?)?;
+        impala_step_with(trainer, method, &batch, &step_cfg)?;
+        Ok(())
+    };
+    let fill = (REPLAY_FRAMES as f64 / frames).ceil() as usize;
+    for _ in 0..fill.max(3) {
+        step(trainer)?;
+    }
+    let mut rounds = Vec::new();
+    for _ in 0..3 {
+        let (t0, mut n) = (Instant::now(), 0u64);
+        while n < 3 || t0.elapsed().as_secs_f64() < opts.seconds {
+            step(trainer)?;
+            n += 1;
+        }
+        rounds.push(n as f64 * frames / t0.elapsed().as_secs_f64());
+    }
+    rounds.sort_by(f64::total_cmp);
+    Ok(rounds[1])
+}
+
+fn learner_fps(name: &str, fps: f64) -> Figure {
+    Figure {
+        bench: "methods",
+        case: format!("{name} learner frames/s (unrolls in memory)"),
+        value: fps,
+        unit: "frames/s",
+        target: None,
+        anchor: None,
+    }
+}
+
+fn replay_memory(name: &str, rings: Option<&Rings>) -> Figure {
+    let (bytes, frames) = rings.map_or((0, 0), |r| (r.bytes(), r.frames()));
+    Figure {
+        bench: "methods",
+        case: format!("{name} replay memory ÷ frames held as bytes"),
+        value: bytes as f64 / (frames.max(1) as f64 * FRAME as f64),
+        unit: "x",
+        target: Some(Target::AtMost(1.2)),
+        anchor: None,
+    }
+}
+
+/// An unroll of `n` ProcGen-sized envs: byte-valued frames, the previous reward and action,
+/// behaviour logits (as IMPALA actors keep them) and varied actions and rewards.
+fn synthetic(t_len: usize, n: usize, tag: usize) -> Unroll {
+    let mut u = Unroll::with_capacity(0, 0, t_len, n, OBS);
+    for row in 0..(t_len + 1) * n {
+        u.obs
+            .extend((0..FRAME).map(|k| ((k * 7 + row * 13 + tag) % 256) as f32));
+        u.obs.extend([0.0, (row % ACTIONS) as f32]);
+        u.values.push(0.0);
+    }
+    let steps = t_len * n;
+    u.actions = (0..steps).map(|i| (i + tag) % ACTIONS).collect();
+    u.log_probs = vec![-(ACTIONS as f32).ln(); steps];
+    u.rewards = (0..steps).map(|i| (i % 5) as f32 * 0.5).collect();
+    u.dones = (0..steps).map(|i| i % 97 == 0).collect();
+    u.logits = (0..steps * ACTIONS)
+        .map(|i| (i % 11) as f32 * 0.01)
+        .collect();
+    u.lead_logits = vec![0.0; n * ACTIONS];
+    u.lead_values = vec![0.0; n];
+    u
+}
