@@ -125,8 +125,9 @@ fn learn_task(
             visit.last_eval_step = at.global_step;
             e.submit_eval(at, visit.pos, snapshot)?;
             let rate = (at.global_step - first_step) as f64 / started.elapsed().as_secs_f64();
-            let left =
-                visit.frames_per_task * (plan.tasks.len() - visit.pos) as u64 - visit.task_frames;
+            // A visit's last step may pass its frames (640 frames a step).
+            let left = (visit.frames_per_task * (plan.tasks.len() - visit.pos) as u64)
+                .saturating_sub(visit.task_frames);
             tracing::info!(
                 task,
                 learner_step = at.global_iteration,
