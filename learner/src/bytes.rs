@@ -3,6 +3,17 @@
 
 use ndarray::{ArrayD, IxDyn};
 
+/// A method's JSON state file `name` from its checkpoint files.
+pub(crate) fn json_file(
+    files: &std::collections::BTreeMap<String, Vec<u8>>,
+    name: &str,
+) -> Result<serde_json::Value, String> {
+    let bytes = files
+        .get(name)
+        .ok_or_else(|| format!("{name} is missing"))?;
+    serde_json::from_slice(bytes).map_err(|e| format!("{name} is corrupt: {e}"))
+}
+
 /// Tensors as `[n][ndim, dims…, f32 values…]`, little-endian.
 pub(crate) fn tensors_to_bytes(tensors: &[ArrayD<f32>]) -> Vec<u8> {
     let mut out = Vec::new();

@@ -30,10 +30,11 @@ use rand_pcg::Pcg64;
 
 use transport::Unroll;
 
+use crate::bytes::json_file;
 use crate::config::{ClearConfig, CloningTargets, RunConfig};
 use crate::losses::OutputGrads;
 use crate::method::{Method, Outputs};
-use crate::replay::Rings;
+use crate::replay::{RingPlan, Rings};
 use crate::trainer::TrainablePolicy;
 use crate::{Error, ErrorKind};
 
@@ -186,9 +187,7 @@ fn softmax(z: &[f32]) -> Vec<f32> {
 pub struct Clear {
     cfg: ClearConfig,
     replayed: usize,
-    n_rings: usize,
-    unroll_len: usize,
-    frames_are_bytes: bool,
+    replay: RingPlan,
     seed: u64,
     rings: Option<Rings>,
     /// The replayed half of the batch being trained, its first column there and the
@@ -204,9 +203,7 @@ impl Clear {
         Self {
             cfg: cfg.clear.clone(),
             replayed: (im.batch_size as f64 * cfg.clear.batch_replay_ratio) as usize,
-            n_rings: im.n_actors * im.envs_per_actor,
-            unroll_len: im.unroll_len,
-            frames_are_bytes: cfg.curriculum == "procgen",
+            replay: RingPlan::of(cfg, cfg.clear.replay_frames),
             seed: cfg.seed,
             rings: None,
             pending: None,
@@ -221,19 +218,10 @@ impl Clear {
 
     fn rings_for(&mut self, batch: &Unroll) -> Result<&mut Rings, Error> {
         if self.rings.is_none() {
-            let prefix = if self.frames_are_bytes {
-                batch.obs_len.saturating_sub(2)
-            } else {
-                0
-            };
-            let rings = Rings::new(
-                self.cfg.replay_frames,
-                self.unroll_len,
-                self.n_rings,
-                batch.obs_len,
-                prefix,
-            )
-            .map_err(|e| ErrorKind::Network(format!("clear.replay_frames: {e}")))?;
+            let rings = self
+                .replay
+                .rings(batch.obs_len)
+                .map_err(|e| ErrorKind::Network(format!("clear.replay_frames: {e}")))?;
             self.rings = Some(rings);
         }
         Ok(self.rings.as_mut().expect("made above"))
@@ -304,12 +292,7 @@ impl Method for Clear {
     fn restore(&mut self, files: &BTreeMap<String, Vec<u8>>) -> Result<(), Error> {
         let bad =
             |what: String| Error::from(ErrorKind::Network(format!("CLEAR checkpoint: {what}")));
-        let state: serde_json::Value = files
-            .get(STATE_FILE)
-            .map(|b| serde_json::from_slice(b))
-            .transpose()
-            .map_err(|e| bad(format!("{STATE_FILE} is corrupt: {e}")))?
-            .ok_or_else(|| bad(format!("{STATE_FILE} is missing")))?;
+        let state = json_file(files, STATE_FILE).map_err(bad)?;
         self.batches = state["batches"]
             .as_u64()
             .ok_or_else(|| bad(format!("{STATE_FILE}: no `batches`")))?;

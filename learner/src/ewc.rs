@@ -26,7 +26,7 @@ use rand_pcg::Pcg64;
 
 use transport::Unroll;
 
-use crate::bytes::{Reader, put, tensors_from_bytes, tensors_to_bytes};
+use crate::bytes::{Reader, json_file, put, tensors_from_bytes, tensors_to_bytes};
 use crate::config::{PpoConfig, RunConfig};
 use crate::losses::PpoCoefficients;
 use crate::method::Method;
@@ -271,12 +271,7 @@ impl Method for Ewc {
 
     fn restore(&mut self, files: &BTreeMap<String, Vec<u8>>) -> Result<(), Error> {
         let bad = |what: String| Error::from(ErrorKind::Network(format!("EWC checkpoint: {what}")));
-        let state: serde_json::Value = files
-            .get(STATE_FILE)
-            .map(|b| serde_json::from_slice(b))
-            .transpose()
-            .map_err(|e| bad(format!("{STATE_FILE} is corrupt: {e}")))?
-            .ok_or_else(|| bad(format!("{STATE_FILE} is missing")))?;
+        let state = json_file(files, STATE_FILE).map_err(bad)?;
         self.consolidations = state["consolidations"]
             .as_u64()
             .ok_or_else(|| bad(format!("{STATE_FILE}: no `consolidations`")))?;

@@ -29,14 +29,14 @@ use rand_pcg::Pcg64;
 
 use transport::Unroll;
 
-use crate::bytes::{tensors_from_bytes, tensors_to_bytes};
+use crate::bytes::{json_file, tensors_from_bytes, tensors_to_bytes};
 use crate::config::{FisherNorm, OnlineEwcConfig, RunConfig};
 use crate::ewc::Consolidated;
 use crate::impala::{ImpalaConfig, impala_backward};
 use crate::lifelong::step_config;
 use crate::losses::ImpalaLoss;
 use crate::method::Method;
-use crate::replay::Rings;
+use crate::replay::{RingPlan, Rings};
 use crate::trainer::{ParamsAndGrads, TrainablePolicy};
 use crate::{Error, ErrorKind};
 
@@ -156,10 +156,7 @@ pub struct OnlineEwc {
     cfg: OnlineEwcConfig,
     step: ImpalaConfig,
     batch_size: usize,
-    n_rings: usize,
-    unroll_len: usize,
-    /// ProcGen rows are a frame and two floats: the frame is stored as bytes.
-    frames_are_bytes: bool,
+    replay: RingPlan,
     seed: u64,
     rings: Option<Rings>,
     consolidated: Option<Consolidated>,
@@ -174,9 +171,7 @@ impl OnlineEwc {
             cfg: cfg.online_ewc.clone(),
             step: step_config(im),
             batch_size: im.batch_size,
-            n_rings: im.n_actors * im.envs_per_actor,
-            unroll_len: im.unroll_len,
-            frames_are_bytes: cfg.curriculum == "procgen",
+            replay: RingPlan::of(cfg, cfg.online_ewc.replay_frames),
             seed: cfg.seed,
             rings: None,
             consolidated: None,
@@ -257,19 +252,10 @@ impl Method for OnlineEwc {
         let rings = match &mut self.rings {
             Some(r) => r,
             None => {
-                let prefix = if self.frames_are_bytes {
-                    batch.obs_len.saturating_sub(2)
-                } else {
-                    0
-                };
-                let rings = Rings::new(
-                    self.cfg.replay_frames,
-                    self.unroll_len,
-                    self.n_rings,
-                    batch.obs_len,
-                    prefix,
-                )
-                .map_err(|e| ErrorKind::Network(format!("online_ewc.replay_frames: {e}")))?;
+                let rings = self
+                    .replay
+                    .rings(batch.obs_len)
+                    .map_err(|e| ErrorKind::Network(format!("online_ewc.replay_frames: {e}")))?;
                 self.rings.insert(rings)
             }
         };
@@ -312,12 +298,7 @@ impl Method for OnlineEwc {
         let bad = |what: String| {
             Error::from(ErrorKind::Network(format!("online EWC checkpoint: {what}")))
         };
-        let state: serde_json::Value = files
-            .get(STATE_FILE)
-            .map(|b| serde_json::from_slice(b))
-            .transpose()
-            .map_err(|e| bad(format!("{STATE_FILE} is corrupt: {e}")))?
-            .ok_or_else(|| bad(format!("{STATE_FILE} is missing")))?;
+        let state = json_file(files, STATE_FILE).map_err(bad)?;
         self.boundaries = state["boundaries"]
             .as_u64()
             .ok_or_else(|| bad(format!("{STATE_FILE}: no `boundaries`")))?;

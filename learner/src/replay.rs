@@ -201,6 +201,40 @@ pub fn gather(entries: &[&Stored], obs_len: usize) -> Result<Unroll, String> {
     Ok(u)
 }
 
+/// How a run's replay is laid out: its frames over one ring per env column of the run,
+/// ProcGen frames as bytes. The rings are made when the first batch shows the rows' width.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RingPlan {
+    pub frames: u64,
+    pub unroll_len: usize,
+    pub n_rings: usize,
+    /// Rows are a frame and two floats (the previous reward and action): pack the frame.
+    pub frames_are_bytes: bool,
+}
+
+impl RingPlan {
+    /// `frames` over the env columns of `cfg`'s IMPALA actors.
+    pub fn of(cfg: &crate::config::RunConfig, frames: u64) -> Self {
+        let im = &cfg.impala;
+        Self {
+            frames,
+            unroll_len: im.unroll_len,
+            n_rings: im.n_actors * im.envs_per_actor,
+            frames_are_bytes: cfg.curriculum == "procgen",
+        }
+    }
+
+    /// Empty rings for rows of `obs_len` values.
+    pub fn rings(&self, obs_len: usize) -> Result<Rings, String> {
+        let prefix = if self.frames_are_bytes {
+            obs_len.saturating_sub(2)
+        } else {
+            0
+        };
+        Rings::new(self.frames, self.unroll_len, self.n_rings, obs_len, prefix)
+    }
+}
+
 /// First-in-first-out rings of [`Stored`] unrolls, sized in frames.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rings {
