@@ -512,7 +512,7 @@ pub(crate) fn resolve_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
             m.as_str().into_deserializer();
         cfg.method = Method::deserialize(de).map_err(|_| {
             anyhow::anyhow!(
-                "--method {m}: expected one of ppo, ewc-sh, ewc-mh, online-ewc, clear, mask-ri, \
+                "--method {m}: expected one of ppo, ewc-sh, ewc-mh, online-ewc, clear, pnc, mask-ri, \
                  mask-lc, mask-blc"
             )
         })?;
@@ -583,6 +583,7 @@ pub(crate) fn method_name(method: Method) -> &'static str {
         Method::EwcMh => "ewc_mh",
         Method::OnlineEwc => "online_ewc",
         Method::Clear => "clear",
+        Method::Pnc => "pnc",
     }
 }
 

@@ -182,3 +182,84 @@ fn a_procgen_online_ewc_run_replays_its_frames_as_bytes() {
         "{replay} bytes for 16 columns of 5 steps"
     );
 }
+
+#[test]
+fn a_procgen_pnc_run_progresses_compresses_and_resumes_with_its_knowledge_base() {
+    if envs::procgen::library_path().is_err()
+        && std::env::var("MASKRL_SKIP_PROCGEN").as_deref() == Ok("1")
+    {
+        eprintln!("SKIP (MASKRL_SKIP_PROCGEN=1): no libenv.so");
+        return;
+    }
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("procgen-pnc.toml");
+    // Three train tasks of 200 frames (20 learner steps of 5 × 2 frames), a checkpoint
+    // every 50; ⌈0.00005 · 3906⌉ = 1, so steps 0 and 1 of each task progress and the other
+    // 18 compress.
+    std::fs::write(
+        &config,
+        "curriculum = 'procgen'\nmethod = 'pnc'\nalgorithm = 'impala'\n\
+         steps_per_task = 4000000\ntrain_tasks = [0, 2, 4]\n\
+         [impala]\nn_actors = 1\nenvs_per_actor = 2\nunroll_len = 5\nbatch_size = 2\n\
+         eval_interval_steps = 4000000\ncheckpoint_interval_steps = 1000000\n\
+         [eval]\nepisodes = 1\nmax_episode_steps = 20\n\
+         [pnc]\nfisher_samples = 3\nreplay_frames = 100\n",
+    )
+    .unwrap();
+    let run = "procgen-pnc-s86";
+    let dir = out.path().join(run);
+    let (at, log) = kill_and_resume(
+        &[
+            "run",
+            config.to_str().unwrap(),
+            "--scale",
+            "0.00005",
+            "--out",
+            out.path().to_str().unwrap(),
+        ],
+        &dir,
+        |v| v["next_task"].as_u64() >= Some(1) && v["task_frames"].as_u64() > Some(0),
+    );
+    assert!(
+        log.contains("P&C: knowledge-base Fisher taken"),
+        "{at}: {log}"
+    );
+    let ckpt = dir.join("checkpoint");
+    for f in [
+        "method.pnc.json",
+        "method.pnc_fisher.bin",
+        "method.pnc_replay.bin",
+    ] {
+        assert!(ckpt.join(f).is_file(), "{f} missing from the checkpoint");
+    }
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ckpt.join("method.pnc.json")).unwrap()).unwrap();
+    // Two task changes: two re-initialisations of the active column, two Fishers (each at
+    // the first compress step of the new task), and 20 steps into the last task.
+    assert_eq!(state["resets"], 2, "{state}");
+    assert_eq!(state["boundaries"], 2, "{state}");
+    assert_eq!(state["steps_since_boundary"], 20, "{state}");
+
+    let store = Store::open_read_only(dir.join("results.sqlite")).unwrap();
+    assert_eq!(store.run(run).unwrap().status, RunStatus::Completed);
+    let train = store.train_points(run).unwrap();
+    assert_eq!(train.len(), 3 * 20);
+    for (i, p) in train.iter().enumerate() {
+        let (impala, method) = (p.losses["total"], p.losses["method"]);
+        if i % 20 < 2 {
+            // Progress: the IMPALA loss on the active column.
+            assert!(impala != 0.0 && method == 0.0, "step {i}: {:?}", p.losses);
+        } else {
+            // Compress: the distillation (and from task 1 on the penalty) instead.
+            assert!(impala == 0.0 && method > 0.0, "step {i}: {:?}", p.losses);
+        }
+    }
+    // An eval point at the first and the last step of each task, each stored once.
+    let steps: Vec<u64> = store
+        .eval_points(run)
+        .unwrap()
+        .iter()
+        .map(|(p, _)| p.global_step)
+        .collect();
+    assert_eq!(steps, [10, 200, 210, 400, 410, 600], "{steps:?}");
+}

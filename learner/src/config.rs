@@ -29,6 +29,12 @@ pub enum Method {
     /// trained on every batch plus as many replayed unrolls from a reservoir, with policy-
     /// and value-cloning losses on the replayed ones (`[clear]`).
     Clear,
+    /// Progress & Compress for IMPALA (SPEC §5.4; CORA `progress_and_compress`): an active
+    /// column with lateral adaptors from a knowledge base learns each task (progress), then
+    /// the knowledge base distils it under online EWC (compress) and is what is evaluated
+    /// (`[pnc]`).
+    #[serde(rename = "pnc", alias = "progress-compress")]
+    Pnc,
 }
 
 impl Method {
@@ -141,6 +147,62 @@ pub struct RunConfig {
     /// CLEAR's replay and cloning losses (method `clear` only).
     #[serde(default)]
     pub clear: ClearConfig,
+    /// Progress & Compress's phases, replay and knowledge-base consolidation (method `pnc`
+    /// only).
+    #[serde(default)]
+    pub pnc: PncConfig,
+}
+
+/// Progress & Compress for IMPALA (SPEC §5.4; CORA `pnc_procgen.json` and
+/// `ProgressAndCompressPolicyConfig`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PncConfig {
+    /// The progress phase lasts while the learner steps since the task's first are at most
+    /// this many (`num_train_steps_of_progress`: 3906, so 3907 steps, about half of a 5M-frame
+    /// task); the rest of the task compresses. Scaled by the run's `scale` like its frames
+    /// (⌈scale · 3906⌉).
+    pub progress_steps: u64,
+    /// λ of the knowledge base's online EWC penalty λ·½·ΣF⊙(θ−θ*)²: 3000.
+    pub lambda: f32,
+    /// γ of the online merge F ← γ·F_old + F_new: 0.99.
+    pub gamma: f32,
+    /// Batches of `impala.batch_size` replayed unrolls the knowledge base's Fisher averages
+    /// g² over: 100.
+    pub fisher_samples: usize,
+    /// How the merged Fisher is normalised: "full" (F/‖F‖ per tensor, CORA's class default,
+    /// which the P&C config keeps), "row" or "none".
+    pub normalise: FisherNorm,
+    /// Frames of the one FIFO replay (split into a ring per env column) that feeds both the
+    /// distillation and the Fisher: 1e5.
+    pub replay_frames: u64,
+    /// Weight of the distillation Σ KL(π_AC ‖ π_KB) over the replayed unrolls: 1.0.
+    pub kl_scale: f32,
+    /// Whether a task change also re-initialises the adaptors. CORA's `reset` says it does,
+    /// but the adaptors sit in a plain dict that `Module.apply` never reaches, so the code
+    /// resets only the active column's 12 tensors: false.
+    pub reset_adaptors: bool,
+    /// Whether the knowledge base's tensors are in the optimiser's list twice, as CORA's
+    /// overridden `parameters()` puts them (the active column holds the KB, and the KB is
+    /// added again): counted twice in the clipping norm, scaled twice by its factor, and
+    /// stepped twice by RMSprop each step: true.
+    pub kb_listed_twice: bool,
+}
+
+impl Default for PncConfig {
+    fn default() -> Self {
+        Self {
+            progress_steps: 3906,
+            lambda: 3000.0,
+            gamma: 0.99,
+            fisher_samples: 100,
+            normalise: FisherNorm::Full,
+            replay_frames: 100_000,
+            kl_scale: 1.0,
+            reset_adaptors: false,
+            kb_listed_twice: true,
+        }
+    }
 }
 
 /// CLEAR for IMPALA (SPEC §5.5; CORA `clear_procgen.json` and `ClearPolicyConfig`).
@@ -630,6 +692,9 @@ impl RunConfig {
         if self.method == Method::Clear {
             return self.validate_clear();
         }
+        if self.method == Method::Pnc {
+            return self.validate_pnc();
+        }
         if self.method != Method::OnlineEwc {
             return Ok(());
         }
@@ -695,6 +760,51 @@ impl RunConfig {
             ));
         }
         Ok(())
+    }
+
+    fn validate_pnc(&self) -> Result<(), ConfigError> {
+        let bad = |field, value: &dyn std::fmt::Display, reason| ConfigError {
+            field,
+            value: value.to_string(),
+            reason,
+        };
+        if self.algorithm != Algorithm::Impala || self.curriculum != "procgen" {
+            return Err(bad(
+                "method",
+                &"pnc",
+                "Progress & Compress is built for the IMPALA learner on the procgen curriculum",
+            ));
+        }
+        let (p, im) = (&self.pnc, &self.impala);
+        if !(p.lambda >= 0.0 && p.lambda.is_finite() && (0.0..=1.0).contains(&p.gamma)) {
+            return Err(bad(
+                "pnc.lambda / pnc.gamma",
+                &format!("{} / {}", p.lambda, p.gamma),
+                "lambda must be finite and >= 0, gamma in [0, 1]",
+            ));
+        }
+        if p.fisher_samples == 0 || !(p.kl_scale.is_finite() && p.kl_scale >= 0.0) {
+            return Err(bad(
+                "pnc.fisher_samples / pnc.kl_scale",
+                &format!("{} / {}", p.fisher_samples, p.kl_scale),
+                "needs at least one Fisher sample and a finite kl_scale >= 0",
+            ));
+        }
+        let rings = (im.n_actors * im.envs_per_actor) as u64;
+        if p.replay_frames < im.unroll_len as u64 * rings {
+            return Err(bad(
+                "pnc.replay_frames",
+                &p.replay_frames,
+                "must hold at least one unroll (impala.unroll_len frames) for each of the \
+                 run's env columns (impala.n_actors × envs_per_actor)",
+            ));
+        }
+        Ok(())
+    }
+
+    /// P&C's progress phase in learner steps after scaling: ⌈scale · pnc.progress_steps⌉.
+    pub fn pnc_progress_steps(&self) -> u64 {
+        (self.scale * self.pnc.progress_steps as f64).ceil() as u64
     }
 
     /// Iterations per task: ⌈scale · steps_per_task / (T·N)⌉, at least one (200 for CT8).

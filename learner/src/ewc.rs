@@ -42,6 +42,40 @@ pub struct Consolidated {
     pub anchor: Vec<ArrayD<f32>>,
 }
 
+impl Consolidated {
+    /// Adds F and θ* to a method's checkpoint files as `{prefix}_fisher.bin` and
+    /// `{prefix}_anchor.bin`.
+    pub(crate) fn insert_files(&self, files: &mut BTreeMap<String, Vec<u8>>, prefix: &str) {
+        files.insert(
+            format!("{prefix}_fisher.bin"),
+            tensors_to_bytes(&self.fisher),
+        );
+        files.insert(
+            format!("{prefix}_anchor.bin"),
+            tensors_to_bytes(&self.anchor),
+        );
+    }
+
+    /// What [`Self::insert_files`] wrote, `None` where neither file is there.
+    pub(crate) fn from_files(
+        files: &BTreeMap<String, Vec<u8>>,
+        prefix: &str,
+    ) -> Result<Option<Self>, String> {
+        let (fisher, anchor) = (
+            format!("{prefix}_fisher.bin"),
+            format!("{prefix}_anchor.bin"),
+        );
+        match (files.get(&fisher), files.get(&anchor)) {
+            (Some(f), Some(a)) => Ok(Some(Consolidated {
+                fisher: tensors_from_bytes(f).map_err(|e| format!("{fisher}: {e}"))?,
+                anchor: tensors_from_bytes(a).map_err(|e| format!("{anchor}: {e}"))?,
+            })),
+            (None, None) => Ok(None),
+            _ => Err("the Fisher and the anchor come as a pair".into()),
+        }
+    }
+}
+
 /// Adds one minibatch's squared gradients: `F += g² / batch` (torch: `grad ** 2 / batch`).
 pub fn accumulate_fisher(
     fisher: &mut [ArrayD<f32>],
@@ -217,8 +251,8 @@ fn plain(trainer: &mut dyn TrainablePolicy) -> Result<ParamsAndGrads<'_>, Error>
     })
 }
 
-const FISHER_FILE: &str = "ewc_fisher.bin";
-const ANCHOR_FILE: &str = "ewc_anchor.bin";
+/// The prefix of the Fisher and anchor files ([`Consolidated::insert_files`]).
+const CONSOLIDATED_FILES: &str = "ewc";
 const REPLAY_FILE: &str = "ewc_replay.bin";
 const STATE_FILE: &str = "ewc.json";
 
@@ -260,8 +294,7 @@ impl Method for Ewc {
         let json = serde_json::json!({ "consolidations": self.consolidations });
         files.insert(STATE_FILE.into(), json.to_string().into_bytes());
         if let Some(c) = &self.consolidated {
-            files.insert(FISHER_FILE.into(), tensors_to_bytes(&c.fisher));
-            files.insert(ANCHOR_FILE.into(), tensors_to_bytes(&c.anchor));
+            c.insert_files(&mut files, CONSOLIDATED_FILES);
         }
         if !self.replay.is_empty() {
             files.insert(REPLAY_FILE.into(), replay_to_bytes(&self.replay));
@@ -275,14 +308,7 @@ impl Method for Ewc {
         self.consolidations = state["consolidations"]
             .as_u64()
             .ok_or_else(|| bad(format!("{STATE_FILE}: no `consolidations`")))?;
-        self.consolidated = match (files.get(FISHER_FILE), files.get(ANCHOR_FILE)) {
-            (Some(f), Some(a)) => Some(Consolidated {
-                fisher: tensors_from_bytes(f).map_err(|e| bad(format!("{FISHER_FILE}: {e}")))?,
-                anchor: tensors_from_bytes(a).map_err(|e| bad(format!("{ANCHOR_FILE}: {e}")))?,
-            }),
-            (None, None) => None,
-            _ => return Err(bad("the Fisher and the anchor come as a pair".into())),
-        };
+        self.consolidated = Consolidated::from_files(files, CONSOLIDATED_FILES).map_err(bad)?;
         self.replay = match files.get(REPLAY_FILE) {
             Some(b) => replay_from_bytes(b).map_err(|e| bad(format!("{REPLAY_FILE}: {e}")))?,
             None => Vec::new(),

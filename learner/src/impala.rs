@@ -53,9 +53,11 @@ pub struct ImpalaStepStats {
     pub loss: ImpalaLoss,
     /// The global gradient norm before clipping.
     pub grad_norm: f32,
-    /// Mean of ρ_t = π/μ at the taken actions (1 on-policy).
+    /// Mean of ρ_t = π/μ at the taken actions (1 on-policy, and where the method took the
+    /// step over: [`Method::own_backward`]).
     pub mean_rho: f32,
-    /// The method's own loss terms ([`Method::before_step`]).
+    /// The method's own loss terms ([`Method::own_backward`], [`Method::output_loss`],
+    /// [`Method::before_step`]).
     pub method_loss: f32,
 }
 
@@ -76,7 +78,10 @@ pub fn impala_step_with(
     unroll: &Unroll,
     cfg: &ImpalaConfig,
 ) -> Result<ImpalaStepStats, Error> {
-    let (loss, mean_rho, output_loss) = backward(policy, method, unroll, cfg)?;
+    let (loss, mean_rho, output_loss) = match method.own_backward(policy, unroll)? {
+        Some(own) => (ImpalaLoss::default(), 1.0, own),
+        None => backward(policy, method, unroll, cfg)?,
+    };
     let method_loss = output_loss + method.before_step(policy)?;
     let grad_norm = policy.step(cfg.grad_clip)?;
     Ok(ImpalaStepStats {

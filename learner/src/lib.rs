@@ -53,6 +53,7 @@ pub mod lifelong;
 pub mod losses;
 pub mod method;
 pub mod online_ewc;
+pub mod pnc;
 pub mod ppo;
 pub mod replay;
 pub mod trainer;

@@ -7,6 +7,7 @@
 //! |---|---|
 //! | a task visit opens | [`Method::start_task`] |
 //! | a batch arrives, before the update | [`Method::batch`] (see it, keep it, extend it) |
+//! | an IMPALA step, instead of its loss | [`Method::own_backward`] |
 //! | an IMPALA step's forward pass, before its backward | [`Method::output_loss`] |
 //! | every gradient step, after backward, before the optimiser | [`Method::before_step`] |
 //! | a task visit closes | [`Method::end_task`] (consolidation) |
@@ -14,8 +15,8 @@
 //!
 //! Today's methods: [`TrainerEvents`], which hands the task events to the trainer — the mask
 //! bank's (MASK RI / LC / BLC: new scores, β initialisation, consolidation, SPEC §1.5–1.7)
-//! or nothing (plain PPO / IMPALA) —, [`crate::ewc::Ewc`], [`crate::online_ewc::OnlineEwc`]
-//! and [`crate::clear::Clear`]. The paper's baselines fit it as follows:
+//! or nothing (plain PPO / IMPALA) —, [`crate::ewc::Ewc`], [`crate::online_ewc::OnlineEwc`],
+//! [`crate::pnc::ProgressCompress`] and [`crate::clear::Clear`]. The paper's baselines fit it as follows:
 //!
 //! - **EWC (PPO, SPEC §5.2)**: `batch` keeps the task's processed rollouts; `end_task`
 //!   runs the Fisher pass over them (full PPO loss, one shuffled pass per rollout, g²/|mb|
@@ -26,10 +27,11 @@
 //!   FIFO rings ([`crate::replay`]); `start_task` of a new task id takes the Fisher (100 ×
 //!   32 replayed unrolls), merges it with γ = 0.99 and row-normalises it; `before_step`
 //!   adds the penalty (λ = 175).
-//! - **Progress & Compress (SPEC §5.4)**: the knowledge base and the active column with its
-//!   adaptors are the method's own state; `start_task` resets the column, `before_step`
-//!   steps the column in the progress phase, `end_task` runs the compress phase (KL
-//!   distillation from the replay + online EWC on the KB).
+//! - **Progress & Compress (SPEC §5.4)**: [`crate::pnc::ProgressCompress`] on the two-column
+//!   trainer [`crate::pnc::PncTrainer`]. `start_task` of a new task id re-initialises the
+//!   active column; `batch` fills a FIFO replay; in the progress phase the IMPALA loss trains
+//!   the active column; in the compress phase `own_backward` replaces it with the KL
+//!   distillation from the replay into the knowledge base plus online EWC on the KB.
 //! - **CLEAR (SPEC §5.5)**: [`crate::clear::Clear`]. `batch` adds 32 reservoir-sampled
 //!   replayed unrolls to the 32 new ones (V-trace over all 64 with their stored μ);
 //!   `output_loss` adds the policy- and value-cloning gradients of the replayed half on the
@@ -59,6 +61,18 @@ pub trait Method: Send {
     /// (replay methods keep it, CLEAR appends replayed unrolls). The default trains on it.
     fn batch(&mut self, batch: Unroll) -> Result<Unroll, Error> {
         Ok(batch)
+    }
+
+    /// Takes over an IMPALA step's forward and backward pass where the method trains on
+    /// something other than the batch's loss (P&C's compress phase distils into its knowledge
+    /// base from its replay): computes the gradients and returns the loss, or `None` to let
+    /// the IMPALA loss run. Called once a step, after [`Self::batch`]. The default: `None`.
+    fn own_backward(
+        &mut self,
+        _trainer: &mut dyn TrainablePolicy,
+        _batch: &Unroll,
+    ) -> Result<Option<f32>, Error> {
+        Ok(None)
     }
 
     /// Loss terms on the step's own forward pass (IMPALA): given its logits `[rows][A]` and

@@ -29,7 +29,7 @@ use rand_pcg::Pcg64;
 
 use transport::Unroll;
 
-use crate::bytes::{json_file, tensors_from_bytes, tensors_to_bytes};
+use crate::bytes::json_file;
 use crate::config::{FisherNorm, OnlineEwcConfig, RunConfig};
 use crate::ewc::Consolidated;
 use crate::impala::{ImpalaConfig, impala_backward};
@@ -201,18 +201,16 @@ impl OnlineEwc {
             self.seed ^ FISHER_STREAM,
             self.boundaries,
         ));
-        let samples: Vec<Vec<(usize, usize)>> = (0..self.cfg.fisher_samples)
-            .map(|_| rings.sample(self.batch_size, &mut rng))
-            .collect();
-        let (new, _) = fisher(trainer, rings, &samples, &self.step)?;
-        let old = self.consolidated.as_ref().map(|c| c.fisher.as_slice());
-        let mut merged = merge_online(old, new, self.cfg.gamma);
-        normalise(&mut merged, self.cfg.normalise, self.cfg.fisher_row_dim)?;
-        let anchor = plain(trainer)?.0.to_vec();
-        self.consolidated = Some(Consolidated {
-            fisher: merged,
-            anchor,
-        });
+        let how = Consolidation {
+            samples: self.cfg.fisher_samples,
+            batch_size: self.batch_size,
+            gamma: self.cfg.gamma,
+            normalise: self.cfg.normalise,
+            row_dim: self.cfg.fisher_row_dim,
+            step: &self.step,
+        };
+        let old = self.consolidated.take();
+        self.consolidated = Some(consolidate(trainer, rings, old, &how, &mut rng)?);
         self.boundaries += 1;
         tracing::info!(
             boundary = self.boundaries,
@@ -225,6 +223,42 @@ impl OnlineEwc {
     }
 }
 
+/// How [`consolidate`] takes and stores a Fisher.
+pub struct Consolidation<'a> {
+    /// Replayed batches the Fisher averages over.
+    pub samples: usize,
+    /// Unrolls a replayed batch.
+    pub batch_size: usize,
+    pub gamma: f32,
+    pub normalise: FisherNorm,
+    pub row_dim: usize,
+    /// The learner step's settings (the Fisher's loss leaves the entropy out).
+    pub step: &'a ImpalaConfig,
+}
+
+/// CORA's online `checkpoint_task` at the trainer's current (plain) parameters: θ* ← θ, the
+/// Fisher of `how.samples` batches drawn from `rings` with `rng`, merged into `old`'s and
+/// normalised.
+pub fn consolidate(
+    trainer: &mut dyn TrainablePolicy,
+    rings: &Rings,
+    old: Option<Consolidated>,
+    how: &Consolidation<'_>,
+    rng: &mut Pcg64,
+) -> Result<Consolidated, Error> {
+    let samples: Vec<Vec<(usize, usize)>> = (0..how.samples)
+        .map(|_| rings.sample(how.batch_size, rng))
+        .collect();
+    let (new, _) = fisher(trainer, rings, &samples, how.step)?;
+    let mut merged = merge_online(old.as_ref().map(|c| c.fisher.as_slice()), new, how.gamma);
+    normalise(&mut merged, how.normalise, how.row_dim)?;
+    let anchor = plain(trainer)?.0.to_vec();
+    Ok(Consolidated {
+        fisher: merged,
+        anchor,
+    })
+}
+
 /// Seeds the replay draws of the Fisher apart from every other stream of the run ("OEWC").
 const FISHER_STREAM: u64 = 0x4f45_5743;
 
@@ -235,8 +269,8 @@ fn plain(trainer: &mut dyn TrainablePolicy) -> Result<ParamsAndGrads<'_>, Error>
 }
 
 const STATE_FILE: &str = "online_ewc.json";
-const FISHER_FILE: &str = "online_ewc_fisher.bin";
-const ANCHOR_FILE: &str = "online_ewc_anchor.bin";
+/// The prefix of the Fisher and anchor files ([`Consolidated::insert_files`]).
+const CONSOLIDATED_FILES: &str = "online_ewc";
 const REPLAY_FILE: &str = "online_ewc_replay.bin";
 
 impl Method for OnlineEwc {
@@ -285,8 +319,7 @@ impl Method for OnlineEwc {
         });
         files.insert(STATE_FILE.into(), json.to_string().into_bytes());
         if let Some(c) = &self.consolidated {
-            files.insert(FISHER_FILE.into(), tensors_to_bytes(&c.fisher));
-            files.insert(ANCHOR_FILE.into(), tensors_to_bytes(&c.anchor));
+            c.insert_files(&mut files, CONSOLIDATED_FILES);
         }
         if let Some(r) = &self.rings {
             files.insert(REPLAY_FILE.into(), r.to_bytes());
@@ -310,14 +343,7 @@ impl Method for OnlineEwc {
                     as usize,
             ),
         };
-        self.consolidated = match (files.get(FISHER_FILE), files.get(ANCHOR_FILE)) {
-            (Some(f), Some(a)) => Some(Consolidated {
-                fisher: tensors_from_bytes(f).map_err(|e| bad(format!("{FISHER_FILE}: {e}")))?,
-                anchor: tensors_from_bytes(a).map_err(|e| bad(format!("{ANCHOR_FILE}: {e}")))?,
-            }),
-            (None, None) => None,
-            _ => return Err(bad("the Fisher and the anchor come as a pair".into())),
-        };
+        self.consolidated = Consolidated::from_files(files, CONSOLIDATED_FILES).map_err(bad)?;
         self.rings = files
             .get(REPLAY_FILE)
             .map(|b| Rings::from_bytes(b))

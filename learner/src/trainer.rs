@@ -61,6 +61,26 @@ pub trait TrainablePolicy {
         weights: PolicyWeights,
         n_tasks: usize,
     ) -> Result<Arc<dyn Policy>, Error>;
+    /// The snapshot the evaluator evaluates `tasks` with where it is not the acting one
+    /// ([`Self::snapshot`]): Progress & Compress evaluates its knowledge base while its
+    /// actors act with the active column. `None`: the acting snapshot.
+    fn eval_snapshot(
+        &self,
+        _n_tasks: usize,
+        _tasks: &[usize],
+    ) -> Result<Option<Arc<dyn Policy>>, Error> {
+        Ok(None)
+    }
+    /// The weights a remote evaluator rebuilds [`Self::eval_snapshot`] from (through
+    /// [`Self::snapshot_from`]); `None`: those of [`Self::publish`].
+    fn publish_eval(&self, _tasks: &[usize]) -> Result<Option<PolicyWeights>, Error> {
+        Ok(None)
+    }
+    /// Progress & Compress's two columns, for its method ([`crate::pnc`]); `None` for every
+    /// other network.
+    fn progress_compress(&mut self) -> Option<&mut crate::pnc::PncTrainer> {
+        None
+    }
     /// Sets the optimiser's learning rate (IMPALA's per-task schedule).
     fn set_lr(&mut self, lr: f32) -> Result<(), Error>;
     /// The learning state, for a checkpoint.
@@ -329,6 +349,34 @@ impl TrainablePolicy for Normalised {
         self.inner.plain_params()
     }
 
+    fn eval_snapshot(
+        &self,
+        n_tasks: usize,
+        tasks: &[usize],
+    ) -> Result<Option<Arc<dyn Policy>>, Error> {
+        let Some(inner) = self.inner.eval_snapshot(n_tasks, tasks)? else {
+            return Ok(None);
+        };
+        Ok(Some(Arc::new(NormalisedPolicy {
+            inner,
+            normaliser: self.normaliser.clone(),
+        })))
+    }
+
+    fn publish_eval(&self, tasks: &[usize]) -> Result<Option<PolicyWeights>, Error> {
+        Ok(self
+            .inner
+            .publish_eval(tasks)?
+            .map(|weights| PolicyWeights::Normalised {
+                normaliser: self.normaliser.clone(),
+                weights: Box::new(weights),
+            }))
+    }
+
+    fn progress_compress(&mut self) -> Option<&mut crate::pnc::PncTrainer> {
+        self.inner.progress_compress()
+    }
+
     fn snapshot(&self, n_tasks: usize, tasks: &[usize]) -> Result<Arc<dyn Policy>, Error> {
         Ok(Arc::new(NormalisedPolicy {
             inner: self.inner.snapshot(n_tasks, tasks)?,
@@ -429,7 +477,7 @@ fn mask_method(method: Method) -> Option<MaskMethod> {
         Method::MaskRi => Some(MaskMethod::Ri),
         Method::MaskLc => Some(MaskMethod::Lc),
         Method::MaskBlc => Some(MaskMethod::Blc),
-        Method::EwcSh | Method::EwcMh | Method::OnlineEwc | Method::Clear => None,
+        Method::EwcSh | Method::EwcMh | Method::OnlineEwc | Method::Clear | Method::Pnc => None,
     }
 }
 

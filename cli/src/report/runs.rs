@@ -131,11 +131,18 @@ pub(crate) fn method_label(config: &RunConfig) -> String {
         Method::EwcMh => "ewc-mh",
         Method::OnlineEwc => "online-ewc",
         Method::Clear => "clear",
+        Method::Pnc => "pnc",
     };
     match (config.method, config.mask_kind) {
-        (Method::Ppo | Method::EwcSh | Method::EwcMh | Method::OnlineEwc | Method::Clear, _) => {
-            name.to_owned()
-        }
+        (
+            Method::Ppo
+            | Method::EwcSh
+            | Method::EwcMh
+            | Method::OnlineEwc
+            | Method::Clear
+            | Method::Pnc,
+            _,
+        ) => name.to_owned(),
         (_, kind) if kind == config.paper_mask_kind() => name.to_owned(),
         (_, MaskKindConfig::Continuous) => format!("{name}-continuous"),
         (_, MaskKindConfig::Binary) => format!("{name}-binary"),

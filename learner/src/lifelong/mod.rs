@@ -207,7 +207,15 @@ pub fn build_trainer(
                 .map(envs::procgen::curriculum::mask_slot)
                 .collect(),
         };
-        for_procgen(cfg.method, cfg.mask_kind, cfg.seed, optimiser, slots)?
+        if cfg.method == crate::config::Method::Pnc {
+            Box::new(crate::pnc::PncTrainer::new(
+                &cfg.impala,
+                &cfg.pnc,
+                cfg.seed,
+            )?)
+        } else {
+            for_procgen(cfg.method, cfg.mask_kind, cfg.seed, optimiser, slots)?
+        }
     } else if shape.action_dim > 0 {
         for_cw(
             cfg.method,
@@ -240,6 +248,7 @@ pub fn method_for(cfg: &RunConfig) -> Box<dyn Method> {
         }
         crate::config::Method::OnlineEwc => Box::new(crate::online_ewc::OnlineEwc::new(cfg)),
         crate::config::Method::Clear => Box::new(crate::clear::Clear::new(cfg)),
+        crate::config::Method::Pnc => Box::new(crate::pnc::ProgressCompress::new(cfg)),
         _ => Box::new(crate::method::TrainerEvents),
     }
 }
@@ -345,7 +354,8 @@ impl Links {
     /// Publishes the trainer's current policy for `task` at curriculum `position`. The
     /// snapshot acts for `task` alone, or for every task where `for_eval` (an eval point pins
     /// it): computing all twelve ProcGen masks after every learner step took about a quarter
-    /// of the ProcGen learner's time.
+    /// of the ProcGen learner's time. Returns the snapshot an eval point evaluates
+    /// ([`TrainablePolicy::eval_snapshot`], else the acting one).
     fn publish(
         &self,
         trainer: &dyn TrainablePolicy,
@@ -380,7 +390,10 @@ impl Links {
             Some(snapshot.clone()),
             weights,
         );
-        Ok(snapshot)
+        match for_eval {
+            true => Ok(trainer.eval_snapshot(n_tasks, &tasks)?.unwrap_or(snapshot)),
+            false => Ok(snapshot),
+        }
     }
 }
 
@@ -503,7 +516,11 @@ impl Engine<'_> {
         let remote = self.links.remote_evaluator;
         let weights = if remote {
             let tasks: Vec<usize> = (0..self.plan.n_tasks).collect();
-            let bytes = self.trainer.publish(&tasks)?.to_bytes();
+            let weights = match self.trainer.publish_eval(&tasks)? {
+                Some(w) => w,
+                None => self.trainer.publish(&tasks)?,
+            };
+            let bytes = weights.to_bytes();
             bytes.map_err(crate::Error::from)?.into()
         } else {
             Default::default()

@@ -52,6 +52,18 @@ impl Dense {
         bias: Option<ArrayView1<'_, f32>>,
         threads: Threads,
     ) -> Result<()> {
+        self.forward_plus(x, weight, bias, None, threads)
+    }
+
+    /// `y ← act(x·Wᵀ + b + plus)`: [`Self::forward`] with a term added before the activation.
+    pub fn forward_plus(
+        &mut self,
+        x: ArrayView2<'_, f32>,
+        weight: ArrayViewD<'_, f32>,
+        bias: Option<ArrayView1<'_, f32>>,
+        plus: Option<ArrayView2<'_, f32>>,
+        threads: Threads,
+    ) -> Result<()> {
         let shape = [x.nrows(), self.lin.out_features];
         self.y.reshape(&shape);
         self.dy.reshape(&shape);
@@ -66,6 +78,11 @@ impl Dense {
             self.y.view2_mut(),
             threads,
         )?;
+        if let Some(plus) = plus {
+            crate::error::check_shape("dense added term", plus.shape(), &shape)?;
+            let mut y = self.y.view2_mut();
+            y += &plus;
+        }
         match self.act {
             Act::Identity => {}
             Act::Relu => relu_inplace(self.y.view2_mut()),

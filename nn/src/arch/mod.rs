@@ -17,11 +17,13 @@ mod cw;
 mod dense;
 mod mlp;
 mod nature_cnn;
+pub mod pnc;
 mod store;
 
 pub use cw::{CwConfig, GaussianActorCritic, GaussianValue};
 pub use mlp::{MlpActorCritic, MlpConfig, PolicyValue};
-pub use nature_cnn::{NatureCnn, NatureCnnConfig};
+pub use nature_cnn::{Activations, Lateral, NatureCnn, NatureCnnConfig, PreActivationGrads};
+pub use pnc::{ProgressCompressNet, ProgressCompressSnapshot};
 pub use store::Form;
 
 use std::ops::Range;

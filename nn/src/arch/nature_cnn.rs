@@ -14,7 +14,7 @@
 //! see [`crate::layers::conv`].
 
 use ndarray::{
-    Array2, ArrayD, ArrayView1, ArrayView2, ArrayView4, ArrayViewD, ArrayViewMut2, Axis, s,
+    Array1, Array2, ArrayD, ArrayView1, ArrayView2, ArrayView4, ArrayViewD, ArrayViewMut2, Axis, s,
 };
 use rand::Rng;
 
@@ -201,6 +201,42 @@ pub struct NatureCnn {
     d_scratch: Buffer,
     policy: Dense,
     baseline: Dense,
+    /// Terms added to the pre-activations of the forward passes ([`Self::set_lateral`]).
+    lateral: Option<Lateral>,
+}
+
+/// Terms added to a [`NatureCnn`]'s pre-activations (Progress & Compress's lateral
+/// connections from the knowledge base, SPEC §5.4), one row per output row as the layer
+/// stores it: conv outputs as NHWC rows `[B·H'·W', 64]`, fc `[B, 512]`, policy `[B, A]`,
+/// baseline `[B]`. The first conv has none.
+#[derive(Debug, Clone)]
+pub struct Lateral {
+    /// conv2 (32→64 k4 s2) and conv3 (64→64 k3 s1).
+    pub convs: [Array2<f32>; 2],
+    pub fc: Array2<f32>,
+    pub policy: Array2<f32>,
+    pub baseline: Array1<f32>,
+}
+
+/// A [`NatureCnn`]'s activations after its last forward pass: what each layer after the
+/// first read as input (NHWC rows for the convs).
+#[derive(Debug, Clone, Copy)]
+pub struct Activations<'a> {
+    /// ReLU(conv1) `[B·15·15, 32]` and ReLU(conv2) `[B·6·6, 64]`: conv2's and conv3's inputs.
+    pub convs: [ArrayView2<'a, f32>; 2],
+    /// The flattened conv features `[B, 1024]` (PyTorch's `c·16 + h·4 + w` order): fc's input.
+    pub flat: ArrayView2<'a, f32>,
+    /// `[ReLU(fc), clamp(r), one_hot(a)]` `[B, 528]`: the heads' input.
+    pub core: ArrayView2<'a, f32>,
+}
+
+/// The loss gradients w.r.t. the pre-activations of the layers a [`Lateral`] feeds, after a
+/// [`NatureCnn::backward`] (the heads' are the `d_logits` and `d_value` given to it).
+#[derive(Debug, Clone, Copy)]
+pub struct PreActivationGrads<'a> {
+    /// conv2 and conv3, NHWC rows.
+    pub convs: [ArrayView2<'a, f32>; 2],
+    pub fc: ArrayView2<'a, f32>,
 }
 
 impl NatureCnn {
@@ -257,6 +293,38 @@ impl NatureCnn {
             concat: Buffer::new(),
             d_concat: Buffer::new(),
             d_scratch: Buffer::new(),
+            lateral: None,
+        }
+    }
+
+    /// The terms the coming forward passes add to the pre-activations (`None`: nothing),
+    /// until replaced. Their shapes are checked against each pass's batch.
+    pub fn set_lateral(&mut self, lateral: Option<Lateral>) {
+        self.lateral = lateral;
+    }
+
+    /// The activations of the last forward pass.
+    pub fn activations(&self) -> Activations<'_> {
+        Activations {
+            convs: [self.y[0].view2(), self.y[1].view2()],
+            flat: self.flat.view2(),
+            core: self.concat.view2(),
+        }
+    }
+
+    /// The pre-activation gradients of the last backward pass.
+    pub fn pre_activation_grads(&self) -> PreActivationGrads<'_> {
+        PreActivationGrads {
+            convs: [self.dy[1].view2(), self.dy[2].view2()],
+            fc: self.fc.dy.view2(),
+        }
+    }
+
+    /// The logits and values of the last forward pass.
+    pub fn outputs(&self) -> PolicyValue<'_> {
+        PolicyValue {
+            logits: self.policy.y.view2(),
+            value: self.baseline.y.view2().index_axis_move(Axis(1), 0),
         }
     }
 
@@ -427,6 +495,9 @@ impl NatureCnn {
                 rest[0].view2_mut(),
                 t,
             )?;
+            if let (Some(lat), 1..) = (&self.lateral, l) {
+                add_lateral("conv", rest[0].view2_mut(), lat.convs[l - 1].view())?;
+            }
             relu_inplace(rest[0].view2_mut());
         }
         if let (Some(key), None) = (key, hit) {
@@ -439,10 +510,11 @@ impl NatureCnn {
             nhwc_view(self.y[2].view2(), b, h3, w3)?,
             self.flat.view2_mut(),
         )?;
-        self.fc.forward(
+        self.fc.forward_plus(
             self.flat.view2(),
             self.store.weight(effective, FC),
             self.store.bias(FC),
+            self.lateral.as_ref().map(|l| l.fc.view()),
             t,
         )?;
 
@@ -468,10 +540,16 @@ impl NatureCnn {
             self.store.bias(BASELINE),
             t,
         )?;
-        Ok(PolicyValue {
-            logits: self.policy.y.view2(),
-            value: self.baseline.y.view2().index_axis_move(Axis(1), 0),
-        })
+        if let Some(lat) = &self.lateral {
+            add_lateral("policy", self.policy.y.view2_mut(), lat.policy.view())?;
+            let value = self.baseline.y.view2_mut().index_axis_move(Axis(1), 0);
+            add_lateral(
+                "baseline",
+                value.insert_axis(Axis(1)),
+                lat.baseline.view().insert_axis(Axis(1)),
+            )?;
+        }
+        Ok(self.outputs())
     }
 
     /// Gradients given `d_logits` (`[B, A]`) and `d_value` (`[B]`). No gradient flows to the
@@ -589,6 +667,21 @@ impl NatureCnn {
 }
 
 impl_network!(NatureCnn);
+
+/// `y += lateral`, the shapes checked.
+fn add_lateral(
+    what: &str,
+    mut y: ArrayViewMut2<'_, f32>,
+    lateral: ArrayView2<'_, f32>,
+) -> Result<()> {
+    check_shape(
+        &format!("nature cnn lateral {what}"),
+        lateral.shape(),
+        y.shape(),
+    )?;
+    y += &lateral;
+    Ok(())
+}
 
 /// `dst ← src / 255`, torchbeast's `x.float() / 255.0`.
 fn divide_by_255<'a>(dst: &mut [f32], src: impl IntoIterator<Item = &'a f32>) {
