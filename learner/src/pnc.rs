@@ -463,6 +463,11 @@ impl ProgressCompress {
         }
     }
 
+    /// The replay, once a batch has arrived.
+    pub fn rings(&self) -> Option<&Rings> {
+        self.rings.as_ref()
+    }
+
     /// The KB's Fisher and anchor, after its first consolidation.
     pub fn consolidated(&self) -> Option<&Consolidated> {
         self.consolidated.as_ref()

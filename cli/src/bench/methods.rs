@@ -1,11 +1,14 @@
 //! `maskrl bench methods`: the ProcGen IMPALA learner's frames/s under each lifelong method
-//! (plain IMPALA, MASK LC, online EWC, CLEAR), on ProcGen-sized unrolls already in memory, so
-//! the figures are the learner's own cost; each baseline's ratio to plain IMPALA (issue
-//! target ≥ 0.7), online EWC's Fisher at a task change, and the replay memory per frame held
-//! against the frames as bytes (target ≤ 1.2).
+//! (plain IMPALA, MASK LC, online EWC, CLEAR, P&C), on ProcGen-sized unrolls already in
+//! memory, so the figures are the learner's own cost; each baseline's ratio to plain IMPALA
+//! (issue target ≥ 0.7), online EWC's and P&C's Fisher at a task change, and the replay memory
+//! per frame held against the frames as bytes (target ≤ 1.2).
 //!
 //! Frames are new frames: CLEAR trains on twice as many columns per step (its replayed half)
-//! and runs one more forward and backward pass, as the original does.
+//! and runs one more forward and backward pass, as the original does. P&C's two phases are
+//! timed apart (progress: the knowledge base's forward, the adaptors and the active column;
+//! compress: a replayed batch through both columns and the KB's backward) and its overall
+//! rate is that of a task spent half in each.
 
 use std::time::Instant;
 
@@ -15,6 +18,7 @@ use learner::impala::impala_step_with;
 use learner::lifelong::{CurriculumShape, build_trainer, method_for, step_config};
 use learner::method::Method as _;
 use learner::online_ewc::OnlineEwc;
+use learner::pnc::ProgressCompress;
 use learner::replay::Rings;
 use learner::trainer::TrainablePolicy;
 use transport::Unroll;
@@ -38,11 +42,13 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
         Method::MaskLc,
         Method::OnlineEwc,
         Method::Clear,
+        Method::Pnc,
     ] {
         let mut cfg = RunConfig::from_toml(PROCGEN).map_err(anyhow::Error::msg)?;
         cfg.method = method;
         cfg.online_ewc.replay_frames = REPLAY_FRAMES;
         cfg.clear.replay_frames = REPLAY_FRAMES;
+        cfg.pnc.replay_frames = REPLAY_FRAMES;
         cfg.validate()?;
         let mut trainer = build_trainer(&cfg, &CurriculumShape::discrete(12, ACTIONS, OBS))?;
         let name = crate::report::runs::method_label(&cfg);
@@ -72,6 +78,7 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
                 figures.push(replay_memory(&name, m.rings()));
                 fps
             }
+            Method::Pnc => pnc(&cfg, trainer.as_mut(), opts, &mut figures)?,
             _ => {
                 let mut m = method_for(&cfg);
                 steady(&cfg, trainer.as_mut(), m.as_mut(), opts)?
@@ -85,13 +92,54 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
                 case: format!("{name} frames/s ÷ plain IMPALA's"),
                 value: fps / plain,
                 unit: "x",
-                target: matches!(method, Method::OnlineEwc | Method::Clear)
+                target: matches!(method, Method::OnlineEwc | Method::Clear | Method::Pnc)
                     .then_some(Target::AtLeast(0.7)),
                 anchor: None,
             }),
         }
     }
     Ok(figures)
+}
+
+/// P&C's progress and compress rates and its Fisher; returns the rate of a task spent half
+/// in each phase.
+fn pnc(
+    cfg: &RunConfig,
+    trainer: &mut (dyn TrainablePolicy + Send),
+    opts: BenchOpts,
+    figures: &mut Vec<Figure>,
+) -> anyhow::Result<f64> {
+    let progress = steady(cfg, trainer, &mut ProgressCompress::new(cfg), opts)?;
+    figures.push(learner_fps("pnc, progress phase", progress));
+    // Compress from the second step of each task on.
+    let mut compressing = cfg.clone();
+    compressing.pnc.progress_steps = 0;
+    let mut m = ProgressCompress::new(&compressing);
+    let compress = steady(&compressing, trainer, &mut m, opts)?;
+    figures.push(learner_fps("pnc, compress phase", compress));
+    let im = &cfg.impala;
+    let columns: Vec<Unroll> = (0..im.batch_size / im.envs_per_actor)
+        .map(|i| synthetic(im.unroll_len, im.envs_per_actor, i))
+        .collect();
+    let step_cfg = step_config(im);
+    m.start_task(trainer, 2)?;
+    let mut times = Vec::new();
+    for _ in 0..2 {
+        let batch = m.batch(Unroll::concat_envs(&columns).map_err(anyhow::Error::msg)?)?;
+        let t0 = Instant::now();
+        impala_step_with(trainer, &mut m, &batch, &step_cfg)?;
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    figures.push(Figure {
+        bench: "methods",
+        case: "pnc Fisher at the first compress step of a new task (100 × 32 unrolls)".into(),
+        value: times[1],
+        unit: "s",
+        target: None,
+        anchor: None,
+    });
+    figures.push(replay_memory("pnc", m.rings()));
+    Ok(2.0 / (1.0 / progress + 1.0 / compress))
 }
 
 /// New frames per second of learner steps (batch, the method's hooks, one optimiser step)

@@ -43,8 +43,9 @@ pub enum BenchCommand {
         cases: service::ServiceCases,
     },
     /// The ProcGen IMPALA learner's frames/s under each lifelong method (plain IMPALA, MASK
-    /// LC, online EWC, CLEAR) on unrolls in memory, each baseline's ratio to plain IMPALA,
-    /// online EWC's Fisher time and the replays' memory per frame.
+    /// LC, online EWC, CLEAR, P&C and its two phases) on unrolls in memory, each baseline's
+    /// ratio to plain IMPALA, online EWC's and P&C's Fisher times and the replays' memory per
+    /// frame.
     Methods {
         #[command(flatten)]
         opts: BenchOpts,

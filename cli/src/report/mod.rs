@@ -469,8 +469,15 @@ pub(super) mod fixture {
         fts: &[Option<f64>],
         time: Option<u64>,
     ) -> Run {
+        // ProcGen runs on the IMPALA learner.
+        let algorithm = if curriculum == "procgen" {
+            "impala"
+        } else {
+            "ppo"
+        };
         let config = RunConfig::from_toml(&format!(
-            "curriculum = '{curriculum}'\nmethod = '{method}'\nseed = {seed}"
+            "curriculum = '{curriculum}'\nmethod = '{method}'\nseed = {seed}\n\
+             algorithm = '{algorithm}'"
         ))
         .expect("a valid config");
         let run_id = format!("{curriculum}-{method}-s{seed}");
@@ -525,6 +532,7 @@ pub(super) mod fixture {
             single_task: None,
             eval_points: 1,
             tpot: Some(tpot),
+            tpot_train_test: None,
             tasks,
             forward_transfer_mean: None,
             cora: None,

@@ -3,7 +3,9 @@
 //! the significance agree — what a reproduction is judged on:
 //! - μ_LC − μ_method of TPOT (Tables 7–10) and of forward transfer (Tables 11–13): Welch p
 //!   and the 95% bootstrap interval, ours and the paper's;
-//! - each method's forward transfer per task and its average (Tables 19–23).
+//! - each method's forward transfer per task and its average (Tables 19–23);
+//! - ProcGen: TPOT over the train tasks and over the test tasks apart (Table 10), and the
+//!   grand mean of CORA's isolated zero-shot transfer matrix (Table 24).
 //!
 //! A comparison reads `+` (LC significantly higher: p < 0.05 and the interval above 0), `−`
 //! (significantly lower) or `~` (not significant); "agrees" means both readings are the same.
@@ -38,6 +40,24 @@ struct PaperValues {
     tpot: Vec<Test>,
     forward_transfer: Vec<Test>,
     forward_transfer_tasks: Vec<TaskFt>,
+    zero_shot: Vec<ZeroShot>,
+}
+
+/// The tasks a ProcGen TPOT is taken over (Table 10).
+#[derive(Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+enum TaskSet {
+    Train,
+    Test,
+}
+
+/// A method's grand mean of CORA's isolated zero-shot transfer, × 10 (Table 24).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ZeroShot {
+    curriculum: String,
+    method: String,
+    grand_mean: f64,
 }
 
 /// One of the paper's μ_LC − μ_method tests.
@@ -45,6 +65,9 @@ struct PaperValues {
 #[serde(deny_unknown_fields)]
 struct Test {
     curriculum: String,
+    /// ProcGen's train or test tasks alone; all tasks where absent.
+    #[serde(default)]
+    tasks: Option<TaskSet>,
     method: String,
     p: f64,
     ci: [f64; 2],
@@ -79,6 +102,9 @@ pub(super) fn run(args: PaperArgs) -> anyhow::Result<usize> {
         tests_table(&report, Metric::ForwardTransfer, &paper.forward_transfer)?,
         averages_table(&collection, &paper.forward_transfer_tasks),
     ];
+    if let Some(t) = zero_shot_table(&collection, &paper.zero_shot)? {
+        tables.push(t);
+    }
     tables.extend(per_task_tables(&collection, &paper.forward_transfer_tasks));
     for c in &collection.curricula {
         println!("{}", c.summary());
@@ -127,6 +153,11 @@ fn tests_table(report: &Report<'_>, metric: Metric, paper: &[Test]) -> anyhow::R
                 Cell::plain(format!("{:.2e}", t.p)),
                 Cell::plain(format!("[{:.2}, {:.2}]", t.ci[0], t.ci[1])),
             ];
+            let metric = match (metric, t.tasks) {
+                (Metric::Tpot, Some(TaskSet::Train)) => Metric::TpotTrain,
+                (Metric::Tpot, Some(TaskSet::Test)) => Metric::TpotTest,
+                (m, _) => m,
+            };
             let (ours, cells) = match report.compare(c, &t.method, metric)? {
                 Comparison::Tested { n1, n2, welch, ci } => {
                     let p = welch.p_value().unwrap_or(1.0);
@@ -148,7 +179,12 @@ fn tests_table(report: &Report<'_>, metric: Metric, paper: &[Test]) -> anyhow::R
                 }
                 None => "-",
             };
-            let mut row = vec![Cell::plain(c.label.clone()), Cell::plain(t.method.clone())];
+            let label = match t.tasks {
+                Some(TaskSet::Train) => format!("{} (train tasks)", c.label),
+                Some(TaskSet::Test) => format!("{} (test tasks)", c.label),
+                None => c.label.clone(),
+            };
+            let mut row = vec![Cell::plain(label), Cell::plain(t.method.clone())];
             row.extend(cells);
             row.extend(paper_cells);
             row.push(Cell::plain(ours.unwrap_or("-")));
@@ -222,6 +258,52 @@ fn averages_table(collection: &Collection, paper: &[TaskFt]) -> Table {
         "FT_i = (AUC_i − AUC_i^ref) / (1 − AUC_i^ref) against the single-task references".into(),
     );
     table
+}
+
+/// Table 24's grand means beside ours, where a curriculum of the runs has them (ProcGen).
+fn zero_shot_table(collection: &Collection, paper: &[ZeroShot]) -> anyhow::Result<Option<Table>> {
+    let title = "CORA isolated zero-shot forward transfer × 10, the matrix's grand mean, ours \
+                 beside the paper's (Table 24)";
+    let header = ["curriculum", "method", "runs", "ours", "paper", "same sign"];
+    let mut table = Table::new(title, header.map(String::from).to_vec());
+    for c in &collection.curricula {
+        for z in paper.iter().filter(|z| z.curriculum == c.label) {
+            let group = match c.method(&z.method) {
+                Some(m) => {
+                    let runs: Vec<_> = m.runs.iter().map(|r| &r.loaded).collect();
+                    super::cora::of_runs(&runs, &c.task_names)?
+                }
+                None => None,
+            };
+            let ours = group.as_ref().and_then(|g| g.tables.transfer.grand_mean);
+            let cell = |m: &stats::cora::MeanSem| match m.sem {
+                Some(sem) => format!("{:.1} ± {sem:.1}", m.mean),
+                None => format!("{:.1}", m.mean),
+            };
+            table.rows.push(vec![
+                Cell::plain(c.label.clone()),
+                Cell::plain(z.method.clone()),
+                Cell::plain(group.as_ref().map_or(0, |g| g.runs.len()).to_string()),
+                Cell::plain(ours.as_ref().map_or("-".into(), cell)),
+                Cell::plain(format!("{:.1}", z.grand_mean)),
+                Cell::plain(ours.map_or("-", |m| {
+                    if (m.mean >= 0.0) == (z.grand_mean >= 0.0) {
+                        "yes"
+                    } else {
+                        "no"
+                    }
+                })),
+            ]);
+        }
+    }
+    if table.rows.is_empty() {
+        return Ok(None);
+    }
+    table.notes.push(
+        "the paper's MASK LC and CLEAR tables may be swapped (SPEC §10.4); ppo = plain IMPALA"
+            .into(),
+    );
+    Ok(Some(table))
 }
 
 /// Tables 19–23 cell by cell, one table per curriculum: each task's forward transfer (mean
@@ -350,6 +432,69 @@ mod tests {
             }
         }
         assert!(paper.tpot.iter().all(|t| t.ci[0] <= t.ci[1] && t.p > 0.0));
+        // ProcGen: six methods on the train tasks and six on the test tasks.
+        for set in [TaskSet::Train, TaskSet::Test] {
+            let rows = paper
+                .tpot
+                .iter()
+                .filter(|t| t.curriculum == "PROCGEN" && t.tasks == Some(set));
+            assert_eq!(rows.count(), 6);
+        }
+        assert_eq!(paper.zero_shot.len(), 5);
+    }
+
+    /// ProcGen's rows test the train-task and test-task TPOTs apart: LC ≫ IMPALA on both
+    /// here, LC ≈ CLEAR on the train tasks and LC > CLEAR on the test tasks, as the paper.
+    #[test]
+    fn procgen_rows_compare_the_train_and_test_tasks_apart() {
+        use crate::report::fixture::{collection, run};
+        let procgen = |method: &str, seed: u64, train: f64, test: f64| {
+            let mut r = run("procgen", method, seed, train + test, &[None; 12], None);
+            r.metrics.tpot_train_test = Some([train, test]);
+            r
+        };
+        let c = collection(
+            vec![
+                procgen("mask-lc", 1, 9000.0, 8000.0),
+                procgen("mask-lc", 2, 9100.0, 8100.0),
+                procgen("mask-lc", 3, 8950.0, 8050.0),
+                procgen("ppo", 1, 1000.0, 100.0),
+                procgen("ppo", 2, 1100.0, 120.0),
+                procgen("ppo", 3, 900.0, 90.0),
+                procgen("clear", 1, 9050.0, 4000.0),
+                procgen("clear", 2, 8900.0, 4100.0),
+                procgen("clear", 3, 9100.0, 3900.0),
+            ],
+            0,
+        );
+        let report = Report {
+            collection: &c,
+            baseline: BASELINE,
+            config: BootstrapConfig::new(CiMethod::Pivotal, 1),
+        };
+        let paper: PaperValues = toml::from_str(PAPER).unwrap();
+        let table = tests_table(&report, Metric::Tpot, &paper.tpot).unwrap();
+        let text = table.render(Format::Csv);
+        let row = |label: &str, method: &str| {
+            text.lines()
+                .find(|l| l.starts_with(&format!("{label},{method},")))
+                .unwrap_or_else(|| panic!("no {label} {method} row in\n{text}"))
+                .to_owned()
+        };
+        for label in ["PROCGEN (train tasks)", "PROCGEN (test tasks)"] {
+            assert!(
+                row(label, "ppo").ends_with(",+,+,yes"),
+                "{}",
+                row(label, "ppo")
+            );
+        }
+        assert!(row("PROCGEN (train tasks)", "clear").ends_with(",~,~,yes"));
+        assert!(row("PROCGEN (test tasks)", "clear").ends_with(",+,+,yes"));
+        // Methods without runs are listed, untested.
+        assert!(
+            row("PROCGEN (test tasks)", "pnc").contains("not run"),
+            "{text}"
+        );
     }
 
     #[test]

@@ -55,6 +55,10 @@ pub(crate) struct RunMetrics {
     pub(crate) single_task: Option<usize>,
     pub(crate) eval_points: usize,
     pub(crate) tpot: Option<f64>,
+    /// ProcGen: TPOT over the train tasks and over the test tasks apart, as appendix Table 10
+    /// reports it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) tpot_train_test: Option<[f64; 2]>,
     pub(crate) tasks: Vec<TaskMetrics>,
     pub(crate) forward_transfer_mean: Option<f64>,
     /// This run's CORA cells (SPEC §8.6), normalised over the runs of its method given.
@@ -312,6 +316,18 @@ fn metrics_of(
         .as_ref()
         .map(|e| stats::total_eval_performance(e.view(), rule))
         .transpose()?;
+    let tpot_train_test = match (&eval, r.config.curriculum.as_str(), single_task) {
+        (Some(e), "procgen", None) => {
+            let of = |train: bool| {
+                let columns: Vec<usize> = (0..e.ncols())
+                    .filter(|&k| envs::procgen::curriculum::is_train_task(k) == train)
+                    .collect();
+                stats::total_eval_performance(e.select(ndarray::Axis(1), &columns).view(), rule)
+            };
+            Some([of(true)?, of(false)?])
+        }
+        _ => None,
+    };
     let mut out = Vec::new();
     for (k, (name, optimal)) in tasks.iter().enumerate() {
         let final_eval = m
@@ -368,6 +384,7 @@ fn metrics_of(
         single_task,
         eval_points: m.means.len(),
         tpot,
+        tpot_train_test,
         forward_transfer_mean: (!fts.is_empty())
             .then(|| fts.iter().sum::<f64>() / fts.len() as f64),
         tasks: out,

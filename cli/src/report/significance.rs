@@ -43,6 +43,9 @@ pub struct SignificanceArgs {
 #[derive(Clone, Copy, PartialEq, Eq)]
 pub(super) enum Metric {
     Tpot,
+    /// ProcGen's TPOT over its train tasks, and over its test tasks (Table 10).
+    TpotTrain,
+    TpotTest,
     ForwardTransfer,
 }
 
@@ -50,6 +53,8 @@ impl Metric {
     pub(super) fn title(self) -> &'static str {
         match self {
             Metric::Tpot => "Total evaluation performance (TPOT, SPEC §8.3)",
+            Metric::TpotTrain => "TPOT over the train tasks (SPEC §8.3, Table 10)",
+            Metric::TpotTest => "TPOT over the test tasks (SPEC §8.3, Table 10)",
             Metric::ForwardTransfer => "Forward transfer (SPEC §8.4)",
         }
     }
@@ -57,13 +62,15 @@ impl Metric {
     fn csv_name(self) -> &'static str {
         match self {
             Metric::Tpot => "tpot",
+            Metric::TpotTrain => "tpot_train",
+            Metric::TpotTest => "tpot_test",
             Metric::ForwardTransfer => "forward_transfer",
         }
     }
 
     pub(super) fn samples_note(self) -> &'static str {
         match self {
-            Metric::Tpot => "one value per seed run",
+            Metric::Tpot | Metric::TpotTrain | Metric::TpotTest => "one value per seed run",
             Metric::ForwardTransfer => "seed × task values pooled",
         }
     }
@@ -72,6 +79,13 @@ impl Metric {
     fn samples(self, m: &MethodRuns) -> Vec<f64> {
         match self {
             Metric::Tpot => m.runs.iter().filter_map(|r| r.metrics.tpot).collect(),
+            Metric::TpotTrain | Metric::TpotTest => {
+                let half = usize::from(self == Metric::TpotTest);
+                m.runs
+                    .iter()
+                    .filter_map(|r| r.metrics.tpot_train_test.map(|s| s[half]))
+                    .collect()
+            }
             Metric::ForwardTransfer => m
                 .runs
                 .iter()
