@@ -88,13 +88,15 @@ impl PncTrainer {
             alpha: im.rmsprop_alpha,
             eps: im.eps,
         })?;
-        Ok(Self {
+        let mut trainer = Self {
             net,
             optimiser,
             column: Column::Active,
             fresh: [false; 2],
             kb_listed_twice: pnc.kb_listed_twice,
-        })
+        };
+        trainer.select(Column::Active);
+        Ok(trainer)
     }
 
     pub fn net(&self) -> &ProgressCompressNet {
@@ -105,9 +107,12 @@ impl PncTrainer {
         &mut self.net
     }
 
-    /// Points forward, backward and [`TrainablePolicy::plain_params`] at `column`.
+    /// Points forward, backward and [`TrainablePolicy::plain_params`] at `column`; the
+    /// other column's forward passes keep nothing for a backward pass.
     pub fn select(&mut self, column: Column) {
         self.column = column;
+        let kb = column == Column::KnowledgeBase;
+        self.net.set_trained(kb, !kb);
     }
 
     pub fn column(&self) -> Column {
@@ -528,6 +533,7 @@ impl ProgressCompress {
 /// (with the KB's on its way) gives the targets, `kl_scale`·Σ KL(π_AC ‖ π_KB) over every row
 /// the KB's logits. Returns Σ KL.
 pub fn distil(trainer: &mut PncTrainer, batch: &Unroll, kl_scale: f32) -> Result<f32, Error> {
+    trainer.select(Column::KnowledgeBase);
     let rows = (batch.unroll_len + 1) * batch.n_envs;
     let obs = ArrayView2::from_shape((rows, batch.obs_len), &batch.obs)
         .map_err(|e| ErrorKind::Network(format!("P&C replay batch: {e}")))?;
@@ -611,7 +617,10 @@ impl Method for ProgressCompress {
                 trainer.select(Column::Active);
                 Ok(None)
             }
-            Phase::Compress => Ok(Some(self.compress(trainer, batch.task)?)),
+            // The visit's task (the batch's, in a run).
+            Phase::Compress => Ok(Some(
+                self.compress(trainer, self.prev_task.unwrap_or(batch.task))?,
+            )),
         }
     }
 

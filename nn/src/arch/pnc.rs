@@ -22,7 +22,7 @@ use ndarray::{Array1, Array2, ArrayD, ArrayView1, ArrayView2, ArrayViewD, ArrayV
 use rand::Rng;
 
 use super::dense::{Act, Dense};
-use super::nature_cnn::{Activations, Lateral};
+use super::nature_cnn::{Activations, INFERENCE_COLS_BYTES, Lateral};
 use super::{NatureCnn, NatureCnnConfig, Network};
 use crate::buffer::Buffer;
 use crate::error::{Error, Result, check_shape};
@@ -198,8 +198,16 @@ impl ProgressCompressNet {
 
     /// Forward passes for acting only (see [`NatureCnn::set_inference_only`]).
     pub fn set_inference_only(&mut self, inference_only: bool) {
-        self.kb.set_inference_only(inference_only);
-        self.ac.set_inference_only(inference_only);
+        self.set_trained(false, !inference_only);
+    }
+
+    /// Which column the coming forward passes keep a backward pass for: the KB's
+    /// (distillation), the AC's with its adaptors (progress), both or neither (acting). A
+    /// column kept for nothing runs its convs through the cache-sized blocks of inference.
+    pub fn set_trained(&mut self, knowledge_base: bool, active_column: bool) {
+        self.kb.set_inference_only(!knowledge_base);
+        self.ac.set_inference_only(!active_column);
+        self.adaptors.kept = active_column;
     }
 }
 
@@ -212,6 +220,8 @@ struct Adaptors {
     convs: [ConvAdaptor; 2],
     /// fc's, policy's and baseline's.
     linears: [LinearAdaptor; 3],
+    /// Whether the forward keeps what the backward needs (the convs' im2col matrices).
+    kept: bool,
 }
 
 /// `U(ReLU(V(x)))` for a conv layer: V a conv of the layer's geometry on the KB's NHWC
@@ -295,6 +305,7 @@ impl Adaptors {
                 linear(z, config.n_actions),
                 linear(z, 1),
             ],
+            kept: true,
         }
     }
 
@@ -311,10 +322,22 @@ impl Adaptors {
             a.wp.reshape(&[o, a.conv.patch_len()]);
             a.conv
                 .weight_to_patch_order(as_matrix(p[4 * i].view())?, a.wp.view2_mut())?;
-            a.cols.reshape(&[n, a.conv.patch_len()]);
+            // Without a backward pass, a few images at a time through a cache-sized block.
+            let image = oh * ow * a.conv.patch_len() * std::mem::size_of::<f32>();
+            let cols_rows = match self.kept {
+                true => n,
+                false => oh * ow * (INFERENCE_COLS_BYTES / image.max(1)).clamp(1, b.max(1)),
+            };
+            a.cols.reshape(&[cols_rows, a.conv.patch_len()]);
             a.v.reshape(&[n, o]);
             let bias = p[4 * i + 1].view().into_dimensionality().expect("1-D bias");
-            a.conv.forward(
+            let forward = if self.kept {
+                Conv2d::forward
+            } else {
+                Conv2d::forward_blocked
+            };
+            forward(
+                &a.conv,
                 x,
                 a.wp.view2(),
                 Some(bias),
@@ -362,6 +385,13 @@ impl Adaptors {
         d_baseline: ArrayView1<'d, f32>,
         t: Threads,
     ) -> Result<()> {
+        if !self.kept {
+            return Err(Error::value(
+                "adaptor backward",
+                "after a forward that kept nothing",
+                "needs set_trained(_, true)",
+            ));
+        }
         let (p, g) = (&self.params, &mut self.grads);
         for (i, a) in self.convs.iter_mut().enumerate() {
             let b = kb.core.nrows();
