@@ -82,7 +82,8 @@ impl PncTrainer {
     pub fn new(im: &ImpalaRunConfig, pnc: &PncConfig, seed: u64) -> Result<Self, Error> {
         let mut rng = Pcg64::seed_from_u64(seed);
         let mut net = ProgressCompressNet::new(NatureCnnConfig::procgen(), &mut rng)?;
-        net.set_threads(Threads::single());
+        // The convs' batch-640 products on every core, as the masked trainer's.
+        net.set_threads(Threads::all_cores());
         let optimiser = Rmsprop::new(RmspropConfig {
             lr: im.lr,
             alpha: im.rmsprop_alpha,

@@ -262,7 +262,9 @@ pub fn for_procgen(
     let Some(mask_method) = mask_method(method) else {
         let mut rng = Pcg64::seed_from_u64(seed);
         let net = NatureCnn::plain(config, 1, &mut rng)?;
-        return Ok(Box::new(Plain::new(net, optimiser)));
+        // The conv net's batch-640 products on every core, as the masked trainer's.
+        let plain = Plain::new(net, optimiser).with_threads(Threads::all_cores());
+        return Ok(Box::new(plain));
     };
     let bank = MaskBankConfig {
         method: mask_method,
@@ -728,6 +730,7 @@ pub struct Plain<N: RowNet> {
 }
 
 impl<N: RowNet> Plain<N> {
+    /// The network's products on one thread (the MLPs' short products cost more shared).
     pub fn new(mut net: N, optimiser: Optimiser) -> Self {
         net.set_threads(Threads::single());
         Self {
@@ -735,6 +738,12 @@ impl<N: RowNet> Plain<N> {
             optimiser,
             has_grads: false,
         }
+    }
+
+    /// The network's products on `threads`.
+    pub fn with_threads(mut self, threads: Threads) -> Self {
+        self.net.set_threads(threads);
+        self
     }
 }
 
