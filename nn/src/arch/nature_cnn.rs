@@ -202,7 +202,18 @@ pub struct NatureCnn {
     policy: Dense,
     baseline: Dense,
     /// Terms added to the pre-activations of the forward passes ([`Self::set_lateral`]).
-    lateral: Option<Lateral>,
+    lateral: LateralSlot,
+}
+
+/// A forward pass's [`Lateral`] terms; a clone starts without them, as a [`Buffer`] does
+/// (snapshots clone the network after every learner step).
+#[derive(Debug, Default)]
+struct LateralSlot(Option<Lateral>);
+
+impl Clone for LateralSlot {
+    fn clone(&self) -> Self {
+        Self(None)
+    }
 }
 
 /// Terms added to a [`NatureCnn`]'s pre-activations (Progress & Compress's lateral
@@ -293,14 +304,14 @@ impl NatureCnn {
             concat: Buffer::new(),
             d_concat: Buffer::new(),
             d_scratch: Buffer::new(),
-            lateral: None,
+            lateral: LateralSlot(None),
         }
     }
 
     /// The terms the coming forward passes add to the pre-activations (`None`: nothing),
     /// until replaced. Their shapes are checked against each pass's batch.
     pub fn set_lateral(&mut self, lateral: Option<Lateral>) {
-        self.lateral = lateral;
+        self.lateral = LateralSlot(lateral);
     }
 
     /// The activations of the last forward pass.
@@ -495,7 +506,7 @@ impl NatureCnn {
                 rest[0].view2_mut(),
                 t,
             )?;
-            if let (Some(lat), 1..) = (&self.lateral, l) {
+            if let (Some(lat), 1..) = (&self.lateral.0, l) {
                 add_lateral("conv", rest[0].view2_mut(), lat.convs[l - 1].view())?;
             }
             relu_inplace(rest[0].view2_mut());
@@ -514,7 +525,7 @@ impl NatureCnn {
             self.flat.view2(),
             self.store.weight(effective, FC),
             self.store.bias(FC),
-            self.lateral.as_ref().map(|l| l.fc.view()),
+            self.lateral.0.as_ref().map(|l| l.fc.view()),
             t,
         )?;
 
@@ -540,7 +551,7 @@ impl NatureCnn {
             self.store.bias(BASELINE),
             t,
         )?;
-        if let Some(lat) = &self.lateral {
+        if let Some(lat) = &self.lateral.0 {
             add_lateral("policy", self.policy.y.view2_mut(), lat.policy.view())?;
             let value = self.baseline.y.view2_mut().index_axis_move(Axis(1), 0);
             add_lateral(
