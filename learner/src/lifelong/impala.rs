@@ -95,7 +95,7 @@ fn learn_task(
         let unroll = clock.time(Phase::Rollout, || {
             next_batch(e, visit.pos, at.global_iteration)
         })?;
-        let curve = TrainCurve::of(&unroll);
+        let curve = TrainCurve::of_episodes(&unroll);
         let stats = clock.time(Phase::Update, || {
             let batch = e.method.batch(unroll)?;
             let lr = linear_decay_lr(im.lr, visit.task_frames, visit.frames_per_task);
@@ -134,7 +134,9 @@ fn learn_task(
                 global_step = at.global_step,
                 frames_per_s = format!("{rate:.0}"),
                 eta = super::eta(left, rate),
-                train_return = format!("{:.3}", curve.episode_return_mean),
+                train_return = curve
+                    .episode_return_mean
+                    .map_or("-".to_owned(), |r| format!("{r:.3}")),
                 policy_lag = lag,
                 queue_dropped_stale = e.links.queue.counters.dropped_stale.load(Ordering::Relaxed),
                 "eval point queued"

@@ -590,7 +590,7 @@ impl Engine<'_> {
             run_id: self.plan.run_id.clone(),
             global_step,
             task_k: task as u32,
-            episode_return_mean: Some(curve.episode_return_mean),
+            episode_return_mean: curve.episode_return_mean,
             episodes: curve.episodes,
             fps,
             losses,
@@ -617,17 +617,34 @@ fn eta(left: u64, rate: f64) -> String {
 /// (CLEAR's replayed unrolls are not part of it).
 #[derive(Clone, Copy, Debug)]
 struct TrainCurve {
-    /// The §8.5 training curve: 0 for workers whose episodes did not end here.
-    episode_return_mean: f64,
+    /// The training curve's value; `None` where it has none (no episode ended).
+    episode_return_mean: Option<f64>,
     episodes: u64,
     policy_version: u64,
 }
 
 impl TrainCurve {
+    /// PPO's (SPEC §8.5, mask-lrl `iteration_reward/avg`): per worker the mean return of
+    /// its episodes that ended in the rollout, 0 for a worker whose did not, then the mean
+    /// over workers.
     fn of(u: &transport::Unroll) -> Self {
         Self {
-            episode_return_mean: u.iteration_return(),
+            episode_return_mean: Some(u.iteration_return()),
             episodes: u.episode_returns.len() as u64,
+            policy_version: u.policy_version,
+        }
+    }
+
+    /// IMPALA's (torchbeast and CORA log the returns of the episodes that ended): the mean
+    /// over the episodes that ended in the batch. In a 20-step unroll most env columns end
+    /// none, and [`Self::of`]'s zeros for them would scale the curve down by the share that
+    /// do (about 1/6 on bigfish).
+    fn of_episodes(u: &transport::Unroll) -> Self {
+        let n = u.episode_returns.len();
+        let sum: f64 = u.episode_returns.iter().map(|&r| f64::from(r)).sum();
+        Self {
+            episode_return_mean: (n > 0).then(|| sum / n as f64),
+            episodes: n as u64,
             policy_version: u.policy_version,
         }
     }
@@ -660,6 +677,26 @@ fn check_tapes(
 
 #[cfg(test)]
 mod tests {
+    use super::TrainCurve;
+
+    /// Four env columns, one of which ended an episode of return 3: IMPALA's curve is 3
+    /// (the episode's), PPO's 0.75 (mask-lrl's mean over workers with zeros).
+    #[test]
+    fn the_impala_curve_is_the_ended_episodes_mean() {
+        let mut u = transport::Unroll::with_capacity(0, 0, 1, 4, 1);
+        u.episode_returns = vec![3.0];
+        u.episode_envs = vec![2];
+        assert_eq!(TrainCurve::of_episodes(&u).episode_return_mean, Some(3.0));
+        assert_eq!(TrainCurve::of(&u).episode_return_mean, Some(0.75));
+        u.episode_returns = vec![3.0, 1.0, 2.0];
+        u.episode_envs = vec![2, 2, 0];
+        let c = TrainCurve::of_episodes(&u);
+        assert_eq!((c.episode_return_mean, c.episodes), (Some(2.0), 3));
+        u.episode_returns.clear();
+        u.episode_envs.clear();
+        assert_eq!(TrainCurve::of_episodes(&u).episode_return_mean, None);
+    }
+
     #[test]
     fn an_eta_reads_in_hours_or_minutes() {
         assert_eq!(super::eta(3_725, 1.0), "1h02m");
