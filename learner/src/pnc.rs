@@ -759,6 +759,37 @@ mod tests {
         }
     }
 
+    /// What a remote actor and a remote evaluator rebuild from the published weights acts
+    /// and evaluates as the learner's own snapshots: the active column for acting, the
+    /// knowledge base for evaluation; and a checkpoint restores both columns and the adaptors.
+    #[test]
+    fn published_weights_rebuild_the_acting_and_the_evaluated_policies() {
+        let im = ImpalaRunConfig::default();
+        let learner = PncTrainer::new(&im, &PncConfig::default(), 1).unwrap();
+        let template = PncTrainer::new(&im, &PncConfig::default(), 2).unwrap();
+        let obs_len = 64 * 64 * 3 + 2;
+        let obs = Array2::from_shape_fn((3, obs_len), |(r, c)| match c {
+            c if c == obs_len - 1 => r as f32,
+            c if c == obs_len - 2 => 0.5,
+            c => ((r * 31 + c * 7) % 256) as f32,
+        });
+        let acting = learner.snapshot(6, &[0]).unwrap();
+        let remote = template
+            .snapshot_from(learner.publish(&[0]).unwrap(), 6)
+            .unwrap();
+        let (a, _) = acting.infer(0, obs.view()).unwrap();
+        assert_eq!(a, remote.infer(0, obs.view()).unwrap().0);
+        let eval = learner.eval_snapshot(6, &[0]).unwrap().unwrap();
+        let weights = learner.publish_eval(&[0]).unwrap().unwrap();
+        let remote_eval = template.snapshot_from(weights, 6).unwrap();
+        let (e, _) = eval.infer(0, obs.view()).unwrap();
+        assert_eq!(e, remote_eval.infer(0, obs.view()).unwrap().0);
+        assert_ne!(a, e, "the active column is not the knowledge base");
+        let mut restored = PncTrainer::new(&im, &PncConfig::default(), 3).unwrap();
+        restored.restore(learner.state()).unwrap();
+        assert_eq!(restored.net.params(), learner.net.params());
+    }
+
     #[test]
     fn the_phases_follow_the_step_counter_and_the_state_round_trips() {
         let cfg = RunConfig::from_toml(
