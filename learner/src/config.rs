@@ -706,17 +706,7 @@ impl RunConfig {
                  curricula have ewc-sh / ewc-mh",
             ));
         }
-        let im = &self.impala;
-        let rings = (im.n_actors * im.envs_per_actor) as u64;
-        if o.replay_frames < im.unroll_len as u64 * rings {
-            return Err(bad(
-                "online_ewc.replay_frames",
-                &o.replay_frames,
-                "must hold at least one unroll (impala.unroll_len frames) for each of the \
-                 run's env columns (impala.n_actors × envs_per_actor)",
-            ));
-        }
-        Ok(())
+        self.check_replay_frames("online_ewc.replay_frames", o.replay_frames)
     }
 
     fn validate_clear(&self) -> Result<(), ConfigError> {
@@ -743,14 +733,7 @@ impl RunConfig {
                  columns (impala.n_actors × envs_per_actor): each comes from another one",
             ));
         }
-        if c.replay_frames < (im.unroll_len * rings) as u64 {
-            return Err(bad(
-                "clear.replay_frames",
-                &c.replay_frames,
-                "must hold at least one unroll (impala.unroll_len frames) for each of the \
-                 run's env columns (impala.n_actors × envs_per_actor)",
-            ));
-        }
+        self.check_replay_frames("clear.replay_frames", c.replay_frames)?;
         let costs = [c.policy_cloning_cost, c.value_cloning_cost];
         if costs.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
             return Err(bad(
@@ -775,7 +758,7 @@ impl RunConfig {
                 "Progress & Compress is built for the IMPALA learner on the procgen curriculum",
             ));
         }
-        let (p, im) = (&self.pnc, &self.impala);
+        let p = &self.pnc;
         if !(p.lambda >= 0.0 && p.lambda.is_finite() && (0.0..=1.0).contains(&p.gamma)) {
             return Err(bad(
                 "pnc.lambda / pnc.gamma",
@@ -790,14 +773,19 @@ impl RunConfig {
                 "needs at least one Fisher sample and a finite kl_scale >= 0",
             ));
         }
-        let rings = (im.n_actors * im.envs_per_actor) as u64;
-        if p.replay_frames < im.unroll_len as u64 * rings {
-            return Err(bad(
-                "pnc.replay_frames",
-                &p.replay_frames,
-                "must hold at least one unroll (impala.unroll_len frames) for each of the \
-                 run's env columns (impala.n_actors × envs_per_actor)",
-            ));
+        self.check_replay_frames("pnc.replay_frames", p.replay_frames)
+    }
+
+    /// An IMPALA method's replay `field` of `frames` holds at least one unroll per env column.
+    fn check_replay_frames(&self, field: &'static str, frames: u64) -> Result<(), ConfigError> {
+        let im = &self.impala;
+        if frames < (im.unroll_len * im.n_actors * im.envs_per_actor) as u64 {
+            return Err(ConfigError {
+                field,
+                value: frames.to_string(),
+                reason: "must hold at least one unroll (impala.unroll_len frames) for each of \
+                         the run's env columns (impala.n_actors × envs_per_actor)",
+            });
         }
         Ok(())
     }

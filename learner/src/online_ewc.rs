@@ -283,19 +283,8 @@ impl Method for OnlineEwc {
     }
 
     fn batch(&mut self, batch: Unroll) -> Result<Unroll, Error> {
-        let rings = match &mut self.rings {
-            Some(r) => r,
-            None => {
-                let rings = self
-                    .replay
-                    .rings(batch.obs_len)
-                    .map_err(|e| ErrorKind::Network(format!("online_ewc.replay_frames: {e}")))?;
-                self.rings.insert(rings)
-            }
-        };
-        rings
-            .push(&batch)
-            .map_err(|e| ErrorKind::Network(format!("online EWC replay: {e}")))?;
+        self.replay
+            .push_fifo(&mut self.rings, &batch, "online_ewc")?;
         Ok(batch)
     }
 

@@ -589,19 +589,7 @@ impl Method for ProgressCompress {
     }
 
     fn batch(&mut self, batch: Unroll) -> Result<Unroll, Error> {
-        let rings = match &mut self.rings {
-            Some(r) => r,
-            None => {
-                let rings = self
-                    .replay
-                    .rings(batch.obs_len)
-                    .map_err(|e| ErrorKind::Network(format!("pnc.replay_frames: {e}")))?;
-                self.rings.insert(rings)
-            }
-        };
-        rings
-            .push(&batch)
-            .map_err(|e| ErrorKind::Network(format!("P&C replay: {e}")))?;
+        self.replay.push_fifo(&mut self.rings, &batch, "pnc")?;
         Ok(batch)
     }
 

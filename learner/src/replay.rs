@@ -233,6 +233,28 @@ impl RingPlan {
         };
         Rings::new(self.frames, self.unroll_len, self.n_rings, obs_len, prefix)
     }
+
+    /// Pushes `batch`'s env columns into `rings` (FIFO), making them on the first batch.
+    /// `what` names the method's replay in errors (its config field for the sizing).
+    pub fn push_fifo(
+        &self,
+        rings: &mut Option<Rings>,
+        batch: &Unroll,
+        what: &str,
+    ) -> Result<(), crate::Error> {
+        let rings = match rings {
+            Some(r) => r,
+            None => {
+                let made = self
+                    .rings(batch.obs_len)
+                    .map_err(|e| crate::ErrorKind::Network(format!("{what}.replay_frames: {e}")))?;
+                rings.insert(made)
+            }
+        };
+        rings
+            .push(batch)
+            .map_err(|e| crate::ErrorKind::Network(format!("{what} replay: {e}")).into())
+    }
 }
 
 /// First-in-first-out rings of [`Stored`] unrolls, sized in frames.
