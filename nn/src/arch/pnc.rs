@@ -130,13 +130,17 @@ impl ProgressCompressNet {
 
     /// Sets every parameter from `params` (the order and shapes of [`Self::params`]).
     pub fn set_params(&mut self, params: &[ArrayD<f32>]) -> Result<()> {
-        let shapes = |ps: &[ArrayD<f32>]| ps.iter().map(|p| p.shape().to_vec()).collect::<Vec<_>>();
-        let own = self.params();
-        if shapes(params) != shapes(&own) {
+        let own: Vec<Vec<usize>> = (self.kb.params().iter())
+            .chain(self.ac.params())
+            .chain(&self.adaptors.params)
+            .map(|p| p.shape().to_vec())
+            .collect();
+        let given: Vec<Vec<usize>> = params.iter().map(|p| p.shape().to_vec()).collect();
+        if given != own {
             return Err(Error::value(
                 "progress & compress params",
-                format!("{:?}", shapes(params)),
-                format!("the network's shapes are {:?}", shapes(&own)),
+                format!("{given:?}"),
+                format!("the network's shapes are {own:?}"),
             ));
         }
         let (kb, rest) = params.split_at(COLUMN_TENSORS);
