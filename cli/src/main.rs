@@ -63,6 +63,9 @@ enum Command {
     Status(service::query::StatusArgs),
     /// Ask a running evaluator: tasks, a task's curve, metrics, or watch new eval points.
     Query(service::query::QueryArgs),
+    /// The standard gRPC health check of a learner or evaluator (for orchestrators' probes):
+    /// exits 0 only when it is SERVING.
+    Health(service::query::HealthArgs),
     /// Print performance figures (add --json for one JSON object per line).
     Bench {
         #[command(subcommand)]
@@ -111,6 +114,7 @@ fn main() -> anyhow::Result<()> {
         Command::Scale(args) => service::launch::scale(args),
         Command::Status(args) => service::query::status(args),
         Command::Query(args) => service::query::query(args),
+        Command::Health(args) => service::query::health(args),
     }
 }
 

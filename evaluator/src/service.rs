@@ -14,7 +14,8 @@ use tonic::{Request, Response, Status};
 use proto::v1::{self, evaluator_server};
 use transport::TransportError;
 use transport::grpc::security::ServerTls;
-use transport::grpc::{BearerCheck, MAX_MESSAGE, Server, tuned_server};
+use transport::grpc::{BearerCheck, MAX_MESSAGE, Server, StandardRoutes, tuned_server};
+use transport::metrics::{Exposition, Kind};
 
 use crate::store::{RunStatus, Store, StoreError};
 
@@ -41,14 +42,12 @@ pub fn serve(
     let svc = evaluator_server::EvaluatorServer::new(Queries { target })
         .max_encoding_message_size(MAX_MESSAGE);
     let svc = tonic::service::interceptor::InterceptedService::new(svc, move |r| check.check(r));
+    let routes = StandardRoutes::new(
+        tonic::service::Routes::new(svc),
+        <evaluator_server::EvaluatorServer<Queries> as tonic::server::NamedService>::NAME,
+    )?;
     Server::start("evaluator", addr, move |incoming, shutdown| {
-        Box::pin(async move {
-            let mut server = server;
-            server
-                .add_service(svc)
-                .serve_with_incoming_shutdown(incoming, shutdown)
-                .await
-        })
+        Box::pin(routes.serve(server, incoming, shutdown))
     })
 }
 
@@ -230,4 +229,49 @@ impl evaluator_server::Evaluator for Queries {
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
     }
+}
+
+/// The run's continual evaluation so far as metric families (`--metrics-listen`): eval points
+/// stored, where the last one was taken, whether the run has finished, and each task's mean
+/// return at the last point. Reads the store once, read-only.
+pub fn eval_families(target: &QueryTarget, out: &mut Exposition) -> Result<(), StoreError> {
+    let store = Store::open_read_only(&target.store)?;
+    let matrix = store.eval_matrix(&target.run_id)?;
+    let finished = store.run(&target.run_id)?.status != RunStatus::Running;
+    out.single(
+        "maskrl_eval_points_total",
+        Kind::Counter,
+        "Eval points stored (every curriculum task evaluated on one pinned snapshot).",
+        matrix.means.len() as f64,
+    );
+    out.single(
+        "maskrl_eval_last_global_step",
+        Kind::Gauge,
+        "The global step (frames) of the last stored eval point.",
+        matrix.global_steps.last().map_or(0.0, |&s| s as f64),
+    );
+    out.single(
+        "maskrl_eval_run_finished",
+        Kind::Gauge,
+        "1 once the run's status in the results store is no longer running.",
+        f64::from(u8::from(finished)),
+    );
+    if let Some(last) = matrix.means.last() {
+        let ids: Vec<String> = (0..last.len()).map(|k| k.to_string()).collect();
+        let labels: Vec<[(&str, &str); 2]> = ids
+            .iter()
+            .enumerate()
+            .map(|(k, id)| {
+                let name = target.task_names.get(k).map_or("", String::as_str);
+                [("task", id.as_str()), ("name", name)]
+            })
+            .collect();
+        out.family(
+            "maskrl_eval_last_mean_return",
+            Kind::Gauge,
+            "Each task's mean episode return at the last stored eval point.",
+            labels.iter().zip(last).map(|(l, &m)| (&l[..], m)),
+        );
+    }
+    Ok(())
 }

@@ -12,3 +12,7 @@ pub mod v1 {
 
 /// The version of the contract, sent in `JoinReply` and checked by clients.
 pub const PROTOCOL_VERSION: u32 = 1;
+
+/// The encoded `FileDescriptorSet` of `maskrl.v1`, for gRPC server reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/maskrl_descriptor.bin"));

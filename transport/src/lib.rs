@@ -5,7 +5,8 @@
 //! [`link::UnrollSink`] and [`link::PolicySource`] traits: in-process (the embedded `maskrl
 //! run`: the queue and the board themselves) or over gRPC ([`grpc`]: `maskrl learner`,
 //! `maskrl actor`) or, for same-host actors, over iceoryx2 shared memory ([`shm`]).
-//! [`admission`] decides, for both, which actors may stream. [`codec`] turns unrolls into wire messages and refuses malformed ones.
+//! [`admission`] decides, for both, which actors may stream. [`codec`] turns unrolls into wire messages and refuses malformed ones. [`metrics`] serves
+//! the counters to Prometheus.
 //!
 //! Knows unrolls and policies only as values and bytes: how a policy is encoded is the
 //! caller's (`nn::wire`), what the learner does with an unroll is the learner's.
@@ -15,6 +16,7 @@ pub mod board;
 pub mod codec;
 pub mod grpc;
 pub mod link;
+pub mod metrics;
 pub mod queue;
 pub mod record;
 pub mod report;

@@ -6,7 +6,8 @@
 //! whenever it is killed and restarted.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -15,8 +16,10 @@ use evaluator::follow::follow;
 use evaluator::service::QueryTarget;
 use evaluator::store::{RunInfo, Store};
 use transport::grpc::client::LearnerLink;
+use transport::metrics::{Exposition, MetricsServer, Render};
 
 use crate::run::{method_name, rfc3339_now};
+use crate::service::learner::write_addr;
 use crate::service::{Connect, ServeTls, Template, interrupted, joined_config};
 
 #[derive(clap::Args)]
@@ -40,10 +43,17 @@ pub struct EvaluatorArgs {
     pub(crate) tls: ServeTls,
     #[arg(long, default_value_t = 60)]
     pub(crate) patience_s: u64,
+    /// Serve Prometheus metrics (`GET /metrics`: stored eval points, the last one's step,
+    /// each task's last mean return) on this address; port 0 picks a free one, written
+    /// beside the store as `evaluator.metrics.addr`. Plain HTTP.
+    #[arg(long)]
+    pub(crate) metrics_listen: Option<SocketAddr>,
 }
 
 /// The file beside the store that holds the query service's address.
 pub(crate) const EVALUATOR_ADDR_FILE: &str = "evaluator.addr";
+/// The file beside the store that holds the metrics endpoint's address.
+pub(crate) const EVALUATOR_METRICS_ADDR_FILE: &str = "evaluator.metrics.addr";
 
 pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
     let stop = interrupted();
@@ -68,20 +78,35 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
             maskrl_version: env!("CARGO_PKG_VERSION").into(),
         })?;
     }
+    let target = QueryTarget {
+        store: args.store.clone(),
+        run_id: join.run_id.clone(),
+        task_names: (0..template.n_tasks).map(|k| env.task_name(k)).collect(),
+    };
+    let dir = args.store.parent().unwrap_or(Path::new("."));
+    let metrics = args
+        .metrics_listen
+        .map(|addr| {
+            let target = target.clone();
+            let render: Render = Arc::new(move || {
+                let mut out = Exposition::new();
+                if let Err(e) = evaluator::service::eval_families(&target, &mut out) {
+                    tracing::warn!(error = %e, "metrics: reading the results store");
+                }
+                out.finish()
+            });
+            let server = MetricsServer::start(addr, render)?;
+            write_addr(dir, EVALUATOR_METRICS_ADDR_FILE, server.addr())?;
+            anyhow::Ok(server)
+        })
+        .transpose()?;
     let server = evaluator::service::serve(
-        QueryTarget {
-            store: args.store.clone(),
-            run_id: join.run_id.clone(),
-            task_names: (0..template.n_tasks).map(|k| env.task_name(k)).collect(),
-        },
+        target,
         args.listen,
         args.connect.token.clone(),
         args.tls.load()?.as_ref(),
     )?;
-    if let Some(dir) = args.store.parent() {
-        std::fs::write(dir.join(EVALUATOR_ADDR_FILE), server.addr().to_string())
-            .with_context(|| format!("writing {}", dir.join(EVALUATOR_ADDR_FILE).display()))?;
-    }
+    write_addr(dir, EVALUATOR_ADDR_FILE, server.addr())?;
     let settings = crate::run::eval_settings(&cfg);
     let mut source = link.eval_source(template.decode);
     let stored = follow(
@@ -95,5 +120,6 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
     .context("evaluating the learner's eval points")?;
     tracing::info!(stored, "evaluator done");
     drop(server);
+    drop(metrics);
     Ok(())
 }

@@ -47,6 +47,14 @@ pub struct LaunchArgs {
     pub(crate) max_policy_lag: Option<u64>,
     #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
     pub(crate) token: Option<String>,
+    /// Passed to the learner: its Prometheus endpoint (the address lands in
+    /// RUN_DIR/learner.metrics.addr).
+    #[arg(long)]
+    pub(crate) metrics_listen: Option<SocketAddr>,
+    /// Passed to the evaluator: its Prometheus endpoint with the stored eval points
+    /// (RUN_DIR/evaluator.metrics.addr).
+    #[arg(long)]
+    pub(crate) evaluator_metrics_listen: Option<SocketAddr>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -127,12 +135,14 @@ pub fn run(args: LaunchArgs) -> anyhow::Result<()> {
     wait_for_learner(&l.dir, &mut learner)?;
     l.procs.push(learner);
     let store = l.dir.join("results.sqlite").display().to_string();
-    let evaluator_args = ["evaluator", "--learner", &l.addr, "--store", &store];
-    l.procs.push(Proc::new(
-        Role::Evaluator,
-        "evaluator",
-        evaluator_args.map(String::from).to_vec(),
-    ));
+    let mut evaluator_args: Vec<String> = ["evaluator", "--learner", &l.addr, "--store", &store]
+        .map(String::from)
+        .to_vec();
+    if let Some(addr) = args.evaluator_metrics_listen {
+        evaluator_args.extend(["--metrics-listen".into(), addr.to_string()]);
+    }
+    l.procs
+        .push(Proc::new(Role::Evaluator, "evaluator", evaluator_args));
     let (grpc, shm) = (l.n_actors, args.shm_actors);
     let actors: Vec<Proc> = (0..grpc)
         .map(|i| l.new_actor(i, Transport::Grpc))
@@ -185,6 +195,7 @@ struct Launcher {
     shards: usize,
     learner_threads: usize,
     max_policy_lag: Option<u64>,
+    metrics_listen: Option<SocketAddr>,
     procs: Vec<Proc>,
     /// The index the next new actor gets.
     next_actor: usize,
@@ -232,6 +243,7 @@ impl Launcher {
             shards,
             learner_threads,
             max_policy_lag: args.max_policy_lag,
+            metrics_listen: args.metrics_listen,
             procs: Vec::new(),
             next_actor: 0,
             learner_done_at: None,
@@ -253,6 +265,9 @@ impl Launcher {
         }
         if let Some(lag) = self.max_policy_lag {
             a.extend(["--max-policy-lag".into(), lag.to_string()]);
+        }
+        if let Some(addr) = self.metrics_listen {
+            a.extend(["--metrics-listen".into(), addr.to_string()]);
         }
         a.extend(["--threads".into(), self.learner_threads.to_string()]);
         a

@@ -3,17 +3,20 @@
 //! `--external-evaluator` is given, otherwise a thread of the learner evaluates.
 
 use std::net::SocketAddr;
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
 
+use evaluator::service::QueryTarget;
 use learner::lifelong::checkpoint::CHECKPOINT_DIR;
 use learner::lifelong::{Links, RunPlan};
 use transport::admission::Admission;
 use transport::codec::UnrollShape;
 use transport::grpc::security::ServerTls;
 use transport::grpc::server::{DEFAULT_ROOM_PATIENCE, JoinInfo, LearnerEndpoint};
+use transport::metrics::{Exposition, MetricsServer, Render};
 use transport::report::Reporter;
 use transport::shm::{self, IngressTarget};
 
@@ -38,10 +41,14 @@ pub(crate) struct ServiceOpts {
     pub(crate) tls: Option<ServerTls>,
     /// PPO: the actor shards each iteration waits for (they split `ppo.n_workers`).
     pub(crate) ppo_shards: usize,
+    /// Serve Prometheus metrics here.
+    pub(crate) metrics_listen: Option<SocketAddr>,
 }
 
 /// The file in the run folder that holds the learner's bound address.
 pub(crate) const LEARNER_ADDR_FILE: &str = "learner.addr";
+/// The file in the run folder that holds the learner's metrics endpoint address.
+pub(crate) const LEARNER_METRICS_ADDR_FILE: &str = "learner.metrics.addr";
 
 /// How often the learner service logs its rates.
 const REPORT_EVERY: Duration = Duration::from_secs(10);
@@ -78,6 +85,13 @@ pub struct LearnerArgs {
     /// `maskrl run`'s numbers exactly.
     #[arg(long, default_value_t = 1)]
     pub(crate) ppo_shards: usize,
+    /// Serve Prometheus metrics (`GET /metrics`: frames/s, queue depth, policy lag, drops by
+    /// cause, actors, pending eval points; without `--external-evaluator` also the stored
+    /// eval points and each task's last mean) on this address; port 0 picks a free one,
+    /// written to RUN_DIR/learner.metrics.addr. Plain HTTP: bind it where only the
+    /// scraper reaches.
+    #[arg(long)]
+    pub(crate) metrics_listen: Option<SocketAddr>,
 }
 
 pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
@@ -90,6 +104,7 @@ pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
         shm: args.shm,
         tls: args.tls.load()?,
         ppo_shards: args.ppo_shards,
+        metrics_listen: args.metrics_listen,
     };
     run::execute(args.run, Some(&opts))
 }
@@ -100,6 +115,7 @@ pub(crate) struct Remote {
     _report: Reporter,
     _server: transport::grpc::Server,
     _ingress: Option<shm::Ingress>,
+    _metrics: Option<MetricsServer>,
 }
 
 /// Serves `links` to actor and evaluator processes as `opts` says and writes the bound
@@ -169,13 +185,55 @@ pub(crate) fn serve_remote(
         ))),
         room_patience: DEFAULT_ROOM_PATIENCE,
     };
+    let metrics = opts
+        .metrics_listen
+        .map(|addr| {
+            let evals = (!opts.external_evaluator)
+                .then(|| query_target(plan))
+                .transpose()?;
+            let render = learner_metrics(endpoint.clone(), evals);
+            let server = MetricsServer::start(addr, render)?;
+            write_addr(&plan.dir, LEARNER_METRICS_ADDR_FILE, server.addr())?;
+            anyhow::Ok(server)
+        })
+        .transpose()?;
     let server = transport::grpc::server::serve(endpoint, opts.listen)?;
-    let addr_file = plan.dir.join(LEARNER_ADDR_FILE);
-    std::fs::write(&addr_file, server.addr().to_string())
-        .with_context(|| format!("writing {}", addr_file.display()))?;
+    write_addr(&plan.dir, LEARNER_ADDR_FILE, server.addr())?;
     Ok(Remote {
         _report: report,
         _server: server,
         _ingress: ingress,
+        _metrics: metrics,
+    })
+}
+
+/// Writes a bound address to a file of the run folder, for clients and tests that asked for
+/// port 0.
+pub(crate) fn write_addr(dir: &Path, file: &str, addr: SocketAddr) -> anyhow::Result<()> {
+    let path = dir.join(file);
+    std::fs::write(&path, addr.to_string()).with_context(|| format!("writing {}", path.display()))
+}
+
+/// What the run folder's results store answers about.
+fn query_target(plan: &RunPlan) -> anyhow::Result<QueryTarget> {
+    let env = envs::registry::make(&plan.cfg.curriculum)?;
+    Ok(QueryTarget {
+        store: plan.dir.join("results.sqlite"),
+        run_id: plan.run_id.clone(),
+        task_names: (0..plan.n_tasks).map(|k| env.task_name(k)).collect(),
+    })
+}
+
+/// One scrape: the endpoint's status, then the stored evaluation when this process stores it.
+fn learner_metrics(endpoint: LearnerEndpoint, evals: Option<QueryTarget>) -> Render {
+    Arc::new(move || {
+        let mut out = Exposition::new();
+        transport::metrics::learner_families(&endpoint.status(), &mut out);
+        if let Some(target) = &evals
+            && let Err(e) = evaluator::service::eval_families(target, &mut out)
+        {
+            tracing::warn!(error = %e, "metrics: reading the results store");
+        }
+        out.finish()
     })
 }

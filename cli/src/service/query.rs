@@ -53,6 +53,58 @@ enum Query {
     },
 }
 
+#[derive(clap::Args)]
+pub struct HealthArgs {
+    /// The server's address (host:port): a learner or an evaluator.
+    addr: String,
+    /// The service to ask about (`maskrl.v1.Learner`, `maskrl.v1.Evaluator`; default: the
+    /// server as a whole).
+    #[arg(long, default_value = "")]
+    service: String,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 5)]
+    timeout_s: u64,
+    #[command(flatten)]
+    connect: Connect,
+}
+
+/// `maskrl health ADDR`: the standard gRPC health check (what an orchestrator's probe runs);
+/// succeeds only when the server says SERVING.
+pub fn health(args: HealthArgs) -> anyhow::Result<()> {
+    use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus};
+    let security = args.connect.security()?;
+    let timeout = Duration::from_secs(args.timeout_s);
+    let status = block_on(async {
+        let channel = security
+            .endpoint(&args.addr)?
+            .connect_timeout(timeout)
+            .timeout(timeout)
+            .connect()
+            .await
+            .with_context(|| format!("connecting to {}", args.addr))?;
+        let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
+        let reply = client
+            .check(HealthCheckRequest {
+                service: args.service.clone(),
+            })
+            .await
+            .with_context(|| format!("health check of {}", args.addr))?;
+        Ok(reply.into_inner().status())
+    })?;
+    let what = if args.service.is_empty() {
+        "server"
+    } else {
+        &args.service
+    };
+    println!("{} {what}: {}", args.addr, status.as_str_name());
+    anyhow::ensure!(
+        status == ServingStatus::Serving,
+        "{} {what} is not serving",
+        args.addr
+    );
+    Ok(())
+}
+
 pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     let security = args.connect.security()?;
     match read_addr(&args.run, LEARNER_ADDR_FILE) {

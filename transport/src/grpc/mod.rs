@@ -14,8 +14,11 @@ use std::thread::JoinHandle;
 
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
+use tonic::service::Routes;
 use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Status};
+use tonic_health::ServingStatus;
+use tonic_health::server::HealthReporter;
 
 use proto::v1;
 
@@ -38,6 +41,66 @@ pub fn tuned_server(tls: Option<&ServerTls>) -> Result<tonic::transport::Server,
         Some(tls) => server
             .tls_config(tls.config())
             .map_err(|e| TransportError::invalid("tls_cert", "<pem>", e)),
+    }
+}
+
+/// A server's own service beside the standard ones every maskrl server carries: the
+/// `grpc.health.v1` health service (SERVING for the server as a whole and for the service by
+/// name, what orchestrators' probes and `maskrl health` ask) and server reflection, v1 and
+/// v1alpha (what `grpcurl list` asks). Those two answer without the bearer token: probes
+/// cannot send one, and they reveal only liveness and the public schema; TLS still applies.
+pub struct StandardRoutes {
+    routes: Routes,
+    health: HealthReporter,
+    name: &'static str,
+}
+
+impl StandardRoutes {
+    /// `routes` (the server's own service) with the standard ones added; `name` is the own
+    /// service's full name (`maskrl.v1.Learner`), whose health status is reported.
+    pub fn new(routes: Routes, name: &'static str) -> Result<Self, TransportError> {
+        let (health, health_service) = tonic_health::server::health_reporter();
+        let reflection = || {
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        };
+        let reflection_v1 = reflection()
+            .build_v1()
+            .map_err(|e| TransportError::invalid("reflection", "maskrl.v1", e))?;
+        let reflection_v1alpha = reflection()
+            .build_v1alpha()
+            .map_err(|e| TransportError::invalid("reflection", "maskrl.v1", e))?;
+        let routes = routes
+            .add_service(health_service)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha);
+        Ok(Self {
+            routes,
+            health,
+            name,
+        })
+    }
+
+    /// Serves the routes on `incoming` until `shutdown`; the health service says SERVING
+    /// from the first connection on.
+    pub async fn serve(
+        self,
+        server: tonic::transport::Server,
+        incoming: TcpIncoming,
+        shutdown: Pin<Box<dyn Future<Output = ()> + Send>>,
+    ) -> Result<(), tonic::transport::Error> {
+        self.health
+            .set_service_status(self.name, ServingStatus::Serving)
+            .await;
+        self.health
+            .set_service_status("", ServingStatus::Serving)
+            .await;
+        let mut server = server;
+        server
+            .add_routes(self.routes)
+            .serve_with_incoming_shutdown(incoming, shutdown)
+            .await
     }
 }
 

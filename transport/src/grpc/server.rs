@@ -18,7 +18,7 @@ use crate::admission::{Admission, Live};
 use crate::board::{EvalBoard, NextEval, PolicyBoard, RunState};
 use crate::codec::{self, UnrollShape};
 use crate::grpc::security::ServerTls;
-use crate::grpc::{BearerCheck, Server, head_to_wire, tuned_server};
+use crate::grpc::{BearerCheck, Server, StandardRoutes, head_to_wire, tuned_server};
 use crate::queue::UnrollQueue;
 
 /// The longest a long-poll RPC waits before answering "nothing new".
@@ -83,6 +83,28 @@ pub struct LearnerEndpoint {
     pub room_patience: Duration,
 }
 
+impl LearnerEndpoint {
+    /// What the `Status` RPC answers (and the metrics endpoint renders).
+    pub fn status(&self) -> v1::LearnerStatus {
+        let c = &self.queue.counters;
+        v1::LearnerStatus {
+            version: Some(head_to_wire(self.policy.head())),
+            global_step: self.gauges.global_step.load(Ordering::Relaxed),
+            frames_per_s: self.gauges.frames_per_s(),
+            queue_depth: self.queue.len() as u32,
+            queue_capacity: self.queue.capacity() as u32,
+            unrolls_accepted: c.accepted.load(Ordering::Relaxed),
+            unrolls_rejected: c.rejected.load(Ordering::Relaxed),
+            dropped_oldest: c.dropped_oldest.load(Ordering::Relaxed),
+            dropped_stale: c.dropped_stale.load(Ordering::Relaxed),
+            actors_connected: self.admission.connected(),
+            evals_pending: self.evals.pending() as u32,
+            mean_policy_lag: c.mean_policy_lag(),
+            epoch: self.admission.epoch(),
+        }
+    }
+}
+
 /// The service state behind the endpoint.
 struct Service {
     endpoint: LearnerEndpoint,
@@ -97,14 +119,12 @@ pub fn serve(endpoint: LearnerEndpoint, addr: SocketAddr) -> Result<Server, Tran
         .max_decoding_message_size(crate::grpc::MAX_MESSAGE)
         .max_encoding_message_size(crate::grpc::MAX_MESSAGE);
     let svc = tonic::service::interceptor::InterceptedService::new(svc, move |r| check.check(r));
+    let routes = StandardRoutes::new(
+        tonic::service::Routes::new(svc),
+        <learner_server::LearnerServer<Service> as tonic::server::NamedService>::NAME,
+    )?;
     Server::start("learner", addr, move |incoming, shutdown| {
-        Box::pin(async move {
-            let mut server = server;
-            server
-                .add_service(svc)
-                .serve_with_incoming_shutdown(incoming, shutdown)
-                .await
-        })
+        Box::pin(routes.serve(server, incoming, shutdown))
     })
 }
 
@@ -283,23 +303,7 @@ impl learner_server::Learner for Service {
         &self,
         _req: Request<v1::StatusRequest>,
     ) -> Result<Response<v1::LearnerStatus>, Status> {
-        let e = &self.endpoint;
-        let c = &e.queue.counters;
-        Ok(Response::new(v1::LearnerStatus {
-            version: Some(head_to_wire(e.policy.head())),
-            global_step: e.gauges.global_step.load(Ordering::Relaxed),
-            frames_per_s: e.gauges.frames_per_s(),
-            queue_depth: e.queue.len() as u32,
-            queue_capacity: e.queue.capacity() as u32,
-            unrolls_accepted: c.accepted.load(Ordering::Relaxed),
-            unrolls_rejected: c.rejected.load(Ordering::Relaxed),
-            dropped_oldest: c.dropped_oldest.load(Ordering::Relaxed),
-            dropped_stale: c.dropped_stale.load(Ordering::Relaxed),
-            actors_connected: e.admission.connected(),
-            evals_pending: e.evals.pending() as u32,
-            mean_policy_lag: c.mean_policy_lag(),
-            epoch: self.endpoint.admission.epoch(),
-        }))
+        Ok(Response::new(self.endpoint.status()))
     }
 
     async fn checkpoint(
