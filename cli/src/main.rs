@@ -73,17 +73,38 @@ enum Command {
     },
 }
 
+impl Command {
+    /// Whether the command's output is a report meant for a terminal or a pipe, and it
+    /// neither serves nor streams over sockets for long.
+    fn prints_for_a_pipe(&self) -> bool {
+        matches!(
+            self,
+            Command::Envs { .. }
+                | Command::Metrics(_)
+                | Command::Report { .. }
+                | Command::Status(_)
+                | Command::Query(_)
+                | Command::Health(_)
+        )
+    }
+}
+
 fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
     // A command-line tool whose output is piped into `head` should end quietly when the pipe
     // closes, as C tools do, instead of panicking on the next print: restore SIGPIPE's
-    // default action, which Rust's runtime sets to "ignore".
-    // SAFETY: called first thing in main, before any thread exists; `signal` with SIG_DFL
-    // has no other precondition.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    // default action, which Rust's runtime sets to "ignore". Not in the processes that serve
+    // or dial sockets: hyper writes with writev, which (unlike send) raises SIGPIPE on a
+    // connection the peer reset, and a client that hung up (a refused certificate) killed
+    // the learner without a word.
+    if cli.command.prints_for_a_pipe() {
+        // SAFETY: before any thread exists (parsing starts none); `signal` with SIG_DFL has
+        // no other precondition.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
     }
     keep_freed_memory();
-    let cli = Cli::parse();
     nn::set_thread_budget(cli.threads);
     // A bench's output is its table: the servers and actors it starts would log every
     // join and listen at info (RUST_LOG still turns them on).

@@ -60,17 +60,18 @@ impl ServeTls {
     }
 }
 
-/// How this process dials the services: the shared token and, across hosts, TLS.
+/// How this process dials the services: the shared token and, across hosts, TLS. Global, so
+/// that they may follow a subcommand (`maskrl query ADDR tasks --tls-ca ca.pem`).
 #[derive(clap::Args, Clone, Debug, Default)]
 pub struct Connect {
     /// Shared bearer token every RPC carries (`authorization: Bearer <token>`).
-    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true)]
+    #[arg(long, env = "MASKRL_TOKEN", hide_env_values = true, global = true)]
     pub(crate) token: Option<String>,
     /// Dial over TLS, trusting this certificate authority (PEM).
-    #[arg(long, env = "MASKRL_TLS_CA")]
+    #[arg(long, env = "MASKRL_TLS_CA", global = true)]
     pub(crate) tls_ca: Option<PathBuf>,
     /// The name the servers' certificates carry (default: the host dialled).
-    #[arg(long, env = "MASKRL_TLS_DOMAIN", requires = "tls_ca")]
+    #[arg(long, env = "MASKRL_TLS_DOMAIN", requires = "tls_ca", global = true)]
     pub(crate) tls_domain: Option<String>,
 }
 

@@ -241,9 +241,10 @@ type Client = EvaluatorClient<
 >;
 
 async fn evaluator_client(addr: &str, security: &ClientSecurity) -> anyhow::Result<Client> {
+    // A TLS handshake on a host whose cores the run keeps busy can take seconds.
     let channel = security
         .endpoint(addr)?
-        .connect_timeout(Duration::from_secs(2))
+        .connect_timeout(Duration::from_secs(10))
         .connect()
         .await
         .with_context(|| format!("connecting to the evaluator at {addr}"))?;

@@ -3,6 +3,8 @@
 use std::process::{Command, Output};
 
 /// Runs `maskrl ARGS` with warnings-only logging and waits for it.
+// Not every test file runs maskrl this way.
+#[allow(dead_code)]
 pub fn maskrl(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_maskrl"))
         .args(args)
