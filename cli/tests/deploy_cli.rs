@@ -14,16 +14,20 @@ fn repo() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap()
 }
 
-/// `maskrl SUB --flag ...` of a unit's ExecStart (each branch of a `sh -c` once).
-fn invocations(exec: &str) -> Vec<(String, Vec<String>)> {
-    exec.split("/usr/local/bin/maskrl ")
+/// `maskrl SUB --flag ...` of every call of the binary (spelled `marker`) in a deployment
+/// file: a unit's ExecStart, a manifest's command (folded or a list), a batch script's srun
+/// step. A call ends at the first `&`, `;` or `'` (each branch of a `sh -c` once).
+fn invocations(text: &str, marker: &str) -> Vec<(String, Vec<String>)> {
+    let text = text.replace(['"', ',', '[', ']', '\\', '\n'], " ");
+    text.split(marker)
         .skip(1)
         .map(|call| {
+            let call = call.split(['&', ';', '\'']).next().unwrap();
             let mut words = call.split_whitespace();
-            let sub = words.next().unwrap().to_owned();
+            let sub = words.next().unwrap_or_default().to_owned();
             let flags = words
                 .filter(|w| w.starts_with("--"))
-                .map(|w| w.trim_end_matches(';').to_owned())
+                .map(str::to_owned)
                 .collect();
             (sub, flags)
         })
@@ -31,23 +35,40 @@ fn invocations(exec: &str) -> Vec<(String, Vec<String>)> {
 }
 
 #[test]
-fn every_flag_the_systemd_units_pass_is_accepted() {
-    let dir = repo().join("deploy/systemd");
-    let mut checked = 0;
-    for entry in std::fs::read_dir(&dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.extension().is_none_or(|e| e != "service") {
-            continue;
+fn every_flag_the_deployment_files_pass_is_accepted() {
+    let mut files: Vec<(std::path::PathBuf, &str)> = Vec::new();
+    for (dir, ext, marker) in [
+        ("deploy/systemd", "service", "/usr/local/bin/maskrl "),
+        ("deploy/k8s", "yaml", "/usr/local/bin/maskrl "),
+        ("deploy/slurm", "sbatch", "$bin "),
+        ("deploy/slurm", "sbatch", "$0 "),
+    ] {
+        for entry in std::fs::read_dir(repo().join(dir)).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == ext) {
+                files.push((path, marker));
+            }
         }
-        let unit = std::fs::read_to_string(&path).unwrap();
-        let exec = unit
-            .lines()
-            .find_map(|l| l.strip_prefix("ExecStart="))
-            .unwrap_or_else(|| panic!("{} has no ExecStart", path.display()));
-        let calls = invocations(exec);
-        assert!(!calls.is_empty(), "{}: no maskrl call", path.display());
-        for (sub, flags) in calls {
+    }
+    let (mut calls, mut checked) = (0, 0);
+    for (path, marker) in &files {
+        let text = std::fs::read_to_string(path).unwrap();
+        let text = if path.extension().is_some_and(|e| e == "service") {
+            text.lines()
+                .find_map(|l| l.strip_prefix("ExecStart="))
+                .unwrap_or_else(|| panic!("{} has no ExecStart", path.display()))
+                .to_owned()
+        } else {
+            text
+        };
+        for (sub, flags) in invocations(&text, marker) {
+            calls += 1;
             let help = common::text(&common::maskrl(&[&sub, "--help"]));
+            assert!(
+                help.contains("Usage: maskrl"),
+                "{}: `maskrl {sub}` is no subcommand:\n{help}",
+                path.display()
+            );
             for flag in flags {
                 assert!(
                     help.contains(&format!("{flag} ")) || help.contains(&format!("{flag}\n")),
@@ -58,7 +79,45 @@ fn every_flag_the_systemd_units_pass_is_accepted() {
             }
         }
     }
-    assert!(checked >= 10, "only {checked} flags found");
+    // 4 systemd calls, 5 in the manifests and their 5 probes, 3 in the batch script.
+    assert!(calls >= 17, "only {calls} calls found");
+    assert!(checked >= 60, "only {checked} flags found");
+}
+
+#[test]
+fn the_kubernetes_manifests_validate_against_the_schemas() {
+    let out = Command::new(repo().join("scripts/validate-k8s.sh"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", common::text(&out));
+    assert!(
+        common::text(&out).contains("4 manifest(s) valid"),
+        "{}",
+        common::text(&out)
+    );
+}
+
+#[test]
+fn the_containerfile_copies_only_what_the_repository_has() {
+    let file = std::fs::read_to_string(repo().join("deploy/k8s/Containerfile")).unwrap();
+    let mut sources = 0;
+    for line in file.lines().filter(|l| l.starts_with("COPY ")) {
+        let words: Vec<&str> = line.split_whitespace().collect();
+        if words[1].starts_with("--from=") {
+            continue;
+        }
+        for src in &words[1..words.len() - 1] {
+            assert!(
+                repo().join(src).exists(),
+                "COPY {src}: not in the repository"
+            );
+            sources += 1;
+        }
+    }
+    assert!(sources >= 3, "{sources} COPY sources");
+    // The image runs the workspace's own binary.
+    assert!(file.contains("cargo build --release --locked -p cli"));
+    assert!(file.contains("target/release/maskrl"));
 }
 
 #[test]
