@@ -37,6 +37,9 @@ pub enum EnvsCommand {
         policy: Policy,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Also write the episodes as an animated PNG (up to 2000 frames, 8 per second).
+        #[arg(long)]
+        animate: Option<PathBuf>,
     },
     /// Replay golden test-vector files; exits non-zero on any mismatch.
     Replay {
@@ -76,7 +79,8 @@ pub fn run(command: EnvsCommand) -> anyhow::Result<()> {
             episodes,
             policy,
             seed,
-        } => rollout(&name, task, episodes, policy, seed),
+            animate,
+        } => rollout(&name, task, episodes, policy, seed, animate),
         EnvsCommand::Replay {
             files,
             max_mismatches,
@@ -113,7 +117,18 @@ fn rollout(
     episodes: usize,
     policy: Policy,
     seed: u64,
+    animate: Option<PathBuf>,
 ) -> anyhow::Result<()> {
+    const MAX_FRAMES: usize = 2000;
+    let mut frames: Vec<envs::render::Image> = Vec::new();
+    let mut factor = None;
+    let mut record = |env: &dyn envs::Env| {
+        if animate.is_some() && frames.len() < MAX_FRAMES {
+            let img = env.render_rgb();
+            let k = *factor.get_or_insert((256 / img.width.max(img.height)).max(1));
+            frames.push(img.upscale(k));
+        }
+    };
     let mut env = registry::make(name)?;
     env.seed(seed);
     let space = env.action_spec().clone();
@@ -136,6 +151,7 @@ fn rollout(
         let mut total = 0.0;
         for episode in 0..episodes {
             env.reset(&mut obs);
+            record(env.as_ref());
             let (mut ret, mut len) = (0.0f32, 0u32);
             loop {
                 let action = match (policy, &space) {
@@ -152,6 +168,7 @@ fn rollout(
                     ),
                 };
                 let s = env.step(action, &mut obs);
+                record(env.as_ref());
                 ret += s.reward;
                 len += 1;
                 if s.done {
@@ -170,6 +187,10 @@ fn rollout(
             "mean",
             total / episodes as f32
         );
+    }
+    if let Some(path) = animate {
+        envs::render::write_apng(&frames, 125, &path)?;
+        println!("wrote {} ({} frames)", path.display(), frames.len());
     }
     Ok(())
 }

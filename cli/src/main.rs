@@ -1,6 +1,7 @@
 //! `maskrl`: lifelong RL with modulating masks.
 
 mod bench;
+mod enjoy;
 mod envs_cmd;
 mod grid;
 mod metrics;
@@ -39,6 +40,8 @@ enum Command {
     /// An experiment grid (configs × methods × seeds, with the single-task references) as
     /// parallel runs: completed runs skipped, killed ones resumed, the tables printed at the end.
     Grid(grid::GridArgs),
+    /// Watch a checkpointed policy on one task: its episodes as an animated PNG.
+    Enjoy(enjoy::EnjoyArgs),
     /// The paper's metrics of runs: TPOT, final per-task eval, time to 75% of optimal,
     /// forward transfer against `--single-task` reference runs.
     Metrics(metrics::MetricsArgs),
@@ -80,6 +83,7 @@ impl Command {
         matches!(
             self,
             Command::Envs { .. }
+                | Command::Enjoy(_)
                 | Command::Metrics(_)
                 | Command::Report { .. }
                 | Command::Status(_)
@@ -126,6 +130,7 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => run::run(args),
         Command::Grid(args) => grid::run(args),
         Command::Metrics(args) => metrics::run(args),
+        Command::Enjoy(args) => enjoy::run(args),
         Command::Report { command } => report::run(command),
         Command::Bench { command } => bench::run(command),
         Command::Learner(args) => service::learner::run(args),

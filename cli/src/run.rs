@@ -454,11 +454,7 @@ impl RunArgs {
 /// The stored config of the run in `dir` (and its id); a config or override given beside
 /// `--resume` must agree with it.
 fn resumed_config(args: &RunArgs, dir: &Path) -> anyhow::Result<(RunConfig, String)> {
-    let path = dir.join("config.toml");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("--resume {}: reading {}", dir.display(), path.display()))?;
-    let mut stored = RunConfig::from_toml(&text)
-        .map_err(|e| anyhow::anyhow!("--resume {}: {}: {e}", dir.display(), path.display()))?;
+    let (stored, run_id) = stored_config(dir).map_err(|e| anyhow::anyhow!("--resume {e:#}"))?;
     if args.config.is_some() {
         let mut given = resolve_config(args)?;
         given.out_dir.clone_from(&stored.out_dir);
@@ -481,12 +477,23 @@ fn resumed_config(args: &RunArgs, dir: &Path) -> anyhow::Result<(RunConfig, Stri
             "--resume takes the run's own config; --method/--seed/--scale/--single-task/--cycles/--set cannot change it"
         );
     }
+    Ok((stored, run_id))
+}
+
+/// The config a run folder was made with (its `out_dir` set to the folder's parent) and
+/// the run's id (the folder's name).
+pub(crate) fn stored_config(dir: &Path) -> anyhow::Result<(RunConfig, String)> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: reading {}", dir.display(), path.display()))?;
+    let mut stored = RunConfig::from_toml(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {}: {e}", dir.display(), path.display()))?;
     let parent = dir.parent().map(Path::to_path_buf).unwrap_or_default();
     stored.out_dir = parent.display().to_string();
     let run_id = dir
         .file_name()
         .and_then(|n| n.to_str())
-        .ok_or_else(|| anyhow::anyhow!("--resume {}: not a run folder name", dir.display()))?
+        .ok_or_else(|| anyhow::anyhow!("{}: not a run folder name", dir.display()))?
         .to_owned();
     Ok((stored, run_id))
 }

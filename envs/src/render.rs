@@ -69,3 +69,76 @@ impl Image {
         Ok(())
     }
 }
+
+/// `frames` as an animated PNG (APNG: browsers and most image viewers play it, others show
+/// the first frame), `delay_ms` apart, looping. Every frame must have the first one's size.
+pub fn write_apng(frames: &[Image], delay_ms: u16, path: &Path) -> Result<(), EnvError> {
+    let io = |source| EnvError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let other = |e: png::EncodingError| io(std::io::Error::other(e));
+    let Some(first) = frames.first() else {
+        return Err(io(std::io::Error::other("no frames to write")));
+    };
+    if let Some(k) = frames
+        .iter()
+        .position(|f| (f.width, f.height) != (first.width, first.height))
+    {
+        return Err(io(std::io::Error::other(format!(
+            "frame {k} is {}x{}, the first {}x{}",
+            frames[k].width, frames[k].height, first.width, first.height
+        ))));
+    }
+    let file = std::fs::File::create(path).map_err(io)?;
+    let mut encoder = png::Encoder::new(
+        BufWriter::new(file),
+        first.width as u32,
+        first.height as u32,
+    );
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder
+        .set_animated(frames.len() as u32, 0)
+        .map_err(other)?;
+    encoder.set_frame_delay(delay_ms, 1000).map_err(other)?;
+    let mut writer = encoder.write_header().map_err(other)?;
+    for frame in frames {
+        writer.write_image_data(&frame.rgb).map_err(other)?;
+    }
+    writer.finish().map_err(other)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod apng_tests {
+    use super::*;
+
+    #[test]
+    fn an_animation_has_every_frame_and_refuses_mixed_sizes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.png");
+        let frames: Vec<Image> = (0..3u8)
+            .map(|k| {
+                let mut img = Image::new(4, 2);
+                img.set(1, k as usize, [255, k, 0]);
+                img
+            })
+            .collect();
+        write_apng(&frames, 100, &path).unwrap();
+        let decoder =
+            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
+        let mut reader = decoder.read_info().unwrap();
+        let control = reader.info().animation_control().copied().unwrap();
+        assert_eq!(control.num_frames, 3);
+        let mut buf = vec![0; reader.output_buffer_size()];
+        for k in 0..3u8 {
+            reader.next_frame(&mut buf).unwrap();
+            let px = (4 + k as usize) * 3;
+            assert_eq!(&buf[px..px + 3], &[255, k, 0], "frame {k}");
+        }
+        let mixed = [Image::new(4, 2), Image::new(2, 4)];
+        assert!(write_apng(&mixed, 100, &path).is_err());
+        assert!(write_apng(&[], 100, &path).is_err());
+    }
+}

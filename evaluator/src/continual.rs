@@ -61,6 +61,19 @@ pub fn evaluate_task(
     rule: &EpisodeRule,
     rng: &mut Pcg64,
 ) -> Result<Vec<f64>, EvalError> {
+    evaluate_task_watched(policy, env, task, rule, rng, &mut |_| {})
+}
+
+/// [`evaluate_task`], with `watch` shown the environment after every reset and step (to
+/// render it: `maskrl enjoy`).
+pub fn evaluate_task_watched(
+    policy: &dyn Policy,
+    env: &mut dyn Env,
+    task: usize,
+    rule: &EpisodeRule,
+    rng: &mut Pcg64,
+    watch: &mut dyn FnMut(&dyn Env),
+) -> Result<Vec<f64>, EvalError> {
     env.set_task(task)?;
     let obs_len = env.obs_spec().len();
     let mut obs = vec![0.0f32; obs_len];
@@ -68,6 +81,7 @@ pub fn evaluate_task(
     let mut values = Vec::with_capacity(rule.episodes);
     for _ in 0..rule.episodes {
         env.reset(&mut obs);
+        watch(env);
         let (mut ret, mut success) = (0.0f64, false);
         for _ in 0..rule.max_steps {
             input.copy_from_slice(&obs);
@@ -88,6 +102,7 @@ pub fn evaluate_task(
                     env.step(Action::Continuous(action), &mut obs)
                 }
             };
+            watch(env);
             ret += f64::from(s.reward);
             success |= s.success;
             if s.done {
