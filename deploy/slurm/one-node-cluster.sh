@@ -28,6 +28,9 @@ check() {
     command -v "$b" >/dev/null || { echo "no $b (deploy/slurm/one-node-cluster.sh install)"; exit 1; }
   done
   [[ $(id -u) -eq 0 ]] || { echo "a one-node cluster needs root"; exit 1; }
+  # Jobs dial the node by its name, as on a real cluster.
+  getent hosts "$(hostname -s)" >/dev/null ||
+    { echo "the host name $(hostname -s) does not resolve (add it to /etc/hosts)"; exit 1; }
 }
 
 start_munge() {
@@ -55,7 +58,7 @@ up() {
   mem=$(( $(awk '/MemTotal/ {print $2}' /proc/meminfo) / 1024 * 9 / 10 ))
   cat >"$dir/slurm.conf" <<EOF
 ClusterName=maskrl-test
-SlurmctldHost=$host
+SlurmctldHost=$host(127.0.0.1)
 SlurmUser=root
 SlurmdUser=root
 AuthType=auth/munge
@@ -82,7 +85,7 @@ JobRequeue=1
 KillWait=10
 InactiveLimit=0
 MinJobAge=60
-NodeName=$host CPUs=$cpus RealMemory=$mem State=UNKNOWN
+NodeName=$host NodeAddr=127.0.0.1 CPUs=$cpus RealMemory=$mem State=UNKNOWN
 PartitionName=test Nodes=$host Default=YES MaxTime=INFINITE State=UP
 EOF
   start_munge
