@@ -185,7 +185,7 @@ fn an_sbatch_run_resumes_after_scancel_and_resubmit_and_after_requeue() {
     );
     cluster.ok("scontrol", &["requeue", &second]);
     // A requeued job waits out a begin time (minutes) before it runs again; brought forward
-    // to 10 s, not to now: a node that just killed the job refuses it for a moment.
+    // to 20 s, not to now: a node that just killed the job refuses it for a moment.
     let mut restarted = false;
     let mut seen: Vec<String> = Vec::new();
     wait_until(
@@ -201,7 +201,7 @@ fn an_sbatch_run_resumes_after_scancel_and_resubmit_and_after_requeue() {
             if !restarted && state == "PENDING" {
                 restarted = cluster
                     .command("scontrol")
-                    .args(["update", &format!("JobId={second}"), "StartTime=now+10"])
+                    .args(["update", &format!("JobId={second}"), "StartTime=now+20"])
                     .status()
                     .is_ok_and(|s| s.success());
             }

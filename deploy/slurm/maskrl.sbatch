@@ -106,6 +106,15 @@ else
   say "starting $MASKRL_RUN_DIR"
 fi
 rm -f "$MASKRL_RUN_DIR/learner.addr"
+# A requeued job can start on the node its previous start is still leaving: wait (up to a
+# minute) until nothing listens on this start's ports. This script runs on the first node.
+for p in "$port" "$eval_port" "$metrics_port"; do
+  for _ in $(seq 60); do
+    (exec 3<>"/dev/tcp/127.0.0.1/$p") 2>/dev/null || break
+    say "port $p is still taken; waiting"
+    sleep 1
+  done
+done
 
 pids=()
 stop_all() { kill "${pids[@]}" 2>/dev/null || true; }
