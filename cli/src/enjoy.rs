@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, ensure};
 
-use envs::render::{Image, write_apng};
+use envs::render::Recorder;
 use learner::lifelong::RunPlan;
 use learner::lifelong::checkpoint;
 
@@ -48,28 +48,14 @@ pub fn run(args: EnjoyArgs) -> anyhow::Result<()> {
         args.task,
         plan.n_tasks
     );
-    ensure!(
-        checkpoint::latest(&plan.dir).is_some(),
-        "{}: no checkpoint to watch yet",
-        plan.dir.display()
-    );
-    let mut trainer = plan.build_trainer()?;
-    let mut method = learner::lifelong::method_for(&plan.cfg);
-    let at = checkpoint::restore(&plan.dir, &plan.cfg, trainer.as_mut(), method.as_mut())?;
-    let tasks = [args.task];
-    // What the evaluator evaluates (Progress & Compress: the knowledge base).
-    let policy = match trainer.eval_snapshot(plan.n_tasks, &tasks)? {
-        Some(p) => p,
-        None => trainer.snapshot(plan.n_tasks, &tasks)?,
-    };
+    let (policy, at) = checkpoint::evaluated_policy(&plan, &[args.task])?;
     let mut env = envs::registry::make(&plan.cfg.curriculum)?;
     let rule = evaluator::continual::EpisodeRule {
         episodes: args.episodes,
         seed: args.seed,
         ..crate::run::eval_settings(&plan.cfg)
     };
-    let mut frames: Vec<Image> = Vec::new();
-    let mut factor = None;
+    let mut recorder = Recorder::new(args.size, args.max_frames);
     let mut rng = evaluator::continual::episode_stream(args.seed, 0, args.task);
     let values = evaluator::continual::evaluate_task_watched(
         policy.as_ref(),
@@ -77,19 +63,13 @@ pub fn run(args: EnjoyArgs) -> anyhow::Result<()> {
         args.task,
         &rule,
         &mut rng,
-        &mut |env| {
-            if frames.len() < args.max_frames {
-                let img = env.render_rgb();
-                let k = *factor.get_or_insert((args.size / img.width.max(img.height)).max(1));
-                frames.push(img.upscale(k));
-            }
-        },
+        &mut |env| recorder.record(env),
     )
     .context("running the episodes")?;
     let out = args
         .out
         .unwrap_or_else(|| plan.dir.join(format!("enjoy-task-{}.png", args.task)));
-    write_apng(&frames, 1000 / args.fps, &out)?;
+    recorder.write(1000 / args.fps, &out)?;
     let metric = match rule.value {
         evaluator::continual::EpisodeValue::Return => "return",
         evaluator::continual::EpisodeValue::Success => "success",
@@ -103,6 +83,6 @@ pub fn run(args: EnjoyArgs) -> anyhow::Result<()> {
     for (i, v) in values.iter().enumerate() {
         println!("episode {i}: {metric} {v}");
     }
-    println!("wrote {} ({} frames)", out.display(), frames.len());
+    println!("wrote {} ({} frames)", out.display(), recorder.len());
     Ok(())
 }

@@ -119,14 +119,12 @@ fn rollout(
     seed: u64,
     animate: Option<PathBuf>,
 ) -> anyhow::Result<()> {
-    const MAX_FRAMES: usize = 2000;
-    let mut frames: Vec<envs::render::Image> = Vec::new();
-    let mut factor = None;
+    let mut recorder = animate
+        .as_ref()
+        .map(|_| envs::render::Recorder::new(256, 2000));
     let mut record = |env: &dyn envs::Env| {
-        if animate.is_some() && frames.len() < MAX_FRAMES {
-            let img = env.render_rgb();
-            let k = *factor.get_or_insert((256 / img.width.max(img.height)).max(1));
-            frames.push(img.upscale(k));
+        if let Some(r) = &mut recorder {
+            r.record(env);
         }
     };
     let mut env = registry::make(name)?;
@@ -188,9 +186,9 @@ fn rollout(
             total / episodes as f32
         );
     }
-    if let Some(path) = animate {
-        envs::render::write_apng(&frames, 125, &path)?;
-        println!("wrote {} ({} frames)", path.display(), frames.len());
+    if let (Some(path), Some(recorder)) = (animate, recorder) {
+        recorder.write(125, &path)?;
+        println!("wrote {} ({} frames)", path.display(), recorder.len());
     }
     Ok(())
 }

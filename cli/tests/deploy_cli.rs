@@ -4,15 +4,10 @@
 
 mod common;
 
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use evaluator::store::{RunStatus, Store};
-
-fn repo() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap()
-}
 
 /// `maskrl SUB --flag ...` of every call of the binary (spelled `marker`) in a deployment
 /// file: a unit's ExecStart, a manifest's command (folded or a list), a batch script's srun
@@ -43,7 +38,7 @@ fn every_flag_the_deployment_files_pass_is_accepted() {
         ("deploy/slurm", "sbatch", "$bin "),
         ("deploy/slurm", "sbatch", "$0 "),
     ] {
-        for entry in std::fs::read_dir(repo().join(dir)).unwrap() {
+        for entry in std::fs::read_dir(common::repo().join(dir)).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == ext) {
                 files.push((path, marker));
@@ -86,7 +81,7 @@ fn every_flag_the_deployment_files_pass_is_accepted() {
 
 #[test]
 fn the_kubernetes_manifests_validate_against_the_schemas() {
-    let out = Command::new(repo().join("scripts/validate-k8s.sh"))
+    let out = Command::new(common::repo().join("scripts/validate-k8s.sh"))
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", common::text(&out));
@@ -99,7 +94,7 @@ fn the_kubernetes_manifests_validate_against_the_schemas() {
 
 #[test]
 fn the_containerfile_copies_only_what_the_repository_has() {
-    let file = std::fs::read_to_string(repo().join("deploy/k8s/Containerfile")).unwrap();
+    let file = std::fs::read_to_string(common::repo().join("deploy/k8s/Containerfile")).unwrap();
     let mut sources = 0;
     for line in file.lines().filter(|l| l.starts_with("COPY ")) {
         let words: Vec<&str> = line.split_whitespace().collect();
@@ -108,7 +103,7 @@ fn the_containerfile_copies_only_what_the_repository_has() {
         }
         for src in &words[1..words.len() - 1] {
             assert!(
-                repo().join(src).exists(),
+                common::repo().join(src).exists(),
                 "COPY {src}: not in the repository"
             );
             sources += 1;
@@ -128,7 +123,7 @@ fn a_run_over_tls_completes_and_a_client_without_the_ca_is_refused() {
     }
     let out = tempfile::tempdir().unwrap();
     let tls = out.path().join("tls");
-    let made = Command::new(repo().join("deploy/tls/make-certs.sh"))
+    let made = Command::new(common::repo().join("deploy/tls/make-certs.sh"))
         .args([tls.to_str().unwrap(), "localhost", "127.0.0.1"])
         .output()
         .unwrap();

@@ -23,12 +23,8 @@ const CONFIG: &str = "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impal
      steps_per_task = 409600\ntrain_tasks = [0, 1]\n\
      [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 20480\n";
 
-fn repo() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap()
-}
-
 fn netns(args: &[&str]) -> Output {
-    Command::new(repo().join("scripts/netns.sh"))
+    Command::new(common::repo().join("scripts/netns.sh"))
         .args(args)
         .output()
         .unwrap()
@@ -125,7 +121,7 @@ impl Drop for Hosts {
 }
 
 fn certificates(dir: &Path, names: &[&str]) -> (PathBuf, PathBuf, PathBuf) {
-    let made = Command::new(repo().join("deploy/tls/make-certs.sh"))
+    let made = Command::new(common::repo().join("deploy/tls/make-certs.sh"))
         .arg(dir)
         .args(names)
         .output()
@@ -136,12 +132,6 @@ fn certificates(dir: &Path, names: &[&str]) -> (PathBuf, PathBuf, PathBuf) {
         dir.join("server.pem"),
         dir.join("server.key"),
     )
-}
-
-fn eval_indices(store: &Path) -> Vec<u64> {
-    Store::open_read_only(store)
-        .and_then(|s| s.eval_matrix(RUN))
-        .map_or(Vec::new(), |m| m.eval_indices)
 }
 
 #[test]
@@ -235,7 +225,9 @@ fn a_run_across_namespaces_survives_a_lost_link_and_refuses_strangers() {
             std::thread::sleep(Duration::from_millis(100));
         }
     };
-    wait_for("a first eval point", &|| !eval_indices(&store).is_empty());
+    wait_for("a first eval point", &|| {
+        !common::eval_indices(&store, RUN).is_empty()
+    });
     let wrong_token = hosts.run(
         3,
         &[
@@ -321,7 +313,9 @@ fn a_run_across_namespaces_survives_a_lost_link_and_refuses_strangers() {
     );
 
     // Actor b's host is cut off for 5 s, an eighth of the way in.
-    wait_for("the sixth eval point", &|| eval_indices(&store).len() >= 6);
+    wait_for("the sixth eval point", &|| {
+        common::eval_indices(&store, RUN).len() >= 6
+    });
     hosts.link(3, false);
     let cut_at = Instant::now();
     let cut_off = hosts.run(

@@ -9,7 +9,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
@@ -24,12 +24,8 @@ const CONFIG: &str = "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impal
      [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 20480\n\
      checkpoint_interval_steps = 40960\n";
 
-fn repo() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap()
-}
-
 fn cluster_script(args: &[&str]) -> Output {
-    Command::new(repo().join("deploy/slurm/one-node-cluster.sh"))
+    Command::new(common::repo().join("deploy/slurm/one-node-cluster.sh"))
         .args(args)
         .output()
         .unwrap()
@@ -81,12 +77,6 @@ impl Drop for Cluster {
     }
 }
 
-fn eval_indices(store: &Path) -> Vec<u64> {
-    Store::open_read_only(store)
-        .and_then(|s| s.eval_matrix(RUN))
-        .map_or(Vec::new(), |m| m.eval_indices)
-}
-
 fn wait_until(
     what: &str,
     limit: Duration,
@@ -130,13 +120,13 @@ fn an_sbatch_run_resumes_after_scancel_and_resubmit_and_after_requeue() {
             "--nodes=1",
             &format!("--output={}/job-%j.out", out.path().display()),
         ])
-        .arg(repo().join("deploy/slurm/maskrl.sbatch"))
+        .arg(common::repo().join("deploy/slurm/maskrl.sbatch"))
         .args(["--actors-per-node", "2", "--learner-cpus", "1"])
         .env("MASKRL_CONFIG", o("ct8.toml"))
         .env("MASKRL_OUT", o("runs"))
         .env("MASKRL_RUN_DIR", &run_dir)
         .env("MASKRL_BIN", env!("CARGO_BIN_EXE_maskrl"))
-        .env("MASKRL_HOME", repo())
+        .env("MASKRL_HOME", common::repo())
         .env("RUST_LOG", "info");
         let done = c.output().unwrap();
         assert!(done.status.success(), "sbatch: {}", common::text(&done));
@@ -157,7 +147,10 @@ fn an_sbatch_run_resumes_after_scancel_and_resubmit_and_after_requeue() {
         "8 eval points in the first job",
         Duration::from_secs(300),
         &log1,
-        || eval_indices(&store).len() >= 8 && run_dir.join("checkpoint/run_state.json").exists(),
+        || {
+            common::eval_indices(&store, RUN).len() >= 8
+                && run_dir.join("checkpoint/run_state.json").exists()
+        },
     );
     cluster.ok("scancel", &[&first]);
     wait_until(
@@ -166,7 +159,7 @@ fn an_sbatch_run_resumes_after_scancel_and_resubmit_and_after_requeue() {
         &log1,
         || cluster.state(&first) == "CANCELLED",
     );
-    let before = eval_indices(&store).len();
+    let before = common::eval_indices(&store, RUN).len();
     assert!(log1().contains("starting"), "{}", log1());
     assert!(
         !log1().contains("done rc="),
@@ -181,7 +174,7 @@ fn an_sbatch_run_resumes_after_scancel_and_resubmit_and_after_requeue() {
         "the resubmitted job to store 6 more points",
         Duration::from_secs(300),
         &log2,
-        || eval_indices(&store).len() >= before + 6,
+        || common::eval_indices(&store, RUN).len() >= before + 6,
     );
     cluster.ok("scontrol", &["requeue", &second]);
     // A requeued job waits out a begin time (minutes) before it runs again; brought forward

@@ -110,6 +110,53 @@ pub fn write_apng(frames: &[Image], delay_ms: u16, path: &Path) -> Result<(), En
     Ok(())
 }
 
+/// Frames of an environment as it goes, for [`write_apng`]: each render enlarged by one
+/// whole factor (fixed at the first frame) up to `size` pixels on its longer side, at most
+/// `max_frames` kept.
+#[derive(Debug)]
+pub struct Recorder {
+    size: usize,
+    max_frames: usize,
+    factor: Option<usize>,
+    frames: Vec<Image>,
+}
+
+impl Recorder {
+    pub fn new(size: usize, max_frames: usize) -> Self {
+        Recorder {
+            size,
+            max_frames,
+            factor: None,
+            frames: Vec::new(),
+        }
+    }
+
+    /// Renders `env` now (nothing once `max_frames` are kept).
+    pub fn record(&mut self, env: &dyn crate::Env) {
+        if self.frames.len() < self.max_frames {
+            let img = env.render_rgb();
+            let size = self.size;
+            let k = *self
+                .factor
+                .get_or_insert_with(|| (size / img.width.max(img.height)).max(1));
+            self.frames.push(img.upscale(k));
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// The frames as an APNG, `delay_ms` apart.
+    pub fn write(&self, delay_ms: u16, path: &Path) -> Result<(), EnvError> {
+        write_apng(&self.frames, delay_ms, path)
+    }
+}
+
 #[cfg(test)]
 mod apng_tests {
     use super::*;

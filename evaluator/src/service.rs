@@ -231,6 +231,14 @@ impl evaluator_server::Evaluator for Queries {
     }
 }
 
+/// [`eval_families`] for a scrape: a store that cannot be read (not made yet, busy) leaves
+/// the families out and is logged, and the rest of the scrape still answers.
+pub fn add_eval_families(target: &QueryTarget, out: &mut Exposition) {
+    if let Err(e) = eval_families(target, out) {
+        tracing::warn!(store = %target.store.display(), error = %e, "metrics: reading the results store");
+    }
+}
+
 /// The run's continual evaluation so far as metric families (`--metrics-listen`): eval points
 /// stored, where the last one was taken, whether the run has finished, and each task's mean
 /// return at the last point. Reads the store once, read-only.

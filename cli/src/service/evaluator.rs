@@ -90,9 +90,7 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
             let target = target.clone();
             let render: Render = Arc::new(move || {
                 let mut out = Exposition::new();
-                if let Err(e) = evaluator::service::eval_families(&target, &mut out) {
-                    tracing::warn!(error = %e, "metrics: reading the results store");
-                }
+                evaluator::service::add_eval_families(&target, &mut out);
                 out.finish()
             });
             let server = MetricsServer::start(addr, render)?;

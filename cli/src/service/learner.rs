@@ -229,10 +229,8 @@ fn learner_metrics(endpoint: LearnerEndpoint, evals: Option<QueryTarget>) -> Ren
     Arc::new(move || {
         let mut out = Exposition::new();
         transport::metrics::learner_families(&endpoint.status(), &mut out);
-        if let Some(target) = &evals
-            && let Err(e) = evaluator::service::eval_families(target, &mut out)
-        {
-            tracing::warn!(error = %e, "metrics: reading the results store");
+        if let Some(target) = &evals {
+            evaluator::service::add_eval_families(target, &mut out);
         }
         out.finish()
     })

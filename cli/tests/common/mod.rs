@@ -67,3 +67,20 @@ pub fn kill_and_resume(
     assert!(resumed.status.success(), "{log}");
     (at, log)
 }
+
+/// The repository's root (deploy/, scripts/).
+// Not every test file reads the repository's files.
+#[allow(dead_code)]
+pub fn repo() -> &'static std::path::Path {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+}
+
+/// The eval indices stored so far for `run` (none while the store is not there yet).
+#[allow(dead_code)]
+pub fn eval_indices(store: &std::path::Path, run: &str) -> Vec<u64> {
+    evaluator::store::Store::open_read_only(store)
+        .and_then(|s| s.eval_matrix(run))
+        .map_or(Vec::new(), |m| m.eval_indices)
+}

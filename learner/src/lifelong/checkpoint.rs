@@ -14,13 +14,15 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
+use nn::Policy;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 
 use transport::tape::TaskTape;
 
-use super::{Position, RunError, Start};
+use super::{Position, RunError, RunPlan, Start};
 use crate::checkpoint::{self as trainer_checkpoint};
 use crate::config::{Algorithm, RunConfig};
 use crate::method::Method;
@@ -99,6 +101,29 @@ pub fn save(
     }
     trainer_checkpoint::save(&run_dir.join(CHECKPOINT_DIR), &trainer.state(), &files)?;
     Ok(())
+}
+
+/// The policy the evaluator evaluates `tasks` with (Progress & Compress: its knowledge base)
+/// as of the newest checkpoint of `plan`'s run, and where that checkpoint stands: a trainer
+/// and method of the plan, restored. For watching or analysing a run; the run is untouched.
+pub fn evaluated_policy(
+    plan: &RunPlan,
+    tasks: &[usize],
+) -> Result<(Arc<dyn Policy>, Start), RunError> {
+    if latest(&plan.dir).is_none() {
+        return Err(RunError::Invalid(format!(
+            "{}: no checkpoint yet",
+            plan.dir.display()
+        )));
+    }
+    let mut trainer = plan.build_trainer()?;
+    let mut method = super::method_for(&plan.cfg);
+    let start = restore(&plan.dir, &plan.cfg, trainer.as_mut(), method.as_mut())?;
+    let policy = match trainer.eval_snapshot(plan.n_tasks, tasks)? {
+        Some(p) => p,
+        None => trainer.snapshot(plan.n_tasks, tasks)?,
+    };
+    Ok((policy, start))
 }
 
 /// Loads the newest checkpoint of `run_dir` into `trainer` and `method`. Without one (killed
