@@ -1,6 +1,7 @@
 //! `maskrl envs ...`
 
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use clap::{Subcommand, ValueEnum};
@@ -40,6 +41,10 @@ pub enum EnvsCommand {
         /// Also write the episodes as an animated PNG (up to 2000 frames, 8 per second).
         #[arg(long)]
         animate: Option<PathBuf>,
+        /// Also write every observation as JSON lines: `{"task", "episode", "t", "action",
+        /// "reward", "done", "obs"}`, `t` 0 the reset (its action `null`).
+        #[arg(long)]
+        trace: Option<PathBuf>,
     },
     /// Replay golden test-vector files; exits non-zero on any mismatch.
     Replay {
@@ -80,7 +85,16 @@ pub fn run(command: EnvsCommand) -> anyhow::Result<()> {
             policy,
             seed,
             animate,
-        } => rollout(&name, task, episodes, policy, seed, animate),
+            trace,
+        } => rollout(
+            &name,
+            task,
+            episodes,
+            policy,
+            seed,
+            animate,
+            trace.as_deref(),
+        ),
         EnvsCommand::Replay {
             files,
             max_mismatches,
@@ -118,7 +132,21 @@ fn rollout(
     policy: Policy,
     seed: u64,
     animate: Option<PathBuf>,
+    trace: Option<&Path>,
 ) -> anyhow::Result<()> {
+    let mut trace = trace
+        .map(|path| {
+            std::fs::File::create(path)
+                .map(std::io::BufWriter::new)
+                .with_context(|| format!("--trace {}", path.display()))
+        })
+        .transpose()?;
+    let mut traced = |line: serde_json::Value| -> anyhow::Result<()> {
+        if let Some(w) = &mut trace {
+            writeln!(w, "{line}").context("writing the trace")?;
+        }
+        Ok(())
+    };
     let mut recorder = animate
         .as_ref()
         .map(|_| envs::render::Recorder::new(256, 2000));
@@ -150,6 +178,10 @@ fn rollout(
         for episode in 0..episodes {
             env.reset(&mut obs);
             record(env.as_ref());
+            traced(serde_json::json!({
+                "task": t, "episode": episode, "t": 0, "action": null,
+                "reward": null, "done": false, "obs": obs,
+            }))?;
             let (mut ret, mut len) = (0.0f32, 0u32);
             loop {
                 let action = match (policy, &space) {
@@ -165,10 +197,18 @@ fn rollout(
                             .with_context(|| format!("`{name}` has no expert policy"))?,
                     ),
                 };
+                let action_json = match action {
+                    Action::Discrete(a) => serde_json::json!(a),
+                    Action::Continuous(a) => serde_json::json!(a),
+                };
                 let s = env.step(action, &mut obs);
                 record(env.as_ref());
                 ret += s.reward;
                 len += 1;
+                traced(serde_json::json!({
+                    "task": t, "episode": episode, "t": len, "action": action_json,
+                    "reward": s.reward, "done": s.done, "obs": obs,
+                }))?;
                 if s.done {
                     break;
                 }
@@ -185,6 +225,9 @@ fn rollout(
             "mean",
             total / episodes as f32
         );
+    }
+    if let Some(mut w) = trace {
+        w.flush().context("writing the trace")?;
     }
     if let (Some(path), Some(recorder)) = (animate, recorder) {
         recorder.write(125, &path)?;

@@ -3,6 +3,7 @@
 mod bench;
 mod enjoy;
 mod envs_cmd;
+mod export;
 mod grid;
 mod metrics;
 mod report;
@@ -42,6 +43,9 @@ enum Command {
     Grid(grid::GridArgs),
     /// Watch a checkpointed policy on one task: its episodes as an animated PNG.
     Enjoy(enjoy::EnjoyArgs),
+    /// A checkpointed policy's weights per task (effective `W ⊙ M`, or plain parameters) as
+    /// one safetensors file, for PyTorch or numpy.
+    Export(export::ExportArgs),
     /// The paper's metrics of runs: TPOT, final per-task eval, time to 75% of optimal,
     /// forward transfer against `--single-task` reference runs.
     Metrics(metrics::MetricsArgs),
@@ -84,6 +88,7 @@ impl Command {
             self,
             Command::Envs { .. }
                 | Command::Enjoy(_)
+                | Command::Export(_)
                 | Command::Metrics(_)
                 | Command::Report { .. }
                 | Command::Status(_)
@@ -131,6 +136,7 @@ fn main() -> anyhow::Result<()> {
         Command::Grid(args) => grid::run(args),
         Command::Metrics(args) => metrics::run(args),
         Command::Enjoy(args) => enjoy::run(args),
+        Command::Export(args) => export::run(args),
         Command::Report { command } => report::run(command),
         Command::Bench { command } => bench::run(command),
         Command::Learner(args) => service::learner::run(args),

@@ -33,6 +33,9 @@ pub struct VecEnv {
     last: Vec<VecStep>,
     /// Scratch: the environments whose step is in flight.
     begun: Vec<usize>,
+    /// Where kept ([`VecEnv::keep_final_obs`]): each environment's last observation of the
+    /// episode its latest step ended.
+    final_obs: Option<Vec<f32>>,
 }
 
 impl VecEnv {
@@ -65,7 +68,21 @@ impl VecEnv {
             running_success: vec![false; n],
             last: vec![VecStep::default(); n],
             begun: Vec::with_capacity(n),
+            final_obs: None,
         }
+    }
+
+    /// Keeps the last observation of every episode that ends (before the automatic reset
+    /// overwrites it), for callers that bootstrap from it (Gymnasium's `final_obs`).
+    pub fn keep_final_obs(mut self) -> Self {
+        self.final_obs = Some(vec![0.0; self.obs.len()]);
+        self
+    }
+
+    /// `[n][obs_len]`: row i is environment i's final observation of the episode its latest
+    /// step ended (stale where that step did not end one); `None` unless kept.
+    pub fn final_obs(&self) -> Option<&[f32]> {
+        self.final_obs.as_deref()
     }
 
     pub fn len(&self) -> usize {
@@ -83,6 +100,11 @@ impl VecEnv {
     /// The current observations, `[n][obs_len]` row-major.
     pub fn obs(&self) -> &[f32] {
         &self.obs
+    }
+
+    /// What each environment's latest step reported.
+    pub fn last_steps(&self) -> &[VecStep] {
+        &self.last
     }
 
     /// Whether each current observation starts an episode.
@@ -171,6 +193,9 @@ impl VecEnv {
             out.episode_return = Some(std::mem::take(&mut self.running_return[i]));
             out.episode_len = Some(std::mem::take(&mut self.running_len[i]));
             out.episode_success = Some(std::mem::take(&mut self.running_success[i]));
+            if let Some(f) = &mut self.final_obs {
+                f[i * self.obs_len..(i + 1) * self.obs_len].copy_from_slice(o);
+            }
             env.reset(o);
         }
         self.first[i] = s.done;

@@ -287,6 +287,10 @@ impl TrainablePolicy for PncTrainer {
         })
     }
 
+    fn evaluated_weight_names(&self) -> Vec<String> {
+        self.net.knowledge_base().param_names()
+    }
+
     /// The KB's 12 tensors.
     fn publish_eval(&self, _tasks: &[usize]) -> Result<Option<PolicyWeights>, Error> {
         Ok(Some(PolicyWeights::Plain {

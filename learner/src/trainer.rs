@@ -76,6 +76,10 @@ pub trait TrainablePolicy {
     fn publish_eval(&self, _tasks: &[usize]) -> Result<Option<PolicyWeights>, Error> {
         Ok(None)
     }
+    /// The names of the tensors that the evaluated weights ([`Self::publish_eval`], else
+    /// [`Self::publish`]) hold, in their order: the masked layers' (`l1`, …, `critic`) for a
+    /// mask method, the parameters' (`l1.weight`, `l1.bias`, …) for a plain network.
+    fn evaluated_weight_names(&self) -> Vec<String>;
     /// Progress & Compress's two columns, for its method ([`crate::pnc`]); `None` for every
     /// other network.
     fn progress_compress(&mut self) -> Option<&mut crate::pnc::PncTrainer> {
@@ -363,6 +367,10 @@ impl TrainablePolicy for Normalised {
             inner,
             normaliser: self.normaliser.clone(),
         })))
+    }
+
+    fn evaluated_weight_names(&self) -> Vec<String> {
+        self.inner.evaluated_weight_names()
     }
 
     fn publish_eval(&self, tasks: &[usize]) -> Result<Option<PolicyWeights>, Error> {
@@ -665,6 +673,10 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Masked<N> {
         Ok(PolicyWeights::from_bank(self.policy.bank(), tasks, &slots)?)
     }
 
+    fn evaluated_weight_names(&self) -> Vec<String> {
+        self.policy.net().masked_names()
+    }
+
     fn snapshot_from(
         &self,
         weights: PolicyWeights,
@@ -810,6 +822,10 @@ impl<N: RowNet + Sync + 'static> TrainablePolicy for Plain<N> {
         Ok(PolicyWeights::Plain {
             params: self.net.params().to_vec(),
         })
+    }
+
+    fn evaluated_weight_names(&self) -> Vec<String> {
+        self.net.param_names()
     }
 
     fn snapshot_from(

@@ -1,7 +1,7 @@
 //! The dependency rule of ARCHITECTURE.md: the leaves `proto envs nn stats`
 //! depend on no other maskrl crate; `transport` only on leaves; the services
-//! `learner actor evaluator` only on leaves and `transport`; the compositions `cli`
-//! and `examples` may depend on anything but `tests`; nothing depends on `tests`.
+//! `learner actor evaluator` only on leaves and `transport`; the compositions `cli`,
+//! `examples` and `python` may depend on anything but `tests`; nothing depends on `tests`.
 //!
 //! The same rule read from the source: each layered crate's `src/` names no
 //! maskrl crate it may not depend on; the numeric crates name none of the
@@ -19,8 +19,9 @@ const LEAVES: &[&str] = &["proto", "envs", "nn", "stats"];
 const SERVICES: &[&str] = &["learner", "actor", "evaluator"];
 /// The links between services.
 const WIRE: &[&str] = &["transport"];
-/// Programs that compose the services (the `maskrl` binary, the library examples).
-const COMPOSITIONS: &[&str] = &["cli", "examples"];
+/// Programs that compose the services (the `maskrl` binary, the library examples, the
+/// Python extension).
+const COMPOSITIONS: &[&str] = &["cli", "examples", "python"];
 /// Support crates any crate may use in `[dev-dependencies]` only.
 const DEV_SUPPORT: &[&str] = &["testkit"];
 

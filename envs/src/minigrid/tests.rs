@@ -56,6 +56,34 @@ fn optimal_actions_reach_the_goal_with_the_spec_return() {
 }
 
 #[test]
+fn vec_env_keeps_the_final_observation_before_the_reset() {
+    let id = "MiniGrid-LavaCrossingS9N2-v0";
+    let mut single = env(id, 860);
+    let mut obs = obs_buf();
+    single.reset(&mut obs);
+    let start = obs.clone();
+    let path = single.optimal_actions(0).unwrap();
+    let make = || Box::new(env(id, 860)) as Box<dyn crate::Env>;
+    let mut vec = crate::VecEnv::new(vec![make(), make()], 86).keep_final_obs();
+    for (t, &a) in path.iter().enumerate() {
+        let s = single.step(Action::Discrete(a as usize), &mut obs);
+        let steps = vec.step_discrete(&[a as usize, 0]).to_vec();
+        assert_eq!(steps[0].done, s.done, "step {t}");
+        if s.done {
+            let finals = vec.final_obs().unwrap();
+            assert_eq!(&finals[..147], &obs[..], "the episode's last observation");
+            assert_ne!(obs, start, "the goal's view is not the start's");
+            assert_eq!(
+                &vec.obs()[..147],
+                &start[..],
+                "the buffer holds the next episode"
+            );
+        }
+    }
+    assert!(crate::VecEnv::new(vec![make()], 0).final_obs().is_none());
+}
+
+#[test]
 fn lava_terminates_without_reward() {
     // LN1/860: the lava column is x = 2, right in front of the start.
     let mut e = env("MiniGrid-LavaCrossingS9N1-v0", 860);

@@ -16,7 +16,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use ndarray::ArrayD;
 use nn::Policy;
+use nn::wire::PolicyWeights;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 
@@ -110,6 +112,16 @@ pub fn evaluated_policy(
     plan: &RunPlan,
     tasks: &[usize],
 ) -> Result<(Arc<dyn Policy>, Start), RunError> {
+    let (trainer, start) = restored_trainer(plan)?;
+    let policy = match trainer.eval_snapshot(plan.n_tasks, tasks)? {
+        Some(p) => p,
+        None => trainer.snapshot(plan.n_tasks, tasks)?,
+    };
+    Ok((policy, start))
+}
+
+/// A trainer of `plan` restored from its run's newest checkpoint (an error without one).
+fn restored_trainer(plan: &RunPlan) -> Result<(Box<dyn TrainablePolicy + Send>, Start), RunError> {
     if latest(&plan.dir).is_none() {
         return Err(RunError::Invalid(format!(
             "{}: no checkpoint yet",
@@ -119,11 +131,78 @@ pub fn evaluated_policy(
     let mut trainer = plan.build_trainer()?;
     let mut method = super::method_for(&plan.cfg);
     let start = restore(&plan.dir, &plan.cfg, trainer.as_mut(), method.as_mut())?;
-    let policy = match trainer.eval_snapshot(plan.n_tasks, tasks)? {
-        Some(p) => p,
-        None => trainer.snapshot(plan.n_tasks, tasks)?,
+    Ok((trainer, start))
+}
+
+/// One task's tensors as the evaluated policy applies them, named by the network.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskWeights {
+    pub task: usize,
+    pub tensors: Vec<(String, ArrayD<f32>)>,
+}
+
+/// The evaluated policy's weights of some tasks, for analysis outside maskrl (`maskrl export`).
+#[derive(Clone, Debug)]
+pub struct EvaluatedWeights {
+    /// `true`: the masked layers' effective weights `W ⊙ M` (no biases); `false`: a plain
+    /// network's parameters (the same for every task; multi-head nets name each task's heads).
+    pub masked: bool,
+    pub tasks: Vec<TaskWeights>,
+    /// The observation statistics inputs are standardised with (CW10), if the run keeps them.
+    pub normaliser: Option<nn::normalise::Normaliser>,
+    pub start: Start,
+}
+
+/// The weights [`evaluated_policy`] evaluates `tasks` with, as of the newest checkpoint of
+/// `plan`'s run, per task and by name. Binary masks are unpacked to `±c · m`.
+pub fn evaluated_weights(plan: &RunPlan, tasks: &[usize]) -> Result<EvaluatedWeights, RunError> {
+    let (trainer, start) = restored_trainer(plan)?;
+    let weights = match trainer.publish_eval(tasks)? {
+        Some(w) => w,
+        None => trainer.publish(tasks)?,
     };
-    Ok((policy, start))
+    let names = trainer.evaluated_weight_names();
+    let (weights, normaliser) = weights.split_normaliser();
+    let (masked, per_task): (bool, Vec<Vec<ArrayD<f32>>>) = match weights {
+        PolicyWeights::Bits { slots, bits, .. } => (
+            true,
+            slots
+                .iter()
+                .map(|&slot| bits.effective_weights(slot))
+                .collect::<Result<_, _>>()
+                .map_err(|e| RunError::Invalid(format!("unpacking the masks: {e}")))?,
+        ),
+        PolicyWeights::Effective { weights, .. } => (true, weights),
+        PolicyWeights::Plain { params } => (false, vec![params; tasks.len()]),
+        PolicyWeights::Normalised { .. } => {
+            return Err(RunError::Invalid(
+                "the published weights hold a normaliser inside a normaliser".into(),
+            ));
+        }
+    };
+    let tasks = tasks
+        .iter()
+        .zip(per_task)
+        .map(|(&task, tensors)| {
+            if tensors.len() != names.len() {
+                return Err(RunError::Invalid(format!(
+                    "task {task}: {} tensors for the network's {} names",
+                    tensors.len(),
+                    names.len()
+                )));
+            }
+            Ok(TaskWeights {
+                task,
+                tensors: names.iter().cloned().zip(tensors).collect(),
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(EvaluatedWeights {
+        masked,
+        tasks,
+        normaliser,
+        start,
+    })
 }
 
 /// Loads the newest checkpoint of `run_dir` into `trainer` and `method`. Without one (killed
