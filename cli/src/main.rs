@@ -5,6 +5,7 @@ mod enjoy;
 mod envs_cmd;
 mod export;
 mod grid;
+mod infer;
 mod metrics;
 mod report;
 mod run;
@@ -46,6 +47,9 @@ enum Command {
     /// A checkpointed policy's weights per task (effective `W ⊙ M`, or plain parameters) as
     /// one safetensors file, for PyTorch or numpy.
     Export(export::ExportArgs),
+    /// Every learned task with its identity hidden (the masks scored by their policies'
+    /// entropy) beside the oracle evaluation: accuracy and returns, a table and a plot.
+    Infer(infer::InferArgs),
     /// The paper's metrics of runs: TPOT, final per-task eval, time to 75% of optimal,
     /// forward transfer against `--single-task` reference runs.
     Metrics(metrics::MetricsArgs),
@@ -89,6 +93,7 @@ impl Command {
             Command::Envs { .. }
                 | Command::Enjoy(_)
                 | Command::Export(_)
+                | Command::Infer(_)
                 | Command::Metrics(_)
                 | Command::Report { .. }
                 | Command::Status(_)
@@ -137,6 +142,7 @@ fn main() -> anyhow::Result<()> {
         Command::Metrics(args) => metrics::run(args),
         Command::Enjoy(args) => enjoy::run(args),
         Command::Export(args) => export::run(args),
+        Command::Infer(args) => infer::run(args),
         Command::Report { command } => report::run(command),
         Command::Bench { command } => bench::run(command),
         Command::Learner(args) => service::learner::run(args),

@@ -104,6 +104,32 @@ impl Curriculum {
         self.tasks[k].label.unwrap_or(k)
     }
 
+    /// Writes task `k`'s one-hot label into the last `label_dim` values of `obs`, an
+    /// observation of this curriculum (what a task-inference hypothesis "task k" sees).
+    pub fn write_label(&self, obs: &mut [f32], k: usize) {
+        self.clear_label(obs);
+        let at = obs.len() - self.label_dim;
+        obs[at + self.label_of(k)] = 1.0;
+    }
+
+    /// Zeroes the label of `obs`, an observation of this curriculum: no task named.
+    pub fn clear_label(&self, obs: &mut [f32]) {
+        let at = obs.len() - self.label_dim;
+        obs[at..].fill(0.0);
+    }
+
+    /// The curriculum a run config's `curriculum` names: a built-in one or a curriculum file;
+    /// `None` for environments without a label (ProcGen, Continual World's own).
+    pub fn of_env_name(name: &str) -> Result<Option<Self>, EnvError> {
+        if let Some(c) = Self::builtin(name) {
+            return Ok(Some(c));
+        }
+        if name.ends_with(".toml") {
+            return Self::load(Path::new(name)).map(Some);
+        }
+        Ok(None)
+    }
+
     fn validate(&self) -> Result<(), EnvError> {
         if self.tasks.is_empty() {
             return Err(EnvError::invalid(
@@ -257,9 +283,7 @@ impl CurriculumEnv {
                 *x = (coef * f64::from(*x)) as f32;
             }
         }
-        let label = &mut obs[self.inner_len..];
-        label.fill(0.0);
-        label[self.curriculum.label_of(self.current)] = 1.0;
+        self.curriculum.write_label(obs, self.current);
     }
 }
 

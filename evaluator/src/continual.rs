@@ -132,7 +132,8 @@ pub fn evaluate_all(
         .collect()
 }
 
-fn argmax(xs: &[f32]) -> usize {
+/// The first maximum, as the greedy evaluator takes it.
+pub(crate) fn argmax(xs: &[f32]) -> usize {
     let mut best = 0;
     for (i, &x) in xs.iter().enumerate() {
         if x > xs[best] {

@@ -49,5 +49,6 @@
 
 pub mod continual;
 pub mod follow;
+pub mod inference;
 pub mod service;
 pub mod store;

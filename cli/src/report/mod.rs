@@ -25,7 +25,7 @@ pub(crate) mod cora;
 mod csv;
 mod masks;
 mod paper;
-mod plots;
+pub(crate) mod plots;
 pub(crate) mod runs;
 mod significance;
 pub(crate) mod table;

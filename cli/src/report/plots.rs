@@ -38,7 +38,7 @@ pub struct PlotsArgs {
 
 /// DejaVu Sans cut to ASCII and a few symbols (see `cli/assets/FONT-LICENSE.txt`).
 const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans-subset.ttf");
-pub(super) const FAMILY: &str = "sans-serif";
+pub(crate) const FAMILY: &str = "sans-serif";
 
 /// Tableau 10: one colour per method, in the methods' order.
 const COLOURS: [RGBColor; 8] = [
@@ -80,8 +80,7 @@ pub(super) fn run(args: PlotsArgs) -> anyhow::Result<usize> {
     if collection.curricula.is_empty() {
         bail!("only single-task reference runs were given: there is no curve to plot");
     }
-    register_font(FAMILY, FontStyle::Normal, FONT)
-        .map_err(|_| anyhow::anyhow!("the bundled font does not parse"))?;
+    use_bundled_font()?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     for c in &collection.curricula {
@@ -117,8 +116,14 @@ pub(super) fn run(args: PlotsArgs) -> anyhow::Result<usize> {
     Ok(collection.n_skipped)
 }
 
+/// Lays text out with the bundled font ([`FAMILY`]).
+pub(crate) fn use_bundled_font() -> anyhow::Result<()> {
+    register_font(FAMILY, FontStyle::Normal, FONT)
+        .map_err(|_| anyhow::anyhow!("the bundled font does not parse"))
+}
+
 /// Writes `DIR/NAME.svg` and `DIR/NAME.png` and prints their paths.
-pub(super) fn write_both(
+pub(crate) fn write_both(
     dir: &Path,
     name: &str,
     (w, h): (u32, u32),

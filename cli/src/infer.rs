@@ -1,0 +1,363 @@
+//! `maskrl infer RUN_DIR`: every learned task evaluated with its identity hidden
+//! ([`evaluator::inference`]) beside the oracle evaluation that is told it: per task the
+//! inference accuracy, the step the choice settled, and the mean return of both; as a table,
+//! `task-inference.csv` (and every episode in `task-inference-episodes.csv`) and a plot
+//! (`task-inference.{svg,png}`).
+
+use std::collections::BTreeSet;
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use anyhow::{Context, ensure};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use envs::curriculum::Curriculum;
+use evaluator::continual::{EpisodeRule, episode_stream, evaluate_task};
+use evaluator::inference::{InferenceRule, InferredEpisode, Score, evaluate_task_inferred};
+use learner::lifelong::RunPlan;
+use learner::lifelong::checkpoint;
+
+use crate::report::plots::{FAMILY, use_bundled_font, write_both};
+
+#[derive(clap::Args)]
+pub struct InferArgs {
+    /// A run folder with a checkpoint (finished or not).
+    run: PathBuf,
+    /// Episodes per task, for the oracle and for inference alike.
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// What a mask is scored by: its policy's entropy (the most confident wins) or its value
+    /// estimate (the most hopeful wins).
+    #[arg(long, value_enum, default_value_t = ScoreArg::Entropy)]
+    score: ScoreArg,
+    /// Steps at the start of each episode over which every learned mask is scored.
+    #[arg(long, default_value_t = 3)]
+    scoring_steps: usize,
+    /// Score the masks on observations without a task label (by default each sees its own;
+    /// the chosen mask always acts with its own).
+    #[arg(long)]
+    score_unlabelled: bool,
+    /// Across a task's episodes, drop a candidate whose episode was worth less than this
+    /// (a deployed agent meeting one unknown task again and again); the table's `first ok`
+    /// is the first episode worth at least it.
+    #[arg(long)]
+    eliminate_below: Option<f64>,
+    /// Folder for the CSV and the plot; default RUN_DIR.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ScoreArg {
+    Entropy,
+    Value,
+}
+
+/// One task's results.
+struct Row {
+    task: usize,
+    name: String,
+    oracle: f64,
+    inferred: Vec<InferredEpisode>,
+}
+
+impl Row {
+    fn inferred_mean(&self) -> f64 {
+        mean(self.inferred.iter().map(|e| e.value))
+    }
+    fn accuracy(&self) -> f64 {
+        mean(
+            self.inferred
+                .iter()
+                .map(|e| f64::from(u8::from(e.chosen == self.task))),
+        )
+    }
+    fn decided_at(&self) -> f64 {
+        mean(self.inferred.iter().map(|e| e.decided_at as f64))
+    }
+    /// The first episode worth at least `threshold` (what elimination is after), if any.
+    fn first_reaching(&self, threshold: f64) -> Option<usize> {
+        self.inferred.iter().position(|e| e.value >= threshold)
+    }
+}
+
+fn mean(xs: impl Iterator<Item = f64>) -> f64 {
+    let (n, s) = xs.fold((0usize, 0.0), |(n, s), x| (n + 1, s + x));
+    if n == 0 { f64::NAN } else { s / n as f64 }
+}
+
+pub fn run(args: InferArgs) -> anyhow::Result<()> {
+    ensure!(args.episodes > 0, "--episodes 0: nothing to evaluate");
+    ensure!(
+        args.scoring_steps > 0,
+        "--scoring-steps 0: the masks need at least one observation to be scored on"
+    );
+    let (cfg, run_id) = crate::run::stored_config(&args.run)?;
+    let plan = RunPlan::new(cfg, run_id, args.run.clone())?;
+    let all: Vec<usize> = (0..plan.n_tasks).collect();
+    let (policy, at) = checkpoint::evaluated_policy(&plan, &all)?;
+    let learned: BTreeSet<usize> = plan.tasks[..at.position.next_task.min(plan.tasks.len())]
+        .iter()
+        .copied()
+        .collect();
+    ensure!(
+        !learned.is_empty(),
+        "{}: no task has finished training yet",
+        args.run.display()
+    );
+    let candidates: Vec<usize> = learned.iter().copied().collect();
+    let curriculum = Curriculum::of_env_name(&plan.cfg.curriculum)?;
+    let relabel = |obs: &mut [f32], k: Option<usize>| match (&curriculum, k) {
+        (Some(c), Some(k)) => c.write_label(obs, k),
+        (Some(c), None) => c.clear_label(obs),
+        (None, _) => {}
+    };
+    let mut env = envs::registry::make(&plan.cfg.curriculum)?;
+    let rule = EpisodeRule {
+        episodes: args.episodes,
+        ..crate::run::eval_settings(&plan.cfg)
+    };
+    let inference = InferenceRule {
+        score: match args.score {
+            ScoreArg::Entropy => Score::Entropy,
+            ScoreArg::Value => Score::Value,
+        },
+        scoring_steps: args.scoring_steps,
+        score_with_own_label: !args.score_unlabelled,
+        eliminate_below: args.eliminate_below,
+    };
+    let mut rows = Vec::new();
+    for &task in &candidates {
+        let mut rng = episode_stream(rule.seed, 0, task);
+        let oracle = evaluate_task(policy.as_ref(), env.as_mut(), task, &rule, &mut rng)
+            .with_context(|| format!("the oracle episodes of task {task}"))?;
+        let inferred = evaluate_task_inferred(
+            policy.as_ref(),
+            env.as_mut(),
+            task,
+            &candidates,
+            &relabel,
+            &rule,
+            &inference,
+        )
+        .with_context(|| format!("the inferred episodes of task {task}"))?;
+        rows.push(Row {
+            task,
+            name: env.task_name(task),
+            oracle: mean(oracle.into_iter()),
+            inferred,
+        });
+    }
+
+    println!(
+        "{} at global step {}: {} learned tasks, {} episodes each, {} scoring steps by {}{}",
+        plan.run_id,
+        at.position.global_step,
+        candidates.len(),
+        args.episodes,
+        args.scoring_steps,
+        match args.score {
+            ScoreArg::Entropy => "entropy",
+            ScoreArg::Value => "value",
+        },
+        match args.eliminate_below {
+            Some(t) => format!(", candidates dropped below {t}"),
+            None => String::new(),
+        }
+    );
+    println!(
+        "{:<6} {:<20} {:>8} {:>9} {:>9} {:>11} {:>10}",
+        "task", "name", "oracle", "inferred", "accuracy", "decided at", "first ok"
+    );
+    let mut csv = String::from(
+        "task,name,oracle_mean,inferred_mean,accuracy,mean_decided_at,first_ok_episode\n",
+    );
+    for r in &rows {
+        let first_ok = args
+            .eliminate_below
+            .and_then(|t| r.first_reaching(t))
+            .map_or(String::new(), |e| e.to_string());
+        println!(
+            "{:<6} {:<20} {:>8.3} {:>9.3} {:>9.2} {:>11.2} {:>10}",
+            r.task,
+            r.name,
+            r.oracle,
+            r.inferred_mean(),
+            r.accuracy(),
+            r.decided_at(),
+            first_ok
+        );
+        writeln!(
+            csv,
+            "{},{},{},{},{},{},{first_ok}",
+            r.task,
+            r.name,
+            r.oracle,
+            r.inferred_mean(),
+            r.accuracy(),
+            r.decided_at()
+        )?;
+    }
+    let overall = |f: fn(&Row) -> f64| mean(rows.iter().map(f));
+    println!(
+        "{:<6} {:<20} {:>8.3} {:>9.3} {:>9.2} {:>11.2}",
+        "mean",
+        "",
+        overall(|r| r.oracle),
+        overall(Row::inferred_mean),
+        overall(Row::accuracy),
+        overall(Row::decided_at)
+    );
+    let out = args.out.unwrap_or_else(|| plan.dir.clone());
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let mut episodes = String::from("task,episode,chosen,value,decided_at,candidates\n");
+    for r in &rows {
+        for (i, e) in r.inferred.iter().enumerate() {
+            writeln!(
+                episodes,
+                "{},{i},{},{},{},{}",
+                r.task, e.chosen, e.value, e.decided_at, e.candidates
+            )?;
+        }
+    }
+    for (name, text) in [
+        ("task-inference.csv", csv),
+        ("task-inference-episodes.csv", episodes),
+    ] {
+        let path = out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+        println!("{}", path.display());
+    }
+    use_bundled_font()?;
+    let title = format!(
+        "{}: task inference ({} scoring steps by {}) vs the oracle",
+        plan.run_id,
+        args.scoring_steps,
+        match args.score {
+            ScoreArg::Entropy => "entropy",
+            ScoreArg::Value => "value",
+        }
+    );
+    write_both(
+        &out,
+        "task-inference",
+        (1200, 480),
+        |root| draw(root, &title, &rows),
+        |root| draw(root, &title, &rows),
+    )
+}
+
+/// Left: oracle and inferred mean return per task; right: inference accuracy per task.
+fn draw<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    rows: &[Row],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let (top, body) = root.split_vertically(40);
+    top.draw(&Text::new(title.to_owned(), (16, 10), (FAMILY, 18)))?;
+    let (left, right) = body.split_horizontally(760);
+    let n = rows.len() as f64;
+    let values = rows
+        .iter()
+        .flat_map(|r| [r.oracle, r.inferred_mean()])
+        .filter(|v| v.is_finite());
+    let (lo, hi) = values.fold((0.0f64, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    let hi = if hi - lo < 1e-9 { lo + 1.0 } else { hi * 1.1 };
+    let oracle_colour = RGBColor(31, 119, 180);
+    let inferred_colour = RGBColor(255, 127, 14);
+    let mut chart = ChartBuilder::on(&left)
+        .margin(10)
+        .x_label_area_size(36)
+        .y_label_area_size(52)
+        .build_cartesian_2d(-0.5..n - 0.5, lo..hi)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(rows.len())
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rows.len() {
+                (rows[i as usize].task + 1).to_string()
+            } else {
+                String::new()
+            }
+        })
+        .x_desc("task")
+        .y_desc("mean episode return")
+        .label_style((FAMILY, 12))
+        .axis_desc_style((FAMILY, 13))
+        .draw()?;
+    for (i, r) in rows.iter().enumerate() {
+        let x = i as f64;
+        chart.draw_series([
+            Rectangle::new(
+                [(x - 0.38, 0.0), (x - 0.02, r.oracle)],
+                oracle_colour.filled(),
+            ),
+            Rectangle::new(
+                [(x + 0.02, 0.0), (x + 0.38, r.inferred_mean())],
+                inferred_colour.filled(),
+            ),
+        ])?;
+    }
+    chart
+        .draw_series([Rectangle::new(
+            [(0.0, 0.0), (0.0, 0.0)],
+            oracle_colour.filled(),
+        )])?
+        .label("oracle (task given)")
+        .legend(move |(x, y)| {
+            Rectangle::new([(x, y - 5), (x + 12, y + 5)], oracle_colour.filled())
+        });
+    chart
+        .draw_series([Rectangle::new(
+            [(0.0, 0.0), (0.0, 0.0)],
+            inferred_colour.filled(),
+        )])?
+        .label("task inferred")
+        .legend(move |(x, y)| {
+            Rectangle::new([(x, y - 5), (x + 12, y + 5)], inferred_colour.filled())
+        });
+    chart
+        .configure_series_labels()
+        .label_font((FAMILY, 12))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+
+    let mut acc = ChartBuilder::on(&right)
+        .margin(10)
+        .x_label_area_size(36)
+        .y_label_area_size(52)
+        .build_cartesian_2d(-0.5..n - 0.5, 0.0..1.05)?;
+    acc.configure_mesh()
+        .disable_x_mesh()
+        .x_labels(rows.len())
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rows.len() {
+                (rows[i as usize].task + 1).to_string()
+            } else {
+                String::new()
+            }
+        })
+        .x_desc("task")
+        .y_desc("inference accuracy")
+        .label_style((FAMILY, 12))
+        .axis_desc_style((FAMILY, 13))
+        .draw()?;
+    acc.draw_series(rows.iter().enumerate().map(|(i, r)| {
+        let x = i as f64;
+        Rectangle::new(
+            [(x - 0.3, 0.0), (x + 0.3, r.accuracy())],
+            inferred_colour.filled(),
+        )
+    }))?;
+    root.present()?;
+    Ok(())
+}

@@ -1,0 +1,214 @@
+//! Task inference without an oracle: act on a task whose identity is not given.
+//!
+//! SupSup (Wortsman et al., 2020) picks, among the learned masks, the one whose output is the
+//! most confident on the data at hand. Here, for RL: over the first `scoring_steps` steps of an
+//! episode every candidate task k sees the observation as it would under task k (its own
+//! one-hot label written in, [`Relabel`]), and a [`Score`] is summed (its policy's entropy, or
+//! minus its value estimate); the agent acts greedily with the candidate of the lowest sum so
+//! far and keeps the lowest one after the scoring steps. Every episode infers anew. With `eliminate_below`, a deployed agent that
+//! meets the same unknown task episode after episode also learns from its returns: a
+//! candidate whose episode scored below the threshold is not tried again (unless it is the
+//! last). The learner is untouched; this is an evaluation mode.
+
+use ndarray::ArrayView2;
+
+use envs::{Action, Env};
+use nn::{ActionDist, Policy};
+
+use crate::continual::{EpisodeRule, EpisodeValue, EvalError, argmax};
+
+/// Writes "the observation as task k would show it" (its label) into an observation; `None`:
+/// as no task would (the label cleared).
+pub type Relabel<'a> = &'a dyn Fn(&mut [f32], Option<usize>);
+
+/// What a candidate is scored by on each observation (the lowest sum wins).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Score {
+    /// The entropy of its policy: the most confident mask (SupSup's criterion).
+    #[default]
+    Entropy,
+    /// Minus its value estimate: the mask that expects the most return here.
+    Value,
+}
+
+/// How the tasks are inferred.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InferenceRule {
+    pub score: Score,
+    /// Steps at the start of each episode over which every remaining candidate is scored.
+    pub scoring_steps: usize,
+    /// Score every candidate on the observation with its own label (`true`) or with none;
+    /// the chosen one always acts with its own.
+    pub score_with_own_label: bool,
+    /// Across the episodes of one task: drop a candidate whose episode was worth less.
+    pub eliminate_below: Option<f64>,
+}
+
+/// One episode under inference.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InferredEpisode {
+    /// The candidate acted with after the scoring steps.
+    pub chosen: usize,
+    /// The episode's worth (return or success), as [`EpisodeRule::value`] says.
+    pub value: f64,
+    /// The step at which the final choice was first made (0: the first observation decided).
+    pub decided_at: usize,
+    /// Candidates left when the episode began.
+    pub candidates: usize,
+}
+
+/// `rule.episodes` episodes of `task` with its identity hidden: each infers a task among
+/// `candidates` (the learned ones) as the module says. Categorical policies only (the
+/// entropy of a Gaussian head barely depends on the state).
+pub fn evaluate_task_inferred(
+    policy: &dyn Policy,
+    env: &mut dyn Env,
+    task: usize,
+    candidates: &[usize],
+    relabel: Relabel<'_>,
+    rule: &EpisodeRule,
+    inference: &InferenceRule,
+) -> Result<Vec<InferredEpisode>, EvalError> {
+    if !matches!(policy.action_dist(), ActionDist::Categorical { .. }) {
+        return Err(EvalError::Policy(nn::Error::value(
+            "task inference",
+            "a Gaussian policy",
+            "needs a categorical policy (CT-graph, Minigrid, ProcGen)",
+        )));
+    }
+    if candidates.is_empty() {
+        return Err(EvalError::Policy(nn::Error::value(
+            "candidates",
+            "[]",
+            "task inference needs at least one learned task",
+        )));
+    }
+    env.set_task(task)?;
+    let obs_len = env.obs_spec().len();
+    let mut obs = vec![0.0f32; obs_len];
+    let mut input = vec![0.0f32; obs_len];
+    let mut alive: Vec<usize> = candidates.to_vec();
+    let mut out = Vec::with_capacity(rule.episodes);
+    for _ in 0..rule.episodes {
+        env.reset(&mut obs);
+        let mut score = vec![0.0f64; alive.len()];
+        let mut current = 0usize;
+        let mut decided_at = 0usize;
+        let (mut ret, mut success) = (0.0f64, false);
+        for t in 0..rule.max_steps {
+            let logits = if t < inference.scoring_steps {
+                let mut chosen_logits = Vec::new();
+                let mut all = Vec::with_capacity(alive.len());
+                let label = |k| inference.score_with_own_label.then_some(k);
+                for (i, &k) in alive.iter().enumerate() {
+                    let (l, value) = outputs_under(policy, &obs, &mut input, k, label(k), relabel)?;
+                    score[i] += match inference.score {
+                        Score::Entropy => categorical_entropy(&l),
+                        Score::Value => -f64::from(value),
+                    };
+                    all.push(l);
+                }
+                let best = argmin(&score);
+                if best != current {
+                    current = best;
+                    decided_at = t;
+                }
+                if inference.score_with_own_label {
+                    std::mem::swap(&mut chosen_logits, &mut all[current]);
+                    chosen_logits
+                } else {
+                    let k = alive[current];
+                    outputs_under(policy, &obs, &mut input, k, Some(k), relabel)?.0
+                }
+            } else {
+                let k = alive[current];
+                outputs_under(policy, &obs, &mut input, k, Some(k), relabel)?.0
+            };
+            let s = env.step(Action::Discrete(argmax(&logits)), &mut obs);
+            ret += f64::from(s.reward);
+            success |= s.success;
+            if s.done {
+                break;
+            }
+        }
+        let value = match rule.value {
+            EpisodeValue::Return => ret,
+            EpisodeValue::Success => f64::from(u8::from(success)),
+        };
+        let chosen = alive[current];
+        out.push(InferredEpisode {
+            chosen,
+            value,
+            decided_at,
+            candidates: alive.len(),
+        });
+        if let Some(threshold) = inference.eliminate_below
+            && value < threshold
+            && alive.len() > 1
+        {
+            alive.retain(|&k| k != chosen);
+        }
+    }
+    Ok(out)
+}
+
+/// Mask `k`'s logits and value for `obs` labelled as `label` says.
+fn outputs_under(
+    policy: &dyn Policy,
+    obs: &[f32],
+    input: &mut [f32],
+    k: usize,
+    label: Option<usize>,
+    relabel: Relabel<'_>,
+) -> Result<(Vec<f32>, f32), EvalError> {
+    input.copy_from_slice(obs);
+    relabel(input, label);
+    if let Some(n) = policy.normaliser() {
+        n.standardise(input)?;
+    }
+    let view = ArrayView2::from_shape((1, input.len()), &*input).expect("one observation");
+    let (out, values) = policy.infer(k, view)?;
+    Ok((out.row(0).to_vec(), values[0]))
+}
+
+/// The entropy (nats) of softmax(`logits`), computed stably in f64.
+pub fn categorical_entropy(logits: &[f32]) -> f64 {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    let z: f64 = logits.iter().map(|&l| (l as f64 - max).exp()).sum();
+    let log_z = z.ln();
+    logits
+        .iter()
+        .map(|&l| {
+            let log_p = l as f64 - max - log_z;
+            -log_p.exp() * log_p
+        })
+        .sum()
+}
+
+/// The first minimum.
+fn argmin(xs: &[f64]) -> usize {
+    let mut best = 0;
+    for (i, &x) in xs.iter().enumerate() {
+        if x < xs[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn entropy_of_uniform_and_peaked_logits() {
+        let uniform = categorical_entropy(&[0.0, 0.0, 0.0]);
+        assert!((uniform - 3f64.ln()).abs() < 1e-12);
+        let peaked = categorical_entropy(&[50.0, 0.0, 0.0]);
+        assert!(peaked < 1e-18);
+        // Shift invariance, and no overflow at large logits.
+        let a = categorical_entropy(&[1.0, 2.0, 3.0]);
+        let b = categorical_entropy(&[1001.0, 1002.0, 1003.0]);
+        assert!((a - b).abs() < 1e-12);
+    }
+}
