@@ -91,6 +91,11 @@ pub struct RunConfig {
     /// Mask binarisation (mask methods only).
     #[serde(default)]
     pub mask_kind: MaskKindConfig,
+    /// What a new MASK LC/BLC task's scores are combined with: `all-masks` (the paper, one β
+    /// coefficient per earlier task) or `running-average` (appendix G1, SPEC §1.11: the mean
+    /// of the earlier tasks' consolidated scores, two coefficients per layer). Default off.
+    #[serde(default)]
+    pub mask_combine: nn::maskbank::Combine,
     /// Run seed; seeds the network, the workers' environments and minibatch shuffles
     /// (86 for the listed CT/MG runs, SPEC §3.8).
     #[serde(default = "defaults::seed")]

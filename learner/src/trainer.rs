@@ -12,7 +12,7 @@ use rand_pcg::Pcg64;
 use nn::arch::{
     CwConfig, GaussianActorCritic, MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig,
 };
-use nn::maskbank::{MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
+use nn::maskbank::{Combine, MaskBank, MaskBankConfig, MaskKind, MaskMethod, UnseenTaskPolicy};
 use nn::optim::{Adam, AdamConfig, ParamGrad, Rmsprop, RmspropConfig, all_params, clip_grad_norm};
 use nn::policy::{MaskedPolicy, ZeroGrad};
 use nn::wire::PolicyWeights;
@@ -227,11 +227,28 @@ impl Optimiser {
     }
 }
 
+/// How a mask method's bank forms its masks: the binarisation and, for LC/BLC, what a new
+/// task is combined with. A bare [`MaskKindConfig`] means the paper's combination.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MaskOptions {
+    pub kind: MaskKindConfig,
+    pub combine: Combine,
+}
+
+impl From<MaskKindConfig> for MaskOptions {
+    fn from(kind: MaskKindConfig) -> Self {
+        MaskOptions {
+            kind,
+            combine: Combine::AllMasks,
+        }
+    }
+}
+
 /// Builds the network and optimiser for `method` on observations of width `obs_dim` (a
 /// curriculum of `n_tasks` tasks: EWC_MH has a head set per task).
 pub fn for_method(
     method: Method,
-    mask_kind: MaskKindConfig,
+    mask: impl Into<MaskOptions>,
     (obs_dim, n_actions, n_tasks): (usize, usize, usize),
     seed: u64,
     optimiser: impl Into<OptimiserSpec>,
@@ -246,7 +263,7 @@ pub fn for_method(
         let net = MlpActorCritic::plain(config, method.heads(n_tasks), &mut rng)?;
         return Ok(Box::new(Plain::new(net, optimiser)));
     };
-    let bank = ppo_code_bank(mask_method, mask_kind, seed);
+    let bank = ppo_code_bank(mask_method, mask.into(), seed);
     let net = MlpActorCritic::masked(config)?;
     Ok(Box::new(Masked::new(net, bank, optimiser, Vec::new())?))
 }
@@ -256,7 +273,7 @@ pub fn for_method(
 /// one); as the ProcGen code, an unseen task uses its own slot and β rows start at zero.
 pub fn for_procgen(
     method: Method,
-    mask_kind: MaskKindConfig,
+    mask: impl Into<MaskOptions>,
     seed: u64,
     optimiser: impl Into<OptimiserSpec>,
     slots: Vec<usize>,
@@ -270,12 +287,14 @@ pub fn for_procgen(
         let plain = Plain::new(net, optimiser).with_threads(Threads::all_cores());
         return Ok(Box::new(plain));
     };
+    let mask = mask.into();
     let bank = MaskBankConfig {
         method: mask_method,
-        kind: mask_kind_of(mask_kind),
+        kind: mask_kind_of(mask.kind),
         seed,
         unseen_task_policy: UnseenTaskPolicy::OwnSlot,
         init_beta_on_new_task: false,
+        combine: mask.combine,
     };
     let net = NatureCnn::masked(config)?;
     Ok(Box::new(Masked::new(net, bank, optimiser, slots)?))
@@ -287,7 +306,7 @@ pub fn for_procgen(
 /// unseen tasks use mask 0 and new tasks initialise their β row.
 pub fn for_cw(
     method: Method,
-    mask_kind: MaskKindConfig,
+    mask: impl Into<MaskOptions>,
     (obs_dim, action_dim, n_tasks): (usize, usize, usize),
     seed: u64,
     optimiser: impl Into<OptimiserSpec>,
@@ -303,7 +322,7 @@ pub fn for_cw(
         let net = GaussianActorCritic::plain(config, method.heads(n_tasks), &mut rng)?;
         return Ok(Box::new(Plain::new(net, optimiser)));
     };
-    let bank = ppo_code_bank(mask_method, mask_kind, seed);
+    let bank = ppo_code_bank(mask_method, mask.into(), seed);
     let net = GaussianActorCritic::masked(config)?;
     Ok(Box::new(Masked::new(net, bank, optimiser, Vec::new())?))
 }
@@ -471,13 +490,14 @@ impl Normalised {
 
 /// The bank of mask-lrl's PPO code (CT, MG, CW10): unseen tasks use mask 0, new tasks
 /// initialise their β row.
-fn ppo_code_bank(method: MaskMethod, kind: MaskKindConfig, seed: u64) -> MaskBankConfig {
+fn ppo_code_bank(method: MaskMethod, mask: MaskOptions, seed: u64) -> MaskBankConfig {
     MaskBankConfig {
         method,
-        kind: mask_kind_of(kind),
+        kind: mask_kind_of(mask.kind),
         seed,
         unseen_task_policy: UnseenTaskPolicy::MaskZero,
         init_beta_on_new_task: true,
+        combine: mask.combine,
     }
 }
 

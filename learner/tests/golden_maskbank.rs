@@ -226,6 +226,7 @@ fn check_file(path: &Path, revisits: bool, failures: &mut Vec<String>) {
         seed: 0,
         unseen_task_policy: UnseenTaskPolicy::MaskZero,
         init_beta_on_new_task: true,
+        combine: Default::default(),
     };
     let n_layers = v.shapes.len();
     let backbone = (0..n_layers)

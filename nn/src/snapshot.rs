@@ -12,7 +12,8 @@
 //! `__metadata__` (all values are strings; lists and records are JSON):
 //! `format` = `maskrl.maskbank`, `format_version` = `1`, `method` (`ri`/`lc`/`blc`),
 //! `kind` (`binary`/`continuous`), `seed`, `unseen_task_policy` (`mask_zero`/`own_slot`),
-//! `init_beta_on_new_task` (`true`/`false`), `layer_shapes` (`[[out, in, ...], ...]`),
+//! `init_beta_on_new_task` (`true`/`false`), `combine` (`all-masks`/`running-average`; absent:
+//! `all-masks`), `layer_shapes` (`[[out, in, ...], ...]`),
 //! `n_slots`, `task_ids` (trained tasks in the order their first visit ended; n_learned is
 //! its length), `seen_tasks`, `current_visit` (`null` or `{"task":k,"first_visit":b}`), and
 //! `param.{name}` for every plain parameter passed in by name.
@@ -29,8 +30,8 @@ use serde::de::DeserializeOwned;
 
 use crate::backbone;
 use crate::maskbank::{
-    LayerBank, MaskBank, MaskBankConfig, MaskKind, MaskMethod, TrainingVisit, UnseenTaskPolicy,
-    beta_len, beta_row_offset,
+    Combine, LayerBank, MaskBank, MaskBankConfig, MaskKind, MaskMethod, TrainingVisit,
+    UnseenTaskPolicy, beta_len, beta_row_offset,
 };
 
 /// The `format` metadata value of a mask-bank snapshot.
@@ -247,6 +248,11 @@ fn parse(bytes: &[u8]) -> Result<Snapshot, SnapshotErrorKind> {
         seed: meta.json("seed")?,
         unseen_task_policy: meta.json_str::<UnseenTaskPolicy>("unseen_task_policy")?,
         init_beta_on_new_task: meta.json("init_beta_on_new_task")?,
+        // Absent in snapshots written before appendix G1 existed: the paper's combination.
+        combine: match meta.0.contains_key("combine") {
+            true => meta.json_str::<Combine>("combine")?,
+            false => Combine::AllMasks,
+        },
     };
     let layer_shapes: Vec<Vec<usize>> = meta.json("layer_shapes")?;
     let n_slots: usize = meta.json("n_slots")?;
@@ -325,6 +331,7 @@ fn header(bank: &MaskBank) -> HashMap<String, String> {
             "init_beta_on_new_task".to_string(),
             config.init_beta_on_new_task.to_string(),
         ),
+        ("combine".to_string(), bare(&config.combine)),
         ("layer_shapes".to_string(), json(&bank.layer_shapes())),
         ("n_slots".to_string(), bank.n_slots().to_string()),
         ("task_ids".to_string(), json(&bank.trained_tasks())),

@@ -70,6 +70,7 @@ fn normalised_weights_round_trip_and_act_identically() {
         seed: 9,
         unseen_task_policy: UnseenTaskPolicy::MaskZero,
         init_beta_on_new_task: true,
+        combine: Default::default(),
     };
     let mut policy =
         MaskedPolicy::new(GaussianActorCritic::masked(CwConfig::cw10()).unwrap(), bank).unwrap();

@@ -220,6 +220,7 @@ fn memory_per_task_matches_spec_table() {
             seed: 0,
             unseen_task_policy: UnseenTaskPolicy::MaskZero,
             init_beta_on_new_task: true,
+            combine: Default::default(),
         };
         let bank = MaskBank::new(config, &shapes).unwrap();
         let m = bank.memory_per_task();

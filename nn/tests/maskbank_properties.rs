@@ -76,6 +76,7 @@ proptest! {
     ) {
         let config = MaskBankConfig {
             method, kind, seed, unseen_task_policy: UnseenTaskPolicy::OwnSlot, init_beta_on_new_task: init_beta,
+            combine: Default::default(),
         };
         let mut grown = MaskBank::new(config, &small_shapes()).unwrap();
         let mut preallocated = MaskBank::new(config, &small_shapes()).unwrap();

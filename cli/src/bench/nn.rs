@@ -276,6 +276,7 @@ fn binary(method: MaskMethod, unseen_task_policy: UnseenTaskPolicy) -> MaskBankC
         seed: SEED,
         unseen_task_policy,
         init_beta_on_new_task: true,
+        combine: Default::default(),
     }
 }
 
@@ -436,6 +437,7 @@ impl Frames {
 fn procgen_bank() -> MaskBankConfig {
     MaskBankConfig {
         init_beta_on_new_task: false,
+        combine: Default::default(),
         ..binary(MaskMethod::Ri, UnseenTaskPolicy::OwnSlot)
     }
 }

@@ -164,7 +164,17 @@ pub(super) fn beta_heatmaps(bank: &MaskBank, names: &[String]) -> anyhow::Result
             let cells = rows
                 .iter()
                 .map(|&k| {
-                    let b = stats::masks::softmax(bank.beta_row(layer, k)?)?;
+                    let b = match bank.config().combine {
+                        nn::maskbank::Combine::AllMasks => {
+                            stats::masks::softmax(bank.beta_row(layer, k)?)?
+                        }
+                        // Two coefficients spread over the slots as the combination uses them.
+                        nn::maskbank::Combine::RunningAverage => bank
+                            .slot_weights(layer, k)?
+                            .into_iter()
+                            .map(f64::from)
+                            .collect(),
+                    };
                     Ok((0..n_cols).map(|j| b.get(j).copied()).collect())
                 })
                 .collect::<anyhow::Result<_>>()?;
@@ -353,6 +363,7 @@ mod tests {
             seed: 3,
             unseen_task_policy: UnseenTaskPolicy::MaskZero,
             init_beta_on_new_task: true,
+            combine: Default::default(),
         };
         let mut bank = MaskBank::new(config, &[vec![6, 4], vec![3, 6]]).unwrap();
         for k in 0..n_tasks {
@@ -423,6 +434,7 @@ mod tests {
             seed: 3,
             unseen_task_policy: UnseenTaskPolicy::MaskZero,
             init_beta_on_new_task: true,
+            combine: Default::default(),
         };
         let shapes = MlpConfig::ctgraph_minigrid(152).masked_shapes();
         let bank = MaskBank::new(config, &shapes).unwrap();

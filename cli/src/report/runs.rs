@@ -137,7 +137,7 @@ pub(crate) fn method_label(config: &RunConfig) -> String {
         Method::Clear => "clear",
         Method::Pnc => "pnc",
     };
-    match (config.method, config.mask_kind) {
+    let label = match (config.method, config.mask_kind) {
         (
             Method::Ppo
             | Method::EwcSh
@@ -150,6 +150,13 @@ pub(crate) fn method_label(config: &RunConfig) -> String {
         (_, kind) if kind == config.paper_mask_kind() => name.to_owned(),
         (_, MaskKindConfig::Continuous) => format!("{name}-continuous"),
         (_, MaskKindConfig::Binary) => format!("{name}-binary"),
+    };
+    // Appendix G1 is a variant of LC/BLC, told apart from the paper's in names and tables.
+    match (config.method, config.mask_combine) {
+        (Method::MaskLc | Method::MaskBlc, nn::maskbank::Combine::RunningAverage) => {
+            format!("{label}-ravg")
+        }
+        _ => label,
     }
 }
 

@@ -188,6 +188,10 @@ pub fn build_trainer(
     cfg: &RunConfig,
     shape: &CurriculumShape,
 ) -> Result<Box<dyn TrainablePolicy + Send>, RunError> {
+    let mask = crate::trainer::MaskOptions {
+        kind: cfg.mask_kind,
+        combine: cfg.mask_combine,
+    };
     let mut optimiser: OptimiserSpec = match cfg.algorithm {
         Algorithm::Ppo => (&cfg.ppo).into(),
         Algorithm::Impala => (&cfg.impala).into(),
@@ -214,12 +218,12 @@ pub fn build_trainer(
                 cfg.seed,
             )?)
         } else {
-            for_procgen(cfg.method, cfg.mask_kind, cfg.seed, optimiser, slots)?
+            for_procgen(cfg.method, mask, cfg.seed, optimiser, slots)?
         }
     } else if shape.action_dim > 0 {
         for_cw(
             cfg.method,
-            cfg.mask_kind,
+            mask,
             (obs_len, shape.action_dim, n_tasks),
             cfg.seed,
             optimiser,
@@ -227,7 +231,7 @@ pub fn build_trainer(
     } else {
         for_method(
             cfg.method,
-            cfg.mask_kind,
+            mask,
             (obs_len, n_actions, n_tasks),
             cfg.seed,
             optimiser,

@@ -5,7 +5,7 @@ use std::borrow::Cow;
 
 use ndarray::ArrayD;
 
-use super::{MaskBank, MaskBankError, MaskGrads, beta_len, beta_row_offset, combine};
+use super::{Combine, MaskBank, MaskBankError, MaskGrads, beta_len, beta_row_offset, combine};
 use crate::backbone;
 use crate::simd::BLOCK;
 use crate::team::{self, Team};
@@ -41,7 +41,7 @@ impl MaskBank {
                     .as_slice()
                     .expect("backbone is kept in standard layout");
                 let values = if self.is_combined(slot) {
-                    let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
+                    let b = self.weights_of_slots(layer, slot);
                     let slots: Vec<Cow<'_, ArrayD<f32>>> =
                         (0..=slot).map(|j| self.slot_scores(layer, j)).collect();
                     let flat: Vec<&[f32]> = slots
@@ -160,7 +160,7 @@ impl MaskBank {
             let grad_eff = grad_eff.as_standard_layout();
             let grad_eff = grad_eff.as_slice().expect("standard layout");
             let out = out.as_slice_mut().expect("checked standard layout");
-            let b = combined.then(|| combine::softmax(&self.beta_row_or_zeros(layer, slot)));
+            let b = combined.then(|| self.weights_of_slots(layer, slot));
             let slots: Vec<&[f32]> = if combined {
                 bank.scores[..=slot]
                     .iter()
@@ -197,13 +197,13 @@ impl MaskBank {
             }
             let (grad_b, squares) = combine::reduce_block_sums(&sums, n_dots);
             sum_sq.push(squares);
-            if let Some(b) = b {
+            if b.is_some() {
                 let grad_beta = &mut beta_grads[layer];
                 grad_beta.clear();
                 grad_beta.resize(beta_len(self.n_slots), 0.0);
                 let offset = beta_row_offset(slot);
                 grad_beta[offset..=offset + slot]
-                    .copy_from_slice(&combine::softmax_backward(&b, &grad_b));
+                    .copy_from_slice(&self.beta_row_grad(layer, slot, &grad_b));
             }
         }
         sum_sq.extend(beta_grads.iter().map(|g| crate::simd::sum_sq(g)));
@@ -221,7 +221,7 @@ impl MaskBank {
                 Cow::Owned(s) => Cow::Owned(s.into_raw_vec_and_offset().0),
             };
         }
-        let b = combine::softmax(&self.beta_row_or_zeros(layer, slot));
+        let b = self.weights_of_slots(layer, slot);
         let slots: Vec<Cow<'_, ArrayD<f32>>> =
             (0..=slot).map(|j| self.slot_scores(layer, j)).collect();
         let flat: Vec<&[f32]> = slots
@@ -240,6 +240,47 @@ impl MaskBank {
                 backbone::initial_scores(self.config.seed, layer, slot, bank.weight.shape())
                     .expect("the shape was validated when the bank was built"),
             ),
+        }
+    }
+
+    /// The weight of every slot 0..=k in combined slot k's scores: `softmax(β_ℓ[k, 0..=k])`,
+    /// or under [`Combine::RunningAverage`] `b_avg / k` for each earlier slot and `b_k` for its
+    /// own, `(b_avg, b_k) = softmax(β_ℓ[k, 0], β_ℓ[k, k])` (the average of the earlier scores
+    /// weighted by `b_avg`, as one sum over the slots).
+    pub fn slot_weights(&self, layer: usize, slot: usize) -> Result<Vec<f32>, MaskBankError> {
+        self.check_layer(layer)?;
+        Ok(self.weights_of_slots(layer, slot))
+    }
+
+    pub(crate) fn weights_of_slots(&self, layer: usize, slot: usize) -> Vec<f32> {
+        let row = self.beta_row_or_zeros(layer, slot);
+        match self.config.combine {
+            Combine::AllMasks => combine::softmax(&row),
+            Combine::RunningAverage if slot == 0 => vec![1.0],
+            Combine::RunningAverage => {
+                let b = combine::softmax(&[row[0], row[slot]]);
+                let mut w = vec![b[0] / slot as f32; slot + 1];
+                w[slot] = b[1];
+                w
+            }
+        }
+    }
+
+    /// `∂L/∂β_ℓ[k, 0..=k]` from `∂L/∂w` of [`Self::slot_weights`]: the softmax's backward,
+    /// under the running average through `w_j = b_avg / k` (j < k); its unused entries get 0.
+    fn beta_row_grad(&self, layer: usize, slot: usize, grad_w: &[f32]) -> Vec<f32> {
+        let row = self.beta_row_or_zeros(layer, slot);
+        match self.config.combine {
+            Combine::AllMasks => combine::softmax_backward(&combine::softmax(&row), grad_w),
+            Combine::RunningAverage => {
+                let b = combine::softmax(&[row[0], row[slot]]);
+                let grad_avg = grad_w[..slot].iter().sum::<f32>() / slot as f32;
+                let g = combine::softmax_backward(&b, &[grad_avg, grad_w[slot]]);
+                let mut out = vec![0.0; slot + 1];
+                out[0] = g[0];
+                out[slot] = g[1];
+                out
+            }
         }
     }
 

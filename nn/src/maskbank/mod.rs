@@ -20,6 +20,7 @@
 //!     seed: 86,
 //!     unseen_task_policy: UnseenTaskPolicy::MaskZero,
 //!     init_beta_on_new_task: true,
+//!     combine: Default::default(),
 //! };
 //! let mut bank = MaskBank::new(config, &[vec![200, 152], vec![3, 200]])?;
 //! for task in 0..2 {
@@ -87,6 +88,19 @@ pub enum UnseenTaskPolicy {
     OwnSlot,
 }
 
+/// What a new LC/BLC task's scores are combined with (SPEC §1.6, §1.11).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Combine {
+    /// Every earlier task's consolidated scores, one β coefficient each (the paper's LC/BLC).
+    #[default]
+    AllMasks,
+    /// Appendix G1: the running average of the earlier tasks' consolidated scores, with two
+    /// coefficients per layer (β_ℓ[k, 0] for the average, β_ℓ[k, k] for the task's own):
+    /// `S~ = b_avg · mean_{j<k} S_j + b_k · S_k`, `b = softmax(β_ℓ[k, 0], β_ℓ[k, k])`.
+    RunningAverage,
+}
+
 /// Everything that fixes a bank's behaviour.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MaskBankConfig {
@@ -99,6 +113,9 @@ pub struct MaskBankConfig {
     /// (mask-lrl `set_task(k, new_task=True)`: true). The ProcGen code never passes
     /// `new_task`, so its rows stay 0 and BLC behaves as LC (SPEC §4.8, §11 #11): false.
     pub init_beta_on_new_task: bool,
+    /// What a combined task's scores are combined with; the paper: every earlier mask.
+    #[serde(default)]
+    pub combine: Combine,
 }
 
 /// The task being trained and whether this is its first visit (`new_task` in the original).

@@ -91,7 +91,7 @@ impl MaskBank {
         let rmsprop = optimiser.config();
         let kind = self.config.kind;
         for (layer, out) in effective.iter_mut().enumerate() {
-            let b = combined.then(|| combine::softmax(&self.beta_row_or_zeros(layer, slot)));
+            let b = combined.then(|| self.weights_of_slots(layer, slot));
             let bank = &mut self.layers[layer];
             let shape = bank.weight.shape().to_vec();
             let g = grads.scores[layer]

@@ -2,8 +2,8 @@
 //! SPEC §1.7), revisits (§1.8) and the unseen-task policy (§1.9).
 
 use super::{
-    LayerBank, MaskBank, MaskBankConfig, MaskBankError, MaskMethod, TrainingVisit,
-    UnseenTaskPolicy, beta_len, beta_row_offset, combine,
+    Combine, LayerBank, MaskBank, MaskBankConfig, MaskBankError, MaskMethod, TrainingVisit,
+    UnseenTaskPolicy, beta_len, beta_row_offset,
 };
 use ndarray::ArrayD;
 
@@ -151,7 +151,7 @@ impl MaskBank {
         }
         self.ensure_task(task)?;
         if first_visit && combines && self.config.init_beta_on_new_task && task > 0 {
-            let row = initial_beta_row(self.config.method, task);
+            let row = initial_beta_row(self.config.method, self.config.combine, task);
             for bank in &mut self.layers {
                 let offset = beta_row_offset(task);
                 bank.beta[offset..=offset + task].copy_from_slice(&row);
@@ -218,7 +218,7 @@ impl MaskBank {
         self.check_layer(layer)?;
         Ok(self
             .is_combined(slot)
-            .then(|| combine::softmax(&self.beta_row_or_zeros(layer, slot))))
+            .then(|| self.weights_of_slots(layer, slot)))
     }
 
     pub fn config(&self) -> &MaskBankConfig {
@@ -353,8 +353,13 @@ impl MaskBank {
     }
 }
 
-/// β row k (k > 0) at a task's first visit, as mask-lrl writes it (SPEC §1.6).
-fn initial_beta_row(method: MaskMethod, k: usize) -> Vec<f32> {
+/// β row k (k > 0) at a task's first visit, as mask-lrl writes it (SPEC §1.6). Under the
+/// running average (appendix G1) LC and BLC both start at 0.5 for the average and 0.5 for the
+/// task's own scores (equal logits; BLC's rule for one old "mask").
+fn initial_beta_row(method: MaskMethod, combine: Combine, k: usize) -> Vec<f32> {
+    if combine == Combine::RunningAverage && method != MaskMethod::Ri {
+        return vec![0.0; k + 1];
+    }
     match method {
         MaskMethod::Ri => vec![0.0; k + 1],
         // main: `betas.data[task, 0:k] = 1. / k` with k = task + 1.

@@ -18,6 +18,7 @@ pub fn config(method: MaskMethod, kind: MaskKind, seed: u64) -> MaskBankConfig {
         seed,
         unseen_task_policy: UnseenTaskPolicy::MaskZero,
         init_beta_on_new_task: true,
+        combine: Default::default(),
     }
 }
 
