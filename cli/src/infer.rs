@@ -4,7 +4,6 @@
 //! `task-inference.csv` (and every episode in `task-inference-episodes.csv`) and a plot
 //! (`task-inference.{svg,png}`).
 
-use std::collections::BTreeSet;
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -13,8 +12,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use envs::curriculum::Curriculum;
-use evaluator::continual::{EpisodeRule, episode_stream, evaluate_task};
-use evaluator::inference::{InferenceRule, InferredEpisode, Score, evaluate_task_inferred};
+use evaluator::continual::EpisodeRule;
+use evaluator::inference::{InferenceRule, Score, TaskComparison, compare_with_oracle};
 use learner::lifelong::RunPlan;
 use learner::lifelong::checkpoint;
 
@@ -54,37 +53,10 @@ enum ScoreArg {
     Value,
 }
 
-/// One task's results.
+/// One task's comparison, named.
 struct Row {
-    task: usize,
     name: String,
-    oracle: f64,
-    inferred: Vec<InferredEpisode>,
-}
-
-impl Row {
-    fn inferred_mean(&self) -> f64 {
-        mean(self.inferred.iter().map(|e| e.value))
-    }
-    fn accuracy(&self) -> f64 {
-        mean(
-            self.inferred
-                .iter()
-                .map(|e| f64::from(u8::from(e.chosen == self.task))),
-        )
-    }
-    fn decided_at(&self) -> f64 {
-        mean(self.inferred.iter().map(|e| e.decided_at as f64))
-    }
-    /// The first episode worth at least `threshold` (what elimination is after), if any.
-    fn first_reaching(&self, threshold: f64) -> Option<usize> {
-        self.inferred.iter().position(|e| e.value >= threshold)
-    }
-}
-
-fn mean(xs: impl Iterator<Item = f64>) -> f64 {
-    let (n, s) = xs.fold((0usize, 0.0), |(n, s), x| (n + 1, s + x));
-    if n == 0 { f64::NAN } else { s / n as f64 }
+    c: TaskComparison,
 }
 
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
@@ -97,16 +69,12 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let plan = RunPlan::new(cfg, run_id, args.run.clone())?;
     let all: Vec<usize> = (0..plan.n_tasks).collect();
     let (policy, at) = checkpoint::evaluated_policy(&plan, &all)?;
-    let learned: BTreeSet<usize> = plan.tasks[..at.position.next_task.min(plan.tasks.len())]
-        .iter()
-        .copied()
-        .collect();
+    let candidates = plan.trained_tasks(&at.position);
     ensure!(
-        !learned.is_empty(),
+        !candidates.is_empty(),
         "{}: no task has finished training yet",
         args.run.display()
     );
-    let candidates: Vec<usize> = learned.iter().copied().collect();
     let curriculum = Curriculum::of_env_name(&plan.cfg.curriculum)?;
     let relabel = |obs: &mut [f32], k: Option<usize>| match (&curriculum, k) {
         (Some(c), Some(k)) => c.write_label(obs, k),
@@ -127,28 +95,21 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         score_with_own_label: !args.score_unlabelled,
         eliminate_below: args.eliminate_below,
     };
-    let mut rows = Vec::new();
-    for &task in &candidates {
-        let mut rng = episode_stream(rule.seed, 0, task);
-        let oracle = evaluate_task(policy.as_ref(), env.as_mut(), task, &rule, &mut rng)
-            .with_context(|| format!("the oracle episodes of task {task}"))?;
-        let inferred = evaluate_task_inferred(
-            policy.as_ref(),
-            env.as_mut(),
-            task,
-            &candidates,
-            &relabel,
-            &rule,
-            &inference,
-        )
-        .with_context(|| format!("the inferred episodes of task {task}"))?;
-        rows.push(Row {
-            task,
-            name: env.task_name(task),
-            oracle: mean(oracle.into_iter()),
-            inferred,
-        });
-    }
+    let rows: Vec<Row> = compare_with_oracle(
+        policy.as_ref(),
+        env.as_mut(),
+        &candidates,
+        &relabel,
+        &rule,
+        &inference,
+    )
+    .context("running the episodes")?
+    .into_iter()
+    .map(|c| Row {
+        name: env.task_name(c.task),
+        c,
+    })
+    .collect();
 
     println!(
         "{} at global step {}: {} learned tasks, {} episodes each, {} scoring steps by {}{}",
@@ -176,48 +137,50 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     for r in &rows {
         let first_ok = args
             .eliminate_below
-            .and_then(|t| r.first_reaching(t))
+            .and_then(|t| r.c.first_reaching(t))
             .map_or(String::new(), |e| e.to_string());
         println!(
             "{:<6} {:<20} {:>8.3} {:>9.3} {:>9.2} {:>11.2} {:>10}",
-            r.task,
+            r.c.task,
             r.name,
-            r.oracle,
-            r.inferred_mean(),
-            r.accuracy(),
-            r.decided_at(),
+            r.c.oracle,
+            r.c.inferred_mean(),
+            r.c.accuracy(),
+            r.c.decided_at(),
             first_ok
         );
         writeln!(
             csv,
             "{},{},{},{},{},{},{first_ok}",
-            r.task,
+            r.c.task,
             r.name,
-            r.oracle,
-            r.inferred_mean(),
-            r.accuracy(),
-            r.decided_at()
+            r.c.oracle,
+            r.c.inferred_mean(),
+            r.c.accuracy(),
+            r.c.decided_at()
         )?;
     }
-    let overall = |f: fn(&Row) -> f64| mean(rows.iter().map(f));
+    let overall = |f: fn(&TaskComparison) -> f64| {
+        rows.iter().map(|r| f(&r.c)).sum::<f64>() / rows.len() as f64
+    };
     println!(
         "{:<6} {:<20} {:>8.3} {:>9.3} {:>9.2} {:>11.2}",
         "mean",
         "",
-        overall(|r| r.oracle),
-        overall(Row::inferred_mean),
-        overall(Row::accuracy),
-        overall(Row::decided_at)
+        overall(|c| c.oracle),
+        overall(TaskComparison::inferred_mean),
+        overall(TaskComparison::accuracy),
+        overall(TaskComparison::decided_at)
     );
     let out = args.out.unwrap_or_else(|| plan.dir.clone());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let mut episodes = String::from("task,episode,chosen,value,decided_at,candidates\n");
     for r in &rows {
-        for (i, e) in r.inferred.iter().enumerate() {
+        for (i, e) in r.c.inferred.iter().enumerate() {
             writeln!(
                 episodes,
                 "{},{i},{},{},{},{}",
-                r.task, e.chosen, e.value, e.decided_at, e.candidates
+                r.c.task, e.chosen, e.value, e.decided_at, e.candidates
             )?;
         }
     }
@@ -257,6 +220,15 @@ fn draw<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
+    // Bars stand at x = 0, 1, …; each is labelled with its task's number.
+    let task_label = |x: &f64| {
+        let i = x.round();
+        if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rows.len() {
+            (rows[i as usize].c.task + 1).to_string()
+        } else {
+            String::new()
+        }
+    };
     root.fill(&WHITE)?;
     let (top, body) = root.split_vertically(40);
     top.draw(&Text::new(title.to_owned(), (16, 10), (FAMILY, 18)))?;
@@ -264,7 +236,7 @@ where
     let n = rows.len() as f64;
     let values = rows
         .iter()
-        .flat_map(|r| [r.oracle, r.inferred_mean()])
+        .flat_map(|r| [r.c.oracle, r.c.inferred_mean()])
         .filter(|v| v.is_finite());
     let (lo, hi) = values.fold((0.0f64, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
     let hi = if hi - lo < 1e-9 { lo + 1.0 } else { hi * 1.1 };
@@ -279,14 +251,7 @@ where
         .configure_mesh()
         .disable_x_mesh()
         .x_labels(rows.len())
-        .x_label_formatter(&|x| {
-            let i = x.round();
-            if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rows.len() {
-                (rows[i as usize].task + 1).to_string()
-            } else {
-                String::new()
-            }
-        })
+        .x_label_formatter(&task_label)
         .x_desc("task")
         .y_desc("mean episode return")
         .label_style((FAMILY, 12))
@@ -296,11 +261,11 @@ where
         let x = i as f64;
         chart.draw_series([
             Rectangle::new(
-                [(x - 0.38, 0.0), (x - 0.02, r.oracle)],
+                [(x - 0.38, 0.0), (x - 0.02, r.c.oracle)],
                 oracle_colour.filled(),
             ),
             Rectangle::new(
-                [(x + 0.02, 0.0), (x + 0.38, r.inferred_mean())],
+                [(x + 0.02, 0.0), (x + 0.38, r.c.inferred_mean())],
                 inferred_colour.filled(),
             ),
         ])?;
@@ -338,14 +303,7 @@ where
     acc.configure_mesh()
         .disable_x_mesh()
         .x_labels(rows.len())
-        .x_label_formatter(&|x| {
-            let i = x.round();
-            if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rows.len() {
-                (rows[i as usize].task + 1).to_string()
-            } else {
-                String::new()
-            }
-        })
+        .x_label_formatter(&task_label)
         .x_desc("task")
         .y_desc("inference accuracy")
         .label_style((FAMILY, 12))
@@ -354,7 +312,7 @@ where
     acc.draw_series(rows.iter().enumerate().map(|(i, r)| {
         let x = i as f64;
         Rectangle::new(
-            [(x - 0.3, 0.0), (x + 0.3, r.accuracy())],
+            [(x - 0.3, 0.0), (x + 0.3, r.c.accuracy())],
             inferred_colour.filled(),
         )
     }))?;

@@ -13,9 +13,12 @@
 use ndarray::ArrayView2;
 
 use envs::{Action, Env};
+use nn::heads::categorical::Categorical;
 use nn::{ActionDist, Policy};
 
-use crate::continual::{EpisodeRule, EpisodeValue, EvalError, argmax};
+use crate::continual::{
+    EpisodeRule, EpisodeValue, EvalError, argmax, episode_stream, evaluate_task,
+};
 
 /// Writes "the observation as task k would show it" (its label) into an observation; `None`:
 /// as no task would (the label cleared).
@@ -55,6 +58,72 @@ pub struct InferredEpisode {
     pub decided_at: usize,
     /// Candidates left when the episode began.
     pub candidates: usize,
+}
+
+/// One task evaluated twice: told its identity (the oracle) and with it hidden.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskComparison {
+    pub task: usize,
+    /// The oracle's mean episode value.
+    pub oracle: f64,
+    pub inferred: Vec<InferredEpisode>,
+}
+
+impl TaskComparison {
+    /// The mean value of the inferred episodes.
+    pub fn inferred_mean(&self) -> f64 {
+        mean(self.inferred.iter().map(|e| e.value))
+    }
+
+    /// The fraction of episodes that chose the task's own mask.
+    pub fn accuracy(&self) -> f64 {
+        mean(
+            self.inferred
+                .iter()
+                .map(|e| f64::from(u8::from(e.chosen == self.task))),
+        )
+    }
+
+    /// The mean step at which the choice settled.
+    pub fn decided_at(&self) -> f64 {
+        mean(self.inferred.iter().map(|e| e.decided_at as f64))
+    }
+
+    /// The first episode worth at least `threshold` (what elimination is after), if any.
+    pub fn first_reaching(&self, threshold: f64) -> Option<usize> {
+        self.inferred.iter().position(|e| e.value >= threshold)
+    }
+}
+
+fn mean(xs: impl Iterator<Item = f64>) -> f64 {
+    let (n, s) = xs.fold((0usize, 0.0), |(n, s), x| (n + 1, s + x));
+    if n == 0 { f64::NAN } else { s / n as f64 }
+}
+
+/// Every task of `candidates` evaluated by the oracle (as at eval point 0, [`evaluate_task`])
+/// and with its identity hidden among `candidates` ([`evaluate_task_inferred`]).
+pub fn compare_with_oracle(
+    policy: &dyn Policy,
+    env: &mut dyn Env,
+    candidates: &[usize],
+    relabel: Relabel<'_>,
+    rule: &EpisodeRule,
+    inference: &InferenceRule,
+) -> Result<Vec<TaskComparison>, EvalError> {
+    candidates
+        .iter()
+        .map(|&task| {
+            let mut rng = episode_stream(rule.seed, 0, task);
+            let oracle = evaluate_task(policy, env, task, rule, &mut rng)?;
+            let inferred =
+                evaluate_task_inferred(policy, env, task, candidates, relabel, rule, inference)?;
+            Ok(TaskComparison {
+                task,
+                oracle: mean(oracle.into_iter()),
+                inferred,
+            })
+        })
+        .collect()
 }
 
 /// `rule.episodes` episodes of `task` with its identity hidden: each infers a task among
@@ -103,7 +172,7 @@ pub fn evaluate_task_inferred(
                 for (i, &k) in alive.iter().enumerate() {
                     let (l, value) = outputs_under(policy, &obs, &mut input, k, label(k), relabel)?;
                     score[i] += match inference.score {
-                        Score::Entropy => categorical_entropy(&l),
+                        Score::Entropy => f64::from(entropy_of(&l)?),
                         Score::Value => -f64::from(value),
                     };
                     all.push(l);
@@ -171,18 +240,10 @@ fn outputs_under(
     Ok((out.row(0).to_vec(), values[0]))
 }
 
-/// The entropy (nats) of softmax(`logits`), computed stably in f64.
-pub fn categorical_entropy(logits: &[f32]) -> f64 {
-    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
-    let z: f64 = logits.iter().map(|&l| (l as f64 - max).exp()).sum();
-    let log_z = z.ln();
-    logits
-        .iter()
-        .map(|&l| {
-            let log_p = l as f64 - max - log_z;
-            -log_p.exp() * log_p
-        })
-        .sum()
+/// The entropy of the categorical distribution over one row of logits.
+fn entropy_of(logits: &[f32]) -> Result<f32, EvalError> {
+    let row = ArrayView2::from_shape((1, logits.len()), logits).expect("one row");
+    Ok(Categorical::from_logits(row)?.entropy()[0])
 }
 
 /// The first minimum.
@@ -194,21 +255,4 @@ fn argmin(xs: &[f64]) -> usize {
         }
     }
     best
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn entropy_of_uniform_and_peaked_logits() {
-        let uniform = categorical_entropy(&[0.0, 0.0, 0.0]);
-        assert!((uniform - 3f64.ln()).abs() < 1e-12);
-        let peaked = categorical_entropy(&[50.0, 0.0, 0.0]);
-        assert!(peaked < 1e-18);
-        // Shift invariance, and no overflow at large logits.
-        let a = categorical_entropy(&[1.0, 2.0, 3.0]);
-        let b = categorical_entropy(&[1001.0, 1002.0, 1003.0]);
-        assert!((a - b).abs() < 1e-12);
-    }
 }

@@ -133,14 +133,7 @@ impl Env {
         action: usize,
     ) -> PyResult<(Bound<'py, PyBytes>, f32, bool, bool, bool)> {
         check_discrete(self.inner.action_spec(), action, "action")?;
-        let s = self.inner.step(Action::Discrete(action), &mut self.obs);
-        Ok((
-            f32_bytes(py, &self.obs),
-            s.reward,
-            s.done,
-            s.truncated,
-            s.success,
-        ))
+        Ok(self.step_out(py, Action::Discrete(action)))
     }
 
     /// As `step_discrete`, for a continuous action.
@@ -150,14 +143,7 @@ impl Env {
         action: Vec<f32>,
     ) -> PyResult<(Bound<'py, PyBytes>, f32, bool, bool, bool)> {
         check_continuous(self.inner.action_spec(), &action, "action")?;
-        let s = self.inner.step(Action::Continuous(&action), &mut self.obs);
-        Ok((
-            f32_bytes(py, &self.obs),
-            s.reward,
-            s.done,
-            s.truncated,
-            s.success,
-        ))
+        Ok(self.step_out(py, Action::Continuous(&action)))
     }
 
     /// The optimal action where the environment knows one (CT-graph, Minigrid).
@@ -173,6 +159,24 @@ impl Env {
     fn render_rgb<'py>(&self, py: Python<'py>) -> (usize, usize, Bound<'py, PyBytes>) {
         let image = self.inner.render_rgb();
         (image.height, image.width, PyBytes::new(py, &image.rgb))
+    }
+}
+
+impl Env {
+    /// Steps with a checked `action`: `(obs, reward, done, truncated, success)`.
+    fn step_out<'py>(
+        &mut self,
+        py: Python<'py>,
+        action: Action<'_>,
+    ) -> (Bound<'py, PyBytes>, f32, bool, bool, bool) {
+        let s = self.inner.step(action, &mut self.obs);
+        (
+            f32_bytes(py, &self.obs),
+            s.reward,
+            s.done,
+            s.truncated,
+            s.success,
+        )
     }
 }
 

@@ -153,6 +153,66 @@ pub struct EvaluatedWeights {
     pub start: Start,
 }
 
+/// The `format` metadata value of [`EvaluatedWeights::to_safetensors`].
+pub const STATE_DICTS_FORMAT: &str = "maskrl.state_dicts";
+
+impl EvaluatedWeights {
+    /// The network's tensor names, in order (those of every task).
+    pub fn names(&self) -> Vec<&str> {
+        self.tasks
+            .first()
+            .map(|t| t.tensors.iter().map(|(n, _)| n.as_str()).collect())
+            .unwrap_or_default()
+    }
+
+    /// One safetensors file of every task's tensors, `task{k}.{name}` (F32), for PyTorch or
+    /// numpy (`maskrl_envs.load_state_dicts`). `__metadata__`: `format` =
+    /// [`STATE_DICTS_FORMAT`], `format_version` = `1`, `run_id`, `method`, `curriculum`, `form`
+    /// (`effective` / `plain`), `tasks` and `names` (JSON lists), the checkpoint's
+    /// `global_step`, and `normaliser` (its JSON) where inputs are standardised.
+    pub fn to_safetensors(&self, plan: &RunPlan) -> Result<Vec<u8>, RunError> {
+        let tensors: BTreeMap<String, ArrayD<f32>> = self
+            .tasks
+            .iter()
+            .flat_map(|t| {
+                t.tensors
+                    .iter()
+                    .map(move |(name, value)| (format!("task{}.{name}", t.task), value.clone()))
+            })
+            .collect();
+        let tasks: Vec<usize> = self.tasks.iter().map(|t| t.task).collect();
+        let method = serde_json::to_value(plan.cfg.method).expect("a method always serialises");
+        let mut metadata = BTreeMap::from([
+            ("format".to_owned(), STATE_DICTS_FORMAT.to_owned()),
+            ("format_version".to_owned(), "1".to_owned()),
+            ("run_id".to_owned(), plan.run_id.clone()),
+            (
+                "method".to_owned(),
+                method.as_str().unwrap_or_default().to_owned(),
+            ),
+            ("curriculum".to_owned(), plan.cfg.curriculum.clone()),
+            (
+                "form".to_owned(),
+                if self.masked { "effective" } else { "plain" }.to_owned(),
+            ),
+            ("tasks".to_owned(), compact_json(&tasks)),
+            ("names".to_owned(), compact_json(&self.names())),
+            (
+                "global_step".to_owned(),
+                self.start.position.global_step.to_string(),
+            ),
+        ]);
+        if let Some(n) = &self.normaliser {
+            metadata.insert(
+                "normaliser".to_owned(),
+                String::from_utf8(n.to_json()).expect("JSON is UTF-8"),
+            );
+        }
+        nn::snapshot::tensors_to_bytes(&tensors, &metadata)
+            .map_err(|e| RunError::Invalid(format!("the state dicts: {e}")))
+    }
+}
+
 /// The weights [`evaluated_policy`] evaluates `tasks` with, as of the newest checkpoint of
 /// `plan`'s run, per task and by name. Binary masks are unpacked to `±c · m`.
 pub fn evaluated_weights(plan: &RunPlan, tasks: &[usize]) -> Result<EvaluatedWeights, RunError> {
@@ -319,6 +379,10 @@ fn read_within_task(
 
 fn tape_file(shard: u32) -> String {
     format!("tape_shard{shard}.bin")
+}
+
+fn compact_json<T: Serialize + ?Sized>(value: &T) -> String {
+    serde_json::to_string(value).expect("plain data serialises")
 }
 
 fn to_json<T: Serialize>(value: &T) -> Vec<u8> {

@@ -112,6 +112,15 @@ impl RunPlan {
         })
     }
 
+    /// The distinct tasks whose training has finished at `position` (a checkpoint's), sorted.
+    pub fn trained_tasks(&self, position: &Position) -> Vec<usize> {
+        let done = &self.tasks[..position.next_task.min(self.tasks.len())];
+        let mut tasks = done.to_vec();
+        tasks.sort_unstable();
+        tasks.dedup();
+        tasks
+    }
+
     /// The cycle (0-based) of position `pos` in the task schedule.
     pub fn cycle_of(&self, pos: usize) -> u32 {
         let per_cycle = (self.tasks.len() / self.cfg.cycles.max(1) as usize).max(1);
