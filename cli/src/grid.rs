@@ -51,8 +51,9 @@ struct GridFile {
     /// Run configs: shipped names (`ct8`, `ct12`, `ct8md`, `mg10`, `procgen`) or TOML paths
     /// (relative to the grid file).
     configs: Vec<String>,
-    /// Methods as `maskrl run --method` takes them, optionally with a mask kind:
-    /// `mask-ri:binary` (CW10's RI_D) runs `--method mask-ri --set mask_kind=binary`.
+    /// Methods as `maskrl run --method` takes them, optionally with `:options`: a mask kind
+    /// (`mask-ri:binary`, CW10's RI_D, runs `--method mask-ri --set mask_kind=binary`) or an
+    /// LC/BLC combination (`mask-lc:running-average`, `mask-lc:templates=3`, appendix G1).
     methods: Vec<String>,
     seeds: Vec<u64>,
     /// Also run the STE references: the PPO baseline on each trained task alone, per seed.
@@ -159,14 +160,17 @@ fn job(
     single: Option<usize>,
 ) -> anyhow::Result<(Job, Vec<usize>)> {
     let mut args: Vec<String> = vec!["run".into(), config.into()];
-    // `mask-ri:binary`: the method on that mask kind (CW10's RI_D beside RI_C).
-    let (method, kind) = match method.split_once(':') {
-        Some((m, k)) => (m, Some(k)),
-        None => (method, None),
-    };
+    // `mask-ri:binary`: the method on that mask kind (CW10's RI_D beside RI_C);
+    // `mask-lc:running-average`, `mask-lc:templates=3`: LC/BLC with appendix G1's combinations.
+    let mut parts = method.split(':');
+    let method = parts.next().unwrap_or_default();
     args.extend(["--method".into(), method.into()]);
-    if let Some(kind) = kind {
-        args.extend(["--set".into(), format!("mask_kind={kind}")]);
+    for option in parts {
+        args.extend(
+            method_option(option)?
+                .into_iter()
+                .flat_map(|s| ["--set".into(), s]),
+        );
     }
     args.extend(["--seed".into(), seed.to_string()]);
     args.extend(["--out".into(), grid.out_dir.clone()]);
@@ -193,6 +197,24 @@ fn job(
         visits: plan.tasks.len() as u64,
     };
     Ok((job, trained))
+}
+
+/// The `--set` overrides of one `:option` of a grid method.
+fn method_option(option: &str) -> anyhow::Result<Vec<String>> {
+    Ok(match option.split_once('=') {
+        None if matches!(option, "binary" | "continuous") => vec![format!("mask_kind={option}")],
+        None if matches!(option, "all-masks" | "running-average" | "templates") => {
+            vec![format!("mask_combine={option}")]
+        }
+        Some(("templates", n)) if n.parse::<usize>().is_ok_and(|n| n > 0) => vec![
+            "mask_combine=templates".into(),
+            format!("mask_templates={n}"),
+        ],
+        _ => bail!(
+            "methods: option `:{option}`: expected a mask kind (binary, continuous) or a \
+             combination (all-masks, running-average, templates, templates=N with N ≥ 1)"
+        ),
+    })
 }
 
 /// `maskrl run ARGS` as the command line would parse it.
@@ -344,4 +366,26 @@ fn report(dirs: &[String], lc_baseline: bool) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::method_option;
+
+    #[test]
+    fn method_options_are_mask_kinds_or_combinations() {
+        assert_eq!(method_option("binary").unwrap(), ["mask_kind=binary"]);
+        assert_eq!(
+            method_option("running-average").unwrap(),
+            ["mask_combine=running-average"]
+        );
+        assert_eq!(
+            method_option("templates=4").unwrap(),
+            ["mask_combine=templates", "mask_templates=4"]
+        );
+        for bad in ["templates=0", "templates=x", "supsup", "binary=1"] {
+            let err = method_option(bad).unwrap_err().to_string();
+            assert!(err.contains(&format!(":{bad}")), "{err}");
+        }
+    }
 }

@@ -13,7 +13,9 @@ use plotters::prelude::*;
 
 use envs::curriculum::Curriculum;
 use evaluator::continual::EpisodeRule;
+use evaluator::inference::{InferenceEval, OwnedRelabel};
 use evaluator::inference::{InferenceRule, Score, TaskComparison, compare_with_oracle};
+use learner::config::{InferenceScore, RunConfig};
 use learner::lifelong::RunPlan;
 use learner::lifelong::checkpoint;
 
@@ -45,12 +47,67 @@ pub struct InferArgs {
     /// Folder for the CSV and the plot; default RUN_DIR.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Evaluate nothing: show what the run's evaluator stored at its eval points with task
+    /// inference on (`eval.task_inference.enabled`, `maskrl evaluator --task-inference`),
+    /// the tasks seen so far each inferred among the seen ones. The scoring options above
+    /// are the run's own then.
+    #[arg(long)]
+    stored: bool,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum ScoreArg {
     Entropy,
     Value,
+}
+
+/// How an observation is shown as task k would show it (its label written in, or cleared);
+/// a curriculum without labels (ProcGen) leaves it as it is.
+pub(crate) fn relabel_for(curriculum: &str) -> anyhow::Result<OwnedRelabel> {
+    let curriculum = Curriculum::of_env_name(curriculum)?;
+    Ok(Box::new(move |obs: &mut [f32], k: Option<usize>| {
+        match (&curriculum, k) {
+            (Some(c), Some(k)) => c.write_label(obs, k),
+            (Some(c), None) => c.clear_label(obs),
+            (None, _) => {}
+        }
+    }))
+}
+
+/// The evaluator's task inference at every eval point, as `cfg.eval.task_inference` says
+/// (`enable`: whatever it says), or `None` when off. Refused for continuous actions.
+pub(crate) fn inference_eval(
+    cfg: &RunConfig,
+    enable: bool,
+) -> anyhow::Result<Option<InferenceEval>> {
+    let ti = &cfg.eval.task_inference;
+    if !(ti.enabled || enable) {
+        return Ok(None);
+    }
+    let env = envs::registry::make(&cfg.curriculum)?;
+    ensure!(
+        matches!(env.action_spec(), envs::ActionSpec::Discrete(_)),
+        "eval.task_inference: {} has continuous actions; task inference scores a categorical \
+         policy's entropy or value (CT-graph, Minigrid, ProcGen)",
+        cfg.curriculum
+    );
+    ensure!(
+        ti.scoring_steps > 0,
+        "eval.task_inference.scoring_steps = 0: the masks need at least one observation"
+    );
+    Ok(Some(InferenceEval {
+        rule: InferenceRule {
+            score: match ti.score {
+                InferenceScore::Entropy => Score::Entropy,
+                InferenceScore::Value => Score::Value,
+            },
+            scoring_steps: ti.scoring_steps,
+            score_with_own_label: ti.score_with_own_label,
+            eliminate_below: ti.eliminate_below,
+        },
+        relabel: relabel_for(&cfg.curriculum)?,
+        env,
+    }))
 }
 
 /// One task's comparison, named.
@@ -60,6 +117,9 @@ struct Row {
 }
 
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
+    if args.stored {
+        return stored(&args.run, args.out.as_deref());
+    }
     ensure!(args.episodes > 0, "--episodes 0: nothing to evaluate");
     ensure!(
         args.scoring_steps > 0,
@@ -75,12 +135,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         "{}: no task has finished training yet",
         args.run.display()
     );
-    let curriculum = Curriculum::of_env_name(&plan.cfg.curriculum)?;
-    let relabel = |obs: &mut [f32], k: Option<usize>| match (&curriculum, k) {
-        (Some(c), Some(k)) => c.write_label(obs, k),
-        (Some(c), None) => c.clear_label(obs),
-        (None, _) => {}
-    };
+    let relabel = relabel_for(&plan.cfg.curriculum)?;
     let mut env = envs::registry::make(&plan.cfg.curriculum)?;
     let rule = EpisodeRule {
         episodes: args.episodes,
@@ -99,7 +154,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         policy.as_ref(),
         env.as_mut(),
         &candidates,
-        &relabel,
+        &*relabel,
         &rule,
         &inference,
     )
@@ -316,6 +371,168 @@ where
             inferred_colour.filled(),
         )
     }))?;
+    root.present()?;
+    Ok(())
+}
+
+/// `--stored`: the evaluator's task-inference records beside its oracle records, per eval
+/// point: a table of the last point, every point as CSV, and the curves over the run.
+fn stored(dir: &std::path::Path, out: Option<&std::path::Path>) -> anyhow::Result<()> {
+    let (cfg, run_id) = crate::run::stored_config(dir)?;
+    let store = evaluator::store::Store::open_read_only(dir.join("results.sqlite"))?;
+    let inferred = store.inference_records(&run_id)?;
+    ensure!(
+        !inferred.is_empty(),
+        "{}: no task-inference records: the run was evaluated without \
+         eval.task_inference.enabled (or maskrl evaluator --task-inference)",
+        dir.display()
+    );
+    let matrix = store.eval_matrix(&run_id)?;
+    let row_of = |eval_index: u64| matrix.eval_indices.iter().position(|&e| e == eval_index);
+    let env = envs::registry::make(&cfg.curriculum)?;
+    let mut csv = String::from(
+        "eval_index,global_step,task,name,candidates,oracle_mean,inferred_mean,accuracy,mean_decided_at\n",
+    );
+    // Per point: (global step, mean oracle, mean inferred, mean accuracy) over its tasks.
+    let mut curve: Vec<(f64, f64, f64, f64)> = Vec::new();
+    let mut at = None;
+    for (eval_index, r) in &inferred {
+        let row = row_of(*eval_index).with_context(|| {
+            format!("inference records of eval point {eval_index}, which is not stored")
+        })?;
+        let oracle = matrix.means[row][r.task_k as usize];
+        let step = matrix.global_steps[row];
+        writeln!(
+            csv,
+            "{eval_index},{step},{},{},{},{oracle},{},{},{}",
+            r.task_k,
+            env.task_name(r.task_k as usize),
+            r.candidates,
+            r.inferred_mean,
+            r.accuracy,
+            r.decided_at
+        )?;
+        if at != Some(*eval_index) {
+            curve.push((step as f64, 0.0, 0.0, 0.0));
+            at = Some(*eval_index);
+        }
+        let last = curve.last_mut().expect("pushed above");
+        last.1 += oracle;
+        last.2 += r.inferred_mean;
+        last.3 += r.accuracy;
+    }
+    let last_index = at.expect("records are not empty");
+    let last: Vec<_> = inferred.iter().filter(|(e, _)| *e == last_index).collect();
+    for (point, n) in curve.iter_mut().zip(count_per_point(&inferred)) {
+        point.1 /= n as f64;
+        point.2 /= n as f64;
+        point.3 /= n as f64;
+    }
+    let row = row_of(last_index).expect("checked above");
+    println!(
+        "{run_id}: eval point {last_index} (global step {}), {} seen tasks inferred among themselves",
+        matrix.global_steps[row],
+        last.len()
+    );
+    println!(
+        "{:<6} {:<20} {:>8} {:>9} {:>9} {:>11}",
+        "task", "name", "oracle", "inferred", "accuracy", "decided at"
+    );
+    for (_, r) in &last {
+        println!(
+            "{:<6} {:<20} {:>8.3} {:>9.3} {:>9.2} {:>11.2}",
+            r.task_k,
+            env.task_name(r.task_k as usize),
+            matrix.means[row][r.task_k as usize],
+            r.inferred_mean,
+            r.accuracy,
+            r.decided_at
+        );
+    }
+    let out = out.map_or_else(|| dir.to_path_buf(), std::path::Path::to_path_buf);
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let path = out.join("task-inference-continual.csv");
+    std::fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))?;
+    println!("{}", path.display());
+    use_bundled_font()?;
+    let title = format!("{run_id}: the seen tasks at every eval point, told and inferred");
+    write_both(
+        &out,
+        "task-inference-continual",
+        (1000, 460),
+        |root| draw_curves(root, &title, &curve),
+        |root| draw_curves(root, &title, &curve),
+    )
+}
+
+/// The number of records of each eval point, in order.
+fn count_per_point(records: &[(u64, evaluator::store::InferenceRecord)]) -> Vec<usize> {
+    let mut counts: Vec<(u64, usize)> = Vec::new();
+    for (e, _) in records {
+        match counts.last_mut() {
+            Some((last, n)) if last == e => *n += 1,
+            _ => counts.push((*e, 1)),
+        }
+    }
+    counts.into_iter().map(|(_, n)| n).collect()
+}
+
+/// Mean return over the seen tasks (oracle and inferred) and mean accuracy, per eval point.
+fn draw_curves<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    curve: &[(f64, f64, f64, f64)],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let (top, body) = root.split_vertically(40);
+    top.draw(&Text::new(title.to_owned(), (16, 10), (FAMILY, 18)))?;
+    let x_max = curve.last().map_or(1.0, |p| p.0.max(1.0));
+    let y_hi = curve
+        .iter()
+        .flat_map(|p| [p.1, p.2, p.3])
+        .fold(1.0f64, f64::max)
+        * 1.05;
+    let mut chart = ChartBuilder::on(&body)
+        .margin(10)
+        .x_label_area_size(36)
+        .y_label_area_size(52)
+        .build_cartesian_2d(0.0..x_max, 0.0..y_hi)?;
+    chart
+        .configure_mesh()
+        .x_desc("global step")
+        .y_desc("mean over the seen tasks")
+        .label_style((FAMILY, 12))
+        .axis_desc_style((FAMILY, 13))
+        .draw()?;
+    let series = [
+        ("oracle return (task given)", RGBColor(31, 119, 180), 1),
+        ("return, task inferred", RGBColor(255, 127, 14), 2),
+        ("inference accuracy", RGBColor(44, 160, 44), 3),
+    ];
+    for (label, colour, i) in series {
+        let pick = move |p: &(f64, f64, f64, f64)| match i {
+            1 => p.1,
+            2 => p.2,
+            _ => p.3,
+        };
+        chart
+            .draw_series(LineSeries::new(
+                curve.iter().map(|p| (p.0, pick(p))),
+                colour.stroke_width(2),
+            ))?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .label_font((FAMILY, 12))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
     root.present()?;
     Ok(())
 }

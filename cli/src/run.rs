@@ -233,11 +233,13 @@ impl Composed<'_> {
         } else {
             let env = envs::registry::make(&plan.cfg.curriculum)?;
             let settings = eval_settings(&plan.cfg);
+            let inference = crate::infer::inference_eval(&plan.cfg, false)?;
             let eval_store = Store::open(plan.dir.join("results.sqlite"))?;
             Some(evaluator::follow::spawn_thread(
                 links.evals.clone(),
                 env,
                 settings,
+                inference,
                 eval_store,
                 plan.run_id.clone(),
             ))

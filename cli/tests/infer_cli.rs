@@ -89,3 +89,75 @@ fn infer_hides_the_task_and_elimination_recovers_the_oracle_return() {
     assert!(!bad.status.success());
     assert!(common::text(&bad).contains("--scoring-steps 0"));
 }
+
+/// The evaluator's task-inference mode: every eval point also infers each task seen so far
+/// among the seen ones, into the store beside the oracle's records, and the oracle's
+/// episodes are those of a run without it.
+#[test]
+fn the_evaluator_infers_the_seen_tasks_at_every_point_and_leaves_the_oracle_alone() {
+    let out = tempfile::tempdir().unwrap();
+    let (with, without) = (out.path().join("with"), out.path().join("without"));
+    for (dir, extra) in [
+        (&with, &["--set", "eval.task_inference.enabled=true"][..]),
+        (&without, &[][..]),
+    ] {
+        let mut args = vec!["run", "ct8", "--scale", "0.05", "--out"];
+        args.push(dir.to_str().unwrap());
+        args.extend(extra);
+        let run = common::maskrl(&args);
+        assert!(run.status.success(), "{}", common::text(&run));
+    }
+    let read = |dir: &std::path::Path| {
+        let store =
+            evaluator::store::Store::open_read_only(dir.join("ct8-mask-lc-s86/results.sqlite"))
+                .unwrap();
+        (
+            store.eval_matrix("ct8-mask-lc-s86").unwrap(),
+            store.inference_records("ct8-mask-lc-s86").unwrap(),
+        )
+    };
+    let (oracle, inferred) = read(&with);
+    let (plain, none) = read(&without);
+    assert_eq!(oracle, plain, "the oracle's episodes are unchanged");
+    assert!(none.is_empty());
+    // CT8 trains its tasks in order, one eval point each at this scale: point e has seen
+    // tasks 0..=e and infers each of them among those.
+    let n_points = oracle.eval_indices.len();
+    assert_eq!(n_points, 8);
+    assert_eq!(inferred.len(), n_points * (n_points + 1) / 2);
+    for (e, r) in &inferred {
+        assert!(r.task_k as u64 <= *e, "{e}: {r:?}");
+        assert_eq!(u64::from(r.candidates), e + 1, "{e}: {r:?}");
+        assert!((0.0..=1.0).contains(&r.accuracy));
+    }
+    // At the first point the only candidate is task 0 itself: the oracle, exactly.
+    let (_, first) = &inferred[0];
+    assert_eq!(first.accuracy, 1.0);
+    assert_eq!(first.inferred_mean, oracle.means[0][0]);
+
+    let shown = common::maskrl(&[
+        "infer",
+        with.join("ct8-mask-lc-s86").to_str().unwrap(),
+        "--stored",
+    ]);
+    let text = common::text(&shown);
+    assert!(shown.status.success(), "{text}");
+    assert!(
+        text.contains("8 seen tasks inferred among themselves"),
+        "{text}"
+    );
+    let csv =
+        std::fs::read_to_string(with.join("ct8-mask-lc-s86/task-inference-continual.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + inferred.len());
+    let refused = common::maskrl(&[
+        "infer",
+        without.join("ct8-mask-lc-s86").to_str().unwrap(),
+        "--stored",
+    ]);
+    assert!(!refused.status.success());
+    assert!(
+        common::text(&refused).contains("no task-inference records"),
+        "{}",
+        common::text(&refused)
+    );
+}

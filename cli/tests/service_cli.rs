@@ -22,7 +22,8 @@ fn write_config(dir: &Path) -> std::path::PathBuf {
         &config,
         "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
          [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n\
-         checkpoint_interval_steps = 20480\n",
+         checkpoint_interval_steps = 20480\n\
+         [eval.task_inference]\nenabled = true\n",
     )
     .unwrap();
     config
@@ -140,6 +141,20 @@ fn a_launched_run_finishes_with_every_eval_point_once_despite_kills() {
         "every eval point exactly once"
     );
     assert!(matrix.means.iter().all(|row| row.len() == 8));
+    // Task inference (on in the config) at every point exactly once too, killed evaluator
+    // and all: point e, taken while task e / 8 trained, infers each seen task among them.
+    let inferred = store.inference_records(RUN).unwrap();
+    let expected: Vec<(u64, u32, u32)> = (0..64u64)
+        .flat_map(|e| {
+            let seen = (e / 8 + 1) as u32;
+            (0..seen).map(move |k| (e, k, seen))
+        })
+        .collect();
+    let got: Vec<(u64, u32, u32)> = inferred
+        .iter()
+        .map(|(e, r)| (*e, r.task_k, r.candidates))
+        .collect();
+    assert_eq!(got, expected);
     let boundaries = store.task_boundaries(RUN).unwrap();
     assert_eq!(boundaries.len(), 16, "{boundaries:?}");
     assert_eq!(store.train_points(RUN).unwrap().len(), 64);

@@ -17,7 +17,8 @@ use transport::board::{EvalBoard, EvalJob};
 use transport::link::{EvalSource, EvalWork};
 
 use crate::continual::{EpisodeRule, EvalError, evaluate_all};
-use crate::store::{EvalPoint, EvalRecord, Phase, Store, StoreError};
+use crate::inference::InferenceEval;
+use crate::store::{EvalPoint, EvalRecord, InferenceRecord, Phase, Store, StoreError};
 
 /// How long one ask for the next eval point waits on the learner.
 const ASK_WAIT: Duration = Duration::from_secs(5);
@@ -37,11 +38,13 @@ pub enum FollowError {
 }
 
 /// Evaluates the eval points `source` hands out into run `run_id` of `store` until the run is
-/// finished (Ok, with the points stored) or `stop` is set.
+/// finished (Ok, with the points stored) or `stop` is set. With `inference`, every point
+/// also evaluates the tasks seen so far with their identity hidden, stored with the point.
 pub fn follow(
     source: &mut dyn EvalSource,
     env: &mut dyn Env,
     settings: EvalSettings,
+    mut inference: Option<&mut InferenceEval>,
     store: &mut Store,
     run_id: &str,
     stop: &AtomicBool,
@@ -56,13 +59,23 @@ pub fn follow(
             EvalWork::Finished => break,
         };
         let t0 = Instant::now();
+        let failed = |source| FollowError::Eval {
+            eval_index: job.eval_index,
+            source,
+        };
         let returns =
-            evaluate_all(policy.as_ref(), env, &settings, job.eval_index).map_err(|source| {
-                FollowError::Eval {
-                    eval_index: job.eval_index,
-                    source,
-                }
-            })?;
+            evaluate_all(policy.as_ref(), env, &settings, job.eval_index).map_err(failed)?;
+        let inferred = match inference.as_deref_mut() {
+            Some(inference) => inference
+                .point(
+                    policy.as_ref(),
+                    &settings,
+                    job.eval_index,
+                    (job.train_task, job.cycle),
+                )
+                .map_err(failed)?,
+            None => Vec::new(),
+        };
         if !source.still_current(&job)? {
             tracing::warn!(
                 eval_index = job.eval_index,
@@ -74,7 +87,7 @@ pub fn follow(
             store,
             run_id,
             &job,
-            returns,
+            (returns, &inferred),
             started.elapsed().as_secs_f64(),
         )?;
         store.add_phase_seconds(run_id, &[(Phase::Eval, t0.elapsed().as_secs_f64())])?;
@@ -95,6 +108,7 @@ pub fn spawn_thread(
     board: Arc<EvalBoard>,
     mut env: Box<dyn Env>,
     settings: EvalSettings,
+    mut inference: Option<InferenceEval>,
     mut store: Store,
     run_id: String,
 ) -> std::thread::JoinHandle<Result<u64, FollowError>> {
@@ -107,6 +121,7 @@ pub fn spawn_thread(
                 &mut source,
                 env.as_mut(),
                 settings,
+                inference.as_mut(),
                 &mut store,
                 &run_id,
                 &never,
@@ -119,12 +134,13 @@ pub fn spawn_thread(
         .expect("spawn the evaluator thread")
 }
 
-/// Writes one eval point and its per-task episode returns (`[task][episode]`).
+/// Writes one eval point, its per-task episode returns (`[task][episode]`) and its
+/// task-inference records (none without task inference), in one transaction.
 pub fn store_point(
     store: &mut Store,
     run_id: &str,
     job: &EvalJob,
-    returns: Vec<Vec<f64>>,
+    (returns, inferred): (Vec<Vec<f64>>, &[InferenceRecord]),
     wall_time_s: f64,
 ) -> Result<(), StoreError> {
     let point = EvalPoint {
@@ -142,6 +158,6 @@ pub fn store_point(
         .enumerate()
         .map(|(k, returns)| EvalRecord::new(job.eval_index, k as u32, returns))
         .collect();
-    store.insert_eval_point(&point, &records)?;
+    store.insert_eval_point_inferred(&point, &records, inferred)?;
     Ok(())
 }

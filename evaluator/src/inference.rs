@@ -19,10 +19,14 @@ use nn::{ActionDist, Policy};
 use crate::continual::{
     EpisodeRule, EpisodeValue, EvalError, argmax, episode_stream, evaluate_task,
 };
+use crate::store::InferenceRecord;
 
 /// Writes "the observation as task k would show it" (its label) into an observation; `None`:
 /// as no task would (the label cleared).
 pub type Relabel<'a> = &'a dyn Fn(&mut [f32], Option<usize>);
+
+/// A [`Relabel`] owned, to keep for a whole run.
+pub type OwnedRelabel = Box<dyn Fn(&mut [f32], Option<usize>) + Send>;
 
 /// What a candidate is scored by on each observation (the lowest sum wins).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -98,6 +102,68 @@ impl TaskComparison {
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
     let (n, s) = xs.fold((0usize, 0.0), |(n, s), x| (n + 1, s + x));
     if n == 0 { f64::NAN } else { s / n as f64 }
+}
+
+/// Task inference at every eval point of a run (the evaluator's `--task-inference` mode):
+/// beside the oracle's evaluation of every task, each task seen so far is evaluated with its
+/// identity hidden among the seen ones, on an environment of its own (so that the oracle's
+/// episodes are those of a run without it), reseeded at every point.
+pub struct InferenceEval {
+    pub rule: InferenceRule,
+    pub relabel: OwnedRelabel,
+    pub env: Box<dyn Env + Send>,
+}
+
+impl InferenceEval {
+    /// The records of one eval point taken while `train_task` trained in `cycle`.
+    pub fn point(
+        &mut self,
+        policy: &dyn Policy,
+        episodes: &EpisodeRule,
+        eval_index: u64,
+        (train_task, cycle): (usize, u32),
+    ) -> Result<Vec<InferenceRecord>, EvalError> {
+        let candidates = seen_tasks(train_task, cycle, self.env.num_tasks());
+        self.env.seed(envs::derive_seed(
+            envs::derive_seed(episodes.seed, 0x1AFE),
+            eval_index,
+        ));
+        candidates
+            .iter()
+            .map(|&task| {
+                let inferred = evaluate_task_inferred(
+                    policy,
+                    self.env.as_mut(),
+                    task,
+                    &candidates,
+                    &*self.relabel,
+                    episodes,
+                    &self.rule,
+                )?;
+                let c = TaskComparison {
+                    task,
+                    oracle: f64::NAN,
+                    inferred,
+                };
+                Ok(InferenceRecord {
+                    task_k: task as u32,
+                    candidates: candidates.len() as u32,
+                    inferred_mean: c.inferred_mean(),
+                    accuracy: c.accuracy(),
+                    decided_at: c.decided_at(),
+                })
+            })
+            .collect()
+    }
+}
+
+/// The tasks an eval point taken while `train_task` trained in `cycle` has seen, curriculum
+/// order being training order: 0..=train_task in the first cycle, all of them after.
+pub fn seen_tasks(train_task: usize, cycle: u32, n_tasks: usize) -> Vec<usize> {
+    match cycle {
+        0 => (0..=train_task.min(n_tasks.saturating_sub(1))).collect(),
+        _ => (0..n_tasks).collect(),
+    }
 }
 
 /// Every task of `candidates` evaluated by the oracle (as at eval point 0, [`evaluate_task`])

@@ -180,10 +180,13 @@ fn a_version_1_store_reads_read_only_and_gains_the_phase_times_when_opened() {
         .unwrap()
         .create_run(&run_info("a"))
         .unwrap();
-    // What the version-1 build wrote: no phase_times table, version 1.
+    // What the version-1 build wrote: no phase_times (nor inference_records) table, version 1.
     let conn = rusqlite::Connection::open(&path).unwrap();
-    conn.execute_batch("DROP TABLE phase_times; UPDATE schema_version SET version = 1;")
-        .unwrap();
+    conn.execute_batch(
+        "DROP TABLE phase_times; DROP TABLE inference_records; \
+         UPDATE schema_version SET version = 1;",
+    )
+    .unwrap();
     drop(conn);
     // Read-only, it reads as it is, with no phase times.
     let old = Store::open_read_only(&path).unwrap();
@@ -204,4 +207,41 @@ fn a_version_1_store_reads_read_only_and_gains_the_phase_times_when_opened() {
         store.phase_seconds("a").unwrap(),
         [(evaluator::store::Phase::Update, 1.5)]
     );
+}
+
+#[test]
+fn a_version_2_store_gains_the_inference_records_when_opened() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v2.sqlite");
+    let mut store = Store::open(&path).unwrap();
+    store.create_run(&run_info("a")).unwrap();
+    store
+        .insert_eval_point(&support::eval_point("a", 0, 2), &support::records(0, 2, 3))
+        .unwrap();
+    drop(store);
+    // What the version-2 build wrote: no inference_records table, version 2.
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    conn.execute_batch("DROP TABLE inference_records; UPDATE schema_version SET version = 2;")
+        .unwrap();
+    drop(conn);
+    let old = Store::open_read_only(&path).unwrap();
+    assert_eq!(old.inference_records("a").unwrap(), []);
+    drop(old);
+    let mut store = Store::open(&path).unwrap();
+    let inferred = evaluator::store::InferenceRecord {
+        task_k: 0,
+        candidates: 1,
+        inferred_mean: 0.5,
+        accuracy: 1.0,
+        decided_at: 0.0,
+    };
+    store
+        .insert_eval_point_inferred(
+            &support::eval_point("a", 1, 2),
+            &support::records(1, 2, 3),
+            std::slice::from_ref(&inferred),
+        )
+        .unwrap();
+    assert_eq!(store.inference_records("a").unwrap(), [(1, inferred)]);
+    assert_eq!(store.eval_points("a").unwrap().len(), 2);
 }

@@ -136,6 +136,20 @@ fn csv_dump_has_every_table_with_all_rows() {
             .insert_eval_point(&eval_point("a", e, N_TASKS), &records(e, N_TASKS, 2))
             .unwrap();
     }
+    let inferred = evaluator::store::InferenceRecord {
+        task_k: 1,
+        candidates: 2,
+        inferred_mean: 0.75,
+        accuracy: 0.5,
+        decided_at: 2.0,
+    };
+    store
+        .insert_eval_point_inferred(
+            &eval_point("a", 3, N_TASKS),
+            &records(3, N_TASKS, 2),
+            &[inferred],
+        )
+        .unwrap();
     store
         .insert_train_points(&[train_point("a", 100, 0), train_point("a", 200, 0)])
         .unwrap();
@@ -157,15 +171,21 @@ fn csv_dump_has_every_table_with_all_rows() {
             "eval_episodes.csv",
             "train_points.csv",
             "task_boundaries.csv",
-            "phase_times.csv"
+            "phase_times.csv",
+            "inference_records.csv"
         ]
     );
     let read = |name: &str| std::fs::read_to_string(out.join(name)).unwrap();
     let n_lines = |name: &str| read(name).lines().count();
-    assert_eq!(read("schema_version.csv"), "version\n2\n");
-    assert_eq!(n_lines("eval_points.csv"), 1 + 3);
-    assert_eq!(n_lines("eval_records.csv"), 1 + 3 * N_TASKS as usize);
-    assert_eq!(n_lines("eval_episodes.csv"), 1 + 3 * N_TASKS as usize * 2);
+    assert_eq!(read("schema_version.csv"), "version\n3\n");
+    assert_eq!(n_lines("eval_points.csv"), 1 + 4);
+    assert_eq!(n_lines("eval_records.csv"), 1 + 4 * N_TASKS as usize);
+    assert_eq!(n_lines("eval_episodes.csv"), 1 + 4 * N_TASKS as usize * 2);
+    assert_eq!(
+        read("inference_records.csv"),
+        "run_id,eval_index,task_k,candidates,inferred_mean,accuracy,decided_at\n\
+         a,3,1,2,0.75,0.5,2\n"
+    );
     assert_eq!(n_lines("train_points.csv"), 1 + 2);
     assert_eq!(n_lines("task_boundaries.csv"), 1 + 1);
 

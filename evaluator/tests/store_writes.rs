@@ -3,7 +3,9 @@
 
 mod support;
 
-use evaluator::store::{BoundaryKind, EvalRecord, Inserted, Store, StoreError, TaskBoundary};
+use evaluator::store::{
+    BoundaryKind, EvalRecord, InferenceRecord, Inserted, Store, StoreError, TaskBoundary,
+};
 use support::{eval_point, records, run_info, train_point};
 
 fn store_with_run() -> (tempfile::TempDir, Store) {
@@ -301,4 +303,76 @@ fn phase_seconds_add_up_over_writes_and_bad_values_are_refused_by_name() {
         store.add_phase_seconds("nobody", &[(Phase::Rollout, 1.0)]),
         Err(StoreError::UnknownRun { .. })
     ));
+}
+
+fn inferred(task_k: u32, accuracy: f64) -> InferenceRecord {
+    InferenceRecord {
+        task_k,
+        candidates: 2,
+        inferred_mean: 0.25 * f64::from(task_k),
+        accuracy,
+        decided_at: 1.5,
+    }
+}
+
+#[test]
+fn inference_records_go_with_their_point_and_bad_ones_write_nothing() {
+    let (_dir, mut store) = store_with_run();
+    let rows = [inferred(0, 1.0), inferred(1, 0.5)];
+    store
+        .insert_eval_point_inferred(&eval_point("a", 0, 3), &records(0, 3, 2), &rows)
+        .unwrap();
+    assert_eq!(
+        store.inference_records("a").unwrap(),
+        rows.iter().map(|r| (0, r.clone())).collect::<Vec<_>>()
+    );
+    // Each bad record names its field, and neither the point nor its records are written.
+    let bad = [
+        (
+            vec![inferred(0, 1.0), inferred(0, 1.0)],
+            "inferred[1].task_k",
+        ),
+        (vec![inferred(3, 1.0)], "inferred[0].task_k"),
+        (vec![inferred(1, 1.5)], "inferred[0].accuracy"),
+        (
+            vec![InferenceRecord {
+                inferred_mean: f64::NAN,
+                ..inferred(1, 1.0)
+            }],
+            "inferred[0].inferred_mean",
+        ),
+        (
+            vec![InferenceRecord {
+                candidates: 0,
+                ..inferred(1, 1.0)
+            }],
+            "inferred[0].candidates",
+        ),
+        (
+            vec![InferenceRecord {
+                decided_at: -1.0,
+                ..inferred(1, 1.0)
+            }],
+            "inferred[0].decided_at",
+        ),
+    ];
+    for (rows, field) in bad {
+        let err = store
+            .insert_eval_point_inferred(&eval_point("a", 1, 3), &records(1, 3, 2), &rows)
+            .unwrap_err();
+        assert_eq!(invalid_field(err), field);
+    }
+    assert_eq!(store.eval_points("a").unwrap().len(), 1);
+    assert_eq!(store.inference_records("a").unwrap().len(), 2);
+    // A truncation takes the records with their point.
+    store
+        .insert_eval_point_inferred(
+            &eval_point("a", 1, 3),
+            &records(1, 3, 2),
+            &[inferred(2, 0.0)],
+        )
+        .unwrap();
+    let step = eval_point("a", 0, 3).global_step;
+    store.truncate_after("a", step).unwrap();
+    assert_eq!(store.inference_records("a").unwrap().len(), 2);
 }

@@ -68,6 +68,20 @@ pub enum MaskKindConfig {
     Continuous,
 }
 
+/// What a new MASK LC/BLC task's scores are combined with (SPEC §1.6, §1.11).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MaskCombine {
+    /// Every earlier task's consolidated scores, one β coefficient each (the paper).
+    #[default]
+    AllMasks,
+    /// Appendix G1: the mean of the earlier tasks' consolidated scores.
+    RunningAverage,
+    /// Appendix G1: the means of at most `mask_templates` clusters of earlier tasks, a task
+    /// joining the cluster whose average mask is nearest in L2.
+    Templates,
+}
+
 /// The optimiser (SPEC §3.4).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -92,10 +106,16 @@ pub struct RunConfig {
     #[serde(default)]
     pub mask_kind: MaskKindConfig,
     /// What a new MASK LC/BLC task's scores are combined with: `all-masks` (the paper, one β
-    /// coefficient per earlier task) or `running-average` (appendix G1, SPEC §1.11: the mean
-    /// of the earlier tasks' consolidated scores, two coefficients per layer). Default off.
+    /// coefficient per earlier task), `running-average` (appendix G1, SPEC §1.11: the mean
+    /// of the earlier tasks' consolidated scores, two coefficients per layer) or `templates`
+    /// (appendix G1: the means of at most `mask_templates` clusters of tasks, one coefficient
+    /// each). Default off.
     #[serde(default)]
-    pub mask_combine: nn::maskbank::Combine,
+    pub mask_combine: MaskCombine,
+    /// The most templates under `mask_combine = "templates"` (ignored otherwise): the first
+    /// `mask_templates` tasks each start one, every later task joins the nearest.
+    #[serde(default = "defaults::mask_templates")]
+    pub mask_templates: usize,
     /// Run seed; seeds the network, the workers' environments and minibatch shuffles
     /// (86 for the listed CT/MG runs, SPEC §3.8).
     #[serde(default = "defaults::seed")]
@@ -437,6 +457,49 @@ pub struct EvalConfig {
     /// What an eval episode is worth: its return (CT, MG, ProcGen) or, for Continual World,
     /// `"success"`: 1 if any step succeeded (SPEC §8.1).
     pub metric: EvalMetric,
+    /// Task inference at every eval point (off by default; `maskrl evaluator
+    /// --task-inference` turns it on for that evaluator).
+    pub task_inference: TaskInferenceConfig,
+}
+
+/// Task inference without an oracle at every eval point: each task seen so far is also
+/// evaluated with its identity hidden among the seen ones (the training is unchanged).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskInferenceConfig {
+    /// Whether the evaluator runs it (beside, not instead of, the oracle's episodes).
+    pub enabled: bool,
+    /// What a mask is scored by: `"entropy"` (its policy's; the most confident wins, as
+    /// SupSup) or `"value"` (its value estimate; the most hopeful wins).
+    pub score: InferenceScore,
+    /// Steps at the start of each episode over which every candidate mask is scored.
+    pub scoring_steps: usize,
+    /// Score each candidate on the observation with its own task label (false: with none).
+    pub score_with_own_label: bool,
+    /// Across one task's episodes of a point, drop a candidate whose episode was worth less
+    /// than this (absent: never).
+    pub eliminate_below: Option<f64>,
+}
+
+impl Default for TaskInferenceConfig {
+    fn default() -> Self {
+        TaskInferenceConfig {
+            enabled: false,
+            score: InferenceScore::Entropy,
+            scoring_steps: 3,
+            score_with_own_label: true,
+            eliminate_below: None,
+        }
+    }
+}
+
+/// What task inference scores a candidate mask by.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InferenceScore {
+    #[default]
+    Entropy,
+    Value,
 }
 
 /// The value of one evaluation episode (SPEC §8.1).
@@ -451,6 +514,9 @@ pub enum EvalMetric {
 mod defaults {
     pub fn seed() -> u64 {
         86
+    }
+    pub fn mask_templates() -> usize {
+        3
     }
     pub fn one() -> f64 {
         1.0
@@ -495,6 +561,7 @@ impl Default for EvalConfig {
             episodes: 10,
             max_episode_steps: 10_000,
             metric: EvalMetric::Return,
+            task_inference: TaskInferenceConfig::default(),
         }
     }
 }
@@ -540,6 +607,18 @@ pub struct ConfigError {
 impl RunConfig {
     /// The mask kind the paper's runs of this curriculum use: continuous on CW10 (RI_C, LC,
     /// BLC; `GaussianActorCriticNet_SS`), binary elsewhere.
+    /// The mask bank's combination of a new LC/BLC task (`mask_combine`, `mask_templates`).
+    pub fn combine(&self) -> nn::maskbank::Combine {
+        use nn::maskbank::Combine;
+        match self.mask_combine {
+            MaskCombine::AllMasks => Combine::AllMasks,
+            MaskCombine::RunningAverage => Combine::RunningAverage,
+            MaskCombine::Templates => Combine::Templates {
+                max: self.mask_templates,
+            },
+        }
+    }
+
     pub fn paper_mask_kind(&self) -> MaskKindConfig {
         if self.curriculum == "cw10" {
             MaskKindConfig::Continuous
@@ -582,6 +661,30 @@ impl RunConfig {
         };
         if self.cycles == 0 {
             return Err(bad("cycles", &self.cycles, "must be at least 1"));
+        }
+        let ti = &self.eval.task_inference;
+        if ti.enabled && ti.scoring_steps == 0 {
+            return Err(bad(
+                "eval.task_inference.scoring_steps",
+                &ti.scoring_steps,
+                "must be at least 1: the masks are scored on observations",
+            ));
+        }
+        if let Some(t) = ti.eliminate_below
+            && !t.is_finite()
+        {
+            return Err(bad(
+                "eval.task_inference.eliminate_below",
+                &t,
+                "must be a finite episode value",
+            ));
+        }
+        if self.mask_combine == MaskCombine::Templates && self.mask_templates == 0 {
+            return Err(bad(
+                "mask_templates",
+                &self.mask_templates,
+                "must be at least 1 under mask_combine = \"templates\"",
+            ));
         }
         if self.steps_per_task == 0 {
             return Err(bad(

@@ -12,8 +12,9 @@
 //! `__metadata__` (all values are strings; lists and records are JSON):
 //! `format` = `maskrl.maskbank`, `format_version` = `1`, `method` (`ri`/`lc`/`blc`),
 //! `kind` (`binary`/`continuous`), `seed`, `unseen_task_policy` (`mask_zero`/`own_slot`),
-//! `init_beta_on_new_task` (`true`/`false`), `combine` (`all-masks`/`running-average`; absent:
-//! `all-masks`), `layer_shapes` (`[[out, in, ...], ...]`),
+//! `init_beta_on_new_task` (`true`/`false`), `combine` (`all-masks`/`running-average`/
+//! `templates`; absent: `all-masks`), under `templates` also `max_templates` and `templates`
+//! (the clusters of learned tasks, `[[0, 3], [1], ...]`), `layer_shapes` (`[[out, in, ...], ...]`),
 //! `n_slots`, `task_ids` (trained tasks in the order their first visit ended; n_learned is
 //! its length), `seen_tasks`, `current_visit` (`null` or `{"task":k,"first_visit":b}`), and
 //! `param.{name}` for every plain parameter passed in by name.
@@ -249,10 +250,23 @@ fn parse(bytes: &[u8]) -> Result<Snapshot, SnapshotErrorKind> {
         unseen_task_policy: meta.json_str::<UnseenTaskPolicy>("unseen_task_policy")?,
         init_beta_on_new_task: meta.json("init_beta_on_new_task")?,
         // Absent in snapshots written before appendix G1 existed: the paper's combination.
-        combine: match meta.0.contains_key("combine") {
-            true => meta.json_str::<Combine>("combine")?,
-            false => Combine::AllMasks,
+        combine: match meta.0.get("combine").map(String::as_str) {
+            None | Some("all-masks") => Combine::AllMasks,
+            Some("running-average") => Combine::RunningAverage,
+            Some("templates") => Combine::Templates {
+                max: meta.json("max_templates")?,
+            },
+            Some(_) => {
+                return Err(meta.bad(
+                    "combine",
+                    "expected `all-masks`, `running-average` or `templates`",
+                ));
+            }
         },
+    };
+    let templates: Vec<Vec<usize>> = match config.combine {
+        Combine::Templates { .. } => meta.json("templates")?,
+        _ => Vec::new(),
     };
     let layer_shapes: Vec<Vec<usize>> = meta.json("layer_shapes")?;
     let n_slots: usize = meta.json("n_slots")?;
@@ -305,8 +319,16 @@ fn parse(bytes: &[u8]) -> Result<Snapshot, SnapshotErrorKind> {
         .iter()
         .filter_map(|(k, v)| Some((k.strip_prefix("param.")?.to_string(), v.clone())))
         .collect();
-    let bank = MaskBank::from_parts(config, layers, n_slots, seen_tasks, trained_tasks, current)
-        .map_err(SnapshotErrorKind::Inconsistent)?;
+    let bank = MaskBank::from_parts(
+        config,
+        layers,
+        n_slots,
+        seen_tasks,
+        trained_tasks,
+        current,
+        templates,
+    )
+    .map_err(SnapshotErrorKind::Inconsistent)?;
     Ok(Snapshot {
         bank,
         tensors,
@@ -317,7 +339,7 @@ fn parse(bytes: &[u8]) -> Result<Snapshot, SnapshotErrorKind> {
 /// The `__metadata__` describing a bank.
 fn header(bank: &MaskBank) -> HashMap<String, String> {
     let config = bank.config();
-    HashMap::from([
+    let mut header = HashMap::from([
         ("format".to_string(), FORMAT.to_string()),
         ("format_version".to_string(), FORMAT_VERSION.to_string()),
         ("method".to_string(), bare(&config.method)),
@@ -331,13 +353,18 @@ fn header(bank: &MaskBank) -> HashMap<String, String> {
             "init_beta_on_new_task".to_string(),
             config.init_beta_on_new_task.to_string(),
         ),
-        ("combine".to_string(), bare(&config.combine)),
+        ("combine".to_string(), config.combine.name().to_string()),
         ("layer_shapes".to_string(), json(&bank.layer_shapes())),
         ("n_slots".to_string(), bank.n_slots().to_string()),
         ("task_ids".to_string(), json(&bank.trained_tasks())),
         ("seen_tasks".to_string(), json(&bank.seen_tasks())),
         ("current_visit".to_string(), json(&bank.current_visit())),
-    ])
+    ]);
+    if let Combine::Templates { max } = config.combine {
+        header.insert("max_templates".to_string(), max.to_string());
+        header.insert("templates".to_string(), json(bank.templates()));
+    }
+    header
 }
 
 pub(crate) fn json<T: serde::Serialize + ?Sized>(value: &T) -> String {

@@ -263,3 +263,28 @@ fn damaged_and_mismatching_files_give_clear_errors() {
     let err = snapshot::load(&temp_path("does_not_exist")).unwrap_err();
     assert!(matches!(err.kind, SnapshotErrorKind::Io(_)));
 }
+
+#[test]
+fn damaged_template_clusters_are_refused_naming_them() {
+    let mut config = config(MaskMethod::Lc, MaskKind::Binary, 92);
+    config.combine = nn::maskbank::Combine::Templates { max: 2 };
+    let mut bank = MaskBank::new(config, &small_shapes()).unwrap();
+    let mut r = rng(93);
+    for task in 0..3 {
+        train_visit(&mut bank, task, 1, &mut r);
+    }
+    let good = snapshot::to_bytes(&bank, &BTreeMap::new(), &BTreeMap::new()).unwrap();
+    assert_eq!(snapshot::from_bytes(&good).unwrap().bank, bank);
+    for (key, value, says) in [
+        ("templates", "[[0, 1], [0, 2]]", "not a partition"),
+        ("templates", "[[0], [1], [2]]", "at most 2 clusters"),
+        ("max_templates", "two", "max_templates"),
+        ("combine", "supsup", "combine"),
+    ] {
+        let bytes = rewrite(&good, |meta, _| {
+            meta.insert(key.into(), value.into());
+        });
+        let (_, msg) = load_error(key, &bytes);
+        assert!(msg.contains(says), "{key} = {value}: {msg}");
+    }
+}

@@ -168,8 +168,10 @@ pub(super) fn beta_heatmaps(bank: &MaskBank, names: &[String]) -> anyhow::Result
                         nn::maskbank::Combine::AllMasks => {
                             stats::masks::softmax(bank.beta_row(layer, k)?)?
                         }
-                        // Two coefficients spread over the slots as the combination uses them.
-                        nn::maskbank::Combine::RunningAverage => bank
+                        // A coefficient per group spread over its slots, as the combination
+                        // uses them.
+                        nn::maskbank::Combine::RunningAverage
+                        | nn::maskbank::Combine::Templates { .. } => bank
                             .slot_weights(layer, k)?
                             .into_iter()
                             .map(f64::from)

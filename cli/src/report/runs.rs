@@ -152,9 +152,12 @@ pub(crate) fn method_label(config: &RunConfig) -> String {
         (_, MaskKindConfig::Binary) => format!("{name}-binary"),
     };
     // Appendix G1 is a variant of LC/BLC, told apart from the paper's in names and tables.
-    match (config.method, config.mask_combine) {
+    match (config.method, config.combine()) {
         (Method::MaskLc | Method::MaskBlc, nn::maskbank::Combine::RunningAverage) => {
             format!("{label}-ravg")
+        }
+        (Method::MaskLc | Method::MaskBlc, nn::maskbank::Combine::Templates { max }) => {
+            format!("{label}-tpl{max}")
         }
         _ => label,
     }

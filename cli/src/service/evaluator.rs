@@ -48,6 +48,11 @@ pub struct EvaluatorArgs {
     /// beside the store as `evaluator.metrics.addr`. Plain HTTP.
     #[arg(long)]
     pub(crate) metrics_listen: Option<SocketAddr>,
+    /// Also evaluate, at every eval point, each task seen so far with its identity hidden
+    /// (task inference, as the run's `eval.task_inference` says), into the store's
+    /// `inference_records` beside the oracle's records. On when the run's config says so.
+    #[arg(long)]
+    pub(crate) task_inference: bool,
 }
 
 /// The file beside the store that holds the query service's address.
@@ -106,11 +111,13 @@ pub fn run(args: EvaluatorArgs) -> anyhow::Result<()> {
     )?;
     write_addr(dir, EVALUATOR_ADDR_FILE, server.addr())?;
     let settings = crate::run::eval_settings(&cfg);
+    let mut inference = crate::infer::inference_eval(&cfg, args.task_inference)?;
     let mut source = link.eval_source(template.decode);
     let stored = follow(
         &mut source,
         env.as_mut(),
         settings,
+        inference.as_mut(),
         &mut store,
         &join.run_id,
         &stop,

@@ -9,8 +9,8 @@ use rusqlite::types::Type;
 use rusqlite::{Connection, OptionalExtension, Row, params};
 
 use super::types::{
-    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, RunInfo, RunStatus, StoredRun, TaskBoundary,
-    TrainPoint,
+    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, InferenceRecord, RunInfo, RunStatus,
+    StoredRun, TaskBoundary, TrainPoint,
 };
 use super::{Store, StoreError};
 use transport::record::Phase;
@@ -194,6 +194,41 @@ impl Store {
             .map_err(self.err(op))?;
         out.sort_by_key(|(p, _)| *p);
         Ok(out)
+    }
+
+    /// The run's task-inference records with the eval index of each, in key order; none for
+    /// a run evaluated without task inference (or a store older than them).
+    pub fn inference_records(
+        &self,
+        run_id: &str,
+    ) -> Result<Vec<(u64, InferenceRecord)>, StoreError> {
+        ensure_run(&self.conn, &self.path, run_id)?;
+        if self.version < 3 {
+            return Ok(Vec::new());
+        }
+        let op = "reading inference records";
+        let mut stmt = self
+            .conn
+            .prepare_cached(
+                "SELECT eval_index, task_k, candidates, inferred_mean, accuracy, decided_at \
+                 FROM inference_records WHERE run_id = ?1 ORDER BY eval_index, task_k",
+            )
+            .map_err(self.err(op))?;
+        let rows = stmt
+            .query_map([run_id], |r| {
+                Ok((
+                    r.get::<_, u64>(0)?,
+                    InferenceRecord {
+                        task_k: r.get(1)?,
+                        candidates: r.get(2)?,
+                        inferred_mean: r.get(3)?,
+                        accuracy: r.get(4)?,
+                        decided_at: r.get(5)?,
+                    },
+                ))
+            })
+            .map_err(self.err(op))?;
+        rows.collect::<rusqlite::Result<_>>().map_err(self.err(op))
     }
 
     fn inconsistent(&self, what: String) -> StoreError {

@@ -18,6 +18,12 @@
 //! Version 2 adds `phase_times`: seconds of wall time per (run, phase) — rollout, update,
 //! eval wait, bookkeeping on the learner, eval on the evaluator — summed over resumes.
 //!
+//! Version 3 adds `inference_records`: per (eval point, task) the task evaluated with its
+//! identity hidden (the evaluator's task-inference mode): the candidates it was inferred
+//! among, the mean episode value, the fraction of episodes that chose its own mask and the
+//! mean step the choice settled at; keyed `(run_id, eval_index, task_k)`, a child of
+//! `eval_records`.
+//!
 //! Children reference their parents with `ON DELETE CASCADE`, so deleting an eval point deletes
 //! its records and episodes in the same statement.
 
@@ -28,10 +34,10 @@ use rusqlite::{Connection, OptionalExtension, TransactionBehavior};
 use super::StoreError;
 
 /// The newest schema version this build reads and writes.
-pub const SCHEMA_VERSION: i64 = 2;
+pub const SCHEMA_VERSION: i64 = 3;
 
 /// `MIGRATIONS[v]` takes a store from version `v` to `v + 1`; version 0 is an empty file.
-const MIGRATIONS: &[&str] = &[V1, V2];
+const MIGRATIONS: &[&str] = &[V1, V2, V3];
 const _: () = assert!(
     MIGRATIONS.len() as i64 == SCHEMA_VERSION,
     "one migration per version"
@@ -112,6 +118,21 @@ CREATE TABLE phase_times (
 );
 ";
 
+const V3: &str = "
+CREATE TABLE inference_records (
+    run_id        TEXT NOT NULL,
+    eval_index    INTEGER NOT NULL,
+    task_k        INTEGER NOT NULL,
+    candidates    INTEGER NOT NULL CHECK (candidates >= 1),
+    inferred_mean REAL NOT NULL,
+    accuracy      REAL NOT NULL CHECK (accuracy >= 0 AND accuracy <= 1),
+    decided_at    REAL NOT NULL CHECK (decided_at >= 0),
+    PRIMARY KEY (run_id, eval_index, task_k),
+    FOREIGN KEY (run_id, eval_index, task_k)
+        REFERENCES eval_records (run_id, eval_index, task_k) ON DELETE CASCADE
+);
+";
+
 /// Every table with the `ORDER BY` that lists it in key order and the schema version that
 /// added it (used by the CSV dump).
 pub(crate) const TABLES: &[(&str, &str, i64)] = &[
@@ -131,6 +152,7 @@ pub(crate) const TABLES: &[(&str, &str, i64)] = &[
         1,
     ),
     ("phase_times", "run_id, phase", 2),
+    ("inference_records", "run_id, eval_index, task_k", 3),
 ];
 
 /// What `read_version` found in a file.

@@ -111,6 +111,21 @@ impl EvalRecord {
     }
 }
 
+/// One task of an eval point evaluated with its identity hidden (task inference,
+/// [`crate::inference`]), beside its [`EvalRecord`] (the oracle's).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct InferenceRecord {
+    pub task_k: u32,
+    /// The tasks it was inferred among (those seen by this point).
+    pub candidates: u32,
+    /// The mean episode value with the task hidden.
+    pub inferred_mean: f64,
+    /// The fraction of episodes that acted with the task's own mask.
+    pub accuracy: f64,
+    /// The mean step at which the choice settled.
+    pub decided_at: f64,
+}
+
 /// The arithmetic mean, summed in order; NaN for an empty slice.
 pub(crate) fn mean_of(values: &[f64]) -> f64 {
     values.iter().sum::<f64>() / values.len() as f64

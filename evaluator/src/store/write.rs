@@ -1,12 +1,17 @@
 //! Writes: each public method is one `IMMEDIATE` transaction that validates, compares with what
 //! is stored (for the idempotent writes) and inserts, or changes nothing.
 
+use std::path::Path;
+
 use rusqlite::{Connection, OptionalExtension, Transaction, TransactionBehavior, params};
 
-use super::convert::{check_eval_point, check_run_id, check_train_point, invalid, to_sql_int};
+use super::convert::{
+    check_eval_point, check_finite, check_run_id, check_train_point, invalid, to_sql_int,
+};
 use super::read::{ensure_run, find_run, query_eval_points, unknown_run};
 use super::types::{
-    EvalPoint, EvalRecord, Inserted, RunInfo, RunStatus, TaskBoundary, TrainPoint, Truncated,
+    EvalPoint, EvalRecord, InferenceRecord, Inserted, RunInfo, RunStatus, TaskBoundary, TrainPoint,
+    Truncated,
 };
 use super::{Store, StoreError};
 use transport::record::Phase;
@@ -56,7 +61,20 @@ impl Store {
         point: &EvalPoint,
         records: &[EvalRecord],
     ) -> Result<Inserted, StoreError> {
+        self.insert_eval_point_inferred(point, records, &[])
+    }
+
+    /// [`Self::insert_eval_point`] with the point's task-inference records, in the same
+    /// transaction (a crash stores both or neither). Each names a task of the point once; a
+    /// replayed point that is already stored keeps the records stored with it.
+    pub fn insert_eval_point_inferred(
+        &mut self,
+        point: &EvalPoint,
+        records: &[EvalRecord],
+        inferred: &[InferenceRecord],
+    ) -> Result<Inserted, StoreError> {
         let records = check_eval_point(&self.path, point, records)?;
+        check_inference_records(&self.path, inferred, records.len())?;
         let op = "inserting an eval point";
         let tx = self.begin(op)?;
         ensure_run(&tx, &self.path, &point.run_id)?;
@@ -88,6 +106,7 @@ impl Store {
             });
         }
         write_eval_point(&tx, point, &records).map_err(self.err(op))?;
+        write_inference_records(&tx, point, inferred).map_err(self.err(op))?;
         tx.commit().map_err(self.err(op))?;
         Ok(Inserted::New)
     }
@@ -265,6 +284,81 @@ impl Store {
 }
 
 /// Inserts the point, its records and their episodes (already validated).
+fn write_inference_records(
+    conn: &Connection,
+    point: &EvalPoint,
+    inferred: &[InferenceRecord],
+) -> rusqlite::Result<()> {
+    let mut stmt = conn.prepare_cached(
+        "INSERT INTO inference_records (run_id, eval_index, task_k, candidates, inferred_mean, \
+         accuracy, decided_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+    )?;
+    for r in inferred {
+        stmt.execute(params![
+            point.run_id,
+            point.eval_index,
+            r.task_k,
+            r.candidates,
+            r.inferred_mean,
+            r.accuracy,
+            r.decided_at
+        ])?;
+    }
+    Ok(())
+}
+
+/// Task-inference records name distinct tasks of the point, with finite values in range.
+fn check_inference_records(
+    path: &Path,
+    inferred: &[InferenceRecord],
+    n_tasks: usize,
+) -> Result<(), StoreError> {
+    let mut seen = vec![false; n_tasks];
+    for (i, r) in inferred.iter().enumerate() {
+        let field = |name: &str| format!("inferred[{i}].{name}");
+        match seen.get_mut(r.task_k as usize) {
+            Some(s) if !*s => *s = true,
+            Some(_) => {
+                return Err(invalid(
+                    path,
+                    field("task_k"),
+                    format!("task {} twice", r.task_k),
+                ));
+            }
+            None => {
+                return Err(invalid(
+                    path,
+                    field("task_k"),
+                    format!("{} is not one of the point's {n_tasks} tasks", r.task_k),
+                ));
+            }
+        }
+        if r.candidates == 0 {
+            return Err(invalid(
+                path,
+                field("candidates"),
+                "must be at least 1".into(),
+            ));
+        }
+        check_finite(path, &field("inferred_mean"), r.inferred_mean)?;
+        if !(0.0..=1.0).contains(&r.accuracy) {
+            return Err(invalid(
+                path,
+                field("accuracy"),
+                format!("{} is not in [0, 1]", r.accuracy),
+            ));
+        }
+        if !(r.decided_at.is_finite() && r.decided_at >= 0.0) {
+            return Err(invalid(
+                path,
+                field("decided_at"),
+                format!("{} is not a finite step >= 0", r.decided_at),
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn write_eval_point(
     conn: &Connection,
     point: &EvalPoint,

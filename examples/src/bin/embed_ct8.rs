@@ -51,6 +51,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             value: EpisodeValue::Return,
             seed: plan.cfg.seed,
         },
+        None,
         Store::open(&store_path)?,
         plan.run_id.clone(),
     );

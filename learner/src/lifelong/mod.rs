@@ -199,7 +199,7 @@ pub fn build_trainer(
 ) -> Result<Box<dyn TrainablePolicy + Send>, RunError> {
     let mask = crate::trainer::MaskOptions {
         kind: cfg.mask_kind,
-        combine: cfg.mask_combine,
+        combine: cfg.combine(),
     };
     let mut optimiser: OptimiserSpec = match cfg.algorithm {
         Algorithm::Ppo => (&cfg.ppo).into(),

@@ -243,45 +243,79 @@ impl MaskBank {
         }
     }
 
-    /// The weight of every slot 0..=k in combined slot k's scores: `softmax(β_ℓ[k, 0..=k])`,
-    /// or under [`Combine::RunningAverage`] `b_avg / k` for each earlier slot and `b_k` for its
-    /// own, `(b_avg, b_k) = softmax(β_ℓ[k, 0], β_ℓ[k, k])` (the average of the earlier scores
-    /// weighted by `b_avg`, as one sum over the slots).
+    /// The weight of every slot 0..=k in combined slot k's scores: `softmax(β_ℓ[k, 0..=k])`
+    /// for the paper's combination; under [`Combine::RunningAverage`] and
+    /// [`Combine::Templates`] `b_g / |g|` for each earlier slot of a group g and `b_k` for its
+    /// own, `b = softmax(β_ℓ[k, g₀] for every group, β_ℓ[k, k])` (each group's mean weighted
+    /// by its coefficient, as one sum over the slots). See [`Self::slot_groups`].
     pub fn slot_weights(&self, layer: usize, slot: usize) -> Result<Vec<f32>, MaskBankError> {
         self.check_layer(layer)?;
         Ok(self.weights_of_slots(layer, slot))
     }
 
-    pub(crate) fn weights_of_slots(&self, layer: usize, slot: usize) -> Vec<f32> {
-        let row = self.beta_row_or_zeros(layer, slot);
+    /// The groups of earlier slots whose means combined slot k's scores are made of, each
+    /// sorted, the groups by their first slot g₀ (whose β entry holds the group's
+    /// coefficient): a slot each for the paper's combination, one group for the running
+    /// average, the templates as they stood when k was first trained (members below k), and
+    /// alone each slot below k that is in no template (never learned: an unseen task's
+    /// combination under the own-slot policy).
+    pub fn slot_groups(&self, slot: usize) -> Vec<Vec<usize>> {
         match self.config.combine {
-            Combine::AllMasks => combine::softmax(&row),
-            Combine::RunningAverage if slot == 0 => vec![1.0],
-            Combine::RunningAverage => {
-                let b = combine::softmax(&[row[0], row[slot]]);
-                let mut w = vec![b[0] / slot as f32; slot + 1];
-                w[slot] = b[1];
-                w
+            Combine::AllMasks => (0..slot).map(|j| vec![j]).collect(),
+            Combine::RunningAverage if slot == 0 => Vec::new(),
+            Combine::RunningAverage => vec![(0..slot).collect()],
+            Combine::Templates { .. } => {
+                let mut groups: Vec<Vec<usize>> = self
+                    .templates
+                    .iter()
+                    .map(|t| t.iter().copied().filter(|&j| j < slot).collect::<Vec<_>>())
+                    .filter(|g| !g.is_empty())
+                    .collect();
+                let in_template = |j: &usize| self.templates.iter().any(|t| t.contains(j));
+                groups.extend((0..slot).filter(|j| !in_template(j)).map(|j| vec![j]));
+                groups.iter_mut().for_each(|g| g.sort_unstable());
+                groups.sort_unstable_by_key(|g| g[0]);
+                groups
             }
         }
     }
 
+    pub(crate) fn weights_of_slots(&self, layer: usize, slot: usize) -> Vec<f32> {
+        let row = self.beta_row_or_zeros(layer, slot);
+        if self.config.combine == Combine::AllMasks {
+            return combine::softmax(&row);
+        }
+        let groups = self.slot_groups(slot);
+        let b = combine::softmax(&group_logits(&row, &groups, slot));
+        let mut w = vec![0.0; slot + 1];
+        for (g, &b_g) in groups.iter().zip(&b) {
+            g.iter().for_each(|&j| w[j] = b_g / g.len() as f32);
+        }
+        w[slot] = b[groups.len()];
+        w
+    }
+
     /// `∂L/∂β_ℓ[k, 0..=k]` from `∂L/∂w` of [`Self::slot_weights`]: the softmax's backward,
-    /// under the running average through `w_j = b_avg / k` (j < k); its unused entries get 0.
+    /// for groups through `w_j = b_g / |g|` (j ∈ g); the unused entries get 0.
     fn beta_row_grad(&self, layer: usize, slot: usize, grad_w: &[f32]) -> Vec<f32> {
         let row = self.beta_row_or_zeros(layer, slot);
-        match self.config.combine {
-            Combine::AllMasks => combine::softmax_backward(&combine::softmax(&row), grad_w),
-            Combine::RunningAverage => {
-                let b = combine::softmax(&[row[0], row[slot]]);
-                let grad_avg = grad_w[..slot].iter().sum::<f32>() / slot as f32;
-                let g = combine::softmax_backward(&b, &[grad_avg, grad_w[slot]]);
-                let mut out = vec![0.0; slot + 1];
-                out[0] = g[0];
-                out[slot] = g[1];
-                out
-            }
+        if self.config.combine == Combine::AllMasks {
+            return combine::softmax_backward(&combine::softmax(&row), grad_w);
         }
+        let groups = self.slot_groups(slot);
+        let b = combine::softmax(&group_logits(&row, &groups, slot));
+        let mut grad_b: Vec<f32> = groups
+            .iter()
+            .map(|g| g.iter().map(|&j| grad_w[j]).sum::<f32>() / g.len() as f32)
+            .collect();
+        grad_b.push(grad_w[slot]);
+        let grad_logits = combine::softmax_backward(&b, &grad_b);
+        let mut out = vec![0.0; slot + 1];
+        for (g, &d) in groups.iter().zip(&grad_logits) {
+            out[g[0]] = d;
+        }
+        out[slot] = grad_logits[groups.len()];
+        out
     }
 
     /// β_ℓ[k, 0..=k], zeros if row k is not allocated.
@@ -311,4 +345,13 @@ impl MaskBank {
         }
         Ok(())
     }
+}
+
+/// The logits of a grouped combination: β_ℓ[k, g₀] of each group, then β_ℓ[k, k].
+fn group_logits(row: &[f32], groups: &[Vec<usize>], slot: usize) -> Vec<f32> {
+    groups
+        .iter()
+        .map(|g| row[g[0]])
+        .chain([row[slot]])
+        .collect()
 }

@@ -99,6 +99,23 @@ pub enum Combine {
     /// coefficients per layer (β_ℓ[k, 0] for the average, β_ℓ[k, k] for the task's own):
     /// `S~ = b_avg · mean_{j<k} S_j + b_k · S_k`, `b = softmax(β_ℓ[k, 0], β_ℓ[k, k])`.
     RunningAverage,
+    /// Appendix G1's templates: at most `max` clusters of learned tasks, each combined as its
+    /// running average through one coefficient per layer, at β_ℓ[k, t₀] for the cluster's
+    /// first task t₀ (own scores at β_ℓ[k, k]). A consolidated task starts a new cluster
+    /// while there are fewer than `max`, else joins the one whose average mask is nearest to
+    /// its own in L2 over all layers. `max = 1` is the running average, `max ≥ K` is LC/BLC.
+    Templates { max: usize },
+}
+
+impl Combine {
+    /// The name of the variant, as configs and snapshots spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Combine::AllMasks => "all-masks",
+            Combine::RunningAverage => "running-average",
+            Combine::Templates { .. } => "templates",
+        }
+    }
 }
 
 /// Everything that fixes a bank's behaviour.
@@ -195,6 +212,9 @@ pub enum MaskBankError {
         "task {task} is new but below n_learned = {n_learned}: LC/BLC require new tasks in slot order (the original asserts here)"
     )]
     OutOfOrderNewTask { task: usize, n_learned: usize },
+    /// `Combine::Templates { max: 0 }`: a consolidated task would have no cluster to join.
+    #[error("mask templates: max must be at least 1, got 0")]
+    NoTemplates,
 }
 
 /// One masked layer: its backbone, its scores per slot, and its β (LC/BLC).
@@ -218,6 +238,9 @@ pub struct MaskBank {
     /// Tasks whose first visit has ended, in order; `n_learned = trained_tasks.len()`.
     trained_tasks: Vec<usize>,
     current: Option<TrainingVisit>,
+    /// Under [`Combine::Templates`]: the clusters of learned tasks, each in the order its
+    /// members were consolidated; empty otherwise.
+    templates: Vec<Vec<usize>>,
     /// Effective weights per slot, valid until the next mutation.
     cache: HashMap<usize, Vec<ArrayD<f32>>>,
 }
@@ -231,5 +254,6 @@ impl PartialEq for MaskBank {
             && self.seen_tasks == other.seen_tasks
             && self.trained_tasks == other.trained_tasks
             && self.current == other.current
+            && self.templates == other.templates
     }
 }

@@ -7,6 +7,7 @@ use super::{
 };
 use ndarray::ArrayD;
 
+use super::combine;
 use crate::backbone;
 
 impl MaskBank {
@@ -16,6 +17,7 @@ impl MaskBank {
         if layer_shapes.is_empty() {
             return Err(MaskBankError::NoLayers);
         }
+        check_combine(config.combine)?;
         let layers = layer_shapes
             .iter()
             .enumerate()
@@ -36,6 +38,7 @@ impl MaskBank {
             seen_tasks: Vec::new(),
             trained_tasks: Vec::new(),
             current: None,
+            templates: Vec::new(),
             cache: Default::default(),
         })
     }
@@ -53,6 +56,7 @@ impl MaskBank {
         if backbone.is_empty() {
             return Err(MaskBankError::NoLayers);
         }
+        check_combine(config.combine)?;
         if scores.len() != backbone.len() {
             return Err(MaskBankError::LayerCount {
                 expected: backbone.len(),
@@ -107,6 +111,7 @@ impl MaskBank {
             seen_tasks: Vec::new(),
             trained_tasks: Vec::new(),
             current: None,
+            templates: Vec::new(),
             cache: Default::default(),
         })
     }
@@ -151,7 +156,8 @@ impl MaskBank {
         }
         self.ensure_task(task)?;
         if first_visit && combines && self.config.init_beta_on_new_task && task > 0 {
-            let row = initial_beta_row(self.config.method, self.config.combine, task);
+            let n_groups = self.slot_groups(task).len();
+            let row = initial_beta_row(self.config.method, self.config.combine, task, n_groups);
             for bank in &mut self.layers {
                 let offset = beta_row_offset(task);
                 bank.beta[offset..=offset + task].copy_from_slice(&row);
@@ -184,9 +190,57 @@ impl MaskBank {
                     .copy_from_slice(&combined);
             }
         }
+        if let Combine::Templates { max } = self.config.combine
+            && self.config.method != MaskMethod::Ri
+        {
+            match self.templates.len() < max {
+                true => self.templates.push(vec![visit.task]),
+                false => {
+                    let t = self.nearest_template(visit.task);
+                    self.templates[t].push(visit.task);
+                }
+            }
+        }
         self.trained_tasks.push(visit.task);
         self.cache.clear();
         Ok(())
+    }
+
+    /// The template whose average mask is nearest (L2 over all layers; the first on a tie)
+    /// to the mask of slot k's scores; there is at least one.
+    fn nearest_template(&self, slot: usize) -> usize {
+        let kind = self.config.kind;
+        let distance = |members: &[usize]| -> f64 {
+            let mut total = 0.0;
+            for bank in &self.layers {
+                let own = bank.scores[slot].as_slice().expect("standard layout");
+                let slots: Vec<&[f32]> = members
+                    .iter()
+                    .map(|&j| bank.scores[j].as_slice().expect("standard layout"))
+                    .collect();
+                let b = vec![1.0 / members.len() as f32; members.len()];
+                let mean = combine::combine(&b, &slots);
+                total += own
+                    .iter()
+                    .zip(&mean)
+                    .map(|(&s, &t)| {
+                        let d = combine::mask_value(kind, s) - combine::mask_value(kind, t);
+                        f64::from(d) * f64::from(d)
+                    })
+                    .sum::<f64>();
+            }
+            total
+        };
+        let distances: Vec<f64> = self.templates.iter().map(|t| distance(t)).collect();
+        (0..distances.len())
+            .min_by(|&a, &b| distances[a].total_cmp(&distances[b]))
+            .expect("max ≥ 1 templates exist once max are")
+    }
+
+    /// The clusters of learned tasks under [`Combine::Templates`], each in the order its
+    /// members were consolidated (empty under the other combinations and MASK RI).
+    pub fn templates(&self) -> &[Vec<usize>] {
+        &self.templates
     }
 
     /// The slot whose mask a forward pass for `task` uses: the task's own slot once it has
@@ -271,7 +325,9 @@ impl MaskBank {
         seen_tasks: Vec<usize>,
         trained_tasks: Vec<usize>,
         current: Option<TrainingVisit>,
+        templates: Vec<Vec<usize>>,
     ) -> Result<Self, String> {
+        check_combine(config.combine).map_err(|e| e.to_string())?;
         if layers.is_empty() {
             return Err("a mask bank needs at least one masked layer".into());
         }
@@ -315,6 +371,7 @@ impl MaskBank {
                 "seen tasks {seen_tasks:?} are not sorted and distinct"
             ));
         }
+        check_templates(&config, &templates, &trained_tasks)?;
         Ok(Self {
             config,
             layers,
@@ -322,6 +379,7 @@ impl MaskBank {
             seen_tasks,
             trained_tasks,
             current,
+            templates,
             cache: Default::default(),
         })
     }
@@ -353,20 +411,69 @@ impl MaskBank {
     }
 }
 
+fn check_combine(combine: Combine) -> Result<(), MaskBankError> {
+    match combine {
+        Combine::Templates { max: 0 } => Err(MaskBankError::NoTemplates),
+        _ => Ok(()),
+    }
+}
+
+/// Under templates: a partition of the learned tasks into at most `max` clusters, each in
+/// consolidation order; otherwise none.
+fn check_templates(
+    config: &MaskBankConfig,
+    templates: &[Vec<usize>],
+    trained: &[usize],
+) -> Result<(), String> {
+    let Combine::Templates { max } = config.combine else {
+        return match templates.is_empty() {
+            true => Ok(()),
+            false => Err(format!(
+                "templates {templates:?} are stored but the combination is {}",
+                config.combine.name()
+            )),
+        };
+    };
+    if config.method == MaskMethod::Ri {
+        return match templates.is_empty() {
+            true => Ok(()),
+            false => Err(format!("templates {templates:?} are stored for MASK RI")),
+        };
+    }
+    let mut members: Vec<usize> = templates.iter().flatten().copied().collect();
+    members.sort_unstable();
+    let mut learned = trained.to_vec();
+    learned.sort_unstable();
+    if templates.len() > max
+        || members != learned
+        || templates.iter().any(|t| t.is_empty() || !t.is_sorted())
+    {
+        return Err(format!(
+            "templates {templates:?} are not a partition of the learned tasks {trained:?} into at most {max} clusters in consolidation order"
+        ));
+    }
+    Ok(())
+}
+
 /// β row k (k > 0) at a task's first visit, as mask-lrl writes it (SPEC §1.6). Under the
 /// running average (appendix G1) LC and BLC both start at 0.5 for the average and 0.5 for the
-/// task's own scores (equal logits; BLC's rule for one old "mask").
-fn initial_beta_row(method: MaskMethod, combine: Combine, k: usize) -> Vec<f32> {
+/// task's own scores (equal logits; BLC's rule for one old "mask"). Under templates BLC's
+/// rule is over the `n_groups` clusters: `ln(0.5 / n_groups)` each, `ln 0.5` its own.
+fn initial_beta_row(method: MaskMethod, combine: Combine, k: usize, n_groups: usize) -> Vec<f32> {
     if combine == Combine::RunningAverage && method != MaskMethod::Ri {
         return vec![0.0; k + 1];
     }
+    let n_old = match combine {
+        Combine::Templates { .. } => n_groups,
+        _ => k,
+    };
     match method {
         MaskMethod::Ri => vec![0.0; k + 1],
         // main: `betas.data[task, 0:k] = 1. / k` with k = task + 1.
         MaskMethod::Lc => vec![(1.0 / (k + 1) as f64) as f32; k + 1],
         // maskblc: 0.5 for the new slot, 0.5/(kk−1) for the old ones, then log.
         MaskMethod::Blc => {
-            let old = (0.5 / k as f64) as f32;
+            let old = (0.5 / n_old as f64) as f32;
             let mut row = vec![old; k + 1];
             row[k] = 0.5;
             row.into_iter().map(f32::ln).collect()
