@@ -76,27 +76,40 @@ pub struct TaskComparison {
 impl TaskComparison {
     /// The mean value of the inferred episodes.
     pub fn inferred_mean(&self) -> f64 {
-        mean(self.inferred.iter().map(|e| e.value))
+        value_mean(&self.inferred)
     }
 
     /// The fraction of episodes that chose the task's own mask.
     pub fn accuracy(&self) -> f64 {
-        mean(
-            self.inferred
-                .iter()
-                .map(|e| f64::from(u8::from(e.chosen == self.task))),
-        )
+        accuracy(self.task, &self.inferred)
     }
 
     /// The mean step at which the choice settled.
     pub fn decided_at(&self) -> f64 {
-        mean(self.inferred.iter().map(|e| e.decided_at as f64))
+        decided_at(&self.inferred)
     }
 
     /// The first episode worth at least `threshold` (what elimination is after), if any.
     pub fn first_reaching(&self, threshold: f64) -> Option<usize> {
         self.inferred.iter().position(|e| e.value >= threshold)
     }
+}
+
+fn value_mean(episodes: &[InferredEpisode]) -> f64 {
+    mean(episodes.iter().map(|e| e.value))
+}
+
+fn decided_at(episodes: &[InferredEpisode]) -> f64 {
+    mean(episodes.iter().map(|e| e.decided_at as f64))
+}
+
+/// The fraction of `episodes` of hidden `task` that chose its own mask.
+fn accuracy(task: usize, episodes: &[InferredEpisode]) -> f64 {
+    mean(
+        episodes
+            .iter()
+            .map(|e| f64::from(u8::from(e.chosen == task))),
+    )
 }
 
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
@@ -140,17 +153,12 @@ impl InferenceEval {
                     episodes,
                     &self.rule,
                 )?;
-                let c = TaskComparison {
-                    task,
-                    oracle: f64::NAN,
-                    inferred,
-                };
                 Ok(InferenceRecord {
                     task_k: task as u32,
                     candidates: candidates.len() as u32,
-                    inferred_mean: c.inferred_mean(),
-                    accuracy: c.accuracy(),
-                    decided_at: c.decided_at(),
+                    inferred_mean: value_mean(&inferred),
+                    accuracy: accuracy(task, &inferred),
+                    decided_at: decided_at(&inferred),
                 })
             })
             .collect()
