@@ -502,6 +502,7 @@ where
         .build_cartesian_2d(0.0..x_max, 0.0..y_hi)?;
     chart
         .configure_mesh()
+        .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
         .x_desc("global step")
         .y_desc("mean over the seen tasks")
         .label_style((FAMILY, 12))
