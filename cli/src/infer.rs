@@ -7,7 +7,7 @@
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
-use anyhow::{Context, ensure};
+use anyhow::{Context, bail, ensure};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -15,6 +15,7 @@ use envs::curriculum::Curriculum;
 use evaluator::continual::EpisodeRule;
 use evaluator::inference::{InferenceEval, OwnedRelabel};
 use evaluator::inference::{InferenceRule, Score, TaskComparison, compare_with_oracle};
+use evaluator::store::InferencePoint;
 use learner::config::{InferenceScore, RunConfig};
 use learner::lifelong::RunPlan;
 use learner::lifelong::checkpoint;
@@ -380,74 +381,54 @@ where
 fn stored(dir: &std::path::Path, out: Option<&std::path::Path>) -> anyhow::Result<()> {
     let (cfg, run_id) = crate::run::stored_config(dir)?;
     let store = evaluator::store::Store::open_read_only(dir.join("results.sqlite"))?;
-    let inferred = store.inference_records(&run_id)?;
-    ensure!(
-        !inferred.is_empty(),
-        "{}: no task-inference records: the run was evaluated without \
-         eval.task_inference.enabled (or maskrl evaluator --task-inference)",
-        dir.display()
-    );
-    let matrix = store.eval_matrix(&run_id)?;
-    let row_of = |eval_index: u64| matrix.eval_indices.iter().position(|&e| e == eval_index);
+    let points = store.inference_points(&run_id)?;
+    let Some(last) = points.last() else {
+        bail!(
+            "{}: no task-inference records: the run was evaluated without \
+             eval.task_inference.enabled (or maskrl evaluator --task-inference)",
+            dir.display()
+        );
+    };
     let env = envs::registry::make(&cfg.curriculum)?;
-    let mut csv = String::from(
-        "eval_index,global_step,task,name,candidates,oracle_mean,inferred_mean,accuracy,mean_decided_at\n",
-    );
-    // Per point: (global step, mean oracle, mean inferred, mean accuracy) over its tasks.
-    let mut curve: Vec<(f64, f64, f64, f64)> = Vec::new();
-    let mut at = None;
-    for (eval_index, r) in &inferred {
-        let row = row_of(*eval_index).with_context(|| {
-            format!("inference records of eval point {eval_index}, which is not stored")
-        })?;
-        let oracle = matrix.means[row][r.task_k as usize];
-        let step = matrix.global_steps[row];
-        writeln!(
-            csv,
-            "{eval_index},{step},{},{},{},{oracle},{},{},{}",
-            r.task_k,
-            env.task_name(r.task_k as usize),
-            r.candidates,
-            r.inferred_mean,
-            r.accuracy,
-            r.decided_at
-        )?;
-        if at != Some(*eval_index) {
-            curve.push((step as f64, 0.0, 0.0, 0.0));
-            at = Some(*eval_index);
-        }
-        let last = curve.last_mut().expect("pushed above");
-        last.1 += oracle;
-        last.2 += r.inferred_mean;
-        last.3 += r.accuracy;
-    }
-    let last_index = at.expect("records are not empty");
-    let last: Vec<_> = inferred.iter().filter(|(e, _)| *e == last_index).collect();
-    for (point, n) in curve.iter_mut().zip(count_per_point(&inferred)) {
-        point.1 /= n as f64;
-        point.2 /= n as f64;
-        point.3 /= n as f64;
-    }
-    let row = row_of(last_index).expect("checked above");
     println!(
-        "{run_id}: eval point {last_index} (global step {}), {} seen tasks inferred among themselves",
-        matrix.global_steps[row],
-        last.len()
+        "{run_id}: eval point {} (global step {}), {} seen tasks inferred among themselves",
+        last.eval_index,
+        last.global_step,
+        last.tasks.len()
     );
     println!(
         "{:<6} {:<20} {:>8} {:>9} {:>9} {:>11}",
         "task", "name", "oracle", "inferred", "accuracy", "decided at"
     );
-    for (_, r) in &last {
+    for (r, oracle) in &last.tasks {
         println!(
             "{:<6} {:<20} {:>8.3} {:>9.3} {:>9.2} {:>11.2}",
             r.task_k,
             env.task_name(r.task_k as usize),
-            matrix.means[row][r.task_k as usize],
+            oracle,
             r.inferred_mean,
             r.accuracy,
             r.decided_at
         );
+    }
+    let mut csv = String::from(
+        "eval_index,global_step,task,name,candidates,oracle_mean,inferred_mean,accuracy,mean_decided_at\n",
+    );
+    for p in &points {
+        for (r, oracle) in &p.tasks {
+            writeln!(
+                csv,
+                "{},{},{},{},{},{oracle},{},{},{}",
+                p.eval_index,
+                p.global_step,
+                r.task_k,
+                env.task_name(r.task_k as usize),
+                r.candidates,
+                r.inferred_mean,
+                r.accuracy,
+                r.decided_at
+            )?;
+        }
     }
     let out = out.map_or_else(|| dir.to_path_buf(), std::path::Path::to_path_buf);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -460,28 +441,19 @@ fn stored(dir: &std::path::Path, out: Option<&std::path::Path>) -> anyhow::Resul
         &out,
         "task-inference-continual",
         (1000, 460),
-        |root| draw_curves(root, &title, &curve),
-        |root| draw_curves(root, &title, &curve),
+        |root| draw_curves(root, &title, &points),
+        |root| draw_curves(root, &title, &points),
     )
 }
 
-/// The number of records of each eval point, in order.
-fn count_per_point(records: &[(u64, evaluator::store::InferenceRecord)]) -> Vec<usize> {
-    let mut counts: Vec<(u64, usize)> = Vec::new();
-    for (e, _) in records {
-        match counts.last_mut() {
-            Some((last, n)) if last == e => *n += 1,
-            _ => counts.push((*e, 1)),
-        }
-    }
-    counts.into_iter().map(|(_, n)| n).collect()
-}
+/// One curve's value at an eval point.
+type PointValue = fn(&InferencePoint) -> f64;
 
 /// Mean return over the seen tasks (oracle and inferred) and mean accuracy, per eval point.
 fn draw_curves<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     title: &str,
-    curve: &[(f64, f64, f64, f64)],
+    points: &[InferencePoint],
 ) -> anyhow::Result<()>
 where
     DB::ErrorType: 'static,
@@ -489,10 +461,12 @@ where
     root.fill(&WHITE)?;
     let (top, body) = root.split_vertically(40);
     top.draw(&Text::new(title.to_owned(), (16, 10), (FAMILY, 18)))?;
-    let x_max = curve.last().map_or(1.0, |p| p.0.max(1.0));
-    let y_hi = curve
+    let x_max = points
+        .last()
+        .map_or(1.0, |p| (p.global_step as f64).max(1.0));
+    let y_hi = points
         .iter()
-        .flat_map(|p| [p.1, p.2, p.3])
+        .flat_map(|p| [p.oracle_mean(), p.inferred_mean(), p.accuracy()])
         .fold(1.0f64, f64::max)
         * 1.05;
     let mut chart = ChartBuilder::on(&body)
@@ -508,20 +482,27 @@ where
         .label_style((FAMILY, 12))
         .axis_desc_style((FAMILY, 13))
         .draw()?;
-    let series = [
-        ("oracle return (task given)", RGBColor(31, 119, 180), 1),
-        ("return, task inferred", RGBColor(255, 127, 14), 2),
-        ("inference accuracy", RGBColor(44, 160, 44), 3),
+    let series: [(&str, RGBColor, PointValue); 3] = [
+        (
+            "oracle return (task given)",
+            RGBColor(31, 119, 180),
+            InferencePoint::oracle_mean,
+        ),
+        (
+            "return, task inferred",
+            RGBColor(255, 127, 14),
+            InferencePoint::inferred_mean,
+        ),
+        (
+            "inference accuracy",
+            RGBColor(44, 160, 44),
+            InferencePoint::accuracy,
+        ),
     ];
-    for (label, colour, i) in series {
-        let pick = move |p: &(f64, f64, f64, f64)| match i {
-            1 => p.1,
-            2 => p.2,
-            _ => p.3,
-        };
+    for (label, colour, value) in series {
         chart
             .draw_series(LineSeries::new(
-                curve.iter().map(|p| (p.0, pick(p))),
+                points.iter().map(|p| (p.global_step as f64, value(p))),
                 colour.stroke_width(2),
             ))?
             .label(label)

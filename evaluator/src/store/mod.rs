@@ -41,8 +41,8 @@ use rusqlite::{Connection, OpenFlags};
 pub use error::StoreError;
 pub use schema::SCHEMA_VERSION;
 pub use types::{
-    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, InferenceRecord, Inserted, Phase, RunInfo,
-    RunStatus, StoredRun, TaskBoundary, TrainPoint, Truncated,
+    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, InferencePoint, InferenceRecord, Inserted,
+    Phase, RunInfo, RunStatus, StoredRun, TaskBoundary, TrainPoint, Truncated,
 };
 
 /// How long a connection waits for another process's write lock before giving up: long enough

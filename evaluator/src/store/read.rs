@@ -9,8 +9,8 @@ use rusqlite::types::Type;
 use rusqlite::{Connection, OptionalExtension, Row, params};
 
 use super::types::{
-    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, InferenceRecord, RunInfo, RunStatus,
-    StoredRun, TaskBoundary, TrainPoint,
+    BoundaryKind, EvalMatrix, EvalPoint, EvalRecord, InferencePoint, InferenceRecord, RunInfo,
+    RunStatus, StoredRun, TaskBoundary, TrainPoint,
 };
 use super::{Store, StoreError};
 use transport::record::Phase;
@@ -229,6 +229,39 @@ impl Store {
             })
             .map_err(self.err(op))?;
         rows.collect::<rusqlite::Result<_>>().map_err(self.err(op))
+    }
+
+    /// [`Self::inference_records`] grouped by eval point, each beside the oracle's mean of
+    /// its task at that point, in key order.
+    pub fn inference_points(&self, run_id: &str) -> Result<Vec<InferencePoint>, StoreError> {
+        let matrix = self.eval_matrix(run_id)?;
+        let mut points: Vec<InferencePoint> = Vec::new();
+        let mut row = 0;
+        for (eval_index, record) in self.inference_records(run_id)? {
+            if points.last().is_none_or(|p| p.eval_index != eval_index) {
+                row = matrix
+                    .eval_indices
+                    .iter()
+                    .position(|&e| e == eval_index)
+                    .ok_or_else(|| {
+                        self.inconsistent(format!(
+                            "inference records of eval point {eval_index}, which is not stored"
+                        ))
+                    })?;
+                points.push(InferencePoint {
+                    eval_index,
+                    global_step: matrix.global_steps[row],
+                    tasks: Vec::new(),
+                });
+            }
+            let oracle = matrix.means[row][record.task_k as usize];
+            points
+                .last_mut()
+                .expect("pushed above")
+                .tasks
+                .push((record, oracle));
+        }
+        Ok(points)
     }
 
     fn inconsistent(&self, what: String) -> StoreError {

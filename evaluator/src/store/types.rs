@@ -126,6 +126,44 @@ pub struct InferenceRecord {
     pub decided_at: f64,
 }
 
+/// One eval point's task-inference records, each beside the oracle's mean for its task.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct InferencePoint {
+    pub eval_index: u64,
+    pub global_step: u64,
+    /// `(record, oracle mean of its task at this point)`, by task.
+    pub tasks: Vec<(InferenceRecord, f64)>,
+}
+
+impl InferencePoint {
+    /// The mean over the point's tasks of the oracle's return.
+    pub fn oracle_mean(&self) -> f64 {
+        mean_of(&self.tasks.iter().map(|(_, o)| *o).collect::<Vec<_>>())
+    }
+
+    /// The mean over the point's tasks of the inferred return.
+    pub fn inferred_mean(&self) -> f64 {
+        mean_of(
+            &self
+                .tasks
+                .iter()
+                .map(|(r, _)| r.inferred_mean)
+                .collect::<Vec<_>>(),
+        )
+    }
+
+    /// The mean over the point's tasks of the inference accuracy.
+    pub fn accuracy(&self) -> f64 {
+        mean_of(
+            &self
+                .tasks
+                .iter()
+                .map(|(r, _)| r.accuracy)
+                .collect::<Vec<_>>(),
+        )
+    }
+}
+
 /// The arithmetic mean, summed in order; NaN for an empty slice.
 pub(crate) fn mean_of(values: &[f64]) -> f64 {
     values.iter().sum::<f64>() / values.len() as f64
