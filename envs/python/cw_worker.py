@@ -16,11 +16,15 @@ little-endian:
   on error   b"E", u32 length, UTF-8 message; exit 1
 
 The ten tasks are Meta-World 3.1.1's `-v3` envs of `MT50(seed=1)`, each set to the first of
-its MT50 train tasks, so every reset gives the same observation. Building MT50 takes minutes
+its MT50 train tasks, so every reset gives the same observation. `MASKRL_CW_SUITE=v2` serves
+the paper's stack instead: the `-v2` envs of Meta-World at 18118a28 on mujoco-py 2.1 (their
+old 4-tuple API, no truncation of their own: the worker cuts at 500 steps), with the MT50 that
+Continual World builds (`np.random.seed(1)`, then `MT50()`). Building MT50 takes minutes
 on a loaded 2-core machine, so the ten Task records are cached in `$MASKRL_CW_CACHE` (default
-`$MASKRL_CACHE/metaworld-3.1.1/cw10-tasks-mt50-seed1.pkl`, `$MASKRL_CACHE` defaulting to
-`~/.cache/maskrl`), written once by whichever worker builds them
-(`scripts/setup-metaworld.sh` does it at set-up).
+`$MASKRL_CACHE/metaworld-3.1.1/cw10-tasks-mt50-seed1.pkl`, for v2
+`$MASKRL_CACHE/metaworld-v2-18118a28/cw10-v2-tasks-mt50-seed1.pkl`, `$MASKRL_CACHE` defaulting
+to `~/.cache/maskrl`), written once by whichever worker builds them
+(`scripts/setup-metaworld.sh` and `setup-metaworld-v2.sh` do it at set-up).
 
 `MASKRL_CW_FAULT=<kind>:<n>[:<marker file>]` makes the worker misbehave at its n-th request
 (kind `die`, `garbage`, `hang`, or `raise`/`raise-long` for an `E` report shorter/longer than
@@ -51,11 +55,19 @@ TASKS = [
 ]
 OBS_DIM = 39
 ACT_DIM = 4
+SUITE = os.environ.get("MASKRL_CW_SUITE", "v3")
+if SUITE not in ("v3", "v2"):
+    raise SystemExit(f"MASKRL_CW_SUITE={SUITE!r}: expected v3 or v2")
+if SUITE == "v2":
+    TASKS = [name[:-1] + "2" for name in TASKS]
 
 
 def cache_path():
     root = os.environ.get("MASKRL_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "maskrl"))
-    default = os.path.join(root, "metaworld-3.1.1", "cw10-tasks-mt50-seed1.pkl")
+    if SUITE == "v2":
+        default = os.path.join(root, "metaworld-v2-18118a28", "cw10-v2-tasks-mt50-seed1.pkl")
+    else:
+        default = os.path.join(root, "metaworld-3.1.1", "cw10-tasks-mt50-seed1.pkl")
     return os.environ.get("MASKRL_CW_CACHE", default)
 
 
@@ -69,7 +81,15 @@ def task_records(metaworld):
             return cached
     except (OSError, EOFError, pickle.UnpicklingError):
         pass
-    mt50 = metaworld.MT50(seed=1)
+    if SUITE == "v2":
+        import numpy as np
+
+        saved = np.random.get_state()
+        np.random.seed(1)
+        mt50 = metaworld.MT50()
+        np.random.set_state(saved)
+    else:
+        mt50 = metaworld.MT50(seed=1)
     records = {}
     for name in TASKS:
         first = next(t for t in mt50.train_tasks if t.env_name == name)
@@ -87,8 +107,14 @@ def build_envs():
 
     records = task_records(metaworld)
     envs = []
+    if SUITE == "v2":
+        from metaworld.envs.mujoco.env_dict import ALL_V2_ENVIRONMENTS
+
+        classes = ALL_V2_ENVIRONMENTS
+    else:
+        classes = metaworld.ALL_V3_ENVIRONMENTS
     for name in TASKS:
-        env = metaworld.ALL_V3_ENVIRONMENTS[name]()
+        env = classes[name]()
         env.set_task(records[name])
         env.max_path_length = MAX_PATH_LENGTH
         envs.append(env)
@@ -151,11 +177,17 @@ def serve(inp, out, envs):
             out.write(b"A")
         elif op == b"R":
             env = envs[task]
-            obs, _ = env.reset()
+            obs = env.reset()
+            if SUITE == "v3":
+                obs = obs[0]
             out.write(struct.pack(obs_fmt, *obs))
         elif op == b"S":
             action = struct.unpack(f"<{ACT_DIM}d", read_exact(inp, 8 * ACT_DIM))
-            obs, reward, terminated, truncated, info = env.step(action)
+            if SUITE == "v3":
+                obs, reward, terminated, truncated, info = env.step(action)
+            else:
+                obs, reward, terminated, info = env.step(action)
+                truncated = env.curr_path_length >= MAX_PATH_LENGTH
             out.write(struct.pack(obs_fmt, *obs))
             out.write(struct.pack("<ddBB", float(reward), float(info["success"]),
                                   int(bool(terminated)), int(bool(truncated))))

@@ -38,15 +38,77 @@ pub const TASKS: [&str; 10] = [
     "window-close-v3",
     "peg-unplug-side-v3",
 ];
+/// The same ten tasks in the paper's Meta-World v2 (18118a28, mujoco-py 2.1; [`Suite::V2`]).
+pub const TASKS_V2: [&str; 10] = [
+    "hammer-v2",
+    "push-wall-v2",
+    "faucet-close-v2",
+    "push-back-v2",
+    "stick-pull-v2",
+    "handle-press-side-v2",
+    "push-v2",
+    "shelf-place-v2",
+    "window-close-v2",
+    "peg-unplug-side-v2",
+];
 pub const METAWORLD_VERSION: &str = "3.1.1";
 /// The env var naming a python with metaworld and mujoco.
 pub const PYTHON_ENV_VAR: &str = "MASKRL_CW_PYTHON";
+/// The env var choosing the Meta-World stack that python has ([`Suite`]).
+pub const SUITE_ENV_VAR: &str = "MASKRL_CW_SUITE";
+
+/// Which Meta-World the worker serves.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Suite {
+    /// metaworld 3.1.1 and mujoco 3.3.0 from PyPI, the `-v3` tasks (the port's default).
+    #[default]
+    V3,
+    /// The paper's stack: Meta-World at 18118a28 on mujoco-py 2.1, the `-v2` tasks. Not on
+    /// PyPI; its python must have that tree and mujoco-py importable.
+    V2,
+}
+
+impl Suite {
+    /// `MASKRL_CW_SUITE` (`v3` or `v2`), else v3.
+    pub fn from_env() -> Result<Suite, EnvError> {
+        match std::env::var(SUITE_ENV_VAR) {
+            Err(std::env::VarError::NotPresent) => Ok(Suite::V3),
+            Ok(v) if v == "v3" => Ok(Suite::V3),
+            Ok(v) if v == "v2" => Ok(Suite::V2),
+            Ok(v) => Err(EnvError::invalid(SUITE_ENV_VAR, v, "expected v3 or v2")),
+            Err(e) => Err(EnvError::invalid(
+                SUITE_ENV_VAR,
+                "(not UTF-8)",
+                e.to_string(),
+            )),
+        }
+    }
+
+    /// Its name, as `MASKRL_CW_SUITE` spells it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Suite::V3 => "v3",
+            Suite::V2 => "v2",
+        }
+    }
+
+    /// The ten CW10 task names in this suite, in curriculum order.
+    pub fn tasks(self) -> &'static [&'static str; 10] {
+        match self {
+            Suite::V3 => &TASKS,
+            Suite::V2 => &TASKS_V2,
+        }
+    }
+}
 /// Failures of one request in a row before the env gives up.
 pub const MAX_CONSECUTIVE_FAILURES: u32 = 3;
 
 const HOW_TO_GET_IT: &str = "run scripts/setup-metaworld.sh (it creates a Python environment with \
      metaworld 3.1.1 and mujoco 3.3.0 from PyPI and prints its python), or set MASKRL_CW_PYTHON \
      to a python that has them";
+const HOW_TO_GET_V2: &str = "run scripts/setup-metaworld-v2.sh (it builds the paper's Meta-World \
+     18118a28 + mujoco-py 2.1 stack and prints its python), or set MASKRL_CW_PYTHON to a python \
+     that has them";
 
 /// The set-up script's directory: `$MASKRL_CACHE/metaworld-3.1.1`, else
 /// `$HOME/.cache/maskrl/metaworld-3.1.1`.
@@ -54,12 +116,50 @@ pub fn cache_dir() -> Option<PathBuf> {
     Some(crate::cache_root()?.join(format!("metaworld-{METAWORLD_VERSION}")))
 }
 
+/// What a suite's set-up script leaves.
+struct Setup {
+    /// Its directory.
+    dir: Option<PathBuf>,
+    /// Its python, relative to `dir`.
+    python: &'static str,
+    /// Its MT50 task-record cache, relative to `dir`.
+    task_cache: &'static str,
+    /// How to make it, for errors.
+    how_to_get_it: &'static str,
+}
+
+impl Setup {
+    fn of(suite: Suite) -> Setup {
+        match suite {
+            Suite::V3 => Setup {
+                dir: cache_dir(),
+                python: "venv/bin/python",
+                task_cache: "cw10-tasks-mt50-seed1.pkl",
+                how_to_get_it: HOW_TO_GET_IT,
+            },
+            Suite::V2 => Setup {
+                dir: crate::cache_root().map(|r| r.join("metaworld-v2-18118a28")),
+                python: "python",
+                task_cache: "cw10-v2-tasks-mt50-seed1.pkl",
+                how_to_get_it: HOW_TO_GET_V2,
+            },
+        }
+    }
+}
+
 impl WorkerCommand {
-    /// The set-up's python (`MASKRL_CW_PYTHON`, else the set-up script's venv) and task cache
-    /// (`MASKRL_CW_CACHE`, else beside the venv), with the default deadlines: 15 minutes to
-    /// start (building MT50 when the cache is missing) and 60 s per request.
+    /// The set-up's python (`MASKRL_CW_PYTHON`, else the set-up script's venv), suite
+    /// (`MASKRL_CW_SUITE`, else v3) and task cache (`MASKRL_CW_CACHE`, else beside the venv),
+    /// with the default deadlines: 15 minutes to start (building MT50 when the cache is
+    /// missing) and 60 s per request.
     pub fn from_setup() -> Result<WorkerCommand, EnvError> {
-        let dir = cache_dir();
+        let suite = Suite::from_env()?;
+        let Setup {
+            dir,
+            python: python_in_dir,
+            task_cache: cache_file,
+            how_to_get_it,
+        } = Setup::of(suite);
         let python = match std::env::var_os(PYTHON_ENV_VAR) {
             Some(p) => {
                 let p = PathBuf::from(p);
@@ -67,12 +167,12 @@ impl WorkerCommand {
                     return Err(EnvError::invalid(
                         PYTHON_ENV_VAR,
                         p.display(),
-                        format!("no such file; {HOW_TO_GET_IT}"),
+                        format!("no such file; {how_to_get_it}"),
                     ));
                 }
                 p
             }
-            None => match dir.as_ref().map(|d| d.join("venv/bin/python")) {
+            None => match dir.as_ref().map(|d| d.join(python_in_dir)) {
                 Some(p) if p.is_file() => p,
                 other => {
                     return Err(EnvError::invalid(
@@ -84,19 +184,18 @@ impl WorkerCommand {
                                 |p| p.display().to_string()
                             )
                         ),
-                        HOW_TO_GET_IT,
+                        how_to_get_it,
                     ));
                 }
             },
         };
         let task_cache = match std::env::var_os("MASKRL_CW_CACHE") {
             Some(p) => PathBuf::from(p),
-            None => dir
-                .unwrap_or_else(|| PathBuf::from("."))
-                .join("cw10-tasks-mt50-seed1.pkl"),
+            None => dir.unwrap_or_else(|| PathBuf::from(".")).join(cache_file),
         };
         Ok(WorkerCommand {
             python,
+            suite,
             task_cache,
             fault: None,
             startup_timeout: Duration::from_secs(900),
@@ -132,6 +231,11 @@ pub struct MetaWorld {
 }
 
 impl MetaWorld {
+    /// The task names of this env's suite.
+    fn task_names(&self) -> &'static [&'static str; 10] {
+        self.command.suite.tasks()
+    }
+
     /// CW10 on the set-up's worker ([`WorkerCommand::from_setup`]).
     pub fn cw10() -> Result<MetaWorld, EnvError> {
         MetaWorld::new(WorkerCommand::from_setup()?)
@@ -141,11 +245,16 @@ impl MetaWorld {
     pub fn new(command: WorkerCommand) -> Result<MetaWorld, EnvError> {
         let worker = Worker::spawn(&command)?;
         let tasks: Vec<&str> = worker.header().tasks.iter().map(String::as_str).collect();
-        if tasks != TASKS {
+        let expected = command.suite.tasks();
+        if tasks != expected {
             return Err(EnvError::invalid(
                 "Meta-World worker tasks",
                 format!("{tasks:?}"),
-                format!("expected CW10's {TASKS:?}"),
+                format!(
+                    "expected CW10's {expected:?} ({}={})",
+                    SUITE_ENV_VAR,
+                    command.suite.as_str()
+                ),
             ));
         }
         Ok(MetaWorld {
@@ -294,7 +403,7 @@ impl MetaWorld {
         self.worker = None;
         self.worker_task = None;
         tracing::warn!(
-            task = TASKS[self.episode.task],
+            task = self.task_names()[self.episode.task],
             step = self.episode.actions.len(),
             failures,
             error = %err,
@@ -361,7 +470,7 @@ impl Env for MetaWorld {
     }
 
     fn task_name(&self, task: usize) -> String {
-        TASKS
+        self.task_names()
             .get(task)
             .map_or_else(|| format!("task{task}"), |t| t.to_string())
     }
@@ -388,7 +497,7 @@ impl Env for MetaWorld {
 
     fn reset(&mut self, obs: &mut [f32]) {
         if let Err(e) = self.try_reset() {
-            panic!("CW10 task {}: {e}", TASKS[self.episode.task]);
+            panic!("CW10 task {}: {e}", self.task_names()[self.episode.task]);
         }
         self.write_obs(obs);
     }
@@ -396,7 +505,7 @@ impl Env for MetaWorld {
     fn step(&mut self, action: Action<'_>, obs: &mut [f32]) -> Step {
         let reply = match self.try_step(continuous(action)) {
             Ok(r) => r,
-            Err(e) => panic!("CW10 task {}: {e}", TASKS[self.episode.task]),
+            Err(e) => panic!("CW10 task {}: {e}", self.task_names()[self.episode.task]),
         };
         self.write_obs(obs);
         to_step(reply)
@@ -413,7 +522,7 @@ impl Env for MetaWorld {
         let (a, sent) = self.in_flight.take().expect("end_step after begin_step");
         let reply = match self.finish_step(a, sent) {
             Ok(r) => r,
-            Err(e) => panic!("CW10 task {}: {e}", TASKS[self.episode.task]),
+            Err(e) => panic!("CW10 task {}: {e}", self.task_names()[self.episode.task]),
         };
         self.write_obs(obs);
         to_step(reply)
@@ -423,7 +532,7 @@ impl Env for MetaWorld {
         let r = &self.raw;
         format!(
             "{} step {}{}\nhand     ({:+.3}, {:+.3}, {:+.3})  gripper {:.3}\nobject 1 ({:+.3}, {:+.3}, {:+.3})\nobject 2 ({:+.3}, {:+.3}, {:+.3})\ngoal     ({:+.3}, {:+.3}, {:+.3})",
-            TASKS[self.episode.task],
+            self.task_names()[self.episode.task],
             self.episode.actions.len(),
             if self.episode.success {
                 ", succeeded"

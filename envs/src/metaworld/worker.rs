@@ -29,6 +29,8 @@ const STDERR_TAIL: usize = 2048;
 pub struct WorkerCommand {
     /// A python with metaworld 3.1.1 and mujoco 3.3.0 (`scripts/setup-metaworld.sh`).
     pub python: PathBuf,
+    /// The Meta-World stack that python has.
+    pub suite: super::Suite,
     /// The MT50 task-record cache the worker reads (and writes when it has to build it).
     pub task_cache: PathBuf,
     /// Fault injection for tests (`MASKRL_CW_FAULT`: `die|garbage|hang:<n>`).
@@ -121,6 +123,7 @@ impl Worker {
             .arg("-c")
             .arg(WORKER_PY)
             .env("MASKRL_CW_CACHE", &cmd.task_cache)
+            .env(super::SUITE_ENV_VAR, cmd.suite.as_str())
             .env("PYTHONUNBUFFERED", "1")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
