@@ -377,7 +377,8 @@ pub struct PpoConfig {
     /// epoch on `end()` is already true and the epoch takes no step: the paper's runs made
     /// `n_minibatches` gradient steps per iteration (64 CT/MG, 160 CW), not
     /// `epochs × n_minibatches` (512, 2560). false (default) is the original's behaviour;
-    /// true runs every epoch, as Table 14 reads.
+    /// true runs every epoch, as Table 14 reads (configs/cw10.toml: CW10 does not learn
+    /// without it).
     pub batcher_resets_each_epoch: bool,
     /// Write a checkpoint every this many iterations within a task as well as at its end
     /// (scaled by `--scale` like the task length), at the first iteration after which every
