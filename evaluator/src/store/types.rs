@@ -138,29 +138,21 @@ pub struct InferencePoint {
 impl InferencePoint {
     /// The mean over the point's tasks of the oracle's return.
     pub fn oracle_mean(&self) -> f64 {
-        mean_of(&self.tasks.iter().map(|(_, o)| *o).collect::<Vec<_>>())
+        self.mean_by(|(_, oracle)| *oracle)
     }
 
     /// The mean over the point's tasks of the inferred return.
     pub fn inferred_mean(&self) -> f64 {
-        mean_of(
-            &self
-                .tasks
-                .iter()
-                .map(|(r, _)| r.inferred_mean)
-                .collect::<Vec<_>>(),
-        )
+        self.mean_by(|(r, _)| r.inferred_mean)
     }
 
     /// The mean over the point's tasks of the inference accuracy.
     pub fn accuracy(&self) -> f64 {
-        mean_of(
-            &self
-                .tasks
-                .iter()
-                .map(|(r, _)| r.accuracy)
-                .collect::<Vec<_>>(),
-        )
+        self.mean_by(|(r, _)| r.accuracy)
+    }
+
+    fn mean_by(&self, value: impl Fn(&(InferenceRecord, f64)) -> f64) -> f64 {
+        mean_of(&self.tasks.iter().map(value).collect::<Vec<_>>())
     }
 }
 
