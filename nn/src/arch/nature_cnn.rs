@@ -25,8 +25,10 @@ use super::store::{LayerSpec, ParamStore};
 use crate::buffer::Buffer;
 use crate::error::{Error, Result, check_shape};
 use crate::init::{default_bias, kaiming_uniform};
-use crate::layers::conv::{ConvInputGrad, nhwc_view, nhwc_view_mut};
-use crate::layers::{Conv2d, flatten_nchw, relu_backward, relu_inplace, unflatten_nchw};
+use crate::layers::conv::{BlockScratch, nhwc_view, nhwc_view_mut};
+use crate::layers::{
+    Conv2d, SpaceToDepthConv, flatten_nchw, relu_backward, relu_inplace, unflatten_nchw,
+};
 use crate::matmul::Threads;
 
 /// Sizes of a [`NatureCnn`].
@@ -97,7 +99,8 @@ impl NatureCnnConfig {
                 "every width must be positive",
             ));
         }
-        Ok(Geometry { convs, hw })
+        let first = SpaceToDepthConv::new(convs[0], hw[0].0, hw[0].1);
+        Ok(Geometry { convs, hw, first })
     }
 }
 
@@ -106,6 +109,8 @@ struct Geometry {
     convs: [Conv2d; 3],
     /// Spatial size of the input of conv1 and of each conv output.
     hw: [(usize, usize); 4],
+    /// conv1 without im2col, when its geometry allows (ProcGen's does).
+    first: Option<SpaceToDepthConv>,
 }
 
 impl Geometry {
@@ -131,6 +136,10 @@ impl Geometry {
 /// of L3 (at batch 64 on the Zen 5 VM, 1 MB and 2 MB blocks ran the forward 6–9% faster
 /// than the whole-batch matrices; 512 KB, 4%).
 pub const INFERENCE_COLS_BYTES: usize = 2 * 1024 * 1024;
+
+/// The im2col block of a training pass, per thread: the backward pass holds a block's rows
+/// and their gradient at once.
+pub const TRAIN_COLS_BYTES: usize = 1024 * 1024;
 
 /// Weight sets whose patch-order conv weights a pinned network keeps: a ProcGen snapshot's
 /// twelve tasks fit.
@@ -184,15 +193,17 @@ pub struct NatureCnn {
     kept_for_backward: bool,
     /// u8 frames converted to f32 / 255, stored `[B, H, W, C]`.
     frames: Buffer,
-    /// Per conv layer: im2col matrix, output (NHWC) and output gradient.
-    cols: [Buffer; 3],
+    /// conv1's input rearranged space-to-depth ([`SpaceToDepthConv`]), kept for its backward.
+    first_input: Buffer,
+    /// One im2col scratch block per thread, shared by the conv layers.
+    conv_scratch: Vec<BlockScratch>,
     /// Per conv layer: the weight in patch order (`Conv2d::weight_to_patch_order`) and its
     /// gradient before it is turned back.
     wp: [Buffer; 3],
     d_wp: Buffer,
+    /// Per conv layer: output (NHWC) and output gradient.
     y: [Buffer; 3],
     dy: [Buffer; 3],
-    d_cols: Buffer,
     flat: Buffer,
     d_flat: Buffer,
     fc: Dense,
@@ -293,12 +304,12 @@ impl NatureCnn {
             patch_cache: PatchCache::default(),
             kept_for_backward: false,
             frames: Buffer::new(),
-            cols: Default::default(),
+            first_input: Buffer::new(),
+            conv_scratch: Vec::new(),
             wp: Default::default(),
             d_wp: Buffer::new(),
             y: Default::default(),
             dy: Default::default(),
-            d_cols: Buffer::new(),
             flat: Buffer::new(),
             d_flat: Buffer::new(),
             concat: Buffer::new(),
@@ -340,9 +351,9 @@ impl NatureCnn {
     }
 
     /// Whether forward passes are for inference only (actors, the evaluator): then the conv
-    /// layers run a few images at a time through one small im2col block that stays in cache
-    /// (~[`INFERENCE_COLS_BYTES`]), instead of keeping every layer's whole im2col matrix for
-    /// a backward pass, and `backward` is an error. Off by default.
+    /// layers' im2col blocks are [`INFERENCE_COLS_BYTES`] (a training pass's are
+    /// [`TRAIN_COLS_BYTES`] per thread: its backward makes them again from the kept layer
+    /// inputs), and `backward` is an error. Off by default.
     pub fn set_inference_only(&mut self, inference_only: bool) {
         self.inference_only = inference_only;
     }
@@ -456,7 +467,24 @@ impl NatureCnn {
         }
         self.batch = b;
         self.kept_for_backward = !self.inference_only;
+        // Without the space-to-depth form the backward pass makes conv1's im2col rows again
+        // from the frames, so a training forward keeps caller-given frames too.
+        let x = match frames {
+            Some(f) if !self.inference_only && self.geom.first.is_none() => {
+                self.frames.reshape(&[b, side, side, c]);
+                self.frames
+                    .view4_mut()
+                    .assign(&f.permuted_axes([0, 2, 3, 1]));
+                self.frames.view4().permuted_axes([0, 3, 1, 2])
+            }
+            _ => x,
+        };
         let t = self.threads;
+        let block_bytes = if self.inference_only {
+            INFERENCE_COLS_BYTES
+        } else {
+            TRAIN_COLS_BYTES
+        };
         let key = self
             .pinned
             .then(|| [0, 1, 2].map(|l| self.store.weight(effective, l).as_ptr() as usize));
@@ -465,15 +493,9 @@ impl NatureCnn {
             let conv = self.geom.convs[l];
             let (oh, ow) = self.geom.hw[l + 1];
             let n = b * oh * ow;
-            let per_image = oh * ow;
-            let cols_rows = if self.inference_only {
-                let image_bytes = per_image * conv.patch_len() * std::mem::size_of::<f32>();
-                per_image * (INFERENCE_COLS_BYTES / image_bytes.max(1)).clamp(1, b.max(1))
-            } else {
+            if !self.inference_only {
                 self.dy[l].reshape(&[n, conv.out_channels]);
-                n
-            };
-            self.cols[l].reshape(&[cols_rows, conv.patch_len()]);
+            }
             self.y[l].reshape(&[n, conv.out_channels]);
             self.wp[l].reshape(&[conv.out_channels, conv.patch_len()]);
             let (done, rest) = self.y.split_at_mut(l);
@@ -484,6 +506,31 @@ impl NatureCnn {
                     nhwc_view(done[l - 1].view2(), b, ih, iw)?
                 }
             };
+            if let (0, Some(first)) = (l, self.geom.first) {
+                self.wp[0].reshape(&[conv.patch_len(), conv.out_channels]);
+                let wb = match hit {
+                    Some(i) => self.patch_cache.sets[i].1[0].view(),
+                    None => {
+                        let w = conv_weight(self.store.weight(effective, 0))?;
+                        first.weight_to_blocks(w, self.wp[0].view2_mut())?;
+                        self.wp[0].view2()
+                    }
+                };
+                self.first_input.reshape(&[first.input_len(b)]);
+                first.rearrange(x, self.first_input.as_mut_slice(), t)?;
+                first.forward(
+                    self.first_input.as_slice(),
+                    b,
+                    wb,
+                    self.store.bias(0),
+                    rest[0].view2_mut(),
+                    block_bytes,
+                    &mut self.conv_scratch,
+                    t,
+                )?;
+                relu_inplace(rest[0].view2_mut());
+                continue;
+            }
             let wp = match hit {
                 Some(i) => self.patch_cache.sets[i].1[l].view(),
                 None => {
@@ -492,18 +539,13 @@ impl NatureCnn {
                     self.wp[l].view2()
                 }
             };
-            let forward = if self.inference_only {
-                Conv2d::forward_blocked
-            } else {
-                Conv2d::forward
-            };
-            forward(
-                &conv,
+            conv.forward_in_blocks(
                 input,
                 wp,
                 self.store.bias(l),
-                self.cols[l].view2_mut(),
                 rest[0].view2_mut(),
+                block_bytes,
+                &mut self.conv_scratch,
                 t,
             )?;
             if let (Some(lat), 1..) = (&self.lateral.0, l) {
@@ -644,31 +686,44 @@ impl NatureCnn {
             let conv = self.geom.convs[l];
             relu_backward(self.y[l].view2(), self.dy[l].view2_mut())?;
             let (ih, iw) = self.geom.hw[l];
-            let x_shape = [b, conv.in_channels, ih, iw];
             let (lower, upper) = self.dy.split_at_mut(l);
-            let input_grad = match lower.last_mut() {
-                Some(prev_dy) => {
-                    self.d_cols.reshape(self.cols[l].shape());
-                    Some(ConvInputGrad {
-                        d_cols: self.d_cols.view2_mut(),
-                        dx: nhwc_view_mut(prev_dy.view2_mut(), b, ih, iw)?,
-                    })
-                }
+            let dx = match lower.last_mut() {
+                Some(prev_dy) => Some(nhwc_view_mut(prev_dy.view2_mut(), b, ih, iw)?),
                 None => None,
             };
             let (w, dw, db) = self.store.backward_refs(effective, l);
+            if let (0, Some(first)) = (l, self.geom.first) {
+                self.d_wp.reshape(&[conv.patch_len(), conv.out_channels]);
+                first.backward(
+                    self.first_input.as_slice(),
+                    b,
+                    upper[0].view2(),
+                    self.d_wp.view2_mut(),
+                    db,
+                    TRAIN_COLS_BYTES,
+                    &mut self.conv_scratch,
+                    t,
+                )?;
+                first.grad_from_blocks(self.d_wp.view2(), conv_grad(dw)?)?;
+                continue;
+            }
+            let x = match l {
+                0 => self.frames.view4().permuted_axes([0, 3, 1, 2]),
+                _ => nhwc_view(self.y[l - 1].view2(), b, ih, iw)?,
+            };
             // Made again rather than trusted from the forward pass: `effective` is this
             // call's argument.
             conv.weight_to_patch_order(conv_weight(w)?, self.wp[l].view2_mut())?;
             self.d_wp.reshape(self.wp[l].shape());
-            conv.backward(
-                x_shape,
-                self.cols[l].view2(),
+            conv.backward_in_blocks(
+                x,
                 self.wp[l].view2(),
                 upper[0].view2(),
-                input_grad,
+                dx,
                 self.d_wp.view2_mut(),
                 db,
+                TRAIN_COLS_BYTES,
+                &mut self.conv_scratch,
                 t,
             )?;
             conv.grad_from_patch_order(self.d_wp.view2(), conv_grad(dw)?)?;

@@ -28,7 +28,7 @@ use crate::buffer::Buffer;
 use crate::error::{Error, Result, check_shape};
 use crate::infer::{Policy, RowNet};
 use crate::init::{default_bias, kaiming_uniform};
-use crate::layers::conv::nhwc_view;
+use crate::layers::conv::{BlockScratch, nhwc_view};
 use crate::layers::{Conv2d, relu_backward, relu_inplace};
 use crate::matmul::Threads;
 
@@ -237,7 +237,10 @@ struct ConvAdaptor {
     in_hw: (usize, usize),
     wp: Buffer,
     d_wp: Buffer,
+    /// V's im2col matrix, kept for the backward pass.
     cols: Buffer,
+    /// V's im2col scratch when nothing is kept.
+    blocks: Vec<BlockScratch>,
     /// ReLU(V(x)) `[B·H'·W', O]` and its gradient.
     v: Buffer,
     dv: Buffer,
@@ -289,6 +292,7 @@ impl Adaptors {
             wp: Buffer::new(),
             d_wp: Buffer::new(),
             cols: Buffer::new(),
+            blocks: Vec::new(),
             v: Buffer::new(),
             dv: Buffer::new(),
             u: Dense::new(conv.out_channels, conv.out_channels, Act::Identity),
@@ -326,29 +330,30 @@ impl Adaptors {
             a.wp.reshape(&[o, a.conv.patch_len()]);
             a.conv
                 .weight_to_patch_order(as_matrix(p[4 * i].view())?, a.wp.view2_mut())?;
-            // Without a backward pass, a few images at a time through a cache-sized block.
-            let image = oh * ow * a.conv.patch_len() * std::mem::size_of::<f32>();
-            let cols_rows = match self.kept {
-                true => n,
-                false => oh * ow * (INFERENCE_COLS_BYTES / image.max(1)).clamp(1, b.max(1)),
-            };
-            a.cols.reshape(&[cols_rows, a.conv.patch_len()]);
             a.v.reshape(&[n, o]);
             let bias = p[4 * i + 1].view().into_dimensionality().expect("1-D bias");
-            let forward = if self.kept {
-                Conv2d::forward
+            if self.kept {
+                a.cols.reshape(&[n, a.conv.patch_len()]);
+                a.conv.forward(
+                    x,
+                    a.wp.view2(),
+                    Some(bias),
+                    a.cols.view2_mut(),
+                    a.v.view2_mut(),
+                    t,
+                )?;
             } else {
-                Conv2d::forward_blocked
-            };
-            forward(
-                &a.conv,
-                x,
-                a.wp.view2(),
-                Some(bias),
-                a.cols.view2_mut(),
-                a.v.view2_mut(),
-                t,
-            )?;
+                // Without a backward pass, a few images at a time through a cache-sized block.
+                a.conv.forward_in_blocks(
+                    x,
+                    a.wp.view2(),
+                    Some(bias),
+                    a.v.view2_mut(),
+                    INFERENCE_COLS_BYTES,
+                    &mut a.blocks,
+                    t,
+                )?;
+            }
             relu_inplace(a.v.view2_mut());
             let u_bias = p[4 * i + 3].view().into_dimensionality().expect("1-D bias");
             a.u.forward(

@@ -1,5 +1,8 @@
 //! 2-D convolution (square kernel, stride, zero padding, no dilation, one group) as im2col
-//! followed by one GEMM over the whole batch, with activations stored channels-last (NHWC).
+//! followed by a GEMM, with activations stored channels-last (NHWC): over the whole batch
+//! ([`Conv2d::forward`], [`Conv2d::backward`], keeping `cols`), or a cache-sized block of
+//! images at a time on each thread ([`Conv2d::forward_in_blocks`],
+//! [`Conv2d::backward_in_blocks`], making `cols` again for the backward pass).
 //!
 //! ```text
 //! cols[(b,oh,ow), (i,j,c)] = x[b, c, oh·s + i − p, ow·s + j − p]   (0 outside the image)
@@ -20,11 +23,12 @@
 //! products use, and [`Conv2d::grad_from_patch_order`] turns `dWp` back.
 
 use ndarray::{
-    ArrayView1, ArrayView2, ArrayView3, ArrayView4, ArrayViewMut2, ArrayViewMut3, ArrayViewMut4,
-    Axis, s,
+    Array2, ArrayView1, ArrayView2, ArrayView3, ArrayView4, ArrayViewMut2, ArrayViewMut3,
+    ArrayViewMut4, Axis, ShapeBuilder, s,
 };
 use rayon::prelude::*;
 
+use crate::buffer::Buffer;
 use crate::error::{Error, Result, check_shape};
 use crate::matmul::{Threads, gemm};
 
@@ -202,17 +206,20 @@ impl Conv2d {
         gemm(alpha, &mut y, 1.0, cols.view(), wp.t(), threads)
     }
 
-    /// [`Self::forward`] a block of images at a time, all blocks through the one `cols`
-    /// block, which therefore stays in cache: for inference, which keeps nothing for a
-    /// backward pass. `cols`: `[n·OH·OW, k·k·C]` in standard layout for a block of `n ≥ 1`
-    /// images; `y`: `[B·OH·OW, O]`.
-    pub fn forward_blocked(
+    /// [`Self::forward`] a block of images at a time, each block's im2col rows (about
+    /// `block_bytes`) made in a scratch block that stays in cache and dropped after its product.
+    /// The images are shared out to `threads` in contiguous parts, one scratch each, every
+    /// product on one thread: the batch-640 matrices went through DRAM and split over threads
+    /// along their short side. `y`: `[B·OH·OW, O]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_in_blocks(
         &self,
         x: ArrayView4<'_, f32>,
         wp: ArrayView2<'_, f32>,
         bias: Option<ArrayView1<'_, f32>>,
-        mut cols: ArrayViewMut2<'_, f32>,
         mut y: ArrayViewMut2<'_, f32>,
+        block_bytes: usize,
+        scratch: &mut Vec<BlockScratch>,
         threads: Threads,
     ) -> Result<()> {
         let g = self.geometry(x.shape())?;
@@ -222,27 +229,151 @@ impl Conv2d {
             y.shape(),
             &[b * per_image, self.out_channels],
         )?;
-        let block = cols.nrows() / per_image;
-        if block == 0 || !cols.nrows().is_multiple_of(per_image) {
-            return Err(Error::value(
-                "conv cols block rows",
-                cols.nrows(),
-                format!("must be a positive multiple of OH·OW = {per_image}"),
-            ));
+        if b == 0 || per_image == 0 {
+            return Ok(());
         }
-        for start in (0..b).step_by(block) {
-            let end = (start + block).min(b);
-            let rows = (end - start) * per_image;
-            self.forward(
-                x.slice(s![start..end, .., .., ..]),
-                wp,
-                bias,
-                cols.slice_mut(s![..rows, ..]),
-                y.slice_mut(s![start * per_image..end * per_image, ..]),
-                threads,
-            )?;
+        let block = self.images_per_block(&g, block_bytes);
+        let split = Split::new(b, threads, scratch);
+        let kk = self.patch_len();
+        let parts: Vec<_> = y
+            .axis_chunks_iter_mut(Axis(0), split.images * per_image)
+            .zip(scratch.iter_mut())
+            .enumerate()
+            .collect();
+        split.run(parts, |(p, (mut y, s))| {
+            let first = p * split.images;
+            let images = y.nrows() / per_image;
+            for start in (0..images).step_by(block) {
+                let end = (start + block).min(images);
+                s.cols.reshape(&[(end - start) * per_image, kk]);
+                self.forward(
+                    x.slice(s![first + start..first + end, .., .., ..]),
+                    wp,
+                    bias,
+                    s.cols.view2_mut(),
+                    y.slice_mut(s![start * per_image..end * per_image, ..]),
+                    Threads::single(),
+                )?;
+            }
+            Ok(())
+        })
+    }
+
+    /// The gradients of [`Self::forward_in_blocks`] from its input `x` (logical `[B, C, H, W]`):
+    /// `dWp ← dyᵀ·cols`, `db ← Σ dy` (when asked for) and, when `dx` is given,
+    /// `dx ← col2im(dy·Wp)`, with each block's im2col rows made again from `x` in cache instead
+    /// of kept from the forward pass. Each part sums its own weight gradient, the parts are
+    /// added at the end: the summation order depends on the thread count, not on timing.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_in_blocks(
+        &self,
+        x: ArrayView4<'_, f32>,
+        wp: ArrayView2<'_, f32>,
+        dy: ArrayView2<'_, f32>,
+        dx: Option<ArrayViewMut4<'_, f32>>,
+        mut d_wp: ArrayViewMut2<'_, f32>,
+        d_bias: Option<ndarray::ArrayViewMut1<'_, f32>>,
+        block_bytes: usize,
+        scratch: &mut Vec<BlockScratch>,
+        threads: Threads,
+    ) -> Result<()> {
+        let g = self.geometry(x.shape())?;
+        let (b, per_image) = (x.shape()[0], g.oh * g.ow);
+        let (o, kk) = (self.out_channels, self.patch_len());
+        check_shape("conv weight", wp.shape(), &[o, kk])?;
+        check_shape("conv d_output", dy.shape(), &[b * per_image, o])?;
+        check_shape("conv d_weight", d_wp.shape(), &[o, kk])?;
+        if let Some(dx) = &dx {
+            check_shape("conv d_input", dx.shape(), x.shape())?;
+        }
+        if let Some(mut db) = d_bias {
+            check_shape("conv d_bias", db.shape(), &[o])?;
+            db.assign(&dy.sum_axis(Axis(0)));
+        }
+        if b == 0 || per_image == 0 {
+            d_wp.fill(0.0);
+            if let Some(mut dx) = dx {
+                dx.fill(0.0);
+            }
+            return Ok(());
+        }
+        // A block's im2col rows and their gradient share the cache.
+        let bytes = if dx.is_some() {
+            block_bytes / 2
+        } else {
+            block_bytes
+        };
+        let block = self.images_per_block(&g, bytes);
+        let split = Split::new(b, threads, scratch);
+        let mut dx = dx;
+        let dx_parts: Vec<Option<ArrayViewMut4<'_, f32>>> = match dx.as_mut() {
+            Some(dx) => dx
+                .axis_chunks_iter_mut(Axis(0), split.images)
+                .map(Some)
+                .collect(),
+            None => (0..split.parts).map(|_| None).collect(),
+        };
+        let parts: Vec<_> = dx_parts
+            .into_iter()
+            .zip(scratch.iter_mut())
+            .enumerate()
+            .collect();
+        split.run(parts, |(p, (mut dx, s))| {
+            let first = p * split.images;
+            let images = split.images.min(b - first);
+            if s.d_wp.dim() != (o, kk) || !s.d_wp.t().is_standard_layout() {
+                s.d_wp = Array2::zeros((o, kk).f());
+            }
+            for start in (0..images).step_by(block) {
+                let end = (start + block).min(images);
+                let rows = first * per_image + start * per_image..(first + end) * per_image;
+                let dy = dy.slice(s![rows, ..]);
+                s.cols.reshape(&[(end - start) * per_image, kk]);
+                self.im2col(
+                    x.slice(s![first + start..first + end, .., .., ..]),
+                    s.cols.view2_mut(),
+                    Threads::single(),
+                )?;
+                // Column-major: `gemm` ran these long, thin sums 1.3–1.6× faster into it.
+                let alpha = if start == 0 { 0.0 } else { 1.0 };
+                gemm(
+                    alpha,
+                    &mut s.d_wp.view_mut(),
+                    1.0,
+                    dy.t(),
+                    s.cols.view2(),
+                    Threads::single(),
+                )?;
+                if let Some(dx) = &mut dx {
+                    s.d_cols.reshape(&[(end - start) * per_image, kk]);
+                    gemm(
+                        0.0,
+                        &mut s.d_cols.view2_mut(),
+                        1.0,
+                        dy,
+                        wp,
+                        Threads::single(),
+                    )?;
+                    self.col2im(
+                        s.d_cols.view2(),
+                        dx.slice_mut(s![start..end, .., .., ..]),
+                        Threads::single(),
+                    )?;
+                }
+            }
+            Ok(())
+        })?;
+        d_wp.assign(&scratch[0].d_wp);
+        for part in &scratch[1..split.parts] {
+            d_wp += &part.d_wp;
         }
         Ok(())
+    }
+
+    /// Images per block so that a block's im2col rows take about `bytes` (at least one).
+    fn images_per_block(&self, g: &Geom, bytes: usize) -> usize {
+        let image = g.oh * g.ow * self.patch_len() * std::mem::size_of::<f32>();
+        (bytes / image.max(1)).max(1)
     }
 
     /// `dWp ← dyᵀ·cols`, `db ← Σ dy` (when asked for) and, when `input_grad` is given,
@@ -382,14 +513,65 @@ impl Conv2d {
     }
 }
 
+/// One thread's scratch for [`Conv2d::forward_in_blocks`] and [`Conv2d::backward_in_blocks`]:
+/// an im2col block, its gradient and the thread's share of the weight gradient. A network
+/// keeps one per thread and reuses them from layer to layer and call to call.
+#[derive(Debug, Clone, Default)]
+pub struct BlockScratch {
+    pub(crate) cols: Buffer,
+    pub(crate) d_cols: Buffer,
+    /// `[O, k·k·C]`, column-major.
+    pub(crate) d_wp: Array2<f32>,
+}
+
+/// A batch of images shared out in contiguous parts of `images` each, one per thread.
+pub(crate) struct Split {
+    pub(crate) parts: usize,
+    pub(crate) images: usize,
+    threads: Threads,
+}
+
+impl Split {
+    /// Also gives `scratch` at least one entry per part.
+    pub(crate) fn new(batch: usize, threads: Threads, scratch: &mut Vec<BlockScratch>) -> Self {
+        let parts = threads.count().min(batch).max(1);
+        let images = batch.div_ceil(parts);
+        let parts = batch.div_ceil(images);
+        if scratch.len() < parts {
+            scratch.resize_with(parts, BlockScratch::default);
+        }
+        Self {
+            parts,
+            images,
+            threads,
+        }
+    }
+
+    /// `f` on every part, in parallel when there is more than one (rayon is not entered on
+    /// one thread).
+    pub(crate) fn run<T: Send>(
+        &self,
+        parts: Vec<T>,
+        f: impl Fn(T) -> Result<()> + Send + Sync,
+    ) -> Result<()> {
+        if self.parts > 1 && self.threads.is_parallel() {
+            parts.into_par_iter().try_for_each(f)
+        } else {
+            parts.into_iter().try_for_each(f)
+        }
+    }
+}
+
 /// Fewest `cols` rows per thread for [`weight_grad`] to split the sum over threads.
 const MIN_ROWS_PER_THREAD: usize = 256;
 
 /// `d_wp ← dyᵀ·cols`, a long sum over the `B·OH·OW` rows into a small `[O, k·k·C]` result.
 ///
 /// `gemm` splits a product over threads along its output, which is too small here: on two
-/// threads it ran conv1's weight gradient at batch 640 slower than on one (25 ms). Instead each
-/// thread sums its own slice of rows on one thread and the partial results are added (10 ms).
+/// threads it ran conv1's weight gradient at batch 640 slower than on one. Instead each
+/// thread sums its own slice of rows on one thread and the partial results are added. Each
+/// partial is summed into column-major storage: `gemm` ran these long, thin products 1.3–1.6×
+/// faster into `[O, k·k·C]` stored column-major than row-major.
 /// The summation order depends on the thread count, not on timing.
 fn weight_grad(
     dy: ArrayView2<'_, f32>,
@@ -399,28 +581,26 @@ fn weight_grad(
 ) -> Result<()> {
     let rows = dy.nrows();
     let parts = threads.count().min(rows / MIN_ROWS_PER_THREAD).max(1);
-    if parts == 1 {
-        return gemm(0.0, &mut d_wp, 1.0, dy.t(), cols, threads);
-    }
     let chunk = rows.div_ceil(parts);
-    let mut partials = vec![ndarray::Array2::<f32>::zeros(d_wp.dim()); parts - 1];
-    let mut targets = vec![d_wp.view_mut()];
-    targets.extend(partials.iter_mut().map(|p| p.view_mut()));
-    targets
-        .into_par_iter()
-        .enumerate()
-        .try_for_each(|(p, mut dst)| {
-            let range = s![p * chunk..((p + 1) * chunk).min(rows), ..];
-            gemm(
-                0.0,
-                &mut dst,
-                1.0,
-                dy.slice(range).t(),
-                cols.slice(range),
-                Threads::single(),
-            )
-        })?;
-    for partial in &partials {
+    let mut partials = vec![ndarray::Array2::<f32>::zeros(d_wp.dim().f()); parts];
+    let sum_rows = |(p, dst): (usize, &mut ndarray::Array2<f32>)| {
+        let range = s![p * chunk..((p + 1) * chunk).min(rows), ..];
+        gemm(
+            0.0,
+            &mut dst.view_mut(),
+            1.0,
+            dy.slice(range).t(),
+            cols.slice(range),
+            Threads::single(),
+        )
+    };
+    if parts == 1 {
+        partials.iter_mut().enumerate().try_for_each(sum_rows)?;
+    } else {
+        partials.par_iter_mut().enumerate().try_for_each(sum_rows)?;
+    }
+    d_wp.assign(&partials[0]);
+    for partial in &partials[1..] {
         d_wp += partial;
     }
     Ok(())
@@ -510,7 +690,7 @@ fn im2col_image(g: &Geom, x: ArrayView3<'_, f32>, rows: &mut [f32]) {
             unsafe {
                 let src = xp.offset(ih as isize * sh + iw as isize * sw);
                 if contiguous {
-                    std::ptr::copy_nonoverlapping(src, dst.as_mut_ptr(), dst.len());
+                    copy_segment(src, dst);
                 } else {
                     for (t, d) in dst.chunks_exact_mut(g.c).enumerate() {
                         for (c, d) in d.iter_mut().enumerate() {
@@ -519,6 +699,37 @@ fn im2col_image(g: &Geom, x: ArrayView3<'_, f32>, rows: &mut [f32]) {
                     }
                 }
             }
+        }
+    }
+}
+
+/// Copies `dst.len()` floats from `src` to `dst`, inline in 8-float chunks while short:
+/// conv1's patch rows are 24 floats, and a `memmove` call for each of its 1.15M segments
+/// per batch-640 pass took a tenth of the train step.
+///
+/// # Safety
+/// `src` must be valid for reading `dst.len()` floats that do not overlap `dst`.
+#[inline]
+unsafe fn copy_segment(src: *const f32, dst: &mut [f32]) {
+    const LANES: usize = 8;
+    const SHORT: usize = 8 * LANES;
+    let n = dst.len();
+    // SAFETY: the caller's contract; every offset below is < n.
+    unsafe {
+        if n > SHORT {
+            std::ptr::copy_nonoverlapping(src, dst.as_mut_ptr(), n);
+            return;
+        }
+        let d = dst.as_mut_ptr();
+        let whole = n - n % LANES;
+        let mut i = 0;
+        while i < whole {
+            let v = std::ptr::read_unaligned(src.add(i).cast::<[f32; LANES]>());
+            std::ptr::write_unaligned(d.add(i).cast::<[f32; LANES]>(), v);
+            i += LANES;
+        }
+        for j in whole..n {
+            *d.add(j) = *src.add(j);
         }
     }
 }
@@ -777,20 +988,22 @@ mod tests {
     }
 
     #[test]
-    fn blocked_forward_matches_the_whole_batch() {
+    fn blocked_passes_match_the_whole_batch() {
         let layer = Conv2d::new(3, 4, 4, 2, 1);
         let (bn, h) = (5, 9);
         let (oh, ow) = layer.output_hw(h, h).unwrap();
-        let per_image = oh * ow;
+        let n = bn * oh * ow;
         let x = random_array(&[bn, h, h, 3], 31).mapv(|v| v as f32);
         let x = x.view().into_dimensionality::<ndarray::Ix4>().unwrap();
         let x = x.permuted_axes([0, 3, 1, 2]);
         let wp = random_array(&[4, layer.patch_len()], 32).mapv(|v| v as f32);
         let wp = wp.view().into_dimensionality::<ndarray::Ix2>().unwrap();
+        let dy = random_array(&[n, 4], 33).mapv(|v| v as f32);
+        let dy = dy.view().into_dimensionality::<ndarray::Ix2>().unwrap();
         let bias = Array1::from_vec(vec![0.5f32, -0.25, 0.0, 1.0]);
-        let mut whole = Array2::<f32>::from_elem((bn * per_image, 4), f32::NAN);
-        let mut cols = Array2::<f32>::zeros((bn * per_image, layer.patch_len()));
         let t = Threads::single();
+        let mut whole = Array2::<f32>::from_elem((n, 4), f32::NAN);
+        let mut cols = Array2::<f32>::zeros((n, layer.patch_len()));
         layer
             .forward(
                 x,
@@ -801,31 +1014,87 @@ mod tests {
                 t,
             )
             .unwrap();
-        // Blocks of 2 images: the last block holds one.
-        let mut blocked = Array2::<f32>::from_elem((bn * per_image, 4), f32::NAN);
-        let mut block = Array2::<f32>::zeros((2 * per_image, layer.patch_len()));
+        let mut d_wp = Array2::<f32>::zeros(wp.dim());
+        let mut d_cols = Array2::<f32>::zeros(cols.dim());
+        let mut dx = Array4::<f32>::zeros((bn, 3, h, h));
+        let input_grad = ConvInputGrad {
+            d_cols: d_cols.view_mut(),
+            dx: dx.view_mut(),
+        };
+        let x_shape = [bn, 3, h, h];
         layer
-            .forward_blocked(
-                x,
+            .backward(
+                x_shape,
+                cols.view(),
                 wp,
-                Some(bias.view()),
-                block.view_mut(),
-                blocked.view_mut(),
+                dy,
+                Some(input_grad),
+                d_wp.view_mut(),
+                None,
                 t,
             )
             .unwrap();
-        // Not bit for bit: `gemm` may order a sum differently for a shorter product.
-        assert_close(
-            "blocked y",
-            &blocked.mapv(f64::from).into_dyn(),
-            &whole.mapv(f64::from).into_dyn(),
-            1e-6,
-        );
-        let mut bad = Array2::<f32>::zeros((per_image + 1, layer.patch_len()));
+        let close = |what, a: &Array2<f32>, b: &Array2<f32>| {
+            // Not bit for bit: `gemm` may order a sum differently for a shorter product.
+            assert_close(
+                what,
+                &a.mapv(f64::from).into_dyn(),
+                &b.mapv(f64::from).into_dyn(),
+                1e-5,
+            )
+        };
+        // Blocks of 2 images (the last part's last block holds one), on one thread and two.
+        let image_bytes = oh * ow * layer.patch_len() * std::mem::size_of::<f32>();
+        for threads in [Threads::single(), Threads::new(2)] {
+            let mut scratch = Vec::new();
+            let mut blocked = Array2::<f32>::from_elem((n, 4), f32::NAN);
+            layer
+                .forward_in_blocks(
+                    x,
+                    wp,
+                    Some(bias.view()),
+                    blocked.view_mut(),
+                    2 * image_bytes,
+                    &mut scratch,
+                    threads,
+                )
+                .unwrap();
+            close("blocked y", &blocked, &whole);
+            let mut blocked_dwp = Array2::<f32>::from_elem(wp.dim(), f32::NAN);
+            let mut blocked_dx = Array4::<f32>::from_elem((bn, 3, h, h), f32::NAN);
+            let mut db = Array1::<f32>::from_elem(4, f32::NAN);
+            layer
+                .backward_in_blocks(
+                    x,
+                    wp,
+                    dy,
+                    Some(blocked_dx.view_mut()),
+                    blocked_dwp.view_mut(),
+                    Some(db.view_mut()),
+                    4 * image_bytes,
+                    &mut scratch,
+                    threads,
+                )
+                .unwrap();
+            close("blocked dWp", &blocked_dwp, &d_wp);
+            assert_close(
+                "blocked dx",
+                &blocked_dx.mapv(f64::from).into_dyn(),
+                &dx.mapv(f64::from).into_dyn(),
+                1e-5,
+            );
+            assert_close(
+                "blocked db",
+                &db.mapv(f64::from).into_dyn(),
+                &dy.sum_axis(Axis(0)).mapv(f64::from).into_dyn(),
+                1e-5,
+            );
+        }
+        let mut bad = Array2::<f32>::zeros((n + 1, 4));
         let err = layer
-            .forward_blocked(x, wp, None, bad.view_mut(), blocked.view_mut(), t)
+            .forward_in_blocks(x, wp, None, bad.view_mut(), 1, &mut Vec::new(), t)
             .unwrap_err();
-        assert!(err.to_string().contains("conv cols block rows"), "{err}");
+        assert!(err.to_string().contains("conv output"), "{err}");
     }
 
     #[test]
