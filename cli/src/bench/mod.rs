@@ -23,6 +23,11 @@ pub enum BenchCommand {
     Nn {
         #[command(flatten)]
         opts: BenchOpts,
+        /// A Python with PyTorch: the batch-640 conv train step is then timed beside
+        /// PyTorch's plain (unmasked) step of the same network, in turns, and their ratio is
+        /// checked against the target (at most 0.7).
+        #[arg(long, env = "MASKRL_TORCH_PYTHON")]
+        torch_python: Option<std::path::PathBuf>,
     },
     /// A CT8 PPO iteration split into snapshot, rollout and update (first and last task,
     /// MASK LC and the PPO baseline), one eval point, and the projected full-run time.
@@ -137,14 +142,14 @@ impl Target {
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     let (BenchCommand::Envs { opts }
-    | BenchCommand::Nn { opts }
+    | BenchCommand::Nn { opts, .. }
     | BenchCommand::Run { opts }
     | BenchCommand::Service { opts, .. }
     | BenchCommand::Methods { opts }) = &command;
     ::nn::simd::set_isa_cap(opts.isa.level());
     let (opts, figures) = match command {
         BenchCommand::Envs { opts } => (opts, envs::run(opts)?),
-        BenchCommand::Nn { opts } => (opts, nn::run(opts)?),
+        BenchCommand::Nn { opts, torch_python } => (opts, nn::run(opts, torch_python.as_deref())?),
         BenchCommand::Run { opts } => (opts, run::run(opts)?),
         BenchCommand::Service { opts, cases } => (opts, service::run(opts, cases)?),
         BenchCommand::Methods { opts } => (opts, methods::run(opts)?),

@@ -19,7 +19,10 @@
 //! inference batch 64 2.8 ms. They are not figures of the Python original, so they are not
 //! given as anchors.
 
+use std::path::Path;
 use std::time::Instant;
+
+use anyhow::Context;
 
 use ndarray::{Array1, Array2, Array4, ArrayD};
 use nn::arch::{MlpActorCritic, MlpConfig, NatureCnn, NatureCnnConfig, Network, views};
@@ -62,18 +65,8 @@ const CNN_TRAIN_THREADS: usize = 2;
 /// At least this many timed calls per case, however long each takes.
 const MIN_SAMPLES: usize = 5;
 
-pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
-    let mut figures = Vec::new();
-    let mut push = |case: String, value: f64, unit: &'static str, target: Option<Target>| {
-        figures.push(Figure {
-            bench: "nn",
-            case,
-            value,
-            unit,
-            target,
-            anchor: None,
-        });
-    };
+pub fn run(opts: BenchOpts, torch_python: Option<&Path>) -> anyhow::Result<Vec<Figure>> {
+    let mut out = Figures::default();
 
     let mlp = MlpConfig::ctgraph_minigrid(CT8_INPUT_DIM);
     let cnn = NatureCnnConfig::procgen();
@@ -131,13 +124,13 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
             "mlp train b{batch} {name}{tasks}, {}",
             threads_label(threads)
         );
-        push(
+        out.push(
             case.clone(),
             secs * 1e6,
             "µs",
             target_us.map(Target::AtMost),
         );
-        push(
+        out.push(
             format!("{case}: products"),
             gflops(mlp.product_flops(batch).train_step(), secs),
             "GFLOP/s",
@@ -152,13 +145,13 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
             Ok(())
         })?;
         let case = format!("mlp infer b{batch} LC snapshot, 1 thread");
-        push(
+        out.push(
             case.clone(),
             secs * 1e6,
             "µs",
             target_us.map(Target::AtMost),
         );
-        push(
+        out.push(
             format!("{case}: products"),
             gflops(mlp.product_flops(batch).forward, secs),
             "GFLOP/s",
@@ -168,37 +161,63 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
 
     // The target is for the learner's two threads; one thread is shown for comparison.
     for (n_threads, target_ms) in [(CNN_TRAIN_THREADS, Some(80.0)), (1, None)] {
-        let mut step = CnnTrainStep::new(CNN_TRAIN_BATCH, Threads::new(n_threads))?;
-        let secs = median_secs(opts.seconds, || step.run())?;
+        let threads = Threads::new(n_threads);
+        let mut step = CnnTrainStep::new(CNN_TRAIN_BATCH, threads)?;
         let case = format!(
             "cnn train b{CNN_TRAIN_BATCH} (T20xB32) RI, {}",
-            threads_label(Threads::new(n_threads))
+            threads_label(threads)
         );
-        push(
+        let (secs, torch) = match torch_python {
+            Some(python) if n_threads == CNN_TRAIN_THREADS => {
+                let (ours, torch) = in_turns(opts.seconds, &mut step, python)?;
+                (ours, Some(torch))
+            }
+            _ => (median_secs(opts.seconds, || step.run())?, None),
+        };
+        out.push_anchored(
             case.clone(),
             secs * 1e3,
             "ms",
             target_ms.map(Target::AtMost),
+            torch.as_ref().map(|t| t.median_ms),
         );
-        push(
+        out.push(
             format!("{case}: products"),
             gflops(cnn.product_flops(CNN_TRAIN_BATCH)?.train_step(), secs),
             "GFLOP/s",
             None,
         );
+        if let Some(torch) = torch {
+            tracing::info!(torch = %torch.version, "PyTorch anchor");
+            out.push(
+                format!(
+                    "torch cnn train b{CNN_TRAIN_BATCH} plain, {}",
+                    threads_label(threads)
+                ),
+                torch.median_ms,
+                "ms",
+                None,
+            );
+            out.push(
+                format!("{case} ÷ torch's plain step"),
+                secs * 1e3 / torch.median_ms,
+                "x",
+                Some(Target::AtMost(TORCH_RATIO_TARGET)),
+            );
+        }
     }
 
     for (batch, target_ms) in [(64, Some(3.0)), (1, None)] {
         let mut infer = CnnInference::new(batch)?;
         let secs = median_secs(opts.seconds, || infer.run())?;
         let case = format!("cnn infer b{batch} RI, 1 thread");
-        push(
+        out.push(
             case.clone(),
             secs * 1e3,
             "ms",
             target_ms.map(Target::AtMost),
         );
-        push(
+        out.push(
             format!("{case}: products"),
             gflops(cnn.product_flops(batch)?.forward, secs),
             "GFLOP/s",
@@ -224,14 +243,109 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
             MaskMethod::Lc => format!("LC ({n_tasks} tasks)"),
             _ => "RI".to_owned(),
         };
-        push(
+        out.push(
             format!("W*M recompute {net} {name}"),
             secs * 1e6,
             "µs",
             None,
         );
     }
-    Ok(figures)
+    Ok(out.0)
+}
+
+/// The figures of this bench, in order.
+#[derive(Default)]
+struct Figures(Vec<Figure>);
+
+impl Figures {
+    fn push(&mut self, case: String, value: f64, unit: &'static str, target: Option<Target>) {
+        self.push_anchored(case, value, unit, target, None);
+    }
+
+    fn push_anchored(
+        &mut self,
+        case: String,
+        value: f64,
+        unit: &'static str,
+        target: Option<Target>,
+        anchor: Option<f64>,
+    ) {
+        self.0.push(Figure {
+            bench: "nn",
+            case,
+            value,
+            unit,
+            target,
+            anchor,
+        });
+    }
+}
+
+/// The issue's target for the masked conv train step: at most this share of PyTorch's plain
+/// step, timed side by side.
+const TORCH_RATIO_TARGET: f64 = 0.7;
+
+/// Turns of ours and PyTorch's step: the host's speed drifts over tens of seconds, so each
+/// side is timed three times, alternately, and keeps the median of its medians.
+const TORCH_TURNS: usize = 3;
+
+/// The PyTorch anchor, run by the given Python.
+const TORCH_SCRIPT: &str = include_str!("torch_cnn_step.py");
+
+/// PyTorch's plain step, as [`TORCH_SCRIPT`] printed it.
+#[derive(Debug, serde::Deserialize)]
+struct TorchStep {
+    median_ms: f64,
+    #[serde(rename = "torch")]
+    version: String,
+}
+
+/// Our masked step and PyTorch's plain step at the same batch and thread count, in turns:
+/// our median seconds and PyTorch's figure (each the median over [`TORCH_TURNS`] turns).
+fn in_turns(
+    seconds: f64,
+    step: &mut CnnTrainStep,
+    python: &Path,
+) -> anyhow::Result<(f64, TorchStep)> {
+    let mut ours = Vec::new();
+    let mut theirs = Vec::new();
+    for _ in 0..TORCH_TURNS {
+        ours.push(median_secs(seconds, || step.run())?);
+        theirs.push(torch_step(python, seconds)?);
+    }
+    ours.sort_by(f64::total_cmp);
+    theirs.sort_by(|a, b| a.median_ms.total_cmp(&b.median_ms));
+    let mid = TORCH_TURNS / 2;
+    Ok((ours[mid], theirs.swap_remove(mid)))
+}
+
+fn torch_step(python: &Path, seconds: f64) -> anyhow::Result<TorchStep> {
+    let output = std::process::Command::new(python)
+        .arg("-c")
+        .arg(TORCH_SCRIPT)
+        .args([
+            CNN_TRAIN_BATCH.to_string(),
+            CNN_TRAIN_THREADS.to_string(),
+            seconds.to_string(),
+        ])
+        .output()
+        .with_context(|| format!("--torch-python `{}`: could not run it", python.display()))?;
+    if !output.status.success() {
+        anyhow::bail!(
+            "--torch-python `{}`: the PyTorch step failed ({}): {}",
+            python.display(),
+            output.status,
+            String::from_utf8_lossy(&output.stderr).trim()
+        );
+    }
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let line = stdout.lines().last().unwrap_or_default();
+    serde_json::from_str(line).with_context(|| {
+        format!(
+            "--torch-python `{}`: unexpected output {line:?}",
+            python.display()
+        )
+    })
 }
 
 /// The rate of the matrix products of a call that took `secs`
@@ -522,5 +636,38 @@ impl CnnInference {
             &x.prev_action,
         )?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::os::unix::fs::PermissionsExt;
+
+    use super::*;
+
+    /// An executable that stands in for Python: prints `line`, exits with `code`.
+    fn fake_python(dir: &Path, line: &str, code: i32) -> std::path::PathBuf {
+        let path = dir.join(format!("python-{code}"));
+        std::fs::write(&path, format!("#!/bin/sh\necho '{line}'\nexit {code}\n")).unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
+        path
+    }
+
+    #[test]
+    fn the_torch_anchor_is_read_and_its_failures_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = fake_python(dir.path(), r#"{"median_ms": 12.5, "torch": "2.x"}"#, 0);
+        let step = torch_step(&ok, 0.1).unwrap();
+        assert_eq!((step.median_ms, step.version.as_str()), (12.5, "2.x"));
+
+        let failed = fake_python(dir.path(), "no torch here", 1);
+        let err = torch_step(&failed, 0.1).unwrap_err().to_string();
+        assert!(err.contains("the PyTorch step failed"), "{err}");
+        let missing = dir.path().join("no-such-python");
+        let err = format!("{:#}", torch_step(&missing, 0.1).unwrap_err());
+        assert!(
+            err.contains("could not run it") && err.contains("no-such-python"),
+            "{err}"
+        );
     }
 }
