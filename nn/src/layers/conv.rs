@@ -690,7 +690,7 @@ fn im2col_image(g: &Geom, x: ArrayView3<'_, f32>, rows: &mut [f32]) {
             unsafe {
                 let src = xp.offset(ih as isize * sh + iw as isize * sw);
                 if contiguous {
-                    copy_segment(src, dst);
+                    std::ptr::copy_nonoverlapping(src, dst.as_mut_ptr(), dst.len());
                 } else {
                     for (t, d) in dst.chunks_exact_mut(g.c).enumerate() {
                         for (c, d) in d.iter_mut().enumerate() {
@@ -699,37 +699,6 @@ fn im2col_image(g: &Geom, x: ArrayView3<'_, f32>, rows: &mut [f32]) {
                     }
                 }
             }
-        }
-    }
-}
-
-/// Copies `dst.len()` floats from `src` to `dst`, inline in 8-float chunks while short:
-/// conv1's patch rows are 24 floats, and a `memmove` call for each of its 1.15M segments
-/// per batch-640 pass took a tenth of the train step.
-///
-/// # Safety
-/// `src` must be valid for reading `dst.len()` floats that do not overlap `dst`.
-#[inline]
-unsafe fn copy_segment(src: *const f32, dst: &mut [f32]) {
-    const LANES: usize = 8;
-    const SHORT: usize = 8 * LANES;
-    let n = dst.len();
-    // SAFETY: the caller's contract; every offset below is < n.
-    unsafe {
-        if n > SHORT {
-            std::ptr::copy_nonoverlapping(src, dst.as_mut_ptr(), n);
-            return;
-        }
-        let d = dst.as_mut_ptr();
-        let whole = n - n % LANES;
-        let mut i = 0;
-        while i < whole {
-            let v = std::ptr::read_unaligned(src.add(i).cast::<[f32; LANES]>());
-            std::ptr::write_unaligned(d.add(i).cast::<[f32; LANES]>(), v);
-            i += LANES;
-        }
-        for j in whole..n {
-            *d.add(j) = *src.add(j);
         }
     }
 }

@@ -138,6 +138,22 @@ fn masked_cnn_gradients() {
     );
 }
 
+/// 45×45: conv1's kernel no longer tiles the input in strides, so it runs through im2col
+/// (the space-to-depth form needs the side to be a multiple of the stride), with the frames
+/// kept for the backward pass.
+#[test]
+fn masked_cnn_gradients_through_im2col() {
+    let config = NatureCnnConfig {
+        image_size: 45,
+        ..small_config()
+    };
+    let mut net = NatureCnn::masked(config).unwrap();
+    let weights = random_weights(&net.masked_shapes(), 91);
+    let eff: Vec<ArrayD<f32>> = weights.iter().map(to_f32).collect();
+    let layers = |ws: &[ArrayD<f64>]| ws.iter().map(|w| (w.clone(), None)).collect();
+    check(&mut net, &eff, &weights, &layers, &[0]);
+}
+
 #[test]
 fn plain_cnn_gradients_and_u8_input() {
     let mut net = NatureCnn::plain(small_config(), 1, &mut Pcg64::seed_from_u64(2)).unwrap();
