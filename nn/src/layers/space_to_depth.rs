@@ -11,8 +11,8 @@
 //! consecutive positions are `s·s·C` floats apart, across the whole batch. So each `di` is one
 //! product `Y += A_di·W_di`, `A_di` a view of `S` whose rows overlap, and the positions that
 //! are not outputs are dropped when a block of `Y` is copied out. On ProcGen's frames the
-//! im2col matrix this avoids is 3.5× the input, made twice a train step (forward, and again
-//! for the weight gradient); that made conv1 half the step.
+//! im2col matrix this avoids is 3.5× the input, and a train step would make it twice (forward,
+//! and again for the weight gradient).
 //!
 //! The weight is kept as the `q` matrices `W_di` stacked, `[q·q·s·s·C, O]` = `[k·k·C, O]`
 //! ([`SpaceToDepthConv::weight_to_blocks`]), the same size as [`Conv2d`]'s patch order.
