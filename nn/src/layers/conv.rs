@@ -321,9 +321,7 @@ impl Conv2d {
         split.run(parts, |(p, (mut dx, s))| {
             let first = p * split.images;
             let images = split.images.min(b - first);
-            if s.d_wp.dim() != (o, kk) || !s.d_wp.t().is_standard_layout() {
-                s.d_wp = Array2::zeros((o, kk).f());
-            }
+            s.weight_grad_part(o, kk);
             for start in (0..images).step_by(block) {
                 let end = (start + block).min(images);
                 let rows = first * per_image + start * per_image..(first + end) * per_image;
@@ -363,10 +361,7 @@ impl Conv2d {
             }
             Ok(())
         })?;
-        d_wp.assign(&scratch[0].d_wp);
-        for part in &scratch[1..split.parts] {
-            d_wp += &part.d_wp;
-        }
+        sum_parts(d_wp, scratch[..split.parts].iter().map(|p| p.d_wp.view()));
         Ok(())
     }
 
@@ -524,6 +519,29 @@ pub struct BlockScratch {
     pub(crate) d_wp: Array2<f32>,
 }
 
+impl BlockScratch {
+    /// Makes this part's weight gradient `[O, k·k·C]`, column-major, if it is not already.
+    pub(crate) fn weight_grad_part(&mut self, o: usize, kk: usize) {
+        if self.d_wp.dim() != (o, kk) || !self.d_wp.t().is_standard_layout() {
+            self.d_wp = Array2::zeros((o, kk).f());
+        }
+    }
+}
+
+/// `dst ← Σ parts`, in order (the threads' partial weight gradients).
+pub(crate) fn sum_parts<'a>(
+    mut dst: ArrayViewMut2<'_, f32>,
+    mut parts: impl Iterator<Item = ArrayView2<'a, f32>>,
+) {
+    match parts.next() {
+        Some(first) => dst.assign(&first),
+        None => dst.fill(0.0),
+    }
+    for part in parts {
+        dst += &part;
+    }
+}
+
 /// A batch of images shared out in contiguous parts of `images` each, one per thread.
 pub(crate) struct Split {
     pub(crate) parts: usize,
@@ -576,7 +594,7 @@ const MIN_ROWS_PER_THREAD: usize = 256;
 fn weight_grad(
     dy: ArrayView2<'_, f32>,
     cols: ArrayView2<'_, f32>,
-    mut d_wp: ArrayViewMut2<'_, f32>,
+    d_wp: ArrayViewMut2<'_, f32>,
     threads: Threads,
 ) -> Result<()> {
     let rows = dy.nrows();
@@ -599,10 +617,7 @@ fn weight_grad(
     } else {
         partials.par_iter_mut().enumerate().try_for_each(sum_rows)?;
     }
-    d_wp.assign(&partials[0]);
-    for partial in &partials[1..] {
-        d_wp += partial;
-    }
+    sum_parts(d_wp, partials.iter().map(|p| p.view()));
     Ok(())
 }
 

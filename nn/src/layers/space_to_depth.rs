@@ -20,7 +20,7 @@
 use ndarray::{ArrayView1, ArrayView2, ArrayView4, ArrayViewMut2, Axis, ShapeBuilder, s};
 use rayon::prelude::*;
 
-use super::conv::{BlockScratch, Split};
+use super::conv::{BlockScratch, Split, sum_parts};
 use crate::error::{Error, Result, check_shape};
 use crate::matmul::{Threads, gemm};
 
@@ -365,9 +365,7 @@ impl SpaceToDepthConv {
             let first = p * split.images;
             let images = split.images.min(b - first);
             // `[O, k·k·C]` column-major is the stacked `[k·k·C, O]` row-major.
-            if s.d_wp.dim() != (o, kk) || !s.d_wp.t().is_standard_layout() {
-                s.d_wp = ndarray::Array2::zeros((o, kk).f());
-            }
+            s.weight_grad_part(o, kk);
             for start in (0..images).step_by(block) {
                 let end = (start + block).min(images);
                 s.d_cols.reshape(&[(end - start) * grid_rows, o]);
@@ -391,10 +389,10 @@ impl SpaceToDepthConv {
             }
             Ok(())
         })?;
-        d_wb.assign(&scratch[0].d_wp.t());
-        for part in &scratch[1..split.parts] {
-            d_wb += &part.d_wp.t();
-        }
+        sum_parts(
+            d_wb.reversed_axes(),
+            scratch[..split.parts].iter().map(|p| p.d_wp.view()),
+        );
         Ok(())
     }
 }
