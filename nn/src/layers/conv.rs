@@ -546,7 +546,6 @@ pub(crate) fn sum_parts<'a>(
 pub(crate) struct Split {
     pub(crate) parts: usize,
     pub(crate) images: usize,
-    threads: Threads,
 }
 
 impl Split {
@@ -558,21 +557,17 @@ impl Split {
         if scratch.len() < parts {
             scratch.resize_with(parts, BlockScratch::default);
         }
-        Self {
-            parts,
-            images,
-            threads,
-        }
+        Self { parts, images }
     }
 
-    /// `f` on every part, in parallel when there is more than one (rayon is not entered on
-    /// one thread).
+    /// `f` on every part, in parallel when there is more than one (there is only one on one
+    /// thread, so rayon is not entered then).
     pub(crate) fn run<T: Send>(
         &self,
         parts: Vec<T>,
         f: impl Fn(T) -> Result<()> + Send + Sync,
     ) -> Result<()> {
-        if self.parts > 1 && self.threads.is_parallel() {
+        if self.parts > 1 {
             parts.into_par_iter().try_for_each(f)
         } else {
             parts.into_iter().try_for_each(f)
