@@ -65,6 +65,18 @@ pub enum ErrorKind {
         /// The length of the first input.
         expected: usize,
     },
+    /// A line of a log the statistics read does not have the form the log's writer gives it.
+    #[error("{log} line {line}: {rule}: {text:?}")]
+    MalformedLog {
+        /// Which log (the writer's file name).
+        log: &'static str,
+        /// 1-based line number.
+        line: usize,
+        /// What the line should have held.
+        rule: &'static str,
+        /// The line (cut to 120 characters).
+        text: String,
+    },
     /// Forward transfer divides by 1 − AUC_ref, which is 0 here.
     #[error("forward transfer is undefined: the reference AUC is {auc_ref}, so 1 − AUC_ref = 0")]
     ReferenceAucIsOne {

@@ -1,5 +1,5 @@
-//! maskrl statistics: significance tests and the paper's metrics, numbers in,
-//! numbers out (no IO).
+//! maskrl statistics: significance tests and the paper's metrics, numbers (and log text)
+//! in, numbers out (no IO).
 //!
 //! - [`welch`]: [`welch_t_test`], as `scipy.stats.ttest_ind(a, b, equal_var=False)`;
 //!   degenerate samples give a named [`WelchOutcome`], never NaN.
@@ -12,6 +12,10 @@
 //!   ProcGen ([`cora::cora`], SPEC §8.6).
 //! - [`masks`]: what a trained mask bank shows (appendix E): the combination weights of a β
 //!   row ([`masks::softmax`]) and pairwise mask distances ([`masks::pairwise_l2`]).
+//! - [`curves`]: training curves side by side: the episodes that ended summed into frame
+//!   bins ([`curves::episode_weighted_bins`]), so runs that log at different moments compare.
+//! - [`monobeast`]: the original IMPALA's training log as CORA writes it (`impala_logs.log`),
+//!   read into windows of frames and ended episodes ([`monobeast::parse_log`]).
 //! - [`tensorboard`]: TensorBoard event files as bytes (scalars; tfrecord framing with
 //!   masked CRC-32C) and their reader, for exporting runs to TensorBoard.
 //!
@@ -33,8 +37,10 @@
 
 pub mod bootstrap;
 pub mod cora;
+pub mod curves;
 pub mod masks;
 pub mod metrics;
+pub mod monobeast;
 pub mod tensorboard;
 pub mod welch;
 

@@ -17,6 +17,7 @@
 //! - [`tensorboard`]: each run's eval, training-return, frames/s and loss curves as a
 //!   TensorBoard event file.
 //! - [`csv`]: each run's store as one CSV file per table.
+//! - [`original`]: training curves beside the original code's logs, frame for frame.
 //!
 //! Underneath: [`runs`] reads run folders into the paper's per-run metrics (shared with
 //! `maskrl metrics`), [`cora`] lays out CORA's matrices for the ProcGen tables.
@@ -24,6 +25,7 @@
 pub(crate) mod cora;
 mod csv;
 mod masks;
+mod original;
 mod paper;
 pub(crate) mod plots;
 pub(crate) mod runs;
@@ -65,6 +67,11 @@ pub enum ReportCommand {
     /// against MASK LC, average forward transfer) beside the paper's values, with whether
     /// direction and significance agree. Markdown, or CSV.
     Paper(paper::PaperArgs),
+    /// Training curves beside the original code's, frame for frame: maskrl runs (seeds as
+    /// mean ± sd) and CORA/TorchBeast monobeast logs (`impala_logs.log`) in the same frame
+    /// bins, each bin the mean return of the episodes that ended in it; a table per method,
+    /// with `--out` a CSV and a figure.
+    Original(original::OriginalArgs),
 }
 
 pub fn run(command: ReportCommand) -> anyhow::Result<()> {
@@ -75,6 +82,7 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         ReportCommand::Tensorboard(args) => tensorboard::run(args)?,
         ReportCommand::Csv(args) => csv::run(args)?,
         ReportCommand::Paper(args) => paper::run(args)?,
+        ReportCommand::Original(args) => original::run(args)?,
     };
     if skipped > 0 {
         bail!("{skipped} run folder(s) left out of the report (see the lines above)");
