@@ -104,6 +104,8 @@ pub fn run_counting(
     let mut visit: Option<Visit> = None;
     // PPO: the (position, version) last acted on; the next rollout waits for a newer one.
     let mut acted: Option<(u32, u64)> = None;
+    // Whether the sink holds room for the next unroll (taken before it is collected).
+    let mut reserved = false;
     let done_with = |head: &Head, acted: Option<(u32, u64)>| {
         spec.sync.is_some() && acted == Some((head.position, head.version))
     };
@@ -151,6 +153,19 @@ pub fn run_counting(
             }
             visit = Some(v);
         }
+        if !reserved {
+            // Room first, then the newest policy (back at the top): an unroll waits for a
+            // slot before it starts, as torchbeast's actors wait for a free buffer, instead
+            // of aging in a full queue after it was collected.
+            match sink.reserve() {
+                Ok(()) => {}
+                Err(TransportError::RunFinished) => break,
+                Err(_) if stop.load(Ordering::Relaxed) => break,
+                Err(e) => return Err(link(e)),
+            }
+            reserved = true;
+            continue;
+        }
         let v = visit.as_mut().expect("opened above");
         let unroll = collect_unroll(
             p.as_ref(),
@@ -162,6 +177,7 @@ pub fn run_counting(
         )
         .map_err(|source| ActorError::Policy { index, source })?;
         let frames = (unroll.unroll_len * unroll.n_envs) as u64;
+        reserved = false;
         match sink.send(unroll, head.position) {
             Ok(()) => {}
             // The learner ended the run while this unroll waited for room (a full queue at

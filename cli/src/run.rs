@@ -311,6 +311,8 @@ impl Composed<'_> {
         let shards = self.service.map_or(1, |o| o.ppo_shards);
         let capacity = match (cfg.algorithm, self.service) {
             (Algorithm::Ppo, _) => 4 * shards,
+            // torchbeast's num_buffers: twice the actors' columns in flight, the unrolls
+            // being collected (each actor's held slot) counted with the queued ones.
             (Algorithm::Impala, None) => 2 * im.n_actors,
             (Algorithm::Impala, Some(_)) => 4 * (im.batch_size / im.envs_per_actor).max(1),
         };

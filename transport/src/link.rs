@@ -12,7 +12,7 @@ use nn::Policy;
 
 use crate::TransportError;
 use crate::board::{EvalBoard, EvalJob, Head, NextEval, PolicyBoard};
-use crate::queue::{UnrollQueue, WhenFull};
+use crate::queue::UnrollQueue;
 use crate::tape::TaskTape;
 
 /// A newer head and, when it came with one, its policy.
@@ -23,6 +23,13 @@ pub trait UnrollSink: Send {
     /// Sends one unroll collected in curriculum `position`. An error means the learner is
     /// gone or refused the stream; the actor should reconnect or stop.
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError>;
+
+    /// Waits for room for the next unroll before it is collected (the in-process queue:
+    /// [`UnrollQueue::reserve`]); the next [`UnrollSink::send`] uses it. Links that cannot
+    /// hold a slot across the wire return at once.
+    fn reserve(&mut self) -> Result<(), TransportError> {
+        Ok(())
+    }
 }
 
 /// Where an actor's policy comes from.
@@ -60,16 +67,29 @@ impl UnrollSink for Arc<UnrollQueue> {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
         push_blocking(self, unroll, position, 0)
     }
+
+    fn reserve(&mut self) -> Result<(), TransportError> {
+        reserve(self)
+    }
 }
 
-/// An in-process push: waits for room, fails only once the learner closed its queue.
+/// An in-process push into the slot the actor holds (or, without one, waiting for room);
+/// fails only once the learner closed its queue.
 fn push_blocking(
     queue: &UnrollQueue,
     unroll: Unroll,
     position: u32,
     shard: u32,
 ) -> Result<(), TransportError> {
-    if queue.push_from(unroll, position, shard, WhenFull::Block) {
+    if queue.push_reserved(unroll, position, shard) {
+        Ok(())
+    } else {
+        Err(TransportError::Closed("the learner's unroll queue"))
+    }
+}
+
+fn reserve(queue: &UnrollQueue) -> Result<(), TransportError> {
+    if queue.reserve() {
         Ok(())
     } else {
         Err(TransportError::Closed("the learner's unroll queue"))
@@ -86,6 +106,10 @@ pub struct ShardSink {
 impl UnrollSink for ShardSink {
     fn send(&mut self, unroll: Unroll, position: u32) -> Result<(), TransportError> {
         push_blocking(&self.queue, unroll, position, self.shard)
+    }
+
+    fn reserve(&mut self) -> Result<(), TransportError> {
+        reserve(&self.queue)
     }
 }
 

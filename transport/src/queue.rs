@@ -71,6 +71,8 @@ pub struct UnrollQueue {
 #[derive(Debug, Default)]
 struct State {
     queue: VecDeque<Queued>,
+    /// Slots producers hold for unrolls they are still collecting ([`UnrollQueue::reserve`]).
+    reserved: usize,
     closed: bool,
 }
 
@@ -141,6 +143,36 @@ impl UnrollQueue {
                 }
             }
         }
+        self.enqueue(state, unroll, position, shard)
+    }
+
+    /// Holds a slot for an unroll not yet collected, waiting until one is free: queued
+    /// unrolls and held slots together stay within the capacity. An in-process actor takes
+    /// its slot before it collects, as torchbeast's actors take a free buffer before they
+    /// step, so a full queue holds an actor back before its unroll starts, not after it was
+    /// collected (where it would age while it waits). Returns false when the queue is closed.
+    /// The slot is used by [`UnrollQueue::push_reserved`].
+    pub fn reserve(&self) -> bool {
+        let mut state = self.lock();
+        while !state.closed && state.queue.len() + state.reserved >= self.capacity {
+            state = self.changed.wait(state).unwrap_or_else(|e| e.into_inner());
+        }
+        if state.closed {
+            return false;
+        }
+        state.reserved += 1;
+        true
+    }
+
+    /// [`UnrollQueue::push_from`] into a slot taken by [`UnrollQueue::reserve`]: never
+    /// waits. Without a held slot it is a blocking push.
+    pub fn push_reserved(&self, unroll: Unroll, position: u32, shard: u32) -> bool {
+        let mut state = self.lock();
+        if state.reserved == 0 {
+            drop(state);
+            return self.push_from(unroll, position, shard, WhenFull::Block);
+        }
+        state.reserved -= 1;
         self.enqueue(state, unroll, position, shard)
     }
 
@@ -309,6 +341,31 @@ mod tests {
     }
 
     const NOW: Duration = Duration::from_millis(1);
+
+    #[test]
+    fn held_slots_count_against_the_capacity() {
+        let q = std::sync::Arc::new(UnrollQueue::new(2));
+        assert!(q.reserve());
+        assert!(q.push(unroll(0), 0, WhenFull::DropOldest));
+        // One queued and one held: a third producer waits until the learner takes one.
+        let q2 = q.clone();
+        let waiter = std::thread::spawn(move || q2.reserve());
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(!waiter.is_finished());
+        assert_eq!(q.pop(0, 0, 10, NOW).unwrap().policy_version, 0);
+        assert!(waiter.join().unwrap());
+        // Both held slots push without waiting; the queue then holds two.
+        assert!(q.push_reserved(unroll(1), 0, 0));
+        assert!(q.push_reserved(unroll(2), 0, 0));
+        assert_eq!(q.len(), 2);
+        // A close wakes a producer waiting for a slot and refuses it.
+        let q3 = q.clone();
+        let waiter = std::thread::spawn(move || q3.reserve());
+        std::thread::sleep(Duration::from_millis(20));
+        q.close();
+        assert!(!waiter.join().unwrap());
+        assert!(!q.push_reserved(unroll(3), 0, 0));
+    }
 
     #[test]
     fn drop_oldest_keeps_the_newest_and_counts() {
