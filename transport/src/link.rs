@@ -81,15 +81,16 @@ fn push_blocking(
     position: u32,
     shard: u32,
 ) -> Result<(), TransportError> {
-    if queue.push_reserved(unroll, position, shard) {
-        Ok(())
-    } else {
-        Err(TransportError::Closed("the learner's unroll queue"))
-    }
+    unless_closed(queue.push_reserved(unroll, position, shard))
 }
 
 fn reserve(queue: &UnrollQueue) -> Result<(), TransportError> {
-    if queue.reserve() {
+    unless_closed(queue.reserve())
+}
+
+/// The queue's answer as a link's: false means the learner closed it.
+fn unless_closed(taken: bool) -> Result<(), TransportError> {
+    if taken {
         Ok(())
     } else {
         Err(TransportError::Closed("the learner's unroll queue"))

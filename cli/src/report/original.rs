@@ -343,19 +343,19 @@ fn table(c: &Comparison, b: &Binned, width: u64) -> Table {
             }),
         ];
         for run in &b.theirs {
-            let close = match (run[i], b.ours[i]) {
+            let far = match (run[i], b.ours[i]) {
                 (Some(v), Some((m, Some(sd), _))) => {
                     compared += 1;
-                    let close = (v - m).abs() <= 2.0 * sd;
-                    within += usize::from(close);
-                    !close
+                    let far = (v - m).abs() > 2.0 * sd;
+                    within += usize::from(!far);
+                    far
                 }
                 _ => false,
             };
             // A marked cell lies more than two seed sds from maskrl's mean.
             row.push(Cell::marked(
                 run[i].map_or("-".into(), |v| format!("{v:.2}")),
-                close,
+                far,
             ));
         }
         t.rows.push(row);
