@@ -318,13 +318,16 @@ impl Composed<'_> {
         };
         let mut links = Links::new(capacity);
         links.ppo_shards = shards;
+        if cfg.algorithm == Algorithm::Impala {
+            links.max_policy_lag = im.max_policy_lag.unwrap_or(u64::MAX);
+        }
         if let Some(opts) = self.service {
             links.remote_actors = true;
             links.remote_evaluator = opts.external_evaluator;
             // Stale rollouts are useless to a synchronous learner: no lag allowed.
             links.max_policy_lag = match cfg.algorithm {
                 Algorithm::Ppo => 0,
-                Algorithm::Impala => opts.max_policy_lag.unwrap_or(u64::MAX),
+                Algorithm::Impala => opts.max_policy_lag.unwrap_or(links.max_policy_lag),
             };
         }
         links

@@ -359,6 +359,35 @@ fn an_impala_run_trains_every_task_with_async_actors() {
 }
 
 #[test]
+fn an_impala_run_with_a_lag_cap_learns_only_from_fresh_enough_unrolls() {
+    let out = tempfile::tempdir().unwrap();
+    let config = out.path().join("ct8-impala.toml");
+    // No lag allowed: every unroll acted with an older policy than the learner's is dropped,
+    // and the run still makes all its steps from fresh ones.
+    std::fs::write(
+        &config,
+        "curriculum = 'ct8'\nmethod = 'ppo'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
+         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n\
+         max_policy_lag = 0\n",
+    )
+    .unwrap();
+    let run = maskrl(&[
+        "run",
+        config.to_str().unwrap(),
+        "--scale",
+        "0.05",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run));
+    let store = Store::open_read_only(out.path().join("ct8-ppo-s86/results.sqlite")).unwrap();
+    let train = store.train_points("ct8-ppo-s86").unwrap();
+    assert_eq!(train.len(), 8 * 8);
+    let lags: Vec<f64> = train.iter().map(|p| p.losses["policy_lag"]).collect();
+    assert!(lags.iter().all(|&l| l == 0.0), "{lags:?}");
+}
+
+#[test]
 fn a_procgen_smoke_run_evaluates_all_twelve_tasks() {
     if envs::procgen::library_path().is_err()
         && std::env::var("MASKRL_SKIP_PROCGEN").as_deref() == Ok("1")

@@ -420,6 +420,11 @@ pub struct ImpalaRunConfig {
     /// every eval point so far is stored; 0 = at task ends only. Not a paper setting: it
     /// bounds what a crash loses (a ProcGen task is 5M frames).
     pub checkpoint_interval_steps: u64,
+    /// Drop (and count as stale) unrolls whose policy is more than this many learner steps
+    /// behind; unset = keep them all, as torchbeast. Not a paper setting: it bounds the
+    /// off-policyness when comparing with a CORA run whose periodic queue flush keeps its
+    /// lag low. Only learned frames count toward a task's budget either way.
+    pub max_policy_lag: Option<u64>,
 }
 
 impl Default for ImpalaRunConfig {
@@ -439,6 +444,7 @@ impl Default for ImpalaRunConfig {
             reward_clip: 1.0,
             eval_interval_steps: 250_000,
             checkpoint_interval_steps: 1_000_000,
+            max_policy_lag: None,
         }
     }
 }
