@@ -308,14 +308,17 @@ fn resume_rejects_another_config_and_a_corrupt_checkpoint() {
     assert_eq!(eval_rows(&dir), before, "a failed resume changed the store");
 }
 
-#[test]
-fn an_impala_run_trains_every_task_with_async_actors() {
-    let out = tempfile::tempdir().unwrap();
-    let config = out.path().join("ct8-impala.toml");
+/// A CT8 run on the IMPALA learner with two actor threads at `--scale 0.05` (5,120 frames a
+/// task), `impala_extra` appended to its `[impala]` table; returns its results store.
+fn short_ct8_impala_run(out: &std::path::Path, method: &str, impala_extra: &str) -> Store {
+    let config = out.join("ct8-impala.toml");
     std::fs::write(
         &config,
-        "curriculum = 'ct8'\nmethod = 'mask-ri'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
-         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n",
+        format!(
+            "curriculum = 'ct8'\nmethod = '{method}'\nalgorithm = 'impala'\n\
+             steps_per_task = 102400\n[impala]\nn_actors = 2\nenvs_per_actor = 8\n\
+             batch_size = 32\neval_interval_steps = 10240\n{impala_extra}"
+        ),
     )
     .unwrap();
     let run = maskrl(&[
@@ -324,10 +327,16 @@ fn an_impala_run_trains_every_task_with_async_actors() {
         "--scale",
         "0.05",
         "--out",
-        out.path().to_str().unwrap(),
+        out.to_str().unwrap(),
     ]);
     assert!(run.status.success(), "{}", text(&run));
-    let store = Store::open_read_only(out.path().join("ct8-mask-ri-s86/results.sqlite")).unwrap();
+    Store::open_read_only(out.join(format!("ct8-{method}-s86/results.sqlite"))).unwrap()
+}
+
+#[test]
+fn an_impala_run_trains_every_task_with_async_actors() {
+    let out = tempfile::tempdir().unwrap();
+    let store = short_ct8_impala_run(out.path(), "mask-ri", "");
     // 0.05 · 102,400 = 5,120 frames per task = 8 learner steps of 20 × 32 frames.
     let train = store.train_points("ct8-mask-ri-s86").unwrap();
     assert_eq!(train.len(), 8 * 8);
@@ -361,26 +370,9 @@ fn an_impala_run_trains_every_task_with_async_actors() {
 #[test]
 fn an_impala_run_with_a_lag_cap_learns_only_from_fresh_enough_unrolls() {
     let out = tempfile::tempdir().unwrap();
-    let config = out.path().join("ct8-impala.toml");
     // No lag allowed: every unroll acted with an older policy than the learner's is dropped,
     // and the run still makes all its steps from fresh ones.
-    std::fs::write(
-        &config,
-        "curriculum = 'ct8'\nmethod = 'ppo'\nalgorithm = 'impala'\nsteps_per_task = 102400\n\
-         [impala]\nn_actors = 2\nenvs_per_actor = 8\nbatch_size = 32\neval_interval_steps = 10240\n\
-         max_policy_lag = 0\n",
-    )
-    .unwrap();
-    let run = maskrl(&[
-        "run",
-        config.to_str().unwrap(),
-        "--scale",
-        "0.05",
-        "--out",
-        out.path().to_str().unwrap(),
-    ]);
-    assert!(run.status.success(), "{}", text(&run));
-    let store = Store::open_read_only(out.path().join("ct8-ppo-s86/results.sqlite")).unwrap();
+    let store = short_ct8_impala_run(out.path(), "ppo", "max_policy_lag = 0\n");
     let train = store.train_points("ct8-ppo-s86").unwrap();
     assert_eq!(train.len(), 8 * 8);
     let lags: Vec<f64> = train.iter().map(|p| p.losses["policy_lag"]).collect();
