@@ -32,6 +32,10 @@ pub struct OriginalArgs {
     /// Bin width in frames.
     #[arg(long, default_value_t = 50_000)]
     bin: u64,
+    /// Compare only the first this many frames (bins, means and figure), to look at early
+    /// learning in a long run; by default as far as either side reached.
+    #[arg(long)]
+    until: Option<u64>,
     /// Folder for `<benchmark>[-task<k>]-vs-original.{svg,png,csv}` (created if missing);
     /// without it only the tables are printed.
     #[arg(long)]
@@ -57,6 +61,14 @@ struct Curve {
     frames_per_s: Option<f64>,
 }
 
+impl Curve {
+    /// Forgets everything logged after `frames`.
+    fn cut(&mut self, frames: u64) {
+        self.tallies.retain(|t| t.frames <= frames);
+        self.frames = self.frames.min(frames);
+    }
+}
+
 /// One method: maskrl's seeds and the original's runs.
 struct Comparison {
     method: String,
@@ -79,6 +91,9 @@ struct Binned {
 pub(super) fn run(args: OriginalArgs) -> anyhow::Result<usize> {
     if args.bin == 0 {
         bail!("--bin 0: a bin holds at least one frame");
+    }
+    if args.until == Some(0) {
+        bail!("--until 0: compare at least one frame");
     }
     let dirs = super::run_folders(&args.runs)?;
     let mut by_method: BTreeMap<String, Vec<LoadedRun>> = BTreeMap::new();
@@ -119,6 +134,13 @@ pub(super) fn run(args: OriginalArgs) -> anyhow::Result<usize> {
         });
     }
     comparisons.sort_by_key(|c| super::method_rank(&c.method));
+    if let Some(until) = args.until {
+        for c in &mut comparisons {
+            for r in c.ours.iter_mut().chain(&mut c.theirs) {
+                r.cut(until);
+            }
+        }
+    }
 
     let mut csv = Table::new(
         "training return beside the original",
@@ -551,6 +573,35 @@ mod tests {
         // 9 is more than 2 sd (2.83) from 2: marked.
         assert!(t.rows[0][2].significant);
         assert!(t.notes[0].contains("0 of 1"), "{}", t.notes[0]);
+    }
+
+    #[test]
+    fn a_cut_comparison_ends_at_the_cut() {
+        let mut c = Comparison {
+            method: "ppo".into(),
+            what: "test".into(),
+            stem: "test".into(),
+            ours: vec![curve(
+                "s1",
+                300,
+                &[(100, &[1.0]), (200, &[2.0]), (300, &[3.0])],
+            )],
+            theirs: vec![curve("orig", 300, &[(150, &[4.0]), (250, &[8.0])])],
+        };
+        for r in c.ours.iter_mut().chain(&mut c.theirs) {
+            r.cut(200);
+        }
+        let b = bin(&c, 100).unwrap();
+        assert_eq!(b.ends, [100, 200]);
+        assert_eq!(b.theirs[0], [None, Some(4.0)]);
+        let t = table(&c, &b, 100);
+        assert!(
+            t.notes
+                .iter()
+                .any(|n| n.contains("orig: 200 frames, mean over the first 200 frames 4.00")),
+            "{:?}",
+            t.notes
+        );
     }
 
     #[test]
