@@ -318,17 +318,21 @@ impl Composed<'_> {
         };
         let mut links = Links::new(capacity);
         links.ppo_shards = shards;
-        if cfg.algorithm == Algorithm::Impala {
-            links.max_policy_lag = im.max_policy_lag.unwrap_or(u64::MAX);
+        match (cfg.algorithm, self.service) {
+            // Stale rollouts are useless to a synchronous learner: no lag allowed.
+            (Algorithm::Ppo, Some(_)) => links.max_policy_lag = 0,
+            (Algorithm::Ppo, None) => {}
+            // The service's flag, else the config's cap, else none.
+            (Algorithm::Impala, service) => {
+                let flag = service.and_then(|o| o.max_policy_lag);
+                if let Some(lag) = flag.or(im.max_policy_lag) {
+                    links.max_policy_lag = lag;
+                }
+            }
         }
         if let Some(opts) = self.service {
             links.remote_actors = true;
             links.remote_evaluator = opts.external_evaluator;
-            // Stale rollouts are useless to a synchronous learner: no lag allowed.
-            links.max_policy_lag = match cfg.algorithm {
-                Algorithm::Ppo => 0,
-                Algorithm::Impala => opts.max_policy_lag.unwrap_or(links.max_policy_lag),
-            };
         }
         links
     }

@@ -80,6 +80,15 @@ struct Comparison {
     theirs: Vec<Curve>,
 }
 
+impl Comparison {
+    /// Forgets, on both sides, everything logged after `frames`.
+    fn cut(&mut self, frames: u64) {
+        for r in self.ours.iter_mut().chain(&mut self.theirs) {
+            r.cut(frames);
+        }
+    }
+}
+
 /// Bins of one comparison: per bin maskrl's seed mean and sd, and each original run's value.
 struct Binned {
     /// Bin ends in frames.
@@ -136,9 +145,7 @@ pub(super) fn run(args: OriginalArgs) -> anyhow::Result<usize> {
     comparisons.sort_by_key(|c| super::method_rank(&c.method));
     if let Some(until) = args.until {
         for c in &mut comparisons {
-            for r in c.ours.iter_mut().chain(&mut c.theirs) {
-                r.cut(until);
-            }
+            c.cut(until);
         }
     }
 
@@ -588,9 +595,7 @@ mod tests {
             )],
             theirs: vec![curve("orig", 300, &[(150, &[4.0]), (250, &[8.0])])],
         };
-        for r in c.ours.iter_mut().chain(&mut c.theirs) {
-            r.cut(200);
-        }
+        c.cut(200);
         let b = bin(&c, 100).unwrap();
         assert_eq!(b.ends, [100, 200]);
         assert_eq!(b.theirs[0], [None, Some(4.0)]);
