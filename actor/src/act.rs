@@ -97,6 +97,26 @@ pub fn run_counting(
     stop: &AtomicBool,
     report: &mut ActorReport,
 ) -> Result<(), ActorError> {
+    // Whether the sink holds room for the next unroll (taken before it is collected).
+    let mut reserved = false;
+    let outcome = act(spec, source, sink, stop, report, &mut reserved);
+    if reserved {
+        // Stopped or failed between taking room and filling it: the room goes back, so
+        // the actors that go on keep the queue's whole capacity.
+        sink.release();
+    }
+    outcome
+}
+
+/// [`run_counting`]'s loop; `reserved` says, when it returns, whether `sink` still holds room.
+fn act(
+    spec: &ActorSpec,
+    source: &mut dyn PolicySource,
+    sink: &mut dyn UnrollSink,
+    stop: &AtomicBool,
+    report: &mut ActorReport,
+    reserved: &mut bool,
+) -> Result<(), ActorError> {
     let index = spec.index;
     let link = |source| ActorError::Link { index, source };
     let mut head = Head::default();
@@ -104,8 +124,6 @@ pub fn run_counting(
     let mut visit: Option<Visit> = None;
     // PPO: the (position, version) last acted on; the next rollout waits for a newer one.
     let mut acted: Option<(u32, u64)> = None;
-    // Whether the sink holds room for the next unroll (taken before it is collected).
-    let mut reserved = false;
     let done_with = |head: &Head, acted: Option<(u32, u64)>| {
         spec.sync.is_some() && acted == Some((head.position, head.version))
     };
@@ -153,7 +171,7 @@ pub fn run_counting(
             }
             visit = Some(v);
         }
-        if !reserved {
+        if !*reserved {
             // Room first, then the newest policy (back at the top): an unroll waits for a
             // slot before it starts, as torchbeast's actors wait for a free buffer, instead
             // of aging in a full queue after it was collected.
@@ -163,7 +181,7 @@ pub fn run_counting(
                 Err(_) if stop.load(Ordering::Relaxed) => break,
                 Err(e) => return Err(link(e)),
             }
-            reserved = true;
+            *reserved = true;
             continue;
         }
         let v = visit.as_mut().expect("opened above");
@@ -177,7 +195,7 @@ pub fn run_counting(
         )
         .map_err(|source| ActorError::Policy { index, source })?;
         let frames = (unroll.unroll_len * unroll.n_envs) as u64;
-        reserved = false;
+        *reserved = false;
         match sink.send(unroll, head.position) {
             Ok(()) => {}
             // The learner ended the run while this unroll waited for room (a full queue at
@@ -434,6 +452,51 @@ mod tests {
             run(&spec, &mut board.clone(), &mut last, &stop).unwrap(),
             ActorReport::default()
         );
+    }
+
+    /// A policy whose every step fails.
+    struct Broken;
+
+    impl Policy for Broken {
+        fn obs_dim(&self) -> usize {
+            152
+        }
+        fn n_actions(&self) -> usize {
+            3
+        }
+        fn infer(
+            &self,
+            _task: usize,
+            obs: ArrayView2<'_, f32>,
+        ) -> nn::Result<(Array2<f32>, Array1<f32>)> {
+            Err(nn::Error::shape(
+                "obs",
+                &[obs.nrows(), 0],
+                &[obs.nrows(), 152],
+            ))
+        }
+    }
+
+    /// An actor that fails after taking room in the queue (its policy errs mid-unroll)
+    /// gives the room back: the queue's one slot is free for the next actor.
+    #[test]
+    fn an_actor_that_fails_holding_a_slot_gives_it_back() {
+        let board = Arc::new(PolicyBoard::default());
+        let head = Head {
+            state: RunState::Training,
+            ..Head::default()
+        };
+        board.publish(head, Some(Arc::new(Broken)), Default::default());
+        let queue = Arc::new(transport::queue::UnrollQueue::new(1));
+        let stop = AtomicBool::new(false);
+        let err = run(&ct8_spec(), &mut board.clone(), &mut queue.clone(), &stop);
+        assert!(matches!(err, Err(ActorError::Policy { .. })), "{err:?}");
+        let (tx, rx) = std::sync::mpsc::channel();
+        let q = queue.clone();
+        std::thread::spawn(move || tx.send(transport::queue::UnrollQueue::reserve(&q)));
+        let taken = rx.recv_timeout(Duration::from_secs(10));
+        queue.close(); // wakes a reserve that waits on a leaked slot
+        assert_eq!(taken, Ok(true), "the failed actor kept its slot");
     }
 
     /// `maskrl run`'s IMPALA actors wait on a full queue while the learner ends the run

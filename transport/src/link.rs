@@ -30,6 +30,10 @@ pub trait UnrollSink: Send {
     fn reserve(&mut self) -> Result<(), TransportError> {
         Ok(())
     }
+
+    /// Gives back the room [`UnrollSink::reserve`] took when no unroll will fill it (the
+    /// actor stops or fails first).
+    fn release(&mut self) {}
 }
 
 /// Where an actor's policy comes from.
@@ -71,6 +75,10 @@ impl UnrollSink for Arc<UnrollQueue> {
     fn reserve(&mut self) -> Result<(), TransportError> {
         reserve(self)
     }
+
+    fn release(&mut self) {
+        self.unreserve();
+    }
 }
 
 /// An in-process push into the slot the actor holds (or, without one, waiting for room);
@@ -111,6 +119,10 @@ impl UnrollSink for ShardSink {
 
     fn reserve(&mut self) -> Result<(), TransportError> {
         reserve(&self.queue)
+    }
+
+    fn release(&mut self) {
+        self.queue.unreserve();
     }
 }
 

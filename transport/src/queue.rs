@@ -164,6 +164,19 @@ impl UnrollQueue {
         true
     }
 
+    /// Gives back a slot taken by [`UnrollQueue::reserve`] and not filled (an actor that
+    /// stops or fails before its unroll is sent), so the queue keeps its whole capacity for
+    /// the actors that go on. Without a held slot it does nothing.
+    pub fn unreserve(&self) {
+        let mut state = self.lock();
+        if state.reserved == 0 {
+            return;
+        }
+        state.reserved -= 1;
+        drop(state);
+        self.changed.notify_all();
+    }
+
     /// [`UnrollQueue::push_from`] into a slot taken by [`UnrollQueue::reserve`]: never
     /// waits. Without a held slot it is a blocking push.
     pub fn push_reserved(&self, unroll: Unroll, position: u32, shard: u32) -> bool {
@@ -365,6 +378,28 @@ mod tests {
         q.close();
         assert!(!waiter.join().unwrap());
         assert!(!q.push_reserved(unroll(3), 0, 0));
+    }
+
+    #[test]
+    fn a_slot_given_back_wakes_a_waiting_producer() {
+        let q = std::sync::Arc::new(UnrollQueue::new(1));
+        assert!(q.reserve());
+        let q2 = q.clone();
+        let waiter = std::thread::spawn(move || q2.reserve());
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(!waiter.is_finished());
+        q.unreserve();
+        assert!(waiter.join().unwrap());
+        // Giving back more than is held does not free room that was never taken.
+        q.unreserve();
+        q.unreserve();
+        assert!(q.push_reserved(unroll(0), 0, 0));
+        let q3 = q.clone();
+        let waiter = std::thread::spawn(move || q3.reserve());
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(!waiter.is_finished(), "a full queue gave room");
+        q.close();
+        assert!(!waiter.join().unwrap());
     }
 
     #[test]
