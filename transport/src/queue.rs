@@ -126,19 +126,20 @@ impl UnrollQueue {
         if let WhenFull::Wait(patience) = when_full {
             state = self
                 .changed
-                .wait_timeout_while(state, patience, |s| {
-                    !s.closed && s.queue.len() >= self.capacity
-                })
+                .wait_timeout_while(state, patience, |s| !s.closed && self.full(s))
                 .unwrap_or_else(|e| e.into_inner())
                 .0;
         }
-        while state.queue.len() >= self.capacity && !state.closed {
+        while self.full(&state) && !state.closed {
             match when_full {
                 WhenFull::Block => {
                     state = self.changed.wait(state).unwrap_or_else(|e| e.into_inner());
                 }
                 WhenFull::DropOldest | WhenFull::Wait(_) => {
-                    state.queue.pop_front();
+                    // Held slots alone fill it: nothing queued to drop, the unroll goes in.
+                    if state.queue.pop_front().is_none() {
+                        break;
+                    }
                     IngressCounters::count(&self.counters.dropped_oldest);
                 }
             }
@@ -154,7 +155,7 @@ impl UnrollQueue {
     /// The slot is used by [`UnrollQueue::push_reserved`].
     pub fn reserve(&self) -> bool {
         let mut state = self.lock();
-        while !state.closed && state.queue.len() + state.reserved >= self.capacity {
+        while !state.closed && self.full(&state) {
             state = self.changed.wait(state).unwrap_or_else(|e| e.into_inner());
         }
         if state.closed {
@@ -175,6 +176,7 @@ impl UnrollQueue {
         state.reserved -= 1;
         drop(state);
         self.changed.notify_all();
+        self.room.notify_one();
     }
 
     /// [`UnrollQueue::push_from`] into a slot taken by [`UnrollQueue::reserve`]: never
@@ -206,7 +208,7 @@ impl UnrollQueue {
             let room = self.room.notified();
             {
                 let state = self.lock();
-                if state.closed || state.queue.len() < self.capacity {
+                if state.closed || !self.full(&state) {
                     return self.enqueue(state, unroll, position, shard);
                 }
             }
@@ -339,6 +341,12 @@ impl UnrollQueue {
         }
     }
 
+    /// No room for another unroll: queued ones and held slots fill the capacity, whichever
+    /// producer asks (in-process, network or shared memory).
+    fn full(&self, state: &State) -> bool {
+        state.queue.len() + state.reserved >= self.capacity
+    }
+
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
         // The state is a plain VecDeque: a panic while holding the lock cannot leave it torn.
         self.items.lock().unwrap_or_else(|e| e.into_inner())
@@ -400,6 +408,48 @@ mod tests {
         assert!(!waiter.is_finished(), "a full queue gave room");
         q.close();
         assert!(!waiter.join().unwrap());
+    }
+
+    /// A remote producer's push counts the slots in-process actors hold: queued and held
+    /// together stay within the capacity once those slots are filled.
+    #[test]
+    fn pushes_leave_room_for_held_slots() {
+        let q = UnrollQueue::new(2);
+        assert!(q.reserve());
+        assert!(q.push(unroll(0), 0, WhenFull::DropOldest));
+        assert!(q.push(unroll(1), 0, WhenFull::DropOldest));
+        assert_eq!(q.counters.dropped_oldest.load(Ordering::Relaxed), 1);
+        assert!(q.push_reserved(unroll(2), 0, 0));
+        assert_eq!(q.len(), 2);
+        // Only held slots fill it: nothing to drop, the push goes in (it is not lost).
+        let q = UnrollQueue::new(1);
+        assert!(q.reserve());
+        assert!(q.push(unroll(3), 0, WhenFull::DropOldest));
+        assert_eq!(q.len(), 1);
+    }
+
+    #[test]
+    fn an_async_push_waits_for_a_held_slot_given_back() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .build()
+            .unwrap();
+        let q = std::sync::Arc::new(UnrollQueue::new(1));
+        assert!(q.reserve());
+        let given = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let giver = {
+            let (q, given) = (q.clone(), given.clone());
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(30));
+                given.store(true, Ordering::SeqCst);
+                q.unreserve();
+            })
+        };
+        assert!(rt.block_on(q.push_async(unroll(7), 0, 0, Duration::from_secs(10))));
+        assert!(given.load(Ordering::SeqCst), "pushed into a held slot");
+        giver.join().unwrap();
+        assert_eq!(q.counters.dropped_oldest.load(Ordering::Relaxed), 0);
+        assert_eq!(q.pop(0, 7, 0, NOW).unwrap().policy_version, 7);
     }
 
     #[test]
