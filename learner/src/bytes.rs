@@ -48,30 +48,55 @@ pub(crate) fn put(out: &mut Vec<u8>, v: u64) {
     out.extend(v.to_le_bytes());
 }
 
-pub(crate) struct Reader<'a> {
-    bytes: &'a [u8],
-    at: usize,
+pub(crate) struct Reader<R> {
+    src: R,
+    /// Bytes not yet read: a length is checked against it before anything is allocated.
+    left: u64,
+    at: u64,
+    buf: Vec<u8>,
 }
 
-impl<'a> Reader<'a> {
+impl<'a> Reader<&'a [u8]> {
     pub(crate) fn new(bytes: &'a [u8]) -> Self {
-        Self { bytes, at: 0 }
+        Self::sized(bytes, bytes.len() as u64)
+    }
+}
+
+impl<R: std::io::Read> Reader<R> {
+    /// Reads the `len` bytes of `src` (a file, in pieces, whatever its size).
+    pub(crate) fn sized(src: R, len: u64) -> Self {
+        Self {
+            src,
+            left: len,
+            at: 0,
+            buf: Vec::new(),
+        }
+    }
+
+    /// Bytes not yet read.
+    pub(crate) fn left(&self) -> u64 {
+        self.left
     }
 
     /// Every byte was read.
     pub(crate) fn finish(&self) -> Result<(), String> {
-        match self.bytes.len() - self.at {
+        match self.left {
             0 => Ok(()),
             n => Err(format!("{n} trailing bytes")),
         }
     }
 
     pub(crate) fn take(&mut self, n: usize) -> Result<&[u8], String> {
-        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len());
-        let end = end.ok_or_else(|| format!("truncated at byte {} (wanted {n} more)", self.at))?;
-        let out = &self.bytes[self.at..end];
-        self.at = end;
-        Ok(out)
+        if n as u64 > self.left {
+            return Err(format!("truncated at byte {} (wanted {n} more)", self.at));
+        }
+        self.buf.resize(n, 0);
+        self.src
+            .read_exact(&mut self.buf)
+            .map_err(|e| format!("at byte {}: {e}", self.at))?;
+        self.at += n as u64;
+        self.left -= n as u64;
+        Ok(&self.buf)
     }
     pub(crate) fn u64(&mut self) -> Result<u64, String> {
         Ok(u64::from_le_bytes(

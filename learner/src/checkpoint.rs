@@ -70,15 +70,25 @@ fn error(path: &Path, reason: impl std::fmt::Display) -> CheckpointError {
     }
 }
 
-/// Writes `state` (and the caller's `extra` files, name → bytes) as the checkpoint directory
-/// `dir`, replacing the one there without a moment in which no complete checkpoint exists
-/// (see the module documentation).
+/// A caller's checkpoint file written in pieces from where its contents live, not copied
+/// into one buffer first (a method's replay is gigabytes).
+pub trait Streamed {
+    fn write_to(&self, out: &mut dyn std::io::Write) -> std::io::Result<()>;
+}
+
+/// A checkpoint's streamed files: name → writer.
+pub type StreamedFiles<'a> = [(String, &'a dyn Streamed)];
+
+/// Writes `state` (and the caller's files: `extra`, name → bytes, and `streamed`, name →
+/// writer) as the checkpoint directory `dir`, replacing the one there without a moment in
+/// which no complete checkpoint exists (see the module documentation).
 pub fn save(
     dir: &Path,
     state: &TrainerState,
     extra: &BTreeMap<String, Vec<u8>>,
+    streamed: &StreamedFiles<'_>,
 ) -> Result<(), CheckpointError> {
-    save_until(dir, state, extra, None)
+    save_until(dir, state, extra, streamed, None)
 }
 
 /// The steps of [`save`], in order; a test stops after any of them to play a crash there.
@@ -126,6 +136,7 @@ fn save_until(
     dir: &Path,
     state: &TrainerState,
     extra: &BTreeMap<String, Vec<u8>>,
+    streamed: &StreamedFiles<'_>,
     stop_after: Option<SaveStep>,
 ) -> Result<(), CheckpointError> {
     settle(dir)?;
@@ -134,16 +145,19 @@ fn save_until(
         std::fs::remove_dir_all(&tmp).map_err(|e| error(&tmp, e))?;
     }
     std::fs::create_dir_all(&tmp).map_err(|e| error(&tmp, e))?;
-    let mut files: Vec<(String, Vec<u8>)> = extra.clone().into_iter().collect();
+    // The caller's files are written from where they are, not copied first.
+    for (name, bytes) in extra {
+        write_synced(&tmp.join(name), bytes)?;
+    }
+    for (name, body) in streamed {
+        write_streamed(&tmp.join(name), *body)?;
+    }
     if let Some(bank) = &state.bank {
         let bytes = nn::snapshot::to_bytes(bank, &BTreeMap::new(), &BTreeMap::new())
             .map_err(|e| error(&tmp.join(BANK_FILE), e))?;
-        files.push((BANK_FILE.into(), bytes));
+        write_synced(&tmp.join(BANK_FILE), &bytes)?;
     }
-    files.push((TRAINER_FILE.into(), trainer_bytes(state, &tmp)?));
-    for (name, bytes) in &files {
-        write_synced(&tmp.join(name), bytes)?;
-    }
+    write_synced(&tmp.join(TRAINER_FILE), &trainer_bytes(state, &tmp)?)?;
     sync_dir(&tmp)?;
     let stop = |step: SaveStep| stop_after == Some(step);
     if stop(SaveStep::Written) {
@@ -202,15 +216,22 @@ fn settle(dir: &Path) -> Result<(), CheckpointError> {
     Ok(())
 }
 
-/// Every file of checkpoint `dir` that its caller added to [`save`], by name.
-pub fn caller_files(dir: &Path) -> Result<BTreeMap<String, Vec<u8>>, CheckpointError> {
+/// Every file of checkpoint `dir` that its caller added to [`save`], by name, but those
+/// named in `except` (the streamed ones it reads in pieces itself).
+pub fn caller_files(
+    dir: &Path,
+    except: &[&str],
+) -> Result<BTreeMap<String, Vec<u8>>, CheckpointError> {
     let mut files = BTreeMap::new();
     for entry in std::fs::read_dir(dir).map_err(|e| error(dir, e))? {
         let path = entry.map_err(|e| error(dir, e))?.path();
         let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
             continue;
         };
-        if [BANK_FILE, TRAINER_FILE, COMPLETE_FILE].contains(&name) || !path.is_file() {
+        if [BANK_FILE, TRAINER_FILE, COMPLETE_FILE].contains(&name)
+            || except.contains(&name)
+            || !path.is_file()
+        {
             continue;
         }
         let bytes = std::fs::read(&path).map_err(|e| error(&path, e))?;
@@ -409,6 +430,14 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     f.sync_all().map_err(|e| error(path, e))
 }
 
+fn write_streamed(path: &Path, body: &dyn Streamed) -> Result<(), CheckpointError> {
+    let file = File::create(path).map_err(|e| error(path, e))?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    body.write_to(&mut out).map_err(|e| error(path, e))?;
+    let file = out.into_inner().map_err(|e| error(path, e.error()))?;
+    file.sync_all().map_err(|e| error(path, e))
+}
+
 fn sync_dir(dir: &Path) -> Result<(), CheckpointError> {
     File::open(dir)
         .and_then(|d| d.sync_all())
@@ -435,7 +464,7 @@ mod tests {
 
     fn read(dir: &Path) -> (TrainerState, String) {
         let at = latest(dir).expect("a complete checkpoint exists");
-        let (s, files) = (load(&at).unwrap(), caller_files(&at).unwrap());
+        let (s, files) = (load(&at).unwrap(), caller_files(&at, &[]).unwrap());
         (
             s,
             String::from_utf8(files["run_state.json"].clone()).unwrap(),
@@ -458,8 +487,8 @@ mod tests {
             let _ = std::fs::remove_dir_all(&root);
             std::fs::create_dir_all(&root).unwrap();
             let dir = root.join("checkpoint");
-            save(&dir, &state(1.0), &extra("a")).unwrap();
-            save_until(&dir, &state(2.0), &extra("b"), Some(step)).unwrap();
+            save(&dir, &state(1.0), &extra("a"), &[]).unwrap();
+            save_until(&dir, &state(2.0), &extra("b"), &[], Some(step)).unwrap();
             let (s, tag) = read(&dir);
             let want = if step >= SaveStep::Marked {
                 ("b", 2.0)
@@ -468,7 +497,7 @@ mod tests {
             };
             assert_eq!(tag, want.0, "crash after {step:?}");
             assert_eq!(s, state(want.1), "crash after {step:?}");
-            save(&dir, &state(3.0), &extra("c")).unwrap();
+            save(&dir, &state(3.0), &extra("c"), &[]).unwrap();
             assert_eq!(latest(&dir).as_deref(), Some(dir.as_path()), "{step:?}");
             assert_eq!(read(&dir), (state(3.0), "c".to_string()), "{step:?}");
             assert!(
@@ -485,7 +514,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&root);
         let dir = root.join("checkpoint");
         assert_eq!(latest(&dir), None);
-        save_until(&dir, &state(1.0), &extra("a"), Some(SaveStep::Written)).unwrap();
+        save_until(&dir, &state(1.0), &extra("a"), &[], Some(SaveStep::Written)).unwrap();
         assert_eq!(
             latest(&dir),
             None,

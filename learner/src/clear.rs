@@ -283,9 +283,6 @@ impl Method for Clear {
         let mut files = BTreeMap::new();
         let json = serde_json::json!({ "batches": self.batches });
         files.insert(STATE_FILE.into(), json.to_string().into_bytes());
-        if let Some(r) = &self.rings {
-            files.insert(REPLAY_FILE.into(), r.to_bytes());
-        }
         files
     }
 
@@ -296,12 +293,19 @@ impl Method for Clear {
         self.batches = state["batches"]
             .as_u64()
             .ok_or_else(|| bad(format!("{STATE_FILE}: no `batches`")))?;
-        self.rings = files
-            .get(REPLAY_FILE)
-            .map(|b| Rings::from_bytes(b))
-            .transpose()
-            .map_err(|e| bad(format!("{REPLAY_FILE}: {e}")))?;
         self.pending = None;
         Ok(())
+    }
+
+    fn replay_file(&self) -> Option<&'static str> {
+        Some(REPLAY_FILE)
+    }
+
+    fn replay(&self) -> Option<&Rings> {
+        self.rings.as_ref()
+    }
+
+    fn restore_replay(&mut self, rings: Option<Rings>) {
+        self.rings = rings;
     }
 }

@@ -40,6 +40,7 @@
 use std::collections::BTreeMap;
 
 use crate::Error;
+use crate::replay::Rings;
 use crate::trainer::TrainablePolicy;
 use transport::Unroll;
 
@@ -101,6 +102,21 @@ pub trait Method: Send {
     fn restore(&mut self, _files: &BTreeMap<String, Vec<u8>>) -> Result<(), Error> {
         Ok(())
     }
+
+    /// The name of the method's replay in a checkpoint, if it keeps one. The replay is
+    /// written from memory and read back in pieces, not through [`Self::state`]: it is
+    /// gigabytes, and a copy would double the run's memory at every checkpoint.
+    fn replay_file(&self) -> Option<&'static str> {
+        None
+    }
+
+    /// The replay so far (`None`: nothing collected yet).
+    fn replay(&self) -> Option<&Rings> {
+        None
+    }
+
+    /// Continues from a checkpoint's replay (`None`: it held none), after [`Self::restore`].
+    fn restore_replay(&mut self, _rings: Option<Rings>) {}
 }
 
 /// The method whose task events are the trainer's own: the mask methods (the bank adds,

@@ -636,9 +636,6 @@ impl Method for ProgressCompress {
         if let Some(c) = &self.consolidated {
             c.insert_files(&mut files, CONSOLIDATED_FILES);
         }
-        if let Some(r) = &self.rings {
-            files.insert(REPLAY_FILE.into(), r.to_bytes());
-        }
         files
     }
 
@@ -665,12 +662,19 @@ impl Method for ProgressCompress {
         self.ewc_prev_task = task("ewc_prev_task")?;
         self.sampler = sampler(self.seed, self.sampled);
         self.consolidated = Consolidated::from_files(files, CONSOLIDATED_FILES).map_err(bad)?;
-        self.rings = files
-            .get(REPLAY_FILE)
-            .map(|b| Rings::from_bytes(b))
-            .transpose()
-            .map_err(|e| bad(format!("{REPLAY_FILE}: {e}")))?;
         Ok(())
+    }
+
+    fn replay_file(&self) -> Option<&'static str> {
+        Some(REPLAY_FILE)
+    }
+
+    fn replay(&self) -> Option<&Rings> {
+        self.rings.as_ref()
+    }
+
+    fn restore_replay(&mut self, rings: Option<Rings>) {
+        self.rings = rings;
     }
 }
 

@@ -462,9 +462,17 @@ impl Rings {
         gather(&entries, self.obs_len)
     }
 
-    /// For a checkpoint.
+    /// For a checkpoint: [`Rings::write_to`] into memory.
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut out = Vec::new();
+        self.write_to(&mut out).expect("writing to memory");
+        out
+    }
+
+    /// The checkpoint layout, written an entry at a time (a replay is gigabytes: it is not
+    /// copied into one buffer first).
+    pub fn write_to(&self, out: &mut dyn std::io::Write) -> std::io::Result<()> {
+        let mut buf = Vec::new();
         for v in [
             self.per_ring,
             self.obs_len,
@@ -472,24 +480,34 @@ impl Rings {
             self.rings.len(),
             self.next,
         ] {
-            put(&mut out, v as u64);
+            put(&mut buf, v as u64);
         }
-        put(&mut out, self.unpacked);
+        put(&mut buf, self.unpacked);
         for ((ring, &written), keys) in self.rings.iter().zip(&self.written).zip(&self.keys) {
-            put(&mut out, written);
-            put(&mut out, ring.len() as u64);
+            put(&mut buf, written);
+            put(&mut buf, ring.len() as u64);
             for e in ring {
-                write_entry(e, &mut out);
+                write_entry(e, &mut buf);
+                out.write_all(&buf)?;
+                buf.clear();
             }
-            put(&mut out, keys.len() as u64);
-            out.extend(keys.iter().flat_map(|k| k.to_le_bytes()));
+            put(&mut buf, keys.len() as u64);
+            buf.extend(keys.iter().flat_map(|k| k.to_le_bytes()));
         }
-        out
+        out.write_all(&buf)
     }
 
-    /// From [`Rings::to_bytes`], every length checked.
+    /// From [`Rings::to_bytes`] (or [`Rings::write_to`]), every length checked.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
-        let mut r = Reader::new(bytes);
+        Self::read(Reader::new(bytes))
+    }
+
+    /// From the `len` bytes of `src` that [`Rings::write_to`] wrote, read in pieces.
+    pub fn read_from(src: impl std::io::Read, len: u64) -> Result<Self, String> {
+        Self::read(Reader::sized(src, len))
+    }
+
+    fn read(mut r: Reader<impl std::io::Read>) -> Result<Self, String> {
         let mut next_usize = || r.u64().map(|v| v as usize);
         let (per_ring, obs_len, u8_prefix, n_rings, next) = (
             next_usize()?,
@@ -498,7 +516,9 @@ impl Rings {
             next_usize()?,
             next_usize()?,
         );
-        if per_ring == 0 || n_rings == 0 || next >= n_rings {
+        // Each ring takes at least its three counts: a count past that is corrupt, and is
+        // refused before anything is allocated for it.
+        if per_ring == 0 || n_rings == 0 || next >= n_rings || n_rings as u64 > r.left() / 24 {
             return Err(format!(
                 "replay header: {per_ring} entries per ring, {n_rings} rings, next {next}"
             ));
@@ -540,6 +560,12 @@ impl Rings {
     }
 }
 
+impl crate::checkpoint::Streamed for Rings {
+    fn write_to(&self, out: &mut dyn std::io::Write) -> std::io::Result<()> {
+        Rings::write_to(self, out)
+    }
+}
+
 fn write_entry(e: &Stored, out: &mut Vec<u8>) {
     put(out, e.task as u64);
     put(out, e.policy_version);
@@ -569,7 +595,7 @@ fn write_entry(e: &Stored, out: &mut Vec<u8>) {
     }
 }
 
-fn read_entry(r: &mut Reader<'_>, obs_len: usize) -> Result<Stored, String> {
+fn read_entry(r: &mut Reader<impl std::io::Read>, obs_len: usize) -> Result<Stored, String> {
     let task = r.u64()? as usize;
     let policy_version = r.u64()?;
     let t = r.u64()? as usize;
@@ -693,6 +719,38 @@ mod tests {
         let mut bytes = rings.to_bytes();
         bytes.pop();
         assert!(Rings::from_bytes(&bytes).is_err());
+    }
+
+    /// A checkpoint's replay written to a file in pieces reads back the same; a corrupt
+    /// count is refused (not allocated), a cut file is an error.
+    #[test]
+    fn a_replay_streams_to_a_file_and_back() {
+        use std::io::Write;
+        let mut rings = Rings::new(40, 2, 2, 5, 3).unwrap();
+        let mut rng = Pcg64::seed_from_u64(5);
+        for tag in 0..6 {
+            rings.push_reservoir(&unroll(2, tag), &mut rng).unwrap();
+        }
+        let path = std::env::temp_dir().join(format!("maskrl-replay-{}.bin", std::process::id()));
+        let mut out = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+        rings.write_to(&mut out).unwrap();
+        out.flush().unwrap();
+        drop(out);
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(bytes, rings.to_bytes());
+        let file = std::fs::File::open(&path).unwrap();
+        let back = Rings::read_from(std::io::BufReader::new(file), bytes.len() as u64);
+        assert_eq!(back.unwrap(), rings);
+        std::fs::remove_file(&path).unwrap();
+
+        let read = |b: &[u8]| Rings::read_from(b, b.len() as u64);
+        let mut huge = bytes.clone();
+        huge[24..32].copy_from_slice(&u64::MAX.to_le_bytes()); // the ring count
+        assert!(read(&huge).unwrap_err().contains("rings"));
+        let cut = &bytes[..bytes.len() - 7];
+        assert!(read(cut).unwrap_err().contains("truncated"));
+        // Told more bytes than the source holds: the read fails, it does not hang or panic.
+        assert!(Rings::read_from(cut, bytes.len() as u64).is_err());
     }
 
     #[test]

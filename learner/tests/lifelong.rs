@@ -278,3 +278,60 @@ fn an_ewc_run_resumed_within_a_task_trains_as_the_uninterrupted_one() {
     assert_eq!(after(&resumed).len(), 7);
     assert_eq!(after(&resumed), after(&whole));
 }
+
+/// A replay method's reservoir goes into the run's checkpoint, written in pieces beside the
+/// method's other files, and a resume reads it back as it was.
+#[test]
+fn a_methods_replay_comes_back_from_the_checkpoint_as_it_was() {
+    use learner::method::Method;
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = RunConfig::from_toml(include_str!("../../configs/ct8.toml")).unwrap();
+    cfg.method = learner::config::Method::Clear;
+    cfg.algorithm = learner::config::Algorithm::Impala;
+    cfg.clear.replay_frames = 6_400;
+    let plan = RunPlan::new(cfg.clone(), "replay-test".into(), dir.path().to_path_buf()).unwrap();
+    let trainer = plan.build_trainer().unwrap();
+    let mut clear = learner::clear::Clear::new(&cfg);
+    let (t, b, obs_len) = (cfg.impala.unroll_len, cfg.impala.batch_size, 152);
+    for version in 0..3 {
+        let mut u = transport::Unroll::with_capacity(0, version, t, b, obs_len);
+        for i in 0..(t + 1) * b {
+            u.obs
+                .extend((0..obs_len).map(|k| ((i * 7 + k) % 5) as f32 * 0.25));
+            u.values.push(i as f32);
+        }
+        u.actions = (0..t * b).map(|i| i % 3).collect();
+        u.log_probs = vec![-1.1; t * b];
+        u.rewards = (0..t * b).map(|i| (i % 2) as f32).collect();
+        u.dones = (0..t * b).map(|i| i % 11 == 0).collect();
+        clear.batch(u).unwrap();
+    }
+    let held = clear.rings().expect("the batches went into the reservoir");
+    assert!(held.frames() > 0);
+    checkpoint::save(
+        dir.path(),
+        trainer.as_ref(),
+        &clear,
+        &learner::lifelong::Position::default(),
+        None,
+    )
+    .unwrap();
+    let file = dir.path().join("checkpoint/method.clear_replay.bin");
+    assert_eq!(
+        std::fs::metadata(&file).unwrap().len() as usize,
+        held.to_bytes().len()
+    );
+
+    let mut back = learner::clear::Clear::new(&cfg);
+    let mut fresh = plan.build_trainer().unwrap();
+    checkpoint::restore(dir.path(), &cfg, fresh.as_mut(), &mut back).unwrap();
+    assert_eq!(back.rings(), Some(held));
+
+    // A cut replay file is refused by name, and nothing is restored.
+    let bytes = std::fs::read(&file).unwrap();
+    std::fs::write(&file, &bytes[..bytes.len() / 2]).unwrap();
+    let mut cut = learner::clear::Clear::new(&cfg);
+    let err = checkpoint::restore(dir.path(), &cfg, fresh.as_mut(), &mut cut).unwrap_err();
+    assert!(err.to_string().contains("clear_replay.bin"), "{err}");
+    assert!(cut.rings().is_none());
+}

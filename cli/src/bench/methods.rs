@@ -76,6 +76,7 @@ pub fn run(opts: BenchOpts) -> anyhow::Result<Vec<Figure>> {
                 let mut m = Clear::new(&cfg);
                 let fps = steady(&cfg, trainer.as_mut(), &mut m, opts)?;
                 figures.push(replay_memory(&name, m.rings()));
+                figures.extend(checkpoint_memory(&cfg, trainer.as_mut(), &m)?);
                 fps
             }
             Method::Pnc => pnc(&cfg, trainer.as_mut(), opts, &mut figures)?,
@@ -200,6 +201,69 @@ fn replay_memory(name: &str, rings: Option<&Rings>) -> Figure {
         target: Some(Target::AtMost(1.2)),
         anchor: None,
     }
+}
+
+/// The memory a checkpoint of CLEAR's replay takes beyond the run's, as a share of the
+/// replay's bytes: the save writes it in pieces, the resume reads it in pieces into the
+/// reservoir it rebuilds (so ~1 there). Peak resident memory over each, Linux only (none
+/// elsewhere).
+fn checkpoint_memory(
+    cfg: &RunConfig,
+    trainer: &mut (dyn TrainablePolicy + Send),
+    m: &Clear,
+) -> anyhow::Result<Vec<Figure>> {
+    let Some(bytes) = m.rings().map(|r| r.bytes() as f64) else {
+        return Ok(Vec::new());
+    };
+    let dir = tempfile::tempdir()?;
+    let at = learner::lifelong::Position::default();
+    let Some(save) = peak_beyond(|| {
+        learner::lifelong::checkpoint::save(dir.path(), trainer, m, &at, None).map(|_| ())
+    })?
+    else {
+        return Ok(Vec::new());
+    };
+    let mut back = Clear::new(cfg);
+    let restore = peak_beyond(|| {
+        learner::lifelong::checkpoint::restore(dir.path(), cfg, trainer, &mut back).map(|_| ())
+    })?;
+    anyhow::ensure!(back.rings() == m.rings(), "the replay came back changed");
+    let figure = |case: &str, peak: f64| Figure {
+        bench: "methods",
+        case: format!("clear checkpoint {case}: peak memory beyond the run's ÷ replay bytes"),
+        value: peak / bytes,
+        unit: "x",
+        target: None,
+        anchor: None,
+    };
+    Ok([
+        Some(figure("save", save)),
+        restore.map(|r| figure("resume", r)),
+    ]
+    .into_iter()
+    .flatten()
+    .collect())
+}
+
+/// How far `f` raises the process's peak resident memory above what it holds before it
+/// (bytes; `None` where `/proc` cannot say).
+fn peak_beyond<E: Into<anyhow::Error>>(
+    f: impl FnOnce() -> Result<(), E>,
+) -> anyhow::Result<Option<f64>> {
+    let status_kb = |field: &str| -> Option<f64> {
+        let status = std::fs::read_to_string("/proc/self/status").ok()?;
+        let line = status.lines().find(|l| l.starts_with(field))?;
+        line.split_whitespace().nth(1)?.parse().ok()
+    };
+    // "5" resets the peak to the current resident size (Linux ≥ 4.0).
+    if std::fs::write("/proc/self/clear_refs", "5").is_err() {
+        return Ok(None);
+    }
+    let Some(before) = status_kb("VmRSS:") else {
+        return Ok(None);
+    };
+    f().map_err(Into::into)?;
+    Ok(status_kb("VmHWM:").map(|peak| (peak - before).max(0.0) * 1024.0))
 }
 
 /// An unroll of `n` ProcGen-sized envs: byte-valued frames, the previous reward and action,

@@ -28,6 +28,7 @@ use super::{Position, RunError, RunPlan, Start};
 use crate::checkpoint::{self as trainer_checkpoint};
 use crate::config::{Algorithm, RunConfig};
 use crate::method::Method;
+use crate::replay::Rings;
 use crate::trainer::TrainablePolicy;
 
 /// The checkpoint directory inside a run folder.
@@ -101,7 +102,17 @@ pub fn save(
             files.insert(tape_file(tape.shard), tape.to_bytes());
         }
     }
-    trainer_checkpoint::save(&run_dir.join(CHECKPOINT_DIR), &trainer.state(), &files)?;
+    let replay: Vec<(String, &dyn trainer_checkpoint::Streamed)> =
+        match (method.replay_file(), method.replay()) {
+            (Some(name), Some(rings)) => vec![(format!("{METHOD_PREFIX}{name}"), rings as _)],
+            _ => Vec::new(),
+        };
+    trainer_checkpoint::save(
+        &run_dir.join(CHECKPOINT_DIR),
+        &trainer.state(),
+        &files,
+        &replay,
+    )?;
     Ok(())
 }
 
@@ -279,7 +290,11 @@ pub fn restore(
         return Ok(Start::default());
     };
     let state = trainer_checkpoint::load(&ckpt)?;
-    let files = trainer_checkpoint::caller_files(&ckpt)?;
+    let replay_file = method
+        .replay_file()
+        .map(|name| format!("{METHOD_PREFIX}{name}"));
+    let streamed: Vec<&str> = replay_file.as_deref().into_iter().collect();
+    let files = trainer_checkpoint::caller_files(&ckpt, &streamed)?;
     let corrupt = |name: &str, e: &dyn std::fmt::Display| {
         RunError::Invalid(format!(
             "checkpoint {}: {name} is corrupt: {e}",
@@ -294,19 +309,33 @@ pub fn restore(
     let within_task = (cfg.algorithm == Algorithm::Ppo && position.task_frames > 0)
         .then(|| read_within_task(&ckpt, &files, position.next_task))
         .transpose()?;
+    // Moved, not copied.
     let method_files: BTreeMap<String, Vec<u8>> = files
-        .iter()
-        .filter_map(|(name, bytes)| {
-            let name = name.strip_prefix(METHOD_PREFIX)?;
-            Some((name.to_owned(), bytes.clone()))
-        })
+        .into_iter()
+        .filter_map(|(name, bytes)| Some((name.strip_prefix(METHOD_PREFIX)?.to_owned(), bytes)))
         .collect();
+    let replay = replay_file
+        .map(|name| read_replay(&ckpt.join(&name)).map_err(|e| corrupt(&name, &e)))
+        .transpose()?
+        .flatten();
     trainer.restore(state)?;
     method.restore(&method_files)?;
+    method.restore_replay(replay);
     Ok(Start {
         position,
         within_task,
     })
+}
+
+/// A method's replay file, read in pieces (`None`: the checkpoint has none).
+fn read_replay(path: &Path) -> Result<Option<Rings>, String> {
+    let file = match std::fs::File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e.to_string()),
+    };
+    let len = file.metadata().map_err(|e| e.to_string())?.len();
+    Rings::read_from(std::io::BufReader::with_capacity(1 << 20, file), len).map(Some)
 }
 
 fn read_within_task(
