@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{HumanDuration, ProgressBar, ProgressStyle};
 use serde::Deserialize;
 
 use evaluator::store::{RunStatus, Store};
@@ -284,15 +284,21 @@ fn run_all(jobs: &[Job], parallel: usize, threads: usize) -> anyhow::Result<usiz
             let (_, job, t0) = running.swap_remove(i);
             finished += 1;
             bar.inc(job.visits);
+            let progress = progress_line(bar.position() - done, total - bar.position(), started);
             let name = job.dir.file_name().unwrap_or_default().to_string_lossy();
             if status.success() {
-                say(&bar, format!("done   {name} in {:.0?}", t0.elapsed()));
+                say(
+                    &bar,
+                    format!("done   {name} in {:.0?}", t0.elapsed()),
+                    &progress,
+                );
             } else {
                 failed += 1;
                 let log = log_of(job);
                 say(
                     &bar,
                     format!("FAILED {name} ({status}); see {}", log.display()),
+                    &progress,
                 );
             }
             bar.set_message(format!("{finished} runs finished, {failed} failed"));
@@ -309,13 +315,36 @@ fn run_all(jobs: &[Job], parallel: usize, threads: usize) -> anyhow::Result<usiz
     Ok(failed)
 }
 
-/// A line above the bar, or on stderr when there is no bar (not a terminal).
-fn say(bar: &ProgressBar, line: String) {
+/// A line above the bar, or on stderr with the bar's `progress` when there is no bar (not a
+/// terminal: a grid under nohup or a batch scheduler).
+fn say(bar: &ProgressBar, line: String, progress: &str) {
     if bar.is_hidden() {
-        eprintln!("{line}");
+        eprintln!("{line} [{progress}]");
     } else {
         bar.println(line);
     }
+}
+
+/// Progress for a line without a bar: the task visits this invocation trained (`done`) of
+/// all it has to, their rate since `started` and an ETA from it (visits of runs finished
+/// before, which took no time here, stay out of both).
+fn progress_line(done: u64, left: u64, started: Instant) -> String {
+    let hours = started.elapsed().as_secs_f64() / 3600.0;
+    let rate = done as f64 / hours.max(1e-9);
+    let eta = if left == 0 {
+        "0s".to_string()
+    } else if done == 0 {
+        "?".to_string()
+    } else {
+        format!(
+            "{:#}",
+            HumanDuration(Duration::from_secs_f64(left as f64 / rate * 3600.0))
+        )
+    };
+    format!(
+        "{done} of {} task visits this time, {rate:.1}/h, eta {eta}",
+        done + left
+    )
 }
 
 /// `OUT_DIR/logs/<run>.log`: beside the run folders, not among them (`runs/*` globs stay

@@ -91,6 +91,11 @@ fn a_grid_runs_once_resumes_what_is_unfinished_and_prints_its_tables() {
     let log = common::text(&second);
     assert!(second.status.success(), "{log}");
     assert!(log.contains(&format!("done   {name}")), "{log}");
+    // Not a terminal: each line carries the progress the bar would show, counted over the
+    // one run this invocation trains (its two tasks; the seven runs done before, ten visits,
+    // are not its work).
+    assert!(log.contains("[2 of 2 task visits this time"), "{log}");
+    assert!(log.contains(", eta 0s]"), "{log}");
     assert!(!log.contains("done   ct8-ppo-s3 "), "{log}");
     let store = Store::open_read_only(runs.join(name).join("results.sqlite")).unwrap();
     assert_eq!(store.run(name).unwrap().status, RunStatus::Completed);
