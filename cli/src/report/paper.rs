@@ -169,6 +169,17 @@ fn tests_table(report: &Report<'_>, metric: Metric, paper: &[Test]) -> anyhow::R
                     ];
                     (Some(r), cells)
                 }
+                // One seed a side: the difference alone, where the interval would go.
+                too_few @ Comparison::TooFew {
+                    diff: Some(diff), ..
+                } => {
+                    let cells = [
+                        Cell::plain(untested(&too_few)),
+                        "".into(),
+                        Cell::plain(format!("Δ {diff:.2} (untested)")),
+                    ];
+                    (None, cells)
+                }
                 other => (None, [Cell::plain(untested(&other)), "".into(), "".into()]),
             };
             let verdict = match ours {
@@ -207,7 +218,7 @@ fn untested(c: &Comparison) -> String {
     match c {
         Comparison::Absent => "not run".into(),
         Comparison::NoBaseline => "no mask-lc runs".into(),
-        Comparison::TooFew { n1, n2 } => format!("too few samples ({n1}, {n2})"),
+        Comparison::TooFew { n1, n2, .. } => format!("too few samples ({n1}, {n2})"),
         Comparison::Tested { .. } => unreachable!("a tested comparison has cells"),
     }
 }
@@ -490,6 +501,27 @@ mod tests {
         }
         assert!(row("PROCGEN (train tasks)", "clear").ends_with(",~,~,yes"));
         assert!(row("PROCGEN (test tasks)", "clear").ends_with(",+,+,yes"));
+        // One seed a side: no test, the difference of the two alone.
+        let c = collection(
+            vec![
+                procgen("mask-lc", 1, 9000.0, 8000.0),
+                procgen("ppo", 1, 1000.0, 100.0),
+            ],
+            0,
+        );
+        let one = Report {
+            collection: &c,
+            ..report
+        };
+        let single = tests_table(&one, Metric::Tpot, &paper.tpot)
+            .unwrap()
+            .render(Format::Csv);
+        let ppo_test = single
+            .lines()
+            .find(|l| l.starts_with("PROCGEN (test tasks),ppo,"))
+            .unwrap();
+        assert!(ppo_test.contains("Δ 7900.00 (untested)"), "{ppo_test}");
+        assert!(ppo_test.ends_with(",-,+,-"), "{ppo_test}");
         // Methods without runs are listed, untested.
         assert!(
             row("PROCGEN (test tasks)", "pnc").contains("not run"),

@@ -101,8 +101,13 @@ pub(super) enum Comparison {
     Absent,
     /// The baseline has no run on this curriculum.
     NoBaseline,
-    /// A side has fewer than two samples (one seed; no FT without references): no test.
-    TooFew { n1: usize, n2: usize },
+    /// A side has fewer than two samples (one seed; no FT without references): no test;
+    /// `diff` is μ_baseline − μ_method where both sides have a sample.
+    TooFew {
+        n1: usize,
+        n2: usize,
+        diff: Option<f64>,
+    },
     Tested {
         n1: usize,
         n2: usize,
@@ -207,7 +212,9 @@ impl Report<'_> {
         let x2 = metric.samples(other);
         let (n1, n2) = (x1.len(), x2.len());
         if n1 < 2 || n2 < 2 {
-            return Ok(Comparison::TooFew { n1, n2 });
+            let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+            let diff = (n1 > 0 && n2 > 0).then(|| mean(&x1) - mean(&x2));
+            return Ok(Comparison::TooFew { n1, n2, diff });
         }
         let welch = stats::welch_t_test(&x1, &x2)?;
         let ci = stats::bootstrap_mean_diff_ci(&x1, &x2, &self.config)?;
@@ -275,7 +282,7 @@ impl Report<'_> {
                         Cell::plain(format!("no {}", self.baseline)),
                         "-".into(),
                     ],
-                    Comparison::TooFew { n1, n2 } => {
+                    Comparison::TooFew { n1, n2, .. } => {
                         any_too_few = true;
                         [format!("{n1} vs {n2}").into(), "n/a".into(), "n/a".into()]
                     }
