@@ -396,15 +396,29 @@ where
             SHADE.filled(),
         )))?;
     }
-    let boundaries = fig.windows.iter().map(|w| w.1).filter(|&e| e < fig.x_max);
+    // A task never trained (ProcGen's test variants, a curriculum's held-out tasks) has an
+    // empty window at 0: no boundary, no label.
+    let trained = |w: &&(f64, f64)| w.1 > w.0;
+    let boundaries = fig
+        .windows
+        .iter()
+        .filter(trained)
+        .map(|w| w.1)
+        .filter(|&e| e < fig.x_max);
     chart.draw_series(
         boundaries.map(|e| PathElement::new(vec![(e, y_lo), (e, y_hi)], BOUNDARY.stroke_width(1))),
     )?;
     if own_task.is_none() {
-        chart.draw_series(fig.windows.iter().enumerate().map(|(k, &(s, e))| {
-            let y = y_hi - 0.04 * (y_hi - y_lo);
-            Text::new(format!("{}", k + 1), ((s + e) / 2.0, y), (FAMILY, 13))
-        }))?;
+        chart.draw_series(
+            fig.windows
+                .iter()
+                .enumerate()
+                .filter(|(_, w)| trained(w))
+                .map(|(k, &(s, e))| {
+                    let y = y_hi - 0.04 * (y_hi - y_lo);
+                    Text::new(format!("{}", k + 1), ((s + e) / 2.0, y), (FAMILY, 13))
+                }),
+        )?;
     }
     for (i, b) in bands.iter().enumerate() {
         let colour = COLOURS[i % COLOURS.len()];
@@ -428,6 +442,34 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Tasks never trained (ProcGen's test variants) get neither a boundary nor a label at 0.
+    #[test]
+    fn the_training_chart_labels_only_trained_tasks() {
+        use_bundled_font().unwrap();
+        let fig = Figure {
+            title: "t".into(),
+            methods: vec!["ppo"],
+            windows: vec![(0.0, 100.0), (0.0, 0.0), (100.0, 200.0), (0.0, 0.0)],
+            x_max: 200.0,
+            y_range: (0.5, 0.9),
+        };
+        let mut svg = String::new();
+        draw_training(
+            SVGBackend::with_string(&mut svg, (1400, 560)).into_drawing_area(),
+            &fig,
+            &[Vec::new()],
+        )
+        .unwrap();
+        let texts: Vec<&str> = svg
+            .split("<text")
+            .skip(1)
+            .filter_map(|t| Some(t.split_once('>')?.1.split("</text>").next()?.trim()))
+            .collect();
+        let label = |k: usize| texts.contains(&k.to_string().as_str());
+        assert!(label(1) && label(3), "{texts:?}");
+        assert!(!label(2) && !label(4), "{texts:?}");
+    }
 
     #[test]
     fn trailing_mean_uses_fewer_points_at_the_start() {
