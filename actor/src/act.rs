@@ -295,10 +295,15 @@ mod tests {
     use ndarray::{Array1, Array2, ArrayView2};
     use transport::board::PolicyBoard;
 
-    /// Uniform logits and zero values for CT8's observation rows.
-    struct Uniform;
+    /// A policy for CT8's observation rows: uniform logits and zero values, or (`Broken`)
+    /// an error at every step.
+    enum Stub {
+        Uniform,
+        Broken,
+    }
+    use Stub::{Broken, Uniform};
 
-    impl Policy for Uniform {
+    impl Policy for Stub {
         fn obs_dim(&self) -> usize {
             152
         }
@@ -310,7 +315,14 @@ mod tests {
             _task: usize,
             obs: ArrayView2<'_, f32>,
         ) -> nn::Result<(Array2<f32>, Array1<f32>)> {
-            Ok((Array2::zeros((obs.nrows(), 3)), Array1::zeros(obs.nrows())))
+            match self {
+                Uniform => Ok((Array2::zeros((obs.nrows(), 3)), Array1::zeros(obs.nrows()))),
+                Broken => Err(nn::Error::shape(
+                    "obs",
+                    &[obs.nrows(), 0],
+                    &[obs.nrows(), 152],
+                )),
+            }
         }
     }
 
@@ -341,7 +353,7 @@ mod tests {
         }
     }
 
-    /// A board training task 0 with the [`Uniform`] policy.
+    /// A board training task 0 with the uniform policy.
     fn training_board() -> Arc<PolicyBoard> {
         let board = Arc::new(PolicyBoard::default());
         let head = Head {
@@ -452,29 +464,6 @@ mod tests {
             run(&spec, &mut board.clone(), &mut last, &stop).unwrap(),
             ActorReport::default()
         );
-    }
-
-    /// A policy whose every step fails.
-    struct Broken;
-
-    impl Policy for Broken {
-        fn obs_dim(&self) -> usize {
-            152
-        }
-        fn n_actions(&self) -> usize {
-            3
-        }
-        fn infer(
-            &self,
-            _task: usize,
-            obs: ArrayView2<'_, f32>,
-        ) -> nn::Result<(Array2<f32>, Array1<f32>)> {
-            Err(nn::Error::shape(
-                "obs",
-                &[obs.nrows(), 0],
-                &[obs.nrows(), 152],
-            ))
-        }
     }
 
     /// An actor that fails after taking room in the queue (its policy errs mid-unroll)

@@ -462,13 +462,6 @@ impl Rings {
         gather(&entries, self.obs_len)
     }
 
-    /// For a checkpoint: [`Rings::write_to`] into memory.
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let mut out = Vec::new();
-        self.write_to(&mut out).expect("writing to memory");
-        out
-    }
-
     /// The checkpoint layout, written an entry at a time (a replay is gigabytes: it is not
     /// copied into one buffer first).
     pub fn write_to(&self, out: &mut dyn std::io::Write) -> std::io::Result<()> {
@@ -497,17 +490,10 @@ impl Rings {
         out.write_all(&buf)
     }
 
-    /// From [`Rings::to_bytes`] (or [`Rings::write_to`]), every length checked.
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
-        Self::read(Reader::new(bytes))
-    }
-
-    /// From the `len` bytes of `src` that [`Rings::write_to`] wrote, read in pieces.
+    /// From the `len` bytes of `src` that [`Rings::write_to`] wrote, read in pieces, every
+    /// length checked.
     pub fn read_from(src: impl std::io::Read, len: u64) -> Result<Self, String> {
-        Self::read(Reader::sized(src, len))
-    }
-
-    fn read(mut r: Reader<impl std::io::Read>) -> Result<Self, String> {
+        let mut r = Reader::sized(src, len);
         let mut next_usize = || r.u64().map(|v| v as usize);
         let (per_ring, obs_len, u8_prefix, n_rings, next) = (
             next_usize()?,
@@ -702,6 +688,16 @@ mod tests {
         assert_eq!(rings.batch(&[(0, 0)]).unwrap().obs, u.obs);
     }
 
+    fn to_bytes(rings: &Rings) -> Vec<u8> {
+        let mut out = Vec::new();
+        rings.write_to(&mut out).unwrap();
+        out
+    }
+
+    fn from_bytes(bytes: &[u8]) -> Result<Rings, String> {
+        Rings::read_from(bytes, bytes.len() as u64)
+    }
+
     #[test]
     fn rings_fill_in_turn_and_overwrite_their_oldest_entry() {
         // 12 frames, T = 2, 2 rings: 3 entries each.
@@ -714,11 +710,10 @@ mod tests {
         assert_eq!(rings.frames(), 12);
         let versions: Vec<u64> = rings.rings[0].iter().map(|e| e.policy_version).collect();
         assert_eq!(versions, [3, 1, 2]);
-        let packed = Rings::from_bytes(&rings.to_bytes()).unwrap();
-        assert_eq!(packed, rings);
-        let mut bytes = rings.to_bytes();
+        let mut bytes = to_bytes(&rings);
+        assert_eq!(from_bytes(&bytes).unwrap(), rings);
         bytes.pop();
-        assert!(Rings::from_bytes(&bytes).is_err());
+        assert!(from_bytes(&bytes).is_err());
     }
 
     /// A checkpoint's replay written to a file in pieces reads back the same; a corrupt
@@ -737,18 +732,17 @@ mod tests {
         out.flush().unwrap();
         drop(out);
         let bytes = std::fs::read(&path).unwrap();
-        assert_eq!(bytes, rings.to_bytes());
+        assert_eq!(bytes, to_bytes(&rings));
         let file = std::fs::File::open(&path).unwrap();
         let back = Rings::read_from(std::io::BufReader::new(file), bytes.len() as u64);
         assert_eq!(back.unwrap(), rings);
         std::fs::remove_file(&path).unwrap();
 
-        let read = |b: &[u8]| Rings::read_from(b, b.len() as u64);
         let mut huge = bytes.clone();
         huge[24..32].copy_from_slice(&u64::MAX.to_le_bytes()); // the ring count
-        assert!(read(&huge).unwrap_err().contains("rings"));
+        assert!(from_bytes(&huge).unwrap_err().contains("rings"));
         let cut = &bytes[..bytes.len() - 7];
-        assert!(read(cut).unwrap_err().contains("truncated"));
+        assert!(from_bytes(cut).unwrap_err().contains("truncated"));
         // Told more bytes than the source holds: the read fails, it does not hang or panic.
         assert!(Rings::read_from(cut, bytes.len() as u64).is_err());
     }
@@ -787,7 +781,7 @@ mod tests {
         assert_eq!(rings.keys[0], [0.5, 0.9]);
         let versions: Vec<u64> = rings.rings[0].iter().map(|e| e.policy_version).collect();
         assert_eq!(versions, [0, 4]);
-        assert_eq!(Rings::from_bytes(&rings.to_bytes()).unwrap(), rings);
+        assert_eq!(from_bytes(&to_bytes(&rings)).unwrap(), rings);
         let mut rng = Pcg64::seed_from_u64(3);
         let mut many = Rings::new(100, 2, 4, 5, 3).unwrap();
         many.push_reservoir(&unroll(3, 0), &mut rng).unwrap();

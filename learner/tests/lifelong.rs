@@ -317,9 +317,11 @@ fn a_methods_replay_comes_back_from_the_checkpoint_as_it_was() {
     )
     .unwrap();
     let file = dir.path().join("checkpoint/method.clear_replay.bin");
+    let mut written = Vec::new();
+    held.write_to(&mut written).unwrap();
     assert_eq!(
         std::fs::metadata(&file).unwrap().len() as usize,
-        held.to_bytes().len()
+        written.len()
     );
 
     let mut back = learner::clear::Clear::new(&cfg);

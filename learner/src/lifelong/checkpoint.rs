@@ -103,8 +103,8 @@ pub fn save(
         }
     }
     let replay: Vec<(String, &dyn trainer_checkpoint::Streamed)> =
-        match (method.replay_file(), method.replay()) {
-            (Some(name), Some(rings)) => vec![(format!("{METHOD_PREFIX}{name}"), rings as _)],
+        match (replay_file(method), method.replay()) {
+            (Some(name), Some(rings)) => vec![(name, rings as _)],
             _ => Vec::new(),
         };
     trainer_checkpoint::save(
@@ -290,10 +290,8 @@ pub fn restore(
         return Ok(Start::default());
     };
     let state = trainer_checkpoint::load(&ckpt)?;
-    let replay_file = method
-        .replay_file()
-        .map(|name| format!("{METHOD_PREFIX}{name}"));
-    let streamed: Vec<&str> = replay_file.as_deref().into_iter().collect();
+    let replay_name = replay_file(method);
+    let streamed: Vec<&str> = replay_name.as_deref().into_iter().collect();
     let files = trainer_checkpoint::caller_files(&ckpt, &streamed)?;
     let corrupt = |name: &str, e: &dyn std::fmt::Display| {
         RunError::Invalid(format!(
@@ -314,7 +312,7 @@ pub fn restore(
         .into_iter()
         .filter_map(|(name, bytes)| Some((name.strip_prefix(METHOD_PREFIX)?.to_owned(), bytes)))
         .collect();
-    let replay = replay_file
+    let replay = replay_name
         .map(|name| read_replay(&ckpt.join(&name)).map_err(|e| corrupt(&name, &e)))
         .transpose()?
         .flatten();
@@ -325,6 +323,11 @@ pub fn restore(
         position,
         within_task,
     })
+}
+
+/// The checkpoint file of `method`'s replay, if it keeps one.
+fn replay_file(method: &dyn Method) -> Option<String> {
+    Some(format!("{METHOD_PREFIX}{}", method.replay_file()?))
 }
 
 /// A method's replay file, read in pieces (`None`: the checkpoint has none).
